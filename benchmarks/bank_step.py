@@ -1,0 +1,362 @@
+"""Benchmark: one vMAP training step for K object models, four ways, plus the cost of adding a model.
+
+The step (identical for every implementation, checked to give the same loss at the first step):
+points of 120 rays x 10 samples per model → icosahedral-style sine encoding with trainable
+directions (3 → 21 projections, frequencies 2^0…2^5, input concatenated: 129 features, 87 to the
+trunk and 42 to the colour head) → vMAP's decoder (4 layers of 32, input re-injected in the third,
+occupancy head, colour head) → occupancy rendering (T_i = o_i Π_{j<i}(1 − o_j)) → the paper's L1
+depth / colour / occupancy losses → backward → AdamW (lr 1e-3, weight decay 0.013).
+
+Implementations compared in one run:
+
+* ``loop``: K independent ``nn.Module``s evaluated one after another, one ``torch.optim.AdamW`` over
+  all their parameters;
+* ``torch.func``: ``stack_module_state`` + ``vmap(functional_call)``, ``torch.optim.AdamW(foreach=True)``
+  on the stacked tensors (the approach of vMAP's released code);
+* ``bank (stacked)``: :class:`batchfield.ModelBank` fast path (batched matmuls, no vmap);
+* ``bank (vmap)``: :class:`batchfield.ModelBank` generic path.
+
+Run: ``python benchmarks/bank_step.py`` (``--quick`` for a short smoke run). Prints tables and
+writes ``benchmarks/results/bank_step.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+import batchfield as bf
+from batchfield.nn import OccupancyColourMLP, StackedLinear, StackedModule
+
+RAYS, SAMPLES = 120, 10
+N_DIRS, N_FREQ = 21, 6
+TRUNK_FREQS = 4  # frequencies 2^0..2^3 feed the trunk, 2^4..2^5 the colour head
+TRUNK_IN = 3 + N_DIRS * TRUNK_FREQS  # 87
+COLOUR_IN = N_DIRS * (N_FREQ - TRUNK_FREQS)  # 42
+LR, WD = 1e-3, 0.013
+
+
+class ObjectField(StackedModule):
+    """vMAP's object model in batchfield layers: trainable-direction sine encoding + decoder.
+
+    The trunk and colour features are computed as separate tensors and handed to the decoder in
+    pieces, so neither the encoded input nor the skip/colour-head inputs are ever concatenated.
+    """
+
+    def __init__(self, hidden: int = 32) -> None:
+        super().__init__()
+        self.directions = StackedLinear(3, N_DIRS, bias=False)
+        self.decoder = OccupancyColourMLP(TRUNK_IN, COLOUR_IN, hidden_features=hidden)
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(N_FREQ, dtype=torch.float32))
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        # frequency-major feature order, as in vMAP's released code: [x, f0 (21), f1 (21), ...]
+        proj = self.directions(x).unsqueeze(-2)  # [..., 1, 21]
+        freqs = self.freqs.unsqueeze(-1)  # [6, 1]
+        trunk = torch.sin(freqs[:TRUNK_FREQS] * proj).flatten(-2)  # [..., 84]
+        colour = torch.sin(freqs[TRUNK_FREQS:] * proj).flatten(-2)  # [..., 42]
+        return self.decoder((x, trunk), colour)
+
+
+class _PlainMLP(nn.Module):
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        widths = [TRUNK_IN, hidden, hidden + TRUNK_IN, hidden]
+        self.layers = nn.ModuleList(nn.Linear(w, hidden) for w in widths)
+        self.head = nn.Linear(hidden, 1)
+
+
+class _PlainDecoder(nn.Module):
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.trunk = _PlainMLP(hidden)
+        self.colour_hidden = nn.Linear(hidden + COLOUR_IN, hidden)
+        self.colour_out = nn.Linear(hidden, 3)
+
+
+class PlainObjectField(nn.Module):
+    """The same model written the usual way (nn.Linear + torch.cat, as in vMAP's released code).
+
+    Same parameter names and shapes as :class:`ObjectField`, so the weights are interchangeable.
+    """
+
+    def __init__(self, hidden: int = 32) -> None:
+        super().__init__()
+        self.directions = nn.Linear(3, N_DIRS, bias=False)
+        self.decoder = _PlainDecoder(hidden)
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(N_FREQ, dtype=torch.float32))
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        feats = torch.sin(self.freqs.unsqueeze(-1) * self.directions(x).unsqueeze(-2)).flatten(-2)
+        emb = torch.cat([x, feats], -1)  # [..., 129]
+        trunk_in, colour_in = emb[..., :TRUNK_IN], emb[..., TRUNK_IN:]
+        d = self.decoder
+        h = trunk_in
+        for i, layer in enumerate(d.trunk.layers):
+            h = torch.relu(layer(torch.cat([h, trunk_in], -1) if i == 2 else h))
+        logit = d.trunk.head(h)
+        c = torch.relu(d.colour_hidden(torch.cat([h, colour_in], -1)))
+        return logit, torch.sigmoid(d.colour_out(c))
+
+
+def plain_copy(model: ObjectField) -> PlainObjectField:
+    plain = PlainObjectField(model.decoder.trunk.hidden_features)
+    plain.load_state_dict(model.state_dict())
+    return plain
+
+
+def render_loss(
+    logit: Tensor, rgb: Tensor, z: Tensor, depth: Tensor, colour: Tensor, mask: Tensor
+) -> Tensor:
+    """Occupancy rendering and vMAP's losses; works with or without a leading model dimension."""
+    occ = torch.sigmoid(10.0 * logit.squeeze(-1))  # [..., R, S]
+    free = torch.cumprod(1.0 - occ, dim=-1)
+    transmit = torch.cat([torch.ones_like(free[..., :1]), free[..., :-1]], -1)
+    weights = occ * transmit
+    d_hat = (weights * z).sum(-1)
+    c_hat = (weights.unsqueeze(-1) * rgb).sum(-2)
+    o_hat = weights.sum(-1)
+    l_depth = (mask * (d_hat - depth).abs()).mean(-1)
+    l_colour = (mask.unsqueeze(-1) * (c_hat - colour).abs()).mean((-1, -2))
+    l_occ = (o_hat - mask).abs().mean(-1)
+    return (l_depth + 5.0 * l_colour + 10.0 * l_occ).sum()
+
+
+def make_batch(K: int, seed: int) -> dict[str, Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    z = torch.sort(torch.rand(K, RAYS, SAMPLES, generator=g) * 2.0 + 0.1, dim=-1).values
+    dirs = torch.nn.functional.normalize(torch.randn(K, RAYS, 3, generator=g), dim=-1)
+    pts = dirs.unsqueeze(2) * z.unsqueeze(-1) - 1.0
+    return {
+        "points": pts,
+        "z": z,
+        "depth": torch.rand(K, RAYS, generator=g) * 2.0 + 0.1,
+        "colour": torch.rand(K, RAYS, 3, generator=g),
+        "mask": (torch.rand(K, RAYS, generator=g) > 0.5).float(),
+    }
+
+
+class Loop:
+    name = "loop"
+
+    def __init__(self, models: list[nn.Module]) -> None:
+        self.models = [plain_copy(m) for m in models]
+        self.opt = torch.optim.AdamW(
+            [p for m in self.models for p in m.parameters()], lr=LR, weight_decay=WD
+        )
+
+    def step(self, b: dict[str, Tensor]) -> float:
+        self.opt.zero_grad(set_to_none=True)
+        total = 0.0
+        for k, m in enumerate(self.models):
+            logit, rgb = m(b["points"][k])
+            loss = render_loss(logit, rgb, b["z"][k], b["depth"][k], b["colour"][k], b["mask"][k])
+            loss.backward()
+            total += loss.item()
+        self.opt.step()
+        return total
+
+
+class TorchFunc:
+    def __init__(self, models: list[ObjectField], plain: bool = True) -> None:
+        self.name = "torch.func" if plain else "torch.func (batchfield layers)"
+        copies = [plain_copy(m) if plain else copy.deepcopy(m) for m in models]
+        params, buffers = torch.func.stack_module_state(copies)
+        self.params = {k: v.detach().requires_grad_(True) for k, v in params.items()}
+        self.buffers = buffers
+        self.base = copy.deepcopy(copies[0]).to("meta")
+        self.opt = torch.optim.AdamW(
+            list(self.params.values()), lr=LR, weight_decay=WD, foreach=True
+        )
+
+        def one(p, bufs, x):
+            return torch.func.functional_call(self.base, (p, bufs), (x,))
+
+        self.fn = torch.vmap(one)
+
+    def step(self, b: dict[str, Tensor]) -> float:
+        self.opt.zero_grad(set_to_none=True)
+        logit, rgb = self.fn(self.params, self.buffers, b["points"])
+        loss = render_loss(logit, rgb, b["z"], b["depth"], b["colour"], b["mask"])
+        loss.backward()
+        self.opt.step()
+        return loss.item()
+
+
+class Bank:
+    def __init__(self, models: list[nn.Module], backend: str) -> None:
+        self.name = f"bank ({backend})"
+        self.bank = bf.ModelBank(
+            ObjectField, capacity=len(models), lr=LR, weight_decay=WD, backend=backend, seed=0
+        )
+        self.bank.add(len(models), init=models)
+
+    def step(self, b: dict[str, Tensor]) -> float:
+        logit, rgb = self.bank(b["points"])
+        loss = render_loss(logit, rgb, b["z"], b["depth"], b["colour"], b["mask"])
+        loss.backward()
+        self.bank.step()
+        self.bank.zero_grad()
+        return loss.item()
+
+
+def time_steps(impl, batch, repeats: int, warmup: int = 2) -> tuple[float, float]:
+    first = impl.step(batch)
+    for _ in range(warmup - 1):
+        impl.step(batch)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        impl.step(batch)
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times) * 1e3
+
+
+def bench_steps(Ks: list[int], budget_s: float) -> list[dict]:
+    rows = []
+    for K in Ks:
+        torch.manual_seed(K)
+        models = [ObjectField() for _ in range(K)]
+        batch = make_batch(K, seed=K)
+        impls = [
+            Loop(models),
+            TorchFunc(models),
+            TorchFunc(models, plain=False),
+            Bank(models, "stacked"),
+            Bank(models, "vmap"),
+        ]
+        row: dict = {"K": K}
+        losses = {}
+        for impl in impls:
+            t0 = time.perf_counter()
+            impl.step(batch)
+            one = time.perf_counter() - t0
+            repeats = max(3, min(20, int(budget_s / max(one, 1e-4))))
+            first, ms = time_steps(impl, batch, repeats)
+            losses[impl.name] = first
+            row[impl.name] = ms
+        ref = losses["loop"]
+        row["max_rel_loss_diff"] = max(abs(v - ref) / abs(ref) for v in losses.values())
+        row["speedup_vs_loop"] = row["loop"] / row["bank (stacked)"]
+        row["speedup_vs_torch.func"] = row["torch.func"] / row["bank (stacked)"]
+        rows.append(row)
+        print(
+            f"K={K:4d}  loop {row['loop']:8.1f}  torch.func {row['torch.func']:8.1f}  "
+            f"bank(stacked) {row['bank (stacked)']:8.1f}  bank(vmap) {row['bank (vmap)']:8.1f} ms   "
+            f"x{row['speedup_vs_loop']:.2f} vs loop, x{row['speedup_vs_torch.func']:.2f} vs torch.func   "
+            f"(loss agreement {row['max_rel_loss_diff']:.1e})",
+            flush=True,
+        )
+    return rows
+
+
+def bench_add(Ks: list[int], adds: int) -> list[dict]:
+    rows = []
+    for K in Ks:
+        bank = bf.ModelBank(ObjectField, capacity=K, lr=LR, weight_decay=WD, seed=0)
+        bank.add(K)
+        times = []
+        for _ in range(adds):
+            t0 = time.perf_counter()
+            bank.add(1)
+            times.append(time.perf_counter() - t0)
+        # the torch.func way: re-stack all K + 1 models and build a new optimiser
+        models = [ObjectField() for _ in range(K)]
+        restack = []
+        for _ in range(3):
+            new = ObjectField()
+            t0 = time.perf_counter()
+            params, _ = torch.func.stack_module_state([*models, new])
+            torch.optim.AdamW(list(params.values()), lr=LR, weight_decay=WD, foreach=True)
+            restack.append(time.perf_counter() - t0)
+        rows.append(
+            {
+                "K": K,
+                "bank_add_median_ms": statistics.median(times) * 1e3,
+                "bank_add_mean_ms": statistics.fmean(times) * 1e3,
+                "bank_add_max_ms": max(times) * 1e3,
+                "torch.func_restack_ms": statistics.median(restack) * 1e3,
+            }
+        )
+        r = rows[-1]
+        print(
+            f"K={K:5d}  bank.add(): median {r['bank_add_median_ms']:.3f} ms, mean {r['bank_add_mean_ms']:.3f} ms "
+            f"(incl. growth), max {r['bank_add_max_ms']:.2f} ms   torch.func re-stack {r['torch.func_restack_ms']:.2f} ms",
+            flush=True,
+        )
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ks", type=int, nargs="+", default=[1, 10, 50, 100, 200])
+    parser.add_argument("--add-ks", type=int, nargs="+", default=[10, 100, 1000])
+    parser.add_argument("--budget", type=float, default=4.0, help="seconds of timed steps per cell")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help="tiny smoke run")
+    parser.add_argument(
+        "--out", type=Path, default=Path(__file__).parent / "results" / "bank_step.json"
+    )
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.quick:
+        args.ks, args.add_ks, args.budget = [1, 4], [10, 50], 0.2
+
+    memory = bf.ModelBank(ObjectField, seed=0).bytes_per_model()
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}"
+    )
+    print(
+        f"per model: {bf.ModelBank(ObjectField, seed=0).parameters_per_model()} parameters, {memory}"
+    )
+    steps = bench_steps(args.ks, args.budget)
+    adds = bench_add(args.add_ks, adds=50 if not args.quick else 5)
+
+    print(
+        "\n| K | loop | torch.func + vmap | bank (stacked) | bank (vmap) | stacked vs loop | stacked vs torch.func |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for r in steps:
+        print(
+            f"| {r['K']} | {r['loop']:.1f} | {r['torch.func']:.1f} | {r['bank (stacked)']:.1f} | "
+            f"{r['bank (vmap)']:.1f} | {r['speedup_vs_loop']:.2f}x | {r['speedup_vs_torch.func']:.2f}x |"
+        )
+    print(
+        "\n| K in bank | bank.add() median [ms] | mean incl. growth [ms] | torch.func re-stack + new AdamW [ms] |"
+    )
+    print("|---|---|---|---|")
+    for r in adds:
+        print(
+            f"| {r['K']} | {r['bank_add_median_ms']:.3f} | {r['bank_add_mean_ms']:.3f} | {r['torch.func_restack_ms']:.2f} |"
+        )
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    result = {
+        "machine": {
+            "processor": platform.processor(),
+            "machine": platform.machine(),
+            "threads": torch.get_num_threads(),
+        },
+        "torch": torch.__version__,
+        "rays": RAYS,
+        "samples": SAMPLES,
+        "bytes_per_model": memory,
+        "step_ms": steps,
+        "add": adds,
+    }
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""batchfield: vectorised neural-field primitives for PyTorch — many small fields trained at once.
+
+The core objects:
+
+* :class:`ModelBank` — many same-architecture models in stacked slots, added/removed/frozen on the
+  fly, each with its own AdamW state and hyper-parameters;
+* :mod:`batchfield.nn` — stacked layers (:class:`~batchfield.nn.StackedLinear`,
+  :class:`~batchfield.nn.StackedMLP`, :class:`~batchfield.nn.OccupancyColourMLP`);
+* :mod:`batchfield.optim` — :class:`~batchfield.optim.BatchedAdamW` / ``BatchedAdam``;
+* :mod:`batchfield.io` — atomic, tensors-only checkpoints.
+"""
+
+from . import io, nn, optim, slots
+from .bank import ModelBank
+from .io import load_bank, load_state, save_bank, save_state
+from .nn import OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
+from .optim import BatchedAdam, BatchedAdamW
+from .slots import SlotTable
+
+__version__ = "0.1.0.dev0"
+
+__all__ = [
+    "BatchedAdam",
+    "BatchedAdamW",
+    "ModelBank",
+    "OccupancyColourMLP",
+    "SlotTable",
+    "StackedLinear",
+    "StackedMLP",
+    "StackedModule",
+    "__version__",
+    "io",
+    "load_bank",
+    "load_state",
+    "nn",
+    "optim",
+    "save_bank",
+    "save_state",
+    "slots",
+]

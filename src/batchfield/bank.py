@@ -1,0 +1,604 @@
+"""A bank of same-architecture models in stacked slots, trained together with per-slot optimisers.
+
+:class:`ModelBank` keeps every parameter of every model as one stacked tensor ``[capacity, *shape]``
+(exposed as a :class:`tensordict.TensorDict` with batch size ``[capacity]``), a
+:class:`~batchfield.slots.SlotTable` of live / frozen slots and a
+:class:`~batchfield.optim.BatchedAdamW` with per-slot state. Adding a model writes one fresh row
+(capacity grows geometrically, so adds are amortised O(1) in the number of models); removing one
+frees its row for reuse; neither touches the other models' weights or optimiser state.
+
+Two evaluation paths share all of that bookkeeping:
+
+* **stacked** (fast): the factory returns a :class:`~batchfield.nn.StackedModule`; its forward
+  runs once on the selected slots' stacked parameters via :func:`torch.func.functional_call`
+  (batched matmuls, no ``vmap``);
+* **vmap** (generic): any :class:`torch.nn.Module`, evaluated with
+  :func:`torch.func.functional_call` under :func:`torch.vmap` over the slot dimension.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor, nn
+
+from .nn import StackedModule
+from .optim import BatchedAdamW, _as_per_slot
+from .slots import SlotIds, SlotTable
+
+__all__ = ["ModelBank"]
+
+_STATE_VERSION = 1
+
+
+def _contiguous(ids: list[int]) -> slice | None:
+    if ids and ids == list(range(ids[0], ids[0] + len(ids))):
+        return slice(ids[0], ids[0] + len(ids))
+    return None
+
+
+class ModelBank:
+    """Many models of one architecture in stacked slots, with per-slot AdamW state.
+
+    Args:
+        factory: zero-argument callable returning one freshly initialised model (an
+            :class:`torch.nn.Module`). It is called once per added model, inside the bank's own
+            random stream, so a slot starts exactly as ``factory()`` would under the same seed.
+        capacity: initial number of slots (grows automatically, doubling, when full).
+        lr: default learning rate of new slots.
+        weight_decay: default weight decay of new slots.
+        betas, eps: shared Adam coefficients.
+        optimizer: ``"adamw"`` (decoupled weight decay, like :class:`torch.optim.AdamW`) or
+            ``"adam"`` (L2 weight decay, like :class:`torch.optim.Adam`).
+        backend: ``"stacked"`` (the factory must return a :class:`~batchfield.nn.StackedModule`),
+            ``"vmap"`` (any module), or ``"auto"`` (stacked when possible).
+        device, dtype: where and in which floating dtype the stacked parameters live.
+        seed: seed of the bank's random stream used for initialisation (``None``: drawn from
+            the global generator).
+
+    Shapes:
+        ``bank(*inputs, ids=ids)``: every input is ``[len(ids), *]`` (slot dimension first, in the
+        order of ``ids``); the outputs have the same leading dimension. ``ids=None`` selects all
+        live slots in ascending order (:attr:`live_ids`).
+
+    Example:
+        >>> from batchfield.nn import StackedMLP
+        >>> bank = ModelBank(lambda: StackedMLP(3, 16, num_layers=2, out_features=1), capacity=2, seed=0)
+        >>> ids = bank.add(3, lr=[1e-3, 1e-3, 1e-2])  # capacity grows to 4
+        >>> ids, bank.capacity
+        ([0, 1, 2], 4)
+        >>> x = torch.randn(3, 100, 3)  # 100 points for each of the three models
+        >>> loss = bank(x).square().mean()
+        >>> loss.backward()
+        >>> bank.step()  # AdamW on the slots that were evaluated; returns them
+        [0, 1, 2]
+        >>> bank.zero_grad()
+        >>> bank.remove([1])
+        >>> bank(x[[0, 2]], ids=[0, 2]).shape
+        torch.Size([2, 100, 1])
+        >>> plain = bank.export(2)  # a plain nn.Module with identical outputs
+        >>> torch.allclose(plain(x[2]), bank(x[2:3], ids=[2])[0], atol=1e-6)
+        True
+    """
+
+    def __init__(
+        self,
+        factory: Callable[[], nn.Module],
+        capacity: int = 8,
+        *,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        optimizer: Literal["adamw", "adam"] = "adamw",
+        backend: Literal["auto", "stacked", "vmap"] = "auto",
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        seed: int | None = None,
+    ) -> None:
+        if isinstance(factory, nn.Module) or not callable(factory):
+            raise ValueError(
+                "ModelBank needs a factory that returns a fresh model, e.g. "
+                "ModelBank(lambda: StackedMLP(3, 32, 4, 1)); got "
+                f"{type(factory).__name__}"
+            )
+        if not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+        if optimizer not in ("adamw", "adam"):
+            raise ValueError(f"optimizer must be 'adamw' or 'adam', got {optimizer!r}")
+        self.factory = factory
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self._generator = torch.Generator(device="cpu")
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, (1,)).item())
+        self._generator.manual_seed(seed)
+
+        template = self._make_model()
+        if not isinstance(template, nn.Module):
+            raise ValueError(f"factory must return an nn.Module, got {type(template).__name__}")
+        names = [name for name, _ in template.named_parameters()]
+        if not names:
+            raise ValueError(f"the factory's {type(template).__name__} has no parameters")
+        if backend == "auto":
+            backend = "stacked" if isinstance(template, StackedModule) else "vmap"
+        if backend == "stacked" and not isinstance(template, StackedModule):
+            raise ValueError(
+                f"backend='stacked' needs a batchfield.nn.StackedModule, got {type(template).__name__}; "
+                "use backend='vmap' for arbitrary modules"
+            )
+        if backend not in ("stacked", "vmap"):
+            raise ValueError(f"backend must be 'auto', 'stacked' or 'vmap', got {backend!r}")
+        #: ``"stacked"`` (one batched call) or ``"vmap"`` (functional_call under torch.vmap).
+        self.backend: str = backend
+        # The template only provides structure and buffers; its parameters are swapped per call.
+        self._template = template.to(device=self.device, dtype=dtype)
+        self._template.requires_grad_(False)
+        self._shapes = {name: tuple(p.shape) for name, p in template.named_parameters()}
+
+        self.slots = SlotTable(capacity)
+        self._params: dict[str, Tensor] = {
+            name: torch.zeros(
+                (capacity, *shape), device=self.device, dtype=dtype, requires_grad=True
+            )
+            for name, shape in self._shapes.items()
+        }
+        self.optimizer = BatchedAdamW(
+            self._params,
+            lr=lr,
+            betas=betas,
+            eps=eps,
+            weight_decay=weight_decay,
+            decoupled_weight_decay=optimizer == "adamw",
+        )
+        self._touched: set[int] = set()
+
+    # ------------------------------------------------------------------ structure
+    def _make_model(self) -> nn.Module:
+        """Call the factory inside the bank's own random stream (CPU generator)."""
+        with torch.random.fork_rng(devices=[]):
+            torch.random.set_rng_state(self._generator.get_state())
+            model = self.factory()
+            self._generator.set_state(torch.random.get_rng_state())
+        return model
+
+    @property
+    def capacity(self) -> int:
+        """Number of slots (live or free)."""
+        return self.slots.capacity
+
+    @property
+    def live_ids(self) -> list[int]:
+        """Live slot ids, ascending: the order used when ``ids=None``."""
+        return self.slots.live_ids
+
+    @property
+    def num_live(self) -> int:
+        """Number of live models."""
+        return self.slots.num_live
+
+    def __len__(self) -> int:
+        return self.slots.num_live
+
+    @property
+    def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-model parameter shapes by (dotted) name."""
+        return dict(self._shapes)
+
+    @property
+    def params(self) -> TensorDict:
+        """All stacked parameters as a :class:`~tensordict.TensorDict` with batch size ``[capacity]``.
+
+        ``bank.params[i]`` is model ``i`` with the same keys as
+        ``TensorDict.from_module(bank.export(i))``. The tensors share storage with the bank (they are
+        detached aliases): reading is free, writing under ``torch.no_grad()`` changes the weights
+        (but not the optimiser state; use :meth:`load` to import a model properly).
+        """
+        flat = {name: p.detach() for name, p in self._params.items()}
+        return TensorDict(flat, batch_size=[self.capacity], device=self.device).unflatten_keys(".")
+
+    @property
+    def leaves(self) -> dict[str, Tensor]:
+        """The stacked leaf tensors (``requires_grad=True``) by dotted name, e.g. for gradient clipping."""
+        return dict(self._params)
+
+    def parameters_per_model(self) -> int:
+        """Number of trainable scalars in one model."""
+        n = 0
+        for shape in self._shapes.values():
+            size = 1
+            for s in shape:
+                size *= s
+            n += size
+        return n
+
+    def bytes_per_model(self) -> dict[str, int]:
+        """Bytes one model takes: ``{"params": …, "optimizer": …, "total": …}``."""
+        params = self.parameters_per_model() * torch.empty((), dtype=self.dtype).element_size()
+        opt = self.optimizer.state_bytes_per_slot()
+        return {"params": params, "optimizer": opt, "total": params + opt}
+
+    # ------------------------------------------------------------------ slots
+    def grow(self, capacity: int) -> None:
+        """Raise the capacity to ``capacity`` slots (existing models and their state are kept).
+
+        Raises:
+            ValueError: if ``capacity`` is below the current capacity.
+        """
+        old = self.capacity
+        self.slots.grow(capacity)  # validates
+        if capacity == old:
+            return
+        new_params: dict[str, Tensor] = {}
+        with torch.no_grad():
+            for name, p in self._params.items():
+                q = torch.zeros((capacity, *p.shape[1:]), device=p.device, dtype=p.dtype)
+                q[:old] = p
+                q.requires_grad_(True)
+                if p.grad is not None:
+                    g = torch.zeros_like(q)
+                    g[:old] = p.grad
+                    q.grad = g
+                new_params[name] = q
+        self._params = new_params
+        self.optimizer.rebind(new_params)
+
+    def add(
+        self,
+        n: int = 1,
+        *,
+        lr: float | Sequence[float] | Tensor | None = None,
+        weight_decay: float | Sequence[float] | Tensor | None = None,
+        init: Sequence[nn.Module] | TensorDict | None = None,
+    ) -> list[int]:
+        """Add ``n`` models and return their slot ids.
+
+        Each new slot is freshly initialised (``factory()`` in the bank's random stream) or copied
+        from ``init``, and gets fresh optimiser state; other slots are not touched. Freed slots are
+        reused first (lowest id first); when none is free the capacity doubles.
+
+        Args:
+            n: number of models to add.
+            lr, weight_decay: per-slot hyper-parameters (one value or ``n`` values); default: the
+                bank's defaults.
+            init: optional ``n`` modules (same architecture) or a TensorDict with batch size ``[n]``
+                (e.g. ``TensorDict.from_modules(*modules)``) giving the initial weights.
+
+        Returns:
+            The new slot ids.
+        """
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"n must be a non-negative int, got {n!r}")
+        if init is not None:
+            count = (
+                len(init)
+                if not isinstance(init, TensorDict)
+                else (init.batch_size[0] if init.batch_dims else -1)
+            )
+            if count != n:
+                raise ValueError(f"init holds {count} models but n={n}")
+        lrs = _as_per_slot(self.optimizer.default_lr if lr is None else lr, n, "lr")
+        wds = _as_per_slot(
+            self.optimizer.default_weight_decay if weight_decay is None else weight_decay,
+            n,
+            "weight_decay",
+        )
+        if n == 0:
+            return []
+        free = self.capacity - self.num_live
+        if n > free:
+            self.grow(max(2 * self.capacity, self.num_live + n))
+        weights = self._weights_for_new(n, init)
+        ids = self.slots.allocate(n)
+        self._write_slots(ids, weights)
+        self.optimizer.reset(ids)
+        self.optimizer.set_hparams(ids, lr=lrs, weight_decay=wds)
+        return ids
+
+    def _weights_for_new(
+        self, n: int, init: Sequence[nn.Module] | TensorDict | None
+    ) -> dict[str, Tensor]:
+        if init is None:
+            models = [self._make_model() for _ in range(n)]
+            return self._stack_modules(models, "factory()")
+        if isinstance(init, TensorDict):
+            flat = init.flatten_keys(".")
+            return self._check_flat(
+                {k: flat.get(k) if k in flat.keys() else None for k in self._shapes}, n, "init"
+            )
+        return self._stack_modules(list(init), "init")
+
+    def _stack_modules(self, models: list[nn.Module], label: str) -> dict[str, Tensor]:
+        out: dict[str, list[Tensor]] = {k: [] for k in self._shapes}
+        for j, m in enumerate(models):
+            if not isinstance(m, nn.Module):
+                raise ValueError(f"{label}[{j}] is a {type(m).__name__}, expected an nn.Module")
+            got = dict(m.named_parameters())
+            missing = [k for k in self._shapes if k not in got]
+            extra = [k for k in got if k not in self._shapes]
+            if missing or extra:
+                raise ValueError(
+                    f"{label}[{j}] does not match the bank's architecture: missing {missing}, unexpected {extra}"
+                )
+            for k, shape in self._shapes.items():
+                if tuple(got[k].shape) != shape:
+                    raise ValueError(
+                        f"{label}[{j}] parameter {k!r} has shape {tuple(got[k].shape)}, expected {shape}"
+                    )
+                out[k].append(got[k].detach())
+        return {k: torch.stack(v) for k, v in out.items()}
+
+    def _check_flat(
+        self, flat: Mapping[str, Tensor | None], n: int, label: str
+    ) -> dict[str, Tensor]:
+        out = {}
+        for k, shape in self._shapes.items():
+            t = flat.get(k)
+            if t is None:
+                raise ValueError(f"{label} has no entry {k!r}")
+            if tuple(t.shape) != (n, *shape):
+                raise ValueError(
+                    f"{label}[{k!r}] has shape {tuple(t.shape)}, expected {(n, *shape)}"
+                )
+            out[k] = t
+        return out
+
+    @torch.no_grad()
+    def _write_slots(self, ids: list[int], weights: Mapping[str, Tensor]) -> None:
+        index = torch.tensor(ids, dtype=torch.long, device=self.device)
+        for k, p in self._params.items():
+            p.index_copy_(0, index, weights[k].to(device=self.device, dtype=self.dtype))
+            if p.grad is not None:
+                p.grad.index_fill_(0, index, 0.0)
+
+    def remove(self, ids: SlotIds) -> None:
+        """Remove models; their slots are freed (and reused by later adds). Others are untouched."""
+        ids = self.slots.check_live(ids)
+        self.slots.release(ids)
+        self._touched.difference_update(ids)
+
+    def freeze(self, ids: SlotIds) -> None:
+        """Freeze models: they are still evaluated but :meth:`step` never updates them."""
+        self.slots.set_frozen(self.slots.check_live(ids), True)
+
+    def unfreeze(self, ids: SlotIds) -> None:
+        """Let frozen models train again (their optimiser state was kept while frozen)."""
+        self.slots.set_frozen(self.slots.check_live(ids), False)
+
+    def is_frozen(self, i: int) -> bool:
+        """Whether live slot ``i`` is frozen."""
+        return self.slots.is_frozen(i)
+
+    def set_hparams(
+        self,
+        ids: SlotIds,
+        *,
+        lr: float | Sequence[float] | Tensor | None = None,
+        weight_decay: float | Sequence[float] | Tensor | None = None,
+    ) -> None:
+        """Change the learning rate and/or weight decay of live models (one value or one per id)."""
+        ids = self.slots.check_live(ids)
+        self.optimizer.set_hparams(ids, lr=lr, weight_decay=weight_decay)
+
+    def hparams(self, ids: SlotIds | None = None) -> dict[str, list[float]]:
+        """Per-slot learning rate and weight decay of live models (all live ones by default)."""
+        ids = self.live_ids if ids is None else self.slots.check_live(ids)
+        index = torch.tensor(ids, dtype=torch.long)
+        return {
+            "lr": self.optimizer.lr[index].tolist(),
+            "weight_decay": self.optimizer.weight_decay[index].tolist(),
+        }
+
+    # ------------------------------------------------------------------ evaluation
+    def _resolve(self, ids: SlotIds | None) -> list[int]:
+        if ids is None:
+            return self.live_ids
+        return self.slots.check_live(ids)
+
+    def select(self, ids: SlotIds | None = None) -> dict[str, Tensor]:
+        """Stacked parameters of the given live slots, ``{name: [len(ids), *shape]}``, differentiable.
+
+        Contiguous ids give views (no copy); others a gather whose gradient flows back into the
+        bank's leaves.
+        """
+        return self._select(self._resolve(ids))
+
+    def _select(self, ids: list[int]) -> dict[str, Tensor]:
+        window = _contiguous(ids)
+        if window is not None:
+            return {k: p[window] for k, p in self._params.items()}
+        index = torch.tensor(ids, dtype=torch.long, device=self.device)
+        return {k: p.index_select(0, index) for k, p in self._params.items()}
+
+    def __call__(self, *inputs: Tensor, ids: SlotIds | None = None, **kwargs: Any) -> Any:
+        return self.forward(*inputs, ids=ids, **kwargs)
+
+    def forward(self, *inputs: Tensor, ids: SlotIds | None = None, **kwargs: Any) -> Any:
+        """Evaluate the selected live models; every input is ``[len(ids), *]``.
+
+        Keyword arguments other than ``ids`` are passed to the model's forward unchanged (not
+        batched). When gradients are enabled, the selected slots are recorded as taking part in
+        the next :meth:`step`.
+        """
+        ids = self._resolve(ids)
+        if not ids:
+            raise ValueError(
+                "no slots selected: the bank has no live models" if ids == [] else "empty ids"
+            )
+        for j, x in enumerate(inputs):
+            if not isinstance(x, Tensor):
+                raise ValueError(f"input {j} is a {type(x).__name__}, expected a tensor")
+            if x.dim() < 1 or x.shape[0] != len(ids):
+                raise ValueError(
+                    f"input {j} has shape {tuple(x.shape)}: its first (slot) dimension must be "
+                    f"{len(ids)}, the number of selected models"
+                )
+            if x.device != self.device:
+                raise ValueError(f"input {j} is on {x.device} but the bank lives on {self.device}")
+            if x.is_floating_point() and x.dtype != self.dtype:
+                raise ValueError(f"input {j} has dtype {x.dtype} but the bank holds {self.dtype}")
+        params = self._select(ids)
+        if torch.is_grad_enabled():
+            self._touched.update(ids)
+        if self.backend == "stacked":
+            return torch.func.functional_call(self._template, params, inputs, kwargs)
+
+        def one(p: dict[str, Tensor], *xs: Tensor) -> Any:
+            return torch.func.functional_call(self._template, p, xs, kwargs)
+
+        return torch.vmap(one)(params, *inputs)
+
+    # ------------------------------------------------------------------ training
+    def step(self, ids: SlotIds | None = None) -> list[int]:
+        """One optimiser step; returns the slots that were updated.
+
+        By default the slots evaluated (with gradients enabled) since the last :meth:`zero_grad`
+        take part, like ``torch.optim`` stepping the parameters that have gradients. Frozen slots
+        never take part. ``ids`` restricts the step to the given live slots.
+        """
+        if ids is None:
+            chosen = sorted(self._touched)
+        else:
+            chosen = self.slots.check_live(ids)
+        chosen = sorted(i for i in chosen if not self.slots.is_frozen(i))
+        self.optimizer.step(chosen)
+        return chosen
+
+    def zero_grad(self) -> None:
+        """Drop all gradients (``set_to_none`` semantics) and forget which slots were evaluated."""
+        for p in self._params.values():
+            p.grad = None
+        self._touched.clear()
+
+    # ------------------------------------------------------------------ export / import
+    def export(self, i: int) -> nn.Module:
+        """Model ``i`` as an independent plain :class:`torch.nn.Module` with identical outputs.
+
+        The module is a fresh copy of the architecture (same class as ``factory()`` returns) whose
+        parameters are copies of slot ``i``: training it does not affect the bank.
+        """
+        (i,) = self.slots.check_live([i], name="i")
+        module = copy.deepcopy(self._template)
+        with torch.no_grad():
+            for name, p in module.named_parameters():
+                p.copy_(self._params[name][i])
+        module.requires_grad_(True)
+        return module
+
+    def load(self, i: int, module: nn.Module | TensorDict, *, reset_optimizer: bool = True) -> None:
+        """Overwrite model ``i`` with the weights of ``module`` (or a TensorDict of one model).
+
+        Args:
+            i: a live slot.
+            module: a model of the bank's architecture, or ``TensorDict.from_module(model)``.
+            reset_optimizer: forget slot ``i``'s moments and step counts (default), as a fresh
+                optimiser for the imported model would start.
+        """
+        (i,) = self.slots.check_live([i], name="i")
+        if isinstance(module, TensorDict):
+            flat = module.flatten_keys(".")
+            weights = self._check_flat(
+                {k: (flat.get(k).unsqueeze(0) if k in flat.keys() else None) for k in self._shapes},
+                1,
+                "module",
+            )
+        else:
+            weights = self._stack_modules([module], "module")
+        self._write_slots([i], weights)
+        if reset_optimizer:
+            self.optimizer.reset([i])
+
+    # ------------------------------------------------------------------ devices
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> ModelBank:
+        """Move (or cast) parameters, gradients and optimiser state; returns ``self``."""
+        device = torch.device(device) if device is not None else self.device
+        dtype = dtype or self.dtype
+        if not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+        new_params = {}
+        with torch.no_grad():
+            for k, p in self._params.items():
+                q = p.detach().to(device=device, dtype=dtype).clone().requires_grad_(True)
+                if p.grad is not None:
+                    q.grad = p.grad.to(device=device, dtype=dtype)
+                new_params[k] = q
+        self._params = new_params
+        self.device, self.dtype = device, dtype
+        self._template = self._template.to(device=device, dtype=dtype)
+        self.optimizer.rebind(new_params)
+        return self
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        """Everything needed to continue training bit-for-bit: parameters, optimiser state, slot
+        table and the bank's random stream. Tensors and plain Python values only."""
+        return {
+            "version": _STATE_VERSION,
+            "backend": self.backend,
+            "dtype": str(self.dtype).removeprefix("torch."),
+            "shapes": {k: list(v) for k, v in self._shapes.items()},
+            "params": {k: p.detach().clone() for k, p in self._params.items()},
+            "optimizer": self.optimizer.state_dict(),
+            "slots": self.slots.state_dict(),
+            "rng": self._generator.get_state(),
+        }
+
+    def load_state_dict(self, state: Mapping) -> None:
+        """Restore from :meth:`state_dict` (the bank's factory must build the same architecture).
+
+        Raises:
+            ValueError: naming the missing or mismatched entry; the bank is unchanged on error.
+        """
+        if not isinstance(state, Mapping):
+            raise ValueError(f"bank state must be a mapping, got {type(state).__name__}")
+        missing = [
+            k
+            for k in ("version", "shapes", "params", "optimizer", "slots", "rng")
+            if k not in state
+        ]
+        if missing:
+            raise ValueError(f"bank state is missing entries {missing}")
+        if state["version"] != _STATE_VERSION:
+            raise ValueError(
+                f"bank state has version {state['version']}, this batchfield reads {_STATE_VERSION}"
+            )
+        shapes = {k: tuple(v) for k, v in state["shapes"].items()}
+        if shapes != self._shapes:
+            diff = sorted(set(shapes.items()) ^ set(self._shapes.items()))
+            raise ValueError(f"the saved architecture differs from this bank's: {diff[:6]}")
+        slots = SlotTable(1)
+        slots.load_state_dict(state["slots"])
+        cap = slots.capacity
+        params = state["params"]
+        for k, shape in self._shapes.items():
+            t = params.get(k) if isinstance(params, Mapping) else None
+            if not isinstance(t, Tensor) or tuple(t.shape) != (cap, *shape):
+                got = tuple(t.shape) if isinstance(t, Tensor) else t
+                raise ValueError(f"saved parameter {k!r} has shape {got}, expected {(cap, *shape)}")
+        rng = state["rng"]
+        if not isinstance(rng, Tensor) or rng.dtype != torch.uint8:
+            raise ValueError("saved random-stream state must be a uint8 tensor")
+        new_params = {
+            k: params[k].to(device=self.device, dtype=self.dtype).clone().requires_grad_(True)
+            for k in self._shapes
+        }
+        optimizer = BatchedAdamW(new_params, lr=self.optimizer.default_lr)
+        optimizer.load_state_dict(state["optimizer"])  # validates before anything is replaced
+        self._generator.set_state(rng.clone())
+        self.slots = slots
+        self._params = new_params
+        self.optimizer = optimizer
+        self._touched.clear()
+
+    def __repr__(self) -> str:
+        return (
+            f"ModelBank({type(self._template).__name__}, backend={self.backend!r}, live={self.num_live}, "
+            f"capacity={self.capacity}, params_per_model={self.parameters_per_model()}, "
+            f"device={self.device}, dtype={self.dtype})"
+        )

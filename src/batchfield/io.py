@@ -1,0 +1,198 @@
+"""Checkpoints: atomic, tensors-only files that restore training bit-for-bit.
+
+Files are written with :func:`torch.save` to a temporary file in the target folder, flushed to
+disk and renamed over the target (:func:`os.replace`), so a crash mid-write never leaves a
+half-written checkpoint under the real name. They are read with ``torch.load(weights_only=True)``:
+only tensors and plain Python containers/numbers/strings are accepted, no code is ever executed.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .bank import ModelBank
+
+__all__ = ["load_bank", "load_state", "save_bank", "save_state"]
+
+_FORMAT = "batchfield-checkpoint"
+_FORMAT_VERSION = 1
+_PLAIN = (str, int, float, bool, type(None))
+
+
+def _check_plain(obj: Any, where: str) -> None:
+    if isinstance(obj, torch.Tensor) or isinstance(obj, _PLAIN):
+        return
+    if isinstance(obj, Mapping):
+        for k, v in obj.items():
+            if not isinstance(k, (str, int)):
+                raise ValueError(f"{where}: keys must be str or int, got {k!r}")
+            _check_plain(v, f"{where}[{k!r}]")
+        return
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_plain(v, f"{where}[{i}]")
+        return
+    raise ValueError(
+        f"{where} is a {type(obj).__name__}: checkpoints hold only tensors, numbers, strings, "
+        "lists and dicts (so that loading never runs code)"
+    )
+
+
+def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """Atomically write a tensors-only nested dict to ``path``.
+
+    Args:
+        state: nested dicts / lists of tensors, numbers, strings, bools and ``None``.
+        path: target file; its folder is created if needed.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: if ``state`` holds anything else (an object, a module, a function).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "state.pt"
+        >>> _ = save_state({"step": 3, "w": torch.ones(2)}, target)
+        >>> load_state(target)["step"]
+        3
+    """
+    _check_plain(state, "state")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "state": dict(state)}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(payload, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    try:  # make the rename itself durable
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return path
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def load_state(
+    path: str | os.PathLike, map_location: torch.device | str | None = "cpu"
+) -> dict[str, Any]:
+    """Read a file written by :func:`save_state` without executing any code.
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        ValueError: if the file is truncated, corrupt, not a batchfield checkpoint, or holds
+            anything but tensors and plain values; the message names the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
+        raise ValueError(f"checkpoint {path} is truncated or corrupt: {err}") from None
+    except Exception as err:  # unpickling errors of weights_only mode
+        raise ValueError(
+            f"checkpoint {path} holds objects other than tensors and plain values: {err}"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+        raise ValueError(f"{path} is not a batchfield checkpoint")
+    if payload.get("format_version") != _FORMAT_VERSION:
+        raise ValueError(
+            f"checkpoint {path} has format version {payload.get('format_version')}, "
+            f"this batchfield reads {_FORMAT_VERSION}"
+        )
+    return payload["state"]
+
+
+def save_bank(
+    bank: ModelBank, path: str | os.PathLike, *, extra: Mapping[str, Any] | None = None
+) -> Path:
+    """Atomically save a bank (parameters, optimiser state, slot table, random stream).
+
+    Args:
+        bank: the bank to save.
+        path: target file.
+        extra: optional tensors-only metadata stored beside the bank (read back by
+            :func:`load_state` as ``state["extra"]``).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> from batchfield.nn import StackedMLP
+        >>> bank = ModelBank(lambda: StackedMLP(3, 8, 2, 1), capacity=4, seed=0)
+        >>> _ = bank.add(2)
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "bank.pt"
+        >>> _ = save_bank(bank, target, extra={"frame": 120})
+        >>> restored = load_bank(target, lambda: StackedMLP(3, 8, 2, 1))
+        >>> restored.live_ids, torch.equal(restored.params["head", "weight"], bank.params["head", "weight"])
+        ([0, 1], True)
+    """
+    state: dict[str, Any] = {"bank": bank.state_dict()}
+    if extra is not None:
+        state["extra"] = dict(extra)
+    return save_state(state, path)
+
+
+def load_bank(
+    path: str | os.PathLike,
+    factory: Callable[[], nn.Module],
+    *,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+    **bank_kwargs: Any,
+) -> ModelBank:
+    """Rebuild a bank from a checkpoint written by :func:`save_bank`.
+
+    Args:
+        path: checkpoint file.
+        factory: the same model factory the bank was built with (code is never read from the file).
+        device: where to put the bank (default: CPU).
+        dtype: the dtype to load into (default: the saved dtype).
+        bank_kwargs: further :class:`ModelBank` arguments (e.g. ``backend="vmap"``).
+
+    Raises:
+        ValueError: for a truncated/corrupt file or an architecture mismatch, naming the file.
+    """
+    state = load_state(path)
+    if "bank" not in state:
+        raise ValueError(f"checkpoint {path} holds no bank (keys: {sorted(state)})")
+    saved = state["bank"]
+    if dtype is None:
+        name = saved.get("dtype", "float32") if isinstance(saved, Mapping) else "float32"
+        dtype = getattr(torch, name, None)
+        if not isinstance(dtype, torch.dtype):
+            raise ValueError(f"checkpoint {path} names unknown dtype {name!r}")
+    bank_kwargs.setdefault(
+        "backend", saved.get("backend", "auto") if isinstance(saved, Mapping) else "auto"
+    )
+    capacity = 1
+    if isinstance(saved, Mapping) and isinstance(saved.get("slots"), Mapping):
+        capacity = int(saved["slots"].get("capacity", 1))
+    bank = ModelBank(
+        factory, capacity=max(capacity, 1), device=device, dtype=dtype, seed=0, **bank_kwargs
+    )
+    try:
+        bank.load_state_dict(saved)
+    except ValueError as err:
+        raise ValueError(f"checkpoint {path}: {err}") from None
+    return bank

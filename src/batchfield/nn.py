@@ -1,0 +1,431 @@
+"""Stacked layers: modules written once for one model, evaluated for many with batched matmul.
+
+A *stacked module* is an ordinary :class:`torch.nn.Module` whose forward also accepts parameters
+carrying a leading slot dimension. On its own (parameters without the slot dimension) it is a plain
+model: :class:`StackedLinear` is an :class:`torch.nn.Linear`. Inside a :class:`~batchfield.ModelBank`
+its parameters are swapped for the selected slots' stacked tensors (``weight: [S, out, in]``,
+``bias: [S, out]``) and inputs carry the same leading dimension (``x: [S, N, in]``), so one
+``baddbmm`` evaluates ``S`` models at once. One class serves both roles, which is what makes
+``bank.export(i)`` a plain module with identical outputs and keeps parameter names and shapes
+compatible with :meth:`tensordict.TensorDict.from_modules` / ``to_module``.
+
+Weights are stored in :class:`torch.nn.Linear`'s ``[out, in]`` layout (stacked: ``[S, out, in]``);
+the batched product reads the transposed view, which costs no copy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = [
+    "ACTIVATIONS",
+    "INITS",
+    "OccupancyColourMLP",
+    "StackedLinear",
+    "StackedMLP",
+    "StackedModule",
+    "get_activation",
+]
+
+
+class StackedModule(nn.Module):
+    """Marker base class: the forward handles parameters with a leading slot dimension natively.
+
+    A :class:`~batchfield.ModelBank` built from a factory that returns a ``StackedModule`` takes the
+    fast path (one batched call over the selected slots, no :func:`torch.vmap`). Subclasses must
+    compute with their parameters only through batchfield's stacked layers (or through operations
+    that broadcast over a leading slot dimension), and must accept inputs whose first dimension is
+    the slot dimension whenever the parameters have one.
+    """
+
+
+def _linear_init_default(weight: Tensor, bias: Tensor | None) -> None:
+    # Exactly nn.Linear.reset_parameters: kaiming_uniform(a=sqrt(5)) and U(-1/sqrt(fan_in), ...).
+    nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
+    if bias is not None:
+        fan_in = weight.shape[1]
+        bound = 1 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+        nn.init.uniform_(bias, -bound, bound)
+
+
+def _xavier_normal(weight: Tensor, bias: Tensor | None) -> None:
+    nn.init.xavier_normal_(weight)
+
+
+def _xavier_uniform(weight: Tensor, bias: Tensor | None) -> None:
+    nn.init.xavier_uniform_(weight)
+
+
+def _kaiming_normal(weight: Tensor, bias: Tensor | None) -> None:
+    nn.init.kaiming_normal_(weight, nonlinearity="relu")
+
+
+def _zeros_bias(
+    fn: Callable[[Tensor, Tensor | None], None],
+) -> Callable[[Tensor, Tensor | None], None]:
+    def init(weight: Tensor, bias: Tensor | None) -> None:
+        fn(weight, bias)
+        if bias is not None:
+            nn.init.zeros_(bias)
+
+    return init
+
+
+#: Named initialisation schemes. Each is applied *after* :class:`torch.nn.Linear`'s own default
+#: initialisation (so the random stream equals ``nn.Linear(...)`` followed by the named
+#: ``torch.nn.init`` call on its weight); ``*_zero_bias`` variants also zero the bias.
+INITS: dict[str, Callable[[Tensor, Tensor | None], None]] = {
+    "default": lambda w, b: None,
+    "xavier_normal": _xavier_normal,
+    "xavier_uniform": _xavier_uniform,
+    "kaiming_normal": _kaiming_normal,
+    "xavier_normal_zero_bias": _zeros_bias(_xavier_normal),
+    "xavier_uniform_zero_bias": _zeros_bias(_xavier_uniform),
+    "kaiming_normal_zero_bias": _zeros_bias(_kaiming_normal),
+}
+
+InitSpec = str | Callable[[Tensor, Tensor | None], None]
+
+
+class StackedLinear(nn.Linear, StackedModule):
+    """A linear layer for one model or, with stacked parameters, for many.
+
+    Identical to :class:`torch.nn.Linear` (same parameters, same default initialisation, same random
+    stream), with two additions:
+
+    * several inputs may be given; they are treated as one concatenated input without building the
+      concatenation (``W·[h; x] = W_h·h + W_x·x``): this is how skip inputs are fed cheaply;
+    * with a stacked ``weight: [S, out, in]`` and ``bias: [S, out]`` (as inside a
+      :class:`~batchfield.ModelBank`), inputs are ``[S, N, in]`` (or ``[S, *, in]``) and the
+      output is ``[S, N, out]`` computed with one batched matmul per input piece.
+
+    Args:
+        in_features: total input width (the sum over all input pieces).
+        out_features: output width.
+        bias: whether to learn an additive bias.
+        init: name from :data:`INITS` or a callable ``init(weight, bias)`` applied in place after the
+            default ``nn.Linear`` initialisation.
+        device, dtype: as for :class:`torch.nn.Linear`.
+
+    Example:
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> layer = StackedLinear(5, 2)
+        >>> h, x = torch.randn(7, 3), torch.randn(7, 2)
+        >>> torch.allclose(layer(h, x), layer(torch.cat([h, x], -1)), atol=1e-6)
+        True
+        >>> w = torch.randn(4, 2, 5)  # four models' weights, stacked
+        >>> b = torch.randn(4, 2)
+        >>> out = torch.func.functional_call(layer, {"weight": w, "bias": b}, (torch.randn(4, 7, 5),))
+        >>> out.shape
+        torch.Size([4, 7, 2])
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        bias: bool = True,
+        *,
+        init: InitSpec = "default",
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        if isinstance(init, str) and init not in INITS:
+            raise ValueError(
+                f"unknown init {init!r}; choose one of {sorted(INITS)} or pass a callable"
+            )
+        self._init = init  # set before nn.Linear.__init__ calls reset_parameters
+        super().__init__(in_features, out_features, bias=bias, device=device, dtype=dtype)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the parameters: ``nn.Linear``'s default, then the chosen ``init`` scheme."""
+        super().reset_parameters()
+        init = INITS[self._init] if isinstance(self._init, str) else self._init
+        with torch.no_grad():
+            init(self.weight, self.bias)
+
+    def forward(self, *inputs: Tensor) -> Tensor:
+        if not inputs:
+            raise ValueError("StackedLinear needs at least one input")
+        widths = [x.shape[-1] for x in inputs]
+        if sum(widths) != self.in_features:
+            shapes = ", ".join(str(tuple(x.shape)) for x in inputs)
+            raise ValueError(
+                f"StackedLinear({self.in_features}, {self.out_features}): input widths {widths} "
+                f"(shapes {shapes}) sum to {sum(widths)}, expected {self.in_features}"
+            )
+        weight, bias = self.weight, self.bias
+        if weight.dim() == 2:  # one model (also inside torch.vmap)
+            out = None
+            start = 0
+            for x, width in zip(inputs, widths):
+                w = weight if len(inputs) == 1 else weight[:, start : start + width]
+                b = bias if start == 0 else None
+                y = F.linear(x, w, b)
+                out = y if out is None else out + y
+                start += width
+            assert out is not None
+            return out
+        if weight.dim() != 3:
+            raise ValueError(
+                f"StackedLinear weight must be [out, in] or [S, out, in], got {tuple(weight.shape)}"
+            )
+        slots = weight.shape[0]
+        lead = inputs[0].shape[:-1]
+        for i, x in enumerate(inputs):
+            if x.dim() < 2 or x.shape[0] != slots or x.shape[:-1] != lead:
+                raise ValueError(
+                    f"StackedLinear input {i} has shape {tuple(x.shape)}; with stacked weights of "
+                    f"{slots} slots every input must be [{slots}, *, width] with the same middle dims"
+                )
+        out = None
+        start = 0
+        for x, width in zip(inputs, widths):
+            x3 = x.reshape(slots, -1, width)
+            w_t = weight[:, :, start : start + width].transpose(1, 2)
+            if out is None:
+                out = (
+                    torch.baddbmm(bias.unsqueeze(1), x3, w_t)
+                    if bias is not None
+                    else torch.bmm(x3, w_t)
+                )
+            else:
+                out = torch.baddbmm(out, x3, w_t)
+            start += width
+        assert out is not None
+        return out.reshape(*lead, self.out_features)
+
+
+#: Activations by name (all elementwise, so they broadcast over the slot dimension).
+ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
+    "relu": nn.ReLU,
+    "softplus": nn.Softplus,
+    "sigmoid": nn.Sigmoid,
+    "tanh": nn.Tanh,
+    "silu": nn.SiLU,
+    "gelu": nn.GELU,
+    "identity": nn.Identity,
+}
+
+
+def get_activation(spec: str | nn.Module | None) -> nn.Module:
+    """Turn an activation name, module or ``None`` (identity) into a module.
+
+    Example:
+        >>> get_activation("relu")
+        ReLU()
+    """
+    if spec is None:
+        return nn.Identity()
+    if isinstance(spec, nn.Module):
+        return spec
+    if isinstance(spec, str) and spec in ACTIVATIONS:
+        return ACTIVATIONS[spec]()
+    raise ValueError(
+        f"unknown activation {spec!r}; choose one of {sorted(ACTIVATIONS)} or pass a module"
+    )
+
+
+class StackedMLP(StackedModule):
+    """A multi-layer perceptron with skip (re-injected input) layers, stackable over slots.
+
+    Layer ``0`` maps ``in_features → hidden_features``; layers ``1 … num_layers-1`` map
+    ``hidden → hidden``, except those listed in ``skip_layers``, which take ``[h; x]`` (the hidden
+    state and the MLP's input, concatenated without materialising the concatenation). An activation
+    follows every hidden layer. If ``out_features`` is given, a linear head maps the last hidden
+    state to the output, followed by ``output_activation``.
+
+    Args:
+        in_features: input width.
+        hidden_features: width of every hidden layer.
+        num_layers: number of hidden layers (at least 1).
+        out_features: width of the linear output head, or ``None`` for no head (the forward then
+            returns the last hidden state).
+        skip_layers: indices in ``1 … num_layers-1`` of layers that re-read the input.
+        activation: name from :data:`ACTIVATIONS` or a module, used after every hidden layer.
+        output_activation: applied to the head's output (``None``: identity).
+        init: initialisation scheme of every linear layer (see :class:`StackedLinear`).
+
+    Shapes:
+        one model: ``x: [*, in]`` → ``[*, out]``; in a bank (``S`` slots): ``x: [S, N, in]`` →
+        ``[S, N, out]``. With ``return_hidden=True`` the forward returns ``(out, hidden)`` where
+        ``hidden`` is the last hidden state ``[..., hidden_features]``.
+
+    Example (vMAP's occupancy trunk: 4 layers of 32, the input re-injected in the third):
+        >>> mlp = StackedMLP(87, 32, num_layers=4, out_features=1, skip_layers=(2,), init="xavier_normal")
+        >>> mlp(torch.randn(120, 87)).shape
+        torch.Size([120, 1])
+        >>> [tuple(layer.weight.shape) for layer in mlp.layers]
+        [(32, 87), (32, 32), (32, 119), (32, 32)]
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden_features: int,
+        num_layers: int,
+        out_features: int | None = None,
+        *,
+        skip_layers: Sequence[int] = (),
+        activation: str | nn.Module = "relu",
+        output_activation: str | nn.Module | None = None,
+        init: InitSpec = "default",
+        bias: bool = True,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("in_features", in_features),
+            ("hidden_features", hidden_features),
+            ("num_layers", num_layers),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"StackedMLP: {name} must be a positive int, got {value!r}")
+        skips = tuple(int(i) for i in skip_layers)
+        bad = [i for i in skips if not 1 <= i < num_layers]
+        if bad:
+            raise ValueError(f"StackedMLP: skip_layers {bad} must lie in 1 … {num_layers - 1}")
+        self.in_features = in_features
+        self.hidden_features = hidden_features
+        self.out_features = out_features
+        self.skip_layers = skips
+        widths = [in_features] + [
+            hidden_features + (in_features if i in skips else 0) for i in range(1, num_layers)
+        ]
+        self.layers = nn.ModuleList(
+            StackedLinear(w, hidden_features, bias=bias, init=init) for w in widths
+        )
+        self.activation = get_activation(activation)
+        self.head = (
+            StackedLinear(hidden_features, out_features, bias=bias, init=init)
+            if out_features
+            else None
+        )
+        self.output_activation = get_activation(output_activation)
+
+    def forward(
+        self, *inputs: Tensor, return_hidden: bool = False
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """Evaluate the MLP; ``inputs`` are pieces of the input, treated as their concatenation.
+
+        Passing the input in pieces (e.g. ``mlp(xyz, features)``) gives the same result as
+        ``mlp(torch.cat([xyz, features], -1))`` without building the concatenation.
+        """
+        if not inputs:
+            raise ValueError("StackedMLP needs an input")
+        h: Tensor | None = None
+        for i, layer in enumerate(self.layers):
+            if h is None:
+                z = layer(*inputs)
+            elif i in self.skip_layers:
+                z = layer(h, *inputs)
+            else:
+                z = layer(h)
+            h = self._activate(z)
+        assert h is not None
+        if self.head is None:
+            return (h, h) if return_hidden else h
+        out = self.output_activation(self.head(h))
+        return (out, h) if return_hidden else out
+
+    def _activate(self, z: Tensor) -> Tensor:
+        # ReLU in place on the fresh matmul output: autograd keeps only the result, one tensor
+        # of [S, N, hidden] less per layer.
+        if type(self.activation) is nn.ReLU:
+            return torch.relu_(z)
+        return self.activation(z)
+
+
+class OccupancyColourMLP(StackedModule):
+    """vMAP's per-object decoder: an occupancy trunk and a colour head, stackable over slots.
+
+    The trunk is a :class:`StackedMLP` (``num_layers`` hidden layers, the trunk input re-injected in
+    ``skip_layers``) with a one-channel head giving the occupancy *logit*. The colour head reads the
+    trunk's last hidden state together with extra colour features, ``[h; c] → hidden → 3``, followed
+    by a sigmoid. (vMAP turns the logit into occupancy as ``sigmoid(10 · logit)``; that belongs to
+    the renderer, so the raw logit is returned.)
+
+    Args:
+        trunk_features: width of the trunk input (vMAP: 3 + 21·4 = 87 encoded features).
+        colour_features: width of the extra colour-head input (vMAP: 21·2 = 42), may be 0.
+        hidden_features: width of every hidden layer (vMAP: 32 per object, 128 for the background).
+        num_layers: hidden layers of the trunk (vMAP: 4).
+        skip_layers: trunk layers that re-read the trunk input (vMAP: ``(2,)``).
+        init: initialisation of every linear layer (vMAP: Xavier normal weights).
+
+    Returns:
+        ``(occupancy_logit [..., 1], rgb [..., 3])``.
+
+    Example:
+        >>> net = OccupancyColourMLP(87, 42, hidden_features=32)
+        >>> logit, rgb = net(torch.randn(1200, 87), torch.randn(1200, 42))
+        >>> logit.shape, rgb.shape
+        (torch.Size([1200, 1]), torch.Size([1200, 3]))
+        >>> sum(p.numel() for p in net.parameters())  # vMAP's 11,300 decoder weights per object
+        11300
+    """
+
+    def __init__(
+        self,
+        trunk_features: int,
+        colour_features: int,
+        hidden_features: int = 32,
+        num_layers: int = 4,
+        *,
+        skip_layers: Sequence[int] = (2,),
+        activation: str | nn.Module = "relu",
+        init: InitSpec = "xavier_normal",
+    ) -> None:
+        super().__init__()
+        if (
+            isinstance(colour_features, bool)
+            or not isinstance(colour_features, int)
+            or colour_features < 0
+        ):
+            raise ValueError(
+                f"OccupancyColourMLP: colour_features must be an int ≥ 0, got {colour_features!r}"
+            )
+        self.trunk_features = trunk_features
+        self.colour_features = colour_features
+        self.trunk = StackedMLP(
+            trunk_features,
+            hidden_features,
+            num_layers,
+            out_features=1,
+            skip_layers=skip_layers,
+            activation=activation,
+            init=init,
+        )
+        self.colour_hidden = StackedLinear(
+            hidden_features + colour_features, hidden_features, init=init
+        )
+        self.colour_out = StackedLinear(hidden_features, 3, init=init)
+        self.activation = get_activation(activation)
+
+    def forward(
+        self,
+        trunk_input: Tensor | Sequence[Tensor],
+        colour_input: Tensor | Sequence[Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Occupancy logit and colour; either input may be a tensor or a sequence of pieces
+        (treated as their concatenation, without building it)."""
+        trunk = (trunk_input,) if isinstance(trunk_input, Tensor) else tuple(trunk_input)
+        logit, h = self.trunk(*trunk, return_hidden=True)
+        if colour_input is None:
+            colour: tuple[Tensor, ...] = ()
+        elif isinstance(colour_input, Tensor):
+            colour = (colour_input,)
+        else:
+            colour = tuple(colour_input)
+        if self.colour_features and not colour:
+            raise ValueError(
+                f"OccupancyColourMLP expects colour_input with {self.colour_features} features"
+            )
+        c = self.colour_hidden(h, *colour)
+        c = torch.relu_(c) if type(self.activation) is nn.ReLU else self.activation(c)
+        return logit, torch.sigmoid(self.colour_out(c))

@@ -1,0 +1,408 @@
+"""Batched Adam / AdamW over stacked parameters, with per-slot step counts and hyper-parameters.
+
+:class:`BatchedAdamW` updates tensors whose first dimension is the slot dimension. Each slot behaves
+exactly like one model with its own :class:`torch.optim.AdamW` (or :class:`torch.optim.Adam`): its
+own step count (so its own bias correction), learning rate and weight decay. A step names the slots
+that take part; every other slot keeps its parameters *and* moments bit-for-bit (no weight-decay
+drift, no moment decay). The update mirrors the arithmetic of PyTorch's single-tensor Adam step
+operation for operation, so a slot's trajectory matches ``torch.optim.AdamW`` to the last bit on the
+same device and dtype (the property tests check this in float64 and float32).
+
+The work per step is a handful of fused tensor operations per *parameter tensor*, never a loop over
+models: the participating slots are a slice (no copies) when they are contiguous and a gather /
+scatter otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from .slots import SlotIds, as_slot_list
+
+__all__ = ["BatchedAdam", "BatchedAdamW"]
+
+_STATE_VERSION = 1
+
+
+def _as_per_slot(value: float | Sequence[float] | Tensor, n: int, name: str) -> Tensor:
+    if isinstance(value, Tensor):
+        t = value.detach().to(device="cpu", dtype=torch.float64).reshape(-1)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        t = torch.full((n,), float(value), dtype=torch.float64)
+    else:
+        try:
+            t = torch.tensor([float(v) for v in value], dtype=torch.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"{name} must be a number or a sequence of numbers, got {value!r}"
+            ) from None
+    if t.numel() == 1 and n != 1:
+        t = t.expand(n).clone()
+    if t.numel() != n:
+        raise ValueError(f"{name}: got {t.numel()} values for {n} slots")
+    if not torch.isfinite(t).all() or (t < 0).any():
+        raise ValueError(f"{name} must be finite and non-negative, got {t.tolist()}")
+    return t
+
+
+def _contiguous_range(ids: list[int]) -> slice | None:
+    if ids and ids == list(range(ids[0], ids[0] + len(ids))):
+        return slice(ids[0], ids[0] + len(ids))
+    return None
+
+
+class BatchedAdamW:
+    """AdamW for stacked parameters: one independent optimiser per slot, updated together.
+
+    Args:
+        params: mapping from name to a leaf tensor ``[capacity, *shape]`` (all with the same leading
+            ``capacity``); gradients are read from ``.grad``.
+        lr: default learning rate of every slot.
+        betas: ``(beta1, beta2)``, shared by all slots.
+        eps: shared term added to the denominator.
+        weight_decay: default weight decay of every slot (decoupled, as in AdamW).
+        decoupled_weight_decay: ``True`` for AdamW; ``False`` adds ``weight_decay · param`` to the
+            gradient instead (classic Adam with L2, see :class:`BatchedAdam`).
+
+    Per-slot learning rates and weight decays live in :attr:`lr` and :attr:`weight_decay` (float64
+    tensors ``[capacity]`` on the CPU) and are changed with :meth:`set_hparams`; step counts are kept
+    per parameter tensor and slot in :attr:`steps` (``[num_params, capacity]``), as PyTorch keeps one
+    step count per parameter.
+
+    Example:
+        >>> w = torch.zeros(3, 2, requires_grad=True)  # three models with two weights each
+        >>> opt = BatchedAdamW({"w": w}, lr=0.1)
+        >>> opt.set_hparams([2], lr=0.5)
+        >>> w.sum().backward()
+        >>> opt.step([0, 2])  # slot 1 does not take part: unchanged, moments stay zero
+        >>> w.detach()
+        tensor([[-0.1000, -0.1000],
+                [ 0.0000,  0.0000],
+                [-0.5000, -0.5000]])
+        >>> opt.steps.tolist()
+        [[1, 0, 1]]
+    """
+
+    def __init__(
+        self,
+        params: Mapping[str, Tensor],
+        *,
+        lr: float = 1e-3,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        weight_decay: float = 1e-2,
+        decoupled_weight_decay: bool = True,
+    ) -> None:
+        if not params:
+            raise ValueError("BatchedAdamW needs at least one parameter tensor")
+        beta1, beta2 = (float(b) for b in betas)
+        if not (0.0 <= beta1 < 1.0 and 0.0 <= beta2 < 1.0):
+            raise ValueError(f"betas must lie in [0, 1), got {betas}")
+        if not eps >= 0.0:
+            raise ValueError(f"eps must be non-negative, got {eps}")
+        self.betas = (beta1, beta2)
+        self.eps = float(eps)
+        self.decoupled_weight_decay = bool(decoupled_weight_decay)
+        self.default_lr = float(_as_per_slot(lr, 1, "lr")[0])
+        self.default_weight_decay = float(_as_per_slot(weight_decay, 1, "weight_decay")[0])
+        self._bind(params)
+        cap = self.capacity
+        self.exp_avg = {
+            k: torch.zeros_like(p, memory_format=torch.contiguous_format)
+            for k, p in self.params.items()
+        }
+        self.exp_avg_sq = {
+            k: torch.zeros_like(p, memory_format=torch.contiguous_format)
+            for k, p in self.params.items()
+        }
+        self.steps = torch.zeros(len(self.params), cap, dtype=torch.int64)
+        self.lr = torch.full((cap,), self.default_lr, dtype=torch.float64)
+        self.weight_decay = torch.full((cap,), self.default_weight_decay, dtype=torch.float64)
+        # bias-correction table, entry n = (1 - beta1**n, (1 - beta2**n) ** 0.5) computed with Python
+        # floats exactly as torch.optim does, so per-slot corrections are bit-identical.
+        self._bc = torch.zeros(1, 2, dtype=torch.float64)
+
+    # ------------------------------------------------------------------ binding
+    def _bind(self, params: Mapping[str, Tensor]) -> None:
+        params = dict(params)
+        caps = {k: p.shape[0] if p.dim() else None for k, p in params.items()}
+        cap = next(iter(caps.values()))
+        if cap is None or any(c != cap for c in caps.values()):
+            raise ValueError(f"all parameters need the same leading slot dimension, got {caps}")
+        ref = next(iter(params.values()))
+        for k, p in params.items():
+            if p.device != ref.device or p.dtype != ref.dtype:
+                raise ValueError(
+                    f"parameter {k!r} is {p.dtype} on {p.device}, but {next(iter(params))!r} is "
+                    f"{ref.dtype} on {ref.device}: all parameters must share device and dtype"
+                )
+            if not p.dtype.is_floating_point:
+                raise ValueError(f"parameter {k!r} has non-floating dtype {p.dtype}")
+        self.params: dict[str, Tensor] = params
+        self.names = list(params)
+        self.capacity = int(cap)
+
+    def rebind(self, params: Mapping[str, Tensor]) -> None:
+        """Point the optimiser at new parameter tensors (after growth or a device move).
+
+        The names must be the same. If the capacity grew, the new slots get zero moments, zero step
+        counts and the default hyper-parameters; moments are moved to the parameters' device and dtype.
+        """
+        params = dict(params)
+        if list(params) != self.names:
+            raise ValueError(f"rebind: parameter names {list(params)} differ from {self.names}")
+        old_cap = self.capacity
+        self._bind(params)
+        new_cap = self.capacity
+        if new_cap < old_cap:
+            raise ValueError(f"rebind: capacity cannot shrink ({old_cap} → {new_cap})")
+        for state in (self.exp_avg, self.exp_avg_sq):
+            for k, p in self.params.items():
+                old = state[k].to(device=p.device, dtype=p.dtype)
+                if new_cap != old_cap:
+                    new = torch.zeros_like(p, memory_format=torch.contiguous_format)
+                    new[:old_cap] = old
+                    old = new
+                state[k] = old
+        extra = new_cap - old_cap
+        if extra:
+            self.steps = torch.cat(
+                [self.steps, torch.zeros(len(self.names), extra, dtype=torch.int64)], 1
+            )
+            self.lr = torch.cat(
+                [self.lr, torch.full((extra,), self.default_lr, dtype=torch.float64)]
+            )
+            self.weight_decay = torch.cat(
+                [
+                    self.weight_decay,
+                    torch.full((extra,), self.default_weight_decay, dtype=torch.float64),
+                ]
+            )
+
+    # ------------------------------------------------------------------ per-slot control
+    def _ids(self, ids: SlotIds) -> list[int]:
+        out = as_slot_list(ids)
+        for i in out:
+            if not 0 <= i < self.capacity:
+                raise ValueError(f"slot id {i} is out of range for capacity {self.capacity}")
+        if len(set(out)) != len(out):
+            raise ValueError(f"slot ids must be unique, got {out}")
+        return out
+
+    def set_hparams(
+        self,
+        ids: SlotIds,
+        *,
+        lr: float | Sequence[float] | Tensor | None = None,
+        weight_decay: float | Sequence[float] | Tensor | None = None,
+    ) -> None:
+        """Set the learning rate and/or weight decay of some slots (one value or one per slot)."""
+        ids = self._ids(ids)
+        index = torch.tensor(ids, dtype=torch.long)
+        if lr is not None:
+            self.lr[index] = _as_per_slot(lr, len(ids), "lr")
+        if weight_decay is not None:
+            self.weight_decay[index] = _as_per_slot(weight_decay, len(ids), "weight_decay")
+
+    def reset(self, ids: SlotIds) -> None:
+        """Forget the moments and step counts of some slots (as a freshly created optimiser would)."""
+        ids = self._ids(ids)
+        if not ids:
+            return
+        with torch.no_grad():
+            index = torch.tensor(ids, dtype=torch.long)
+            for k, p in self.params.items():
+                dev_index = index.to(p.device)
+                self.exp_avg[k].index_fill_(0, dev_index, 0.0)
+                self.exp_avg_sq[k].index_fill_(0, dev_index, 0.0)
+            self.steps[:, index] = 0
+
+    # ------------------------------------------------------------------ the update
+    def _bias_corrections(self, steps: Tensor) -> Tensor:
+        """``[n] int64`` step counts → ``[n, 2]`` (1 - b1**t, sqrt(1 - b2**t)) in float64."""
+        top = int(steps.max()) if steps.numel() else 0
+        if top >= self._bc.shape[0]:
+            beta1, beta2 = self.betas
+            start = self._bc.shape[0]
+            stop = max(top + 1, 2 * start)
+            rows = [(1 - beta1**n, (1 - beta2**n) ** 0.5) for n in range(start, stop)]
+            self._bc = torch.cat([self._bc, torch.tensor(rows, dtype=torch.float64)])
+        return self._bc[steps]
+
+    @torch.no_grad()
+    def step(self, ids: SlotIds) -> None:
+        """Update the slots ``ids`` from the gradients in ``param.grad``.
+
+        Parameter tensors whose ``.grad`` is ``None`` are skipped (their step counts do not
+        advance), exactly as ``torch.optim`` skips parameters without gradients. Every slot not in
+        ``ids`` keeps its parameters, moments and step counts unchanged.
+        """
+        ids = self._ids(ids)
+        if not ids:
+            return
+        window = _contiguous_range(ids)
+        host_index = torch.tensor(ids, dtype=torch.long)
+        device = next(iter(self.params.values())).device
+        dev_index = host_index.to(device) if window is None else None
+        beta1, beta2 = self.betas
+        lr = self.lr[host_index]
+        wd = self.weight_decay[host_index]
+
+        prev_steps: Tensor | None = None
+        factors: Tensor | None = None
+        for row, (name, p) in enumerate(self.params.items()):
+            grad = p.grad
+            if grad is None:
+                continue
+            if grad.shape != p.shape:
+                raise ValueError(
+                    f"gradient of {name!r} has shape {tuple(grad.shape)}, expected {tuple(p.shape)}"
+                )
+            self.steps[row, host_index] += 1
+            steps = self.steps[row, host_index]
+            if prev_steps is None or not torch.equal(steps, prev_steps):
+                bc = self._bias_corrections(steps)
+                step_size = lr / bc[:, 0]
+                # one host→device copy of all per-slot factors for this step-count pattern
+                factors = torch.stack([1 - lr * wd, -step_size, bc[:, 1], wd]).to(
+                    device=device, dtype=p.dtype
+                )
+                prev_steps = steps
+            assert factors is not None
+            view = (len(ids),) + (1,) * (p.dim() - 1)
+            decay, neg_step_size, bc2_sqrt, wd_t = (f.view(view) for f in factors)
+
+            if window is not None:
+                param, g = p.data[window], grad[window]
+                m, v = self.exp_avg[name][window], self.exp_avg_sq[name][window]
+            else:
+                param, g = p.data.index_select(0, dev_index), grad.index_select(0, dev_index)
+                m = self.exp_avg[name].index_select(0, dev_index)
+                v = self.exp_avg_sq[name].index_select(0, dev_index)
+
+            if self.decoupled_weight_decay:
+                param.mul_(decay)
+            else:
+                g = torch.addcmul(g, param, wd_t)
+            m.lerp_(g, 1 - beta1)
+            v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+            denom = (v.sqrt() / bc2_sqrt).add_(self.eps)
+            param.add_(m * neg_step_size / denom)
+
+            if window is None:
+                p.data.index_copy_(0, dev_index, param)
+                self.exp_avg[name].index_copy_(0, dev_index, m)
+                self.exp_avg_sq[name].index_copy_(0, dev_index, v)
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        """Tensors and plain numbers only (safe for ``torch.load(weights_only=True)``)."""
+        return {
+            "version": _STATE_VERSION,
+            "names": list(self.names),
+            "exp_avg": {k: v.detach().clone() for k, v in self.exp_avg.items()},
+            "exp_avg_sq": {k: v.detach().clone() for k, v in self.exp_avg_sq.items()},
+            "steps": self.steps.clone(),
+            "lr": self.lr.clone(),
+            "weight_decay": self.weight_decay.clone(),
+            "betas": list(self.betas),
+            "eps": self.eps,
+            "decoupled_weight_decay": self.decoupled_weight_decay,
+            "default_lr": self.default_lr,
+            "default_weight_decay": self.default_weight_decay,
+        }
+
+    def load_state_dict(self, state: Mapping) -> None:
+        """Restore from :meth:`state_dict`; shapes must match the bound parameters.
+
+        Raises:
+            ValueError: naming the missing or mismatched entry.
+        """
+        try:
+            version = state["version"]
+            names = list(state["names"])
+            exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
+            steps, lr, wd = state["steps"], state["lr"], state["weight_decay"]
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"optimiser state is missing entry {err}") from None
+        if version != _STATE_VERSION:
+            raise ValueError(
+                f"optimiser state has version {version}, this batchfield reads {_STATE_VERSION}"
+            )
+        if names != self.names:
+            raise ValueError(
+                f"optimiser state is for parameters {names}, this optimiser has {self.names}"
+            )
+        for label, src in (("exp_avg", exp_avg), ("exp_avg_sq", exp_avg_sq)):
+            for k, p in self.params.items():
+                t = src.get(k)
+                if not isinstance(t, Tensor) or t.shape != p.shape:
+                    got = tuple(t.shape) if isinstance(t, Tensor) else t
+                    raise ValueError(
+                        f"optimiser state {label}[{k!r}] has shape {got}, expected {tuple(p.shape)}"
+                    )
+        cap = self.capacity
+        for label, t, shape in (
+            ("steps", steps, (len(names), cap)),
+            ("lr", lr, (cap,)),
+            ("weight_decay", wd, (cap,)),
+        ):
+            if not isinstance(t, Tensor) or tuple(t.shape) != shape:
+                got = tuple(t.shape) if isinstance(t, Tensor) else t
+                raise ValueError(f"optimiser state {label!r} has shape {got}, expected {shape}")
+        for k, p in self.params.items():
+            self.exp_avg[k] = exp_avg[k].to(device=p.device, dtype=p.dtype).clone()
+            self.exp_avg_sq[k] = exp_avg_sq[k].to(device=p.device, dtype=p.dtype).clone()
+        self.steps = steps.to(device="cpu", dtype=torch.int64).clone()
+        self.lr = lr.to(device="cpu", dtype=torch.float64).clone()
+        self.weight_decay = wd.to(device="cpu", dtype=torch.float64).clone()
+        self.betas = (float(state["betas"][0]), float(state["betas"][1]))
+        self.eps = float(state["eps"])
+        self.decoupled_weight_decay = bool(state["decoupled_weight_decay"])
+        self.default_lr = float(state["default_lr"])
+        self.default_weight_decay = float(state["default_weight_decay"])
+        self._bc = torch.zeros(1, 2, dtype=torch.float64)
+
+    def state_bytes_per_slot(self) -> int:
+        """Bytes of optimiser state per slot (two moments per parameter plus step counts)."""
+        moments = sum(t[0].numel() * t.element_size() for t in self.exp_avg.values()) * 2
+        return moments + len(self.names) * 8 + 16
+
+    def __repr__(self) -> str:
+        kind = "AdamW" if self.decoupled_weight_decay else "Adam"
+        return (
+            f"Batched{kind}(capacity={self.capacity}, params={len(self.names)}, betas={self.betas}, "
+            f"eps={self.eps}, default_lr={self.default_lr}, default_weight_decay={self.default_weight_decay})"
+        )
+
+
+class BatchedAdam(BatchedAdamW):
+    """:class:`BatchedAdamW` with classic (L2, coupled) weight decay, matching ``torch.optim.Adam``.
+
+    Example:
+        >>> w = torch.ones(2, 3, requires_grad=True)
+        >>> opt = BatchedAdam({"w": w}, lr=0.1)
+        >>> opt.weight_decay.tolist()  # torch.optim.Adam's default: no weight decay
+        [0.0, 0.0]
+    """
+
+    def __init__(
+        self,
+        params: Mapping[str, Tensor],
+        *,
+        lr: float = 1e-3,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        weight_decay: float = 0.0,
+    ) -> None:
+        super().__init__(
+            params,
+            lr=lr,
+            betas=betas,
+            eps=eps,
+            weight_decay=weight_decay,
+            decoupled_weight_decay=False,
+        )

@@ -1,0 +1,337 @@
+"""ModelBank: every live slot behaves like an independent nn.Module with its own torch AdamW."""
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from tensordict import TensorDict
+from torch import nn
+
+from batchfield import ModelBank, OccupancyColourMLP, StackedMLP
+from reference import ReferenceMLP
+
+
+def mlp_factory(in_f=3, hidden=8, layers=3, out_f=2, skips=(1,)):
+    return lambda: StackedMLP(in_f, hidden, layers, out_f, skip_layers=skips)
+
+
+class PlainNet(nn.Module):
+    """Not a StackedModule: exercises the generic vmap path."""
+
+    def __init__(self, in_f=3, hidden=8, out_f=2):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Linear(in_f, hidden), nn.Tanh(), nn.LayerNorm(hidden), nn.Linear(hidden, out_f)
+        )
+
+    def forward(self, x):
+        return self.body(x)
+
+
+PATHS = ["stacked", "vmap"]
+
+
+@st.composite
+def bank_case(draw):
+    return {
+        "in_f": draw(st.integers(1, 5)),
+        "hidden": draw(st.integers(1, 10)),
+        "layers": draw(st.integers(1, 4)),
+        "out_f": draw(st.integers(1, 3)),
+        "n_models": draw(st.integers(1, 7)),
+        "removed": draw(st.lists(st.integers(0, 6), max_size=3, unique=True)),
+        "subset_seed": draw(st.integers(0, 2**31 - 1)),
+        "N": draw(st.integers(1, 12)),
+        "seed": draw(st.integers(0, 2**31 - 1)),
+    }
+
+
+@pytest.mark.parametrize("path", PATHS)
+@given(case=bank_case())
+def test_forward_and_gradients_equal_independent_modules(case, path):
+    skips = tuple(range(1, case["layers"]))[:1]
+    factory = mlp_factory(case["in_f"], case["hidden"], case["layers"], case["out_f"], skips)
+    bank = ModelBank(factory, capacity=2, seed=case["seed"], dtype=torch.float64, backend=path)
+    ids = bank.add(case["n_models"])
+    removed = [i for i in case["removed"] if i in ids and len(ids) > 1][: len(ids) - 1]
+    if removed:
+        bank.remove(removed)
+    live = bank.live_ids
+    g = torch.Generator().manual_seed(case["subset_seed"])
+    perm = torch.randperm(len(live), generator=g).tolist()
+    subset = [live[j] for j in perm[: 1 + int(torch.randint(len(live), (1,), generator=g))]]
+    x = torch.randn(len(subset), case["N"], case["in_f"], generator=g, dtype=torch.float64)
+    out = bank(x, ids=subset)
+    upstream = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    (out * upstream).sum().backward()
+    for j, i in enumerate(subset):
+        params = {n: p[i].detach() for n, p in bank.leaves.items()}
+        ref = ReferenceMLP(params, case["layers"], skips, True)
+        ref_out = ref(x[j])
+        torch.testing.assert_close(out[j], ref_out, rtol=1e-10, atol=1e-10)
+        (ref_out * upstream[j]).sum().backward()
+        for n, p in ref.named_parameters():
+            torch.testing.assert_close(bank.leaves[n].grad[i], p.grad, rtol=1e-10, atol=1e-10)
+    untouched = [i for i in range(bank.capacity) if i not in subset]
+    for p in bank.leaves.values():
+        assert not p.grad[untouched].any()
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_generic_modules_and_stacked_modules_on_both_paths(path):
+    factory = PlainNet if path == "vmap" else mlp_factory()
+    bank = ModelBank(factory, capacity=4, seed=3, dtype=torch.float64, backend="auto")
+    assert bank.backend == path
+    ids = bank.add(3)
+    x = torch.randn(3, 5, 3, dtype=torch.float64)
+    out = bank(x, ids=ids)
+    for j, i in enumerate(ids):
+        torch.testing.assert_close(out[j], bank.export(i)(x[j]), rtol=1e-12, atol=1e-12)
+    # a stacked module also runs on the vmap path, with the same result
+    if path == "stacked":
+        other = ModelBank(factory, capacity=4, seed=3, dtype=torch.float64, backend="vmap")
+        other.add(3)
+        torch.testing.assert_close(other(x), out, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("optimizer", ["adamw", "adam"])
+def test_training_equals_torch_optimizer_per_model(path, optimizer):
+    factory = mlp_factory() if path == "stacked" else PlainNet
+    bank = ModelBank(
+        factory,
+        capacity=1,
+        seed=7,
+        dtype=torch.float64,
+        lr=1e-2,
+        weight_decay=0.05,
+        optimizer=optimizer,
+        backend=path,
+    )
+    ids = bank.add(4, lr=[1e-2, 2e-2, 5e-3, 1e-3], weight_decay=[0.05, 0.0, 0.1, 0.013])
+    refs = {i: bank.export(i) for i in ids}
+    cls = torch.optim.AdamW if optimizer == "adamw" else torch.optim.Adam
+    hp = bank.hparams(ids)
+    opts = {
+        i: cls(refs[i].parameters(), lr=lr, weight_decay=wd)
+        for i, lr, wd in zip(ids, hp["lr"], hp["weight_decay"])
+    }
+    bank.freeze([3])
+    g = torch.Generator().manual_seed(0)
+    for t in range(12):
+        subset = [[0, 1, 2, 3], [1, 3], [2, 0], [3]][t % 4]
+        x = torch.randn(len(subset), 9, 3, generator=g, dtype=torch.float64)
+        bank(x, ids=subset).square().mean(dim=(1, 2)).sum().backward()
+        stepped = bank.step()
+        bank.zero_grad()
+        assert stepped == sorted(i for i in subset if i != 3)
+        for j, i in enumerate(subset):
+            if i == 3:
+                continue
+            opts[i].zero_grad()
+            refs[i](x[j]).square().mean().backward()
+            opts[i].step()
+    for i in ids:
+        for n, p in refs[i].named_parameters():
+            torch.testing.assert_close(bank.leaves[n][i], p.detach(), rtol=1e-9, atol=1e-12)
+    frozen_start = bank.export(3)
+    assert all(torch.equal(a, b) for a, b in zip(frozen_start.parameters(), refs[3].parameters()))
+    assert bank.optimizer.steps[:, 3].eq(0).all()
+
+
+def test_add_remove_reuse_and_growth_do_not_touch_others():
+    bank = ModelBank(mlp_factory(), capacity=2, seed=0, weight_decay=0.1)
+    ids = bank.add(2)
+    x = torch.randn(2, 4, 3)
+    bank(x).sum().backward()
+    bank.step()
+    bank.zero_grad()
+    before = bank.state_dict()
+    new = bank.add(3)  # grows 2 → 5 (need 5; doubling gives 4, so max(4, 5))
+    assert new == [2, 3, 4] and bank.capacity == 5
+    for k, p in before["params"].items():
+        assert torch.equal(bank.leaves[k][:2], p)
+        assert torch.equal(bank.optimizer.exp_avg[k][:2], before["optimizer"]["exp_avg"][k])
+    bank.remove([0, 3])
+    assert bank.live_ids == [1, 2, 4]
+    again = bank.add(1)
+    assert again == [0]
+    assert bank.optimizer.steps[:, 0].eq(0).all(), "a reused slot starts with fresh optimiser state"
+    assert not torch.equal(
+        bank.leaves["layers.0.weight"][0], before["params"]["layers.0.weight"][0]
+    )
+    assert ids == [0, 1]
+
+
+def test_capacity_grows_geometrically():
+    bank = ModelBank(mlp_factory(hidden=4, layers=1, skips=()), capacity=1, seed=0)
+    capacities = set()
+    for _ in range(100):
+        bank.add()
+        capacities.add(bank.capacity)
+    assert sorted(capacities) == [1, 2, 4, 8, 16, 32, 64, 128]
+
+
+def test_same_seed_same_models_and_init_equals_factory():
+    a = ModelBank(mlp_factory(), seed=5)
+    b = ModelBank(mlp_factory(), seed=5)
+    a.add(3)
+    b.add(2)
+    b.add(1)
+    assert (a.params == b.params).all()
+    # slot k starts exactly as the (k+2)-th factory() call under the same seed would
+    # (the first call builds the template)
+    torch.manual_seed(5)
+    models = [mlp_factory()() for _ in range(4)]
+    c = ModelBank(mlp_factory(), seed=None)
+    c.add(3, init=models[1:])
+    assert (a.params[:3] == c.params[:3]).all()
+
+
+def test_params_tensordict_interop():
+    bank = ModelBank(mlp_factory(), capacity=4, seed=1)
+    ids = bank.add(3)
+    td = bank.params
+    assert td.batch_size == torch.Size([4])
+    exported = [bank.export(i) for i in ids]
+    stacked = TensorDict.from_modules(*exported)
+    assert (stacked == td[ids]).all()
+    # to_module: a plain module evaluates with slot 2's weights
+    plain = mlp_factory()()
+    td[2].to_module(plain)
+    x = torch.randn(1, 5, 3)
+    torch.testing.assert_close(plain(x[0]), bank(x, ids=[2])[0], rtol=1e-6, atol=1e-6)
+    # add from a TensorDict of modules
+    new = bank.add(2, init=stacked[:2])
+    assert (bank.params[new] == td[:2]).all()
+    # writing through bank.params changes the weights
+    with torch.no_grad():
+        bank.params["head", "bias"][0] = 7.0
+    assert torch.equal(bank.leaves["head.bias"][0], torch.full((2,), 7.0))
+
+
+def test_export_load_round_trip():
+    bank = ModelBank(lambda: OccupancyColourMLP(6, 4, hidden_features=8), capacity=3, seed=0)
+    ids = bank.add(2)
+    m = bank.export(ids[1])
+    assert isinstance(m, OccupancyColourMLP)
+    x, c = torch.randn(2, 10, 6), torch.randn(2, 10, 4)
+    logit, rgb = bank(x, c)
+    ml, mr = m(x[1], c[1])
+    torch.testing.assert_close(ml, logit[1], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(mr, rgb[1], rtol=1e-5, atol=1e-6)
+    # train the exported module, load it back into the other slot
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.5)
+    logit, rgb = bank(x, c)
+    logit.sum().backward()  # the colour head gets no gradient: skipped, as torch.optim would
+    bank.step()
+    bank.zero_grad()
+    assert bank.optimizer.steps[bank.optimizer.names.index("colour_out.weight")].eq(0).all()
+    sum(t.sum() for t in bank(x, c)).backward()
+    bank.step()
+    bank.zero_grad()
+    bank.load(ids[0], m)
+    assert bank.optimizer.steps[:, ids[0]].eq(0).all()
+    assert bank.optimizer.steps[:, ids[1]].tolist() == [2] * 10 + [1] * 4
+    l2, _ = bank(x[:1], c[:1], ids=[ids[0]])
+    torch.testing.assert_close(l2[0], m(x[0], c[0])[0], rtol=1e-5, atol=1e-6)
+    bank.load(ids[1], TensorDict.from_module(m))
+    assert (bank.params[ids[0]] == bank.params[ids[1]]).all()
+
+
+def test_frozen_slots_are_evaluated_not_updated_and_resume():
+    bank = ModelBank(mlp_factory(), capacity=3, seed=0, lr=0.1)
+    bank.add(3)
+    bank.freeze([1])
+    x = torch.randn(3, 4, 3)
+    before = bank.params[1].clone()
+    out = bank(x)
+    assert out.shape == (3, 4, 2)
+    out.sum().backward()
+    assert bank.step() == [0, 2]
+    bank.zero_grad()
+    assert (bank.params[1] == before).all()
+    bank.unfreeze([1])
+    bank(x).sum().backward()
+    assert bank.step() == [0, 1, 2]
+    assert not (bank.params[1] == before).all()
+
+
+def test_per_slot_hparams_readable_and_settable():
+    bank = ModelBank(mlp_factory(), seed=0, lr=1e-3, weight_decay=0.013)
+    ids = bank.add(3, lr=[1e-3, 2e-3, 3e-3])
+    assert bank.hparams()["lr"] == [1e-3, 2e-3, 3e-3]
+    assert bank.hparams()["weight_decay"] == [0.013] * 3
+    bank.set_hparams(ids[1:], lr=0.5, weight_decay=[0.0, 0.2])
+    assert bank.hparams(ids) == {"lr": [1e-3, 0.5, 0.5], "weight_decay": [0.013, 0.0, 0.2]}
+
+
+def test_device_and_dtype_moves_keep_optimizer_state(device):
+    bank = ModelBank(mlp_factory(), capacity=2, seed=0)
+    bank.add(2)
+    bank(torch.randn(2, 4, 3)).sum().backward()
+    bank.step()
+    state = bank.optimizer.state_dict()
+    bank.to(device=device, dtype=torch.float64)
+    assert bank.leaves["head.weight"].device.type == device.type
+    assert bank.leaves["head.weight"].dtype == torch.float64
+    for k, v in state["exp_avg"].items():
+        torch.testing.assert_close(bank.optimizer.exp_avg[k].cpu(), v.double())
+    assert torch.equal(bank.optimizer.steps, state["steps"])
+    out = bank(torch.randn(2, 4, 3, device=device, dtype=torch.float64))
+    out.sum().backward()
+    bank.step()
+    assert bank.optimizer.steps.eq(2).all()
+
+
+def test_bytes_per_model():
+    bank = ModelBank(lambda: OccupancyColourMLP(87, 42, hidden_features=32), seed=0)
+    sizes = bank.bytes_per_model()
+    assert bank.parameters_per_model() == 11_300
+    assert sizes["params"] == 45_200
+    assert sizes["optimizer"] >= 2 * 45_200
+
+
+def test_clear_errors_at_the_public_boundary():
+    with pytest.raises(ValueError, match="factory"):
+        ModelBank(StackedMLP(3, 4, 1, 1))
+    with pytest.raises(ValueError, match="StackedModule"):
+        ModelBank(PlainNet, backend="stacked")
+    with pytest.raises(ValueError, match="no parameters"):
+        ModelBank(nn.ReLU)
+    with pytest.raises(ValueError, match="positive int"):
+        ModelBank(mlp_factory(), capacity=0)
+    bank = ModelBank(mlp_factory(), capacity=4, seed=0)
+    with pytest.raises(ValueError, match="no live models"):
+        bank(torch.randn(0, 2, 3))
+    bank.add(2)
+    with pytest.raises(ValueError, match=r"first \(slot\) dimension must be 2"):
+        bank(torch.randn(3, 5, 3))
+    with pytest.raises(ValueError, match="slot 3 is not live"):
+        bank(torch.randn(1, 5, 3), ids=[3])
+    with pytest.raises(ValueError, match="out of range"):
+        bank(torch.randn(1, 5, 3), ids=[9])
+    with pytest.raises(ValueError, match="more than once"):
+        bank(torch.randn(2, 5, 3), ids=[1, 1])
+    with pytest.raises(ValueError, match=r"dtype torch\.float64"):
+        bank(torch.randn(2, 5, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="sum to 4, expected 3"):
+        bank(torch.randn(2, 5, 4))
+    with pytest.raises(ValueError, match="cannot shrink"):
+        bank.grow(2)
+    with pytest.raises(ValueError, match="not live"):
+        bank.remove([3])
+    with pytest.raises(ValueError, match="not live"):
+        bank.export(2)
+    with pytest.raises(ValueError, match="expected \\(8, 3\\)"):
+        bank.load(0, StackedMLP(4, 8, 3, 2, skip_layers=(1,)))
+    with pytest.raises(ValueError, match="init holds 1 models but n=2"):
+        bank.add(2, init=[mlp_factory()()])
+    with pytest.raises(ValueError, match="must contain ints"):
+        bank.freeze([0.5])
+    with pytest.raises(ValueError, match="integer tensor"):
+        bank.freeze(torch.tensor([0.0]))
+    with pytest.raises(ValueError, match="2 values for 1 slots"):
+        bank.add(1, lr=[0.1, 0.2])
