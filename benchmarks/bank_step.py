@@ -24,10 +24,12 @@ from __future__ import annotations
 
 import argparse
 import copy
+import ctypes
 import json
 import math
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -209,19 +211,8 @@ class Bank:
         return loss.item()
 
 
-def time_steps(impl, batch, repeats: int, warmup: int = 2) -> tuple[float, float]:
-    first = impl.step(batch)
-    for _ in range(warmup - 1):
-        impl.step(batch)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        impl.step(batch)
-        times.append(time.perf_counter() - t0)
-    return first, statistics.median(times) * 1e3
-
-
-def bench_steps(Ks: list[int], budget_s: float) -> list[dict]:
+def bench_steps(Ks: list[int], budget_s: float, rounds: int) -> list[dict]:
+    """Time every implementation in round-robin rounds (so machine noise hits all alike)."""
     rows = []
     for K in Ks:
         torch.manual_seed(K)
@@ -234,26 +225,33 @@ def bench_steps(Ks: list[int], budget_s: float) -> list[dict]:
             Bank(models, "stacked"),
             Bank(models, "vmap"),
         ]
-        row: dict = {"K": K}
-        losses = {}
+        first = {impl.name: impl.step(batch) for impl in impls}  # same weights, same batch
+        t0 = time.perf_counter()
         for impl in impls:
-            t0 = time.perf_counter()
-            impl.step(batch)
-            one = time.perf_counter() - t0
-            repeats = max(3, min(20, int(budget_s / max(one, 1e-4))))
-            first, ms = time_steps(impl, batch, repeats)
-            losses[impl.name] = first
-            row[impl.name] = ms
-        ref = losses["loop"]
-        row["max_rel_loss_diff"] = max(abs(v - ref) / abs(ref) for v in losses.values())
+            impl.step(batch)  # warm-up
+        per_round = time.perf_counter() - t0
+        n = max(rounds, min(30, int(budget_s / max(per_round, 1e-4))))
+        times: dict[str, list[float]] = {impl.name: [] for impl in impls}
+        for _ in range(n):
+            for impl in impls:
+                t = time.perf_counter()
+                impl.step(batch)
+                times[impl.name].append((time.perf_counter() - t) * 1e3)
+        ref = first["loop"]
+        row: dict = {"K": K, "rounds": n}
+        for name, ts in times.items():
+            row[name] = statistics.median(ts)
+            row[name + " min"] = min(ts)
+        row["max_rel_loss_diff"] = max(abs(v - ref) / abs(ref) for v in first.values())
         row["speedup_vs_loop"] = row["loop"] / row["bank (stacked)"]
         row["speedup_vs_torch.func"] = row["torch.func"] / row["bank (stacked)"]
         rows.append(row)
         print(
-            f"K={K:4d}  loop {row['loop']:8.1f}  torch.func {row['torch.func']:8.1f}  "
-            f"bank(stacked) {row['bank (stacked)']:8.1f}  bank(vmap) {row['bank (vmap)']:8.1f} ms   "
+            f"K={K:4d} ({n} rounds, median ms)  loop {row['loop']:7.1f}  torch.func {row['torch.func']:7.1f}  "
+            f"torch.func+bf layers {row['torch.func (batchfield layers)']:7.1f}  "
+            f"bank stacked {row['bank (stacked)']:7.1f}  bank vmap {row['bank (vmap)']:7.1f}   "
             f"x{row['speedup_vs_loop']:.2f} vs loop, x{row['speedup_vs_torch.func']:.2f} vs torch.func   "
-            f"(loss agreement {row['max_rel_loss_diff']:.1e})",
+            f"(first-step losses agree to {row['max_rel_loss_diff']:.1e})",
             flush=True,
         )
     return rows
@@ -296,11 +294,31 @@ def bench_add(Ks: list[int], adds: int) -> list[dict]:
     return rows
 
 
+def keep_freed_memory() -> None:
+    """glibc: serve large blocks from the heap and never hand freed memory back to the kernel, so
+    re-allocating a step's big intermediates does not page-fault every iteration."""
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+    ok = libc.mallopt(m_mmap_threshold, 2**30) and libc.mallopt(m_trim_threshold, 2**31 - 1)
+    ok = ok and libc.mallopt(m_top_pad, 2**28)
+    if not ok:
+        print("warning: mallopt failed; running with the default allocator settings")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 10, 50, 100, 200])
     parser.add_argument("--add-ks", type=int, nargs="+", default=[10, 100, 1000])
-    parser.add_argument("--budget", type=float, default=4.0, help="seconds of timed steps per cell")
+    parser.add_argument("--budget", type=float, default=20.0, help="seconds of timed rounds per K")
+    parser.add_argument(
+        "--rounds", type=int, default=5, help="minimum number of timed rounds per K"
+    )
+    parser.add_argument(
+        "--malloc",
+        choices=["keep", "default"],
+        default="keep",
+        help="'keep': tell glibc to keep freed memory (no page faults on re-allocation), for every implementation",
+    )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="tiny smoke run")
     parser.add_argument(
@@ -310,7 +328,9 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.quick:
-        args.ks, args.add_ks, args.budget = [1, 4], [10, 50], 0.2
+        args.ks, args.add_ks, args.budget, args.rounds = [1, 4], [10, 50], 0.5, 2
+    if args.malloc == "keep":
+        keep_freed_memory()
 
     memory = bf.ModelBank(ObjectField, seed=0).bytes_per_model()
     print(
@@ -319,17 +339,20 @@ def main() -> None:
     print(
         f"per model: {bf.ModelBank(ObjectField, seed=0).parameters_per_model()} parameters, {memory}"
     )
-    steps = bench_steps(args.ks, args.budget)
+    steps = bench_steps(args.ks, args.budget, args.rounds)
     adds = bench_add(args.add_ks, adds=50 if not args.quick else 5)
 
     print(
-        "\n| K | loop | torch.func + vmap | bank (stacked) | bank (vmap) | stacked vs loop | stacked vs torch.func |"
+        "\n| K | loop + AdamW | torch.func + vmap | torch.func + vmap, batchfield layers "
+        "| bank, stacked | bank, vmap | stacked vs loop | stacked vs torch.func |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in steps:
         print(
-            f"| {r['K']} | {r['loop']:.1f} | {r['torch.func']:.1f} | {r['bank (stacked)']:.1f} | "
-            f"{r['bank (vmap)']:.1f} | {r['speedup_vs_loop']:.2f}x | {r['speedup_vs_torch.func']:.2f}x |"
+            f"| {r['K']} | {r['loop']:.1f} | {r['torch.func']:.1f} "
+            f"| {r['torch.func (batchfield layers)']:.1f} | {r['bank (stacked)']:.1f} "
+            f"| {r['bank (vmap)']:.1f} | {r['speedup_vs_loop']:.2f}x "
+            f"| {r['speedup_vs_torch.func']:.2f}x |"
         )
     print(
         "\n| K in bank | bank.add() median [ms] | mean incl. growth [ms] | torch.func re-stack + new AdamW [ms] |"
@@ -346,7 +369,9 @@ def main() -> None:
             "processor": platform.processor(),
             "machine": platform.machine(),
             "threads": torch.get_num_threads(),
+            "malloc": args.malloc,
         },
+        "command": "python benchmarks/bank_step.py " + " ".join(sys.argv[1:]),
         "torch": torch.__version__,
         "rays": RAYS,
         "samples": SAMPLES,

@@ -187,7 +187,7 @@ class StackedLinear(nn.Linear, StackedModule):
         out = None
         start = 0
         for x, width in zip(inputs, widths):
-            x3 = x.reshape(slots, -1, width)
+            x3 = x if x.dim() == 3 else x.reshape(slots, -1, width)
             w_t = weight[:, :, start : start + width].transpose(1, 2)
             if out is None:
                 out = (
@@ -196,10 +196,12 @@ class StackedLinear(nn.Linear, StackedModule):
                     else torch.bmm(x3, w_t)
                 )
             else:
-                out = torch.baddbmm(out, x3, w_t)
+                out = out.baddbmm_(x3, w_t)
             start += width
         assert out is not None
-        return out.reshape(*lead, self.out_features)
+        # reshape only when needed: a same-shape reshape is a view, and in-place activations on a
+        # view make autograd clone the whole output in the backward pass
+        return out if len(lead) == 2 else out.reshape(*lead, self.out_features)
 
 
 #: Activations by name (all elementwise, so they broadcast over the slot dimension).
@@ -230,6 +232,14 @@ def get_activation(spec: str | nn.Module | None) -> nn.Module:
     raise ValueError(
         f"unknown activation {spec!r}; choose one of {sorted(ACTIVATIONS)} or pass a module"
     )
+
+
+def _activate(activation: nn.Module, z: Tensor) -> Tensor:
+    """Apply ``activation``; ReLU runs in place on a fresh (non-view) layer output, which saves one
+    ``[S, N, hidden]`` tensor per layer (autograd keeps only the result)."""
+    if type(activation) is nn.ReLU and z._base is None:
+        return torch.relu_(z)
+    return activation(z)
 
 
 class StackedMLP(StackedModule):
@@ -326,19 +336,12 @@ class StackedMLP(StackedModule):
                 z = layer(h, *inputs)
             else:
                 z = layer(h)
-            h = self._activate(z)
+            h = _activate(self.activation, z)
         assert h is not None
         if self.head is None:
             return (h, h) if return_hidden else h
         out = self.output_activation(self.head(h))
         return (out, h) if return_hidden else out
-
-    def _activate(self, z: Tensor) -> Tensor:
-        # ReLU in place on the fresh matmul output: autograd keeps only the result, one tensor
-        # of [S, N, hidden] less per layer.
-        if type(self.activation) is nn.ReLU:
-            return torch.relu_(z)
-        return self.activation(z)
 
 
 class OccupancyColourMLP(StackedModule):
@@ -427,5 +430,5 @@ class OccupancyColourMLP(StackedModule):
                 f"OccupancyColourMLP expects colour_input with {self.colour_features} features"
             )
         c = self.colour_hidden(h, *colour)
-        c = torch.relu_(c) if type(self.activation) is nn.ReLU else self.activation(c)
+        c = _activate(self.activation, c)
         return logit, torch.sigmoid(self.colour_out(c))
