@@ -18,8 +18,9 @@ Two evaluation paths share all of that bookkeeping:
 
 from __future__ import annotations
 
+import contextlib
 import copy
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Literal
 
 import torch
@@ -139,6 +140,7 @@ class ModelBank:
         self._template = template.to(device=self.device, dtype=dtype)
         self._template.requires_grad_(False)
         self._shapes = {name: tuple(p.shape) for name, p in template.named_parameters()}
+        self._index_parameters()
 
         self.slots = SlotTable(capacity)
         self._params: dict[str, Tensor] = {
@@ -158,6 +160,19 @@ class ModelBank:
         self._touched: set[int] = set()
 
     # ------------------------------------------------------------------ structure
+    def _index_parameters(self) -> None:
+        """(module, attribute, dotted name) of every template parameter, for :meth:`_swapped`."""
+        self._param_slots: list[tuple[nn.Module, str, str]] = []
+        for prefix, module in self._template.named_modules():
+            for name in module._parameters:
+                if module._parameters[name] is not None:
+                    key = f"{prefix}.{name}" if prefix else name
+                    self._param_slots.append((module, name, key))
+        if sorted(k for _, _, k in self._param_slots) != sorted(self._shapes):
+            raise ValueError(
+                "the model shares (ties) parameters between modules, which banks do not support"
+            )
+
     def _make_model(self) -> nn.Module:
         """Call the factory inside the bank's own random stream (CPU generator)."""
         with torch.random.fork_rng(devices=[]):
@@ -445,12 +460,30 @@ class ModelBank:
         if torch.is_grad_enabled():
             self._touched.update(ids)
         if self.backend == "stacked":
-            return torch.func.functional_call(self._template, params, inputs, kwargs)
+            with self._swapped(params):
+                return self._template(*inputs, **kwargs)
 
         def one(p: dict[str, Tensor], *xs: Tensor) -> Any:
             return torch.func.functional_call(self._template, p, xs, kwargs)
 
         return torch.vmap(one)(params, *inputs)
+
+    @contextlib.contextmanager
+    def _swapped(self, params: Mapping[str, Tensor]) -> Iterator[None]:
+        """Put ``params`` in place of the template's parameters for one call.
+
+        The same mechanism as :func:`torch.func.functional_call` without its per-call module
+        traversal and checks (the bank knows its parameter slots): a few dict writes per call.
+        """
+        slots = self._param_slots
+        saved = [module._parameters[name] for module, name, _ in slots]
+        try:
+            for module, name, key in slots:
+                module._parameters[name] = params[key]  # type: ignore[assignment]
+            yield
+        finally:
+            for (module, name, _), original in zip(slots, saved):
+                module._parameters[name] = original
 
     # ------------------------------------------------------------------ training
     def step(self, ids: SlotIds | None = None) -> list[int]:
@@ -531,6 +564,7 @@ class ModelBank:
         self._params = new_params
         self.device, self.dtype = device, dtype
         self._template = self._template.to(device=device, dtype=dtype)
+        self._index_parameters()
         self.optimizer.rebind(new_params)
         return self
 

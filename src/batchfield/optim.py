@@ -243,59 +243,100 @@ class BatchedAdamW:
         ids = self._ids(ids)
         if not ids:
             return
+        rows = [r for r, p in enumerate(self.params.values()) if p.grad is not None]
+        if not rows:
+            return
+        names = [self.names[r] for r in rows]
+        for name in names:
+            p = self.params[name]
+            if p.grad.shape != p.shape:
+                raise ValueError(
+                    f"gradient of {name!r} has shape {tuple(p.grad.shape)}, expected {tuple(p.shape)}"
+                )
         window = _contiguous_range(ids)
         host_index = torch.tensor(ids, dtype=torch.long)
-        device = next(iter(self.params.values())).device
+        device = self.params[names[0]].device
         dev_index = host_index.to(device) if window is None else None
-        beta1, beta2 = self.betas
+
+        # step counts: one indexed update for all parameters that take part
+        cols: slice | Tensor = window if window is not None else host_index
+        if len(rows) == len(self.names):
+            self.steps[:, cols] += 1
+            steps = self.steps[:, cols]
+        else:
+            row_index = torch.tensor(rows, dtype=torch.long)
+            block = self.steps[row_index][:, cols] + 1
+            self.steps[row_index.unsqueeze(1), host_index] = block
+            steps = block
+        # parameters with the same step-count pattern (usually all) share their per-slot factors
+        groups: dict[bytes, list[int]] = {}
+        for j in range(len(rows)):
+            groups.setdefault(steps[j].numpy().tobytes(), []).append(j)
         lr = self.lr[host_index]
         wd = self.weight_decay[host_index]
+        for members in groups.values():
+            self._update(
+                [names[j] for j in members], steps[members[0]], lr, wd, window, dev_index, device
+            )
 
-        prev_steps: Tensor | None = None
-        factors: Tensor | None = None
-        for row, (name, p) in enumerate(self.params.items()):
-            grad = p.grad
-            if grad is None:
-                continue
-            if grad.shape != p.shape:
-                raise ValueError(
-                    f"gradient of {name!r} has shape {tuple(grad.shape)}, expected {tuple(p.shape)}"
-                )
-            self.steps[row, host_index] += 1
-            steps = self.steps[row, host_index]
-            if prev_steps is None or not torch.equal(steps, prev_steps):
-                bc = self._bias_corrections(steps)
-                step_size = lr / bc[:, 0]
-                # one host→device copy of all per-slot factors for this step-count pattern
-                factors = torch.stack([1 - lr * wd, -step_size, bc[:, 1], wd]).to(
-                    device=device, dtype=p.dtype
-                )
-                prev_steps = steps
-            assert factors is not None
-            view = (len(ids),) + (1,) * (p.dim() - 1)
-            decay, neg_step_size, bc2_sqrt, wd_t = (f.view(view) for f in factors)
+    def _update(
+        self,
+        names: list[str],
+        steps: Tensor,
+        lr: Tensor,
+        wd: Tensor,
+        window: slice | None,
+        dev_index: Tensor | None,
+        device: torch.device,
+    ) -> None:
+        """The Adam(W) arithmetic of torch.optim's single-tensor step, on a group of parameters
+        whose selected slots share step counts, with ``torch._foreach_*`` over the group."""
+        beta1, beta2 = self.betas
+        dtype = self.params[names[0]].dtype
+        bc = self._bias_corrections(steps)
+        # one host→device copy of all per-slot factors
+        factors = torch.stack([1 - lr * wd, -(lr / bc[:, 0]), bc[:, 1], wd]).to(
+            device=device, dtype=dtype
+        )
+        views: dict[int, tuple[Tensor, ...]] = {}
 
-            if window is not None:
-                param, g = p.data[window], grad[window]
-                m, v = self.exp_avg[name][window], self.exp_avg_sq[name][window]
-            else:
-                param, g = p.data.index_select(0, dev_index), grad.index_select(0, dev_index)
-                m = self.exp_avg[name].index_select(0, dev_index)
-                v = self.exp_avg_sq[name].index_select(0, dev_index)
+        def per_slot(p: Tensor) -> tuple[Tensor, ...]:
+            if p.dim() not in views:
+                shape = (factors.shape[1],) + (1,) * (p.dim() - 1)
+                views[p.dim()] = tuple(f.view(shape) for f in factors)
+            return views[p.dim()]
 
-            if self.decoupled_weight_decay:
-                param.mul_(decay)
-            else:
-                g = torch.addcmul(g, param, wd_t)
-            m.lerp_(g, 1 - beta1)
-            v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-            denom = (v.sqrt() / bc2_sqrt).add_(self.eps)
-            param.add_(m * neg_step_size / denom)
+        if window is not None:
+            params = [self.params[k].data[window] for k in names]
+            grads = [self.params[k].grad[window] for k in names]
+            m = [self.exp_avg[k][window] for k in names]
+            v = [self.exp_avg_sq[k][window] for k in names]
+        else:
+            params = [self.params[k].data.index_select(0, dev_index) for k in names]
+            grads = [self.params[k].grad.index_select(0, dev_index) for k in names]
+            m = [self.exp_avg[k].index_select(0, dev_index) for k in names]
+            v = [self.exp_avg_sq[k].index_select(0, dev_index) for k in names]
+        scalars = [per_slot(p) for p in params]
 
-            if window is None:
-                p.data.index_copy_(0, dev_index, param)
-                self.exp_avg[name].index_copy_(0, dev_index, m)
-                self.exp_avg_sq[name].index_copy_(0, dev_index, v)
+        if self.decoupled_weight_decay:
+            torch._foreach_mul_(params, [f[0] for f in scalars])
+        else:
+            grads = [torch.addcmul(g, p, f[3]) for g, p, f in zip(grads, params, scalars)]
+        torch._foreach_lerp_(m, grads, 1 - beta1)
+        torch._foreach_mul_(v, beta2)
+        torch._foreach_addcmul_(v, grads, grads, 1 - beta2)
+        denom = torch._foreach_sqrt(v)
+        torch._foreach_div_(denom, [f[2] for f in scalars])
+        torch._foreach_add_(denom, self.eps)
+        update = torch._foreach_mul(m, [f[1] for f in scalars])
+        torch._foreach_div_(update, denom)
+        torch._foreach_add_(params, update)
+
+        if window is None:
+            for k, p, mk, vk in zip(names, params, m, v):
+                self.params[k].data.index_copy_(0, dev_index, p)
+                self.exp_avg[k].index_copy_(0, dev_index, mk)
+                self.exp_avg_sq[k].index_copy_(0, dev_index, vk)
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:

@@ -1,0 +1,58 @@
+"""The demo and the benchmark scripts run end to end (small settings) and say what they promise."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+import batchfield as bf
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples"))
+
+import fit_many_fields  # noqa: E402
+
+
+def test_fit_many_fields_learns_and_writes_outputs(tmp_path):
+    metrics = fit_many_fields.main(
+        ["--num-fields", "8", "--steps", "400", "--points", "512", "--out", str(tmp_path)]
+    )
+    assert metrics["fields"] == 8 - 2 + 0  # 6 at first, 2 more arrive, 2 removed
+    assert metrics["mean_iou"] > 0.5, metrics["iou"]
+    assert (tmp_path / "metrics.json").exists()
+    bank = bf.load_bank(tmp_path / "bank.pt", fit_many_fields.field)
+    assert len(bank) == 6
+    saved = bf.load_state(tmp_path / "bank.pt")["extra"]["shapes"]
+    assert sorted(saved) == sorted(metrics["shapes"])
+    best = next(tmp_path.glob("field_*.pt"))
+    plain = fit_many_fields.field()
+    plain.load_state_dict(torch.load(best, weights_only=True))
+    i = int(best.stem.split("_")[1])
+    x = torch.rand(1, 50, 3) * 2 - 1
+    torch.testing.assert_close(plain(x[0]), bank(x, ids=[i])[0], rtol=1e-5, atol=1e-5)
+
+
+def test_bank_step_benchmark_quick(tmp_path):
+    out = tmp_path / "bench.json"
+    subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bank_step.py"), "--quick", "--out", str(out)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    result = json.loads(out.read_text())
+    assert [r["K"] for r in result["step_ms"]] == [1, 4]
+    for row in result["step_ms"]:
+        assert row["max_rel_loss_diff"] < 1e-5  # every implementation computes the same step
+        for name in (
+            "loop",
+            "torch.func",
+            "torch.func (batchfield layers)",
+            "bank (stacked)",
+            "bank (vmap)",
+        ):
+            assert row[name] > 0
+    assert result["bytes_per_model"]["params"] == 11_363 * 4
+    assert [r["K"] for r in result["add"]] == [10, 50]
