@@ -28,18 +28,12 @@ from tensordict import TensorDict
 from torch import Tensor, nn
 
 from .nn import StackedModule
-from .optim import BatchedAdamW, _as_per_slot
-from .slots import SlotIds, SlotTable
+from .optim import BatchedAdamW
+from .slots import SlotIds, SlotTable, contiguous_window, per_slot_values
 
 __all__ = ["ModelBank"]
 
 _STATE_VERSION = 1
-
-
-def _contiguous(ids: list[int]) -> slice | None:
-    if ids and ids == list(range(ids[0], ids[0] + len(ids))):
-        return slice(ids[0], ids[0] + len(ids))
-    return None
 
 
 class ModelBank:
@@ -296,8 +290,8 @@ class ModelBank:
             )
             if count != n:
                 raise ValueError(f"init holds {count} models but n={n}")
-        lrs = _as_per_slot(self.optimizer.default_lr if lr is None else lr, n, "lr")
-        wds = _as_per_slot(
+        lrs = per_slot_values(self.optimizer.default_lr if lr is None else lr, n, "lr")
+        wds = per_slot_values(
             self.optimizer.default_weight_decay if weight_decay is None else weight_decay,
             n,
             "weight_decay",
@@ -423,7 +417,7 @@ class ModelBank:
         return self._select(self._resolve(ids))
 
     def _select(self, ids: list[int]) -> dict[str, Tensor]:
-        window = _contiguous(ids)
+        window = contiguous_window(ids)
         if window is not None:
             return {k: p[window] for k, p in self._params.items()}
         index = torch.tensor(ids, dtype=torch.long, device=self.device)

@@ -20,38 +20,11 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor
 
-from .slots import SlotIds, as_slot_list
+from .slots import SlotIds, as_slot_list, contiguous_window, per_slot_values
 
 __all__ = ["BatchedAdam", "BatchedAdamW"]
 
 _STATE_VERSION = 1
-
-
-def _as_per_slot(value: float | Sequence[float] | Tensor, n: int, name: str) -> Tensor:
-    if isinstance(value, Tensor):
-        t = value.detach().to(device="cpu", dtype=torch.float64).reshape(-1)
-    elif isinstance(value, (int, float)) and not isinstance(value, bool):
-        t = torch.full((n,), float(value), dtype=torch.float64)
-    else:
-        try:
-            t = torch.tensor([float(v) for v in value], dtype=torch.float64)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"{name} must be a number or a sequence of numbers, got {value!r}"
-            ) from None
-    if t.numel() == 1 and n != 1:
-        t = t.expand(n).clone()
-    if t.numel() != n:
-        raise ValueError(f"{name}: got {t.numel()} values for {n} slots")
-    if not torch.isfinite(t).all() or (t < 0).any():
-        raise ValueError(f"{name} must be finite and non-negative, got {t.tolist()}")
-    return t
-
-
-def _contiguous_range(ids: list[int]) -> slice | None:
-    if ids and ids == list(range(ids[0], ids[0] + len(ids))):
-        return slice(ids[0], ids[0] + len(ids))
-    return None
 
 
 class BatchedAdamW:
@@ -106,8 +79,8 @@ class BatchedAdamW:
         self.betas = (beta1, beta2)
         self.eps = float(eps)
         self.decoupled_weight_decay = bool(decoupled_weight_decay)
-        self.default_lr = float(_as_per_slot(lr, 1, "lr")[0])
-        self.default_weight_decay = float(_as_per_slot(weight_decay, 1, "weight_decay")[0])
+        self.default_lr = float(per_slot_values(lr, 1, "lr")[0])
+        self.default_weight_decay = float(per_slot_values(weight_decay, 1, "weight_decay")[0])
         self._bind(params)
         cap = self.capacity
         self.exp_avg = {
@@ -203,9 +176,9 @@ class BatchedAdamW:
         ids = self._ids(ids)
         index = torch.tensor(ids, dtype=torch.long)
         if lr is not None:
-            self.lr[index] = _as_per_slot(lr, len(ids), "lr")
+            self.lr[index] = per_slot_values(lr, len(ids), "lr")
         if weight_decay is not None:
-            self.weight_decay[index] = _as_per_slot(weight_decay, len(ids), "weight_decay")
+            self.weight_decay[index] = per_slot_values(weight_decay, len(ids), "weight_decay")
 
     def reset(self, ids: SlotIds) -> None:
         """Forget the moments and step counts of some slots (as a freshly created optimiser would)."""
@@ -253,7 +226,7 @@ class BatchedAdamW:
                 raise ValueError(
                     f"gradient of {name!r} has shape {tuple(p.grad.shape)}, expected {tuple(p.shape)}"
                 )
-        window = _contiguous_range(ids)
+        window = contiguous_window(ids)
         host_index = torch.tensor(ids, dtype=torch.long)
         device = self.params[names[0]].device
         dev_index = host_index.to(device) if window is None else None

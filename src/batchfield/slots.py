@@ -14,7 +14,7 @@ from collections.abc import Iterable, Sequence
 
 import torch
 
-__all__ = ["SlotIds", "SlotTable", "as_slot_list"]
+__all__ = ["SlotIds", "SlotTable", "as_slot_list", "contiguous_window", "per_slot_values"]
 
 #: Anything accepted where slot ids are expected: one int, a sequence of ints or a 1-D integer tensor.
 SlotIds = int | Sequence[int] | torch.Tensor
@@ -61,6 +61,54 @@ def as_slot_list(ids: SlotIds, *, name: str = "ids") -> list[int]:
                 continue
             raise ValueError(f"{name} must contain ints, got {i!r}")
     return [int(i) for i in out]
+
+
+def contiguous_window(ids: list[int]) -> slice | None:
+    """``slice(a, b)`` when ``ids == [a, a+1, …, b-1]``, else ``None``.
+
+    Contiguous selections index stacked tensors with views instead of gathers.
+
+    Example:
+        >>> contiguous_window([2, 3, 4]), contiguous_window([0, 2])
+        (slice(2, 5, None), None)
+    """
+    if ids and ids == list(range(ids[0], ids[0] + len(ids))):
+        return slice(ids[0], ids[0] + len(ids))
+    return None
+
+
+def per_slot_values(
+    value: float | Sequence[float] | torch.Tensor, n: int, name: str
+) -> torch.Tensor:
+    """One non-negative float per slot: a number (broadcast), ``n`` numbers, or a tensor.
+
+    Returns a float64 CPU tensor ``[n]``.
+
+    Raises:
+        ValueError: naming ``name`` for a wrong count or a negative / non-finite value.
+
+    Example:
+        >>> per_slot_values(0.1, 3, "lr").tolist()
+        [0.1, 0.1, 0.1]
+    """
+    if isinstance(value, torch.Tensor):
+        t = value.detach().to(device="cpu", dtype=torch.float64).reshape(-1)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        t = torch.full((n,), float(value), dtype=torch.float64)
+    else:
+        try:
+            t = torch.tensor([float(v) for v in value], dtype=torch.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"{name} must be a number or a sequence of numbers, got {value!r}"
+            ) from None
+    if t.numel() == 1 and n != 1:
+        t = t.expand(n).clone()
+    if t.numel() != n:
+        raise ValueError(f"{name}: got {t.numel()} values for {n} slots")
+    if not torch.isfinite(t).all() or (t < 0).any():
+        raise ValueError(f"{name} must be finite and non-negative, got {t.tolist()}")
+    return t
 
 
 class SlotTable:
