@@ -1,9 +1,9 @@
 """Benchmark: one vMAP training step for K object models, four ways, plus the cost of adding a model.
 
 The step (identical for every implementation, checked to give the same loss at the first step):
-points of 120 rays x 10 samples per model → icosahedral-style sine encoding with trainable
-directions (3 → 21 projections, frequencies 2^0…2^5, input concatenated: 129 features, 87 to the
-trunk and 42 to the colour head) → vMAP's decoder (4 layers of 32, input re-injected in the third,
+points of 120 rays x 10 samples per model → vMAP's icosahedral encoding with trainable directions
+(21 axes, sin(π 2^l ·) for l = 0…5, input concatenated: 129 features, 87 to the trunk and 42 to
+the colour head) → vMAP's decoder (4 layers of 32, input re-injected in the third,
 occupancy head, colour head) → occupancy rendering (T_i = o_i Π_{j<i}(1 − o_j)) → the paper's L1
 depth / colour / occupancy losses → backward → AdamW (lr 1e-3, weight decay 0.013).
 
@@ -37,7 +37,8 @@ import torch
 from torch import Tensor, nn
 
 import batchfield as bf
-from batchfield.nn import OccupancyColourMLP, StackedLinear, StackedModule
+from batchfield.encoding import IcosahedralEncoding, icosahedron_directions
+from batchfield.nn import OccupancyColourMLP, StackedModule
 
 RAYS, SAMPLES = 120, 10
 N_DIRS, N_FREQ = 21, 6
@@ -48,25 +49,26 @@ LR, WD = 1e-3, 0.013
 
 
 class ObjectField(StackedModule):
-    """vMAP's object model in batchfield layers: trainable-direction sine encoding + decoder.
+    """vMAP's object model in batchfield layers: icosahedral encoding + occupancy/colour decoder.
 
-    The trunk and colour features are computed as separate tensors and handed to the decoder in
-    pieces, so neither the encoded input nor the skip/colour-head inputs are ever concatenated.
+    The encoding hands trunk and colour features to the decoder in pieces, so neither the encoded
+    input nor the skip / colour-head inputs are ever concatenated.
     """
 
     def __init__(self, hidden: int = 32) -> None:
         super().__init__()
-        self.directions = StackedLinear(3, N_DIRS, bias=False)
+        self.encoding = IcosahedralEncoding(N_FREQ, TRUNK_FREQS)
         self.decoder = OccupancyColourMLP(TRUNK_IN, COLOUR_IN, hidden_features=hidden)
-        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(N_FREQ, dtype=torch.float32))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        # frequency-major feature order, as in vMAP's released code: [x, f0 (21), f1 (21), ...]
-        proj = self.directions(x).unsqueeze(-2)  # [..., 1, 21]
-        freqs = self.freqs.unsqueeze(-1)  # [6, 1]
-        trunk = torch.sin(freqs[:TRUNK_FREQS] * proj).flatten(-2)  # [..., 84]
-        colour = torch.sin(freqs[TRUNK_FREQS:] * proj).flatten(-2)  # [..., 42]
-        return self.decoder((x, trunk), colour)
+        trunk, colour = self.encoding(x)
+        return self.decoder(trunk, colour)
+
+
+class _PlainEncoding(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.directions = nn.Parameter(icosahedron_directions())
 
 
 class _PlainMLP(nn.Module):
@@ -93,12 +95,13 @@ class PlainObjectField(nn.Module):
 
     def __init__(self, hidden: int = 32) -> None:
         super().__init__()
-        self.directions = nn.Linear(3, N_DIRS, bias=False)
+        self.encoding = _PlainEncoding()
         self.decoder = _PlainDecoder(hidden)
         self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(N_FREQ, dtype=torch.float32))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        feats = torch.sin(self.freqs.unsqueeze(-1) * self.directions(x).unsqueeze(-2)).flatten(-2)
+        proj = x @ self.encoding.directions.T  # [..., 21]
+        feats = torch.sin(self.freqs.unsqueeze(-1) * proj.unsqueeze(-2)).flatten(-2)  # [..., 6·21]
         emb = torch.cat([x, feats], -1)  # [..., 129]
         trunk_in, colour_in = emb[..., :TRUNK_IN], emb[..., TRUNK_IN:]
         d = self.decoder
@@ -112,7 +115,10 @@ class PlainObjectField(nn.Module):
 
 def plain_copy(model: ObjectField) -> PlainObjectField:
     plain = PlainObjectField(model.decoder.trunk.hidden_features)
-    plain.load_state_dict(model.state_dict())
+    state = {k: v for k, v in model.state_dict().items() if k != "encoding.freqs"}
+    result = plain.load_state_dict(state, strict=False)
+    if result.missing_keys != ["freqs"] or result.unexpected_keys:  # only the constant bands differ
+        raise RuntimeError(f"weights do not transfer to the plain model: {result}")
     return plain
 
 

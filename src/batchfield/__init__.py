@@ -7,10 +7,12 @@ The core objects:
 * :mod:`batchfield.nn` — stacked layers (:class:`~batchfield.nn.StackedLinear`,
   :class:`~batchfield.nn.StackedMLP`, :class:`~batchfield.nn.OccupancyColourMLP`);
 * :mod:`batchfield.optim` — :class:`~batchfield.optim.BatchedAdamW` / ``BatchedAdam``;
+* :mod:`batchfield.encoding` — frequency, integrated and icosahedral encodings with per-model
+  normalisation;
 * :mod:`batchfield.io` — atomic, tensors-only checkpoints.
 """
 
-from . import io, nn, optim, slots
+from . import encoding, io, nn, optim, slots
 from .bank import ModelBank
 from .io import load_bank, load_state, save_bank, save_state
 from .nn import OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
@@ -29,6 +31,7 @@ __all__ = [
     "StackedMLP",
     "StackedModule",
     "__version__",
+    "encoding",
     "io",
     "load_bank",
     "load_state",

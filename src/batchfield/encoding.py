@@ -1,0 +1,390 @@
+"""Positional encodings, batched over a leading model dimension, with per-model normalisation.
+
+Three encodings, all usable for one model (``x: [*, 3]``) or stacked over ``K`` models inside a
+:class:`~batchfield.ModelBank` (``x: [K, *, 3]``):
+
+* :func:`frequency_encoding` / :class:`FrequencyEncoding` — NeRF's sin/cos bands;
+* :func:`integrated_encoding` / :class:`IntegratedEncoding` — mip-NeRF's integrated positional
+  encoding of Gaussians (means and diagonal or full covariances): the expected sines and cosines,
+  attenuated by ``exp(-½ σ² f²)``; with zero covariance it equals the frequency encoding exactly;
+* :class:`IcosahedralEncoding` — vMAP's released encoding: projections on the 21 axes of a
+  subdivided icosahedron (trainable), ``sin(π 2^l ·)`` bands, split into trunk and colour features.
+
+Every encoding takes an optional per-model ``centre`` and ``scale`` mapping each model's region to
+``[-1, 1]`` first (:func:`normalize`; the paper's scale factor *s*).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from .nn import StackedModule
+
+__all__ = [
+    "FrequencyEncoding",
+    "IcosahedralEncoding",
+    "IntegratedEncoding",
+    "frequency_encoding",
+    "icosahedron_directions",
+    "integrated_encoding",
+    "normalize",
+]
+
+
+def _per_model(value: Tensor | float, x: Tensor, name: str) -> Tensor:
+    """View of a centre / scale that broadcasts against points ``x``.
+
+    Accepted: a scalar, ``[1]`` or ``[3]`` (shared by all models), or ``[K, 1]`` / ``[K, 3]`` (one
+    per model) when ``x`` is ``[K, *, 3]``.
+    """
+    value = torch.as_tensor(value, dtype=x.dtype, device=x.device)
+    if value.dim() == 0 or (value.dim() == 1 and value.shape[0] in (1, 3)):
+        return value
+    if (
+        value.dim() == 2
+        and value.shape[1] in (1, 3)
+        and x.dim() >= 3
+        and value.shape[0] == x.shape[0]
+    ):
+        return value.view(value.shape[0], *([1] * (x.dim() - 2)), value.shape[1])
+    raise ValueError(
+        f"{name} has shape {tuple(value.shape)}; for points of shape {tuple(x.shape)} it must be a "
+        "scalar, [1] or [3] (shared), or [K, 1] / [K, 3] with K = x.shape[0] (one per model)"
+    )
+
+
+def normalize(
+    x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
+) -> Tensor:
+    """Map points into each model's normalised frame: ``(x - centre) / scale``.
+
+    Args:
+        x: points ``[*, 3]`` (one model) or ``[K, *, 3]`` (K models).
+        centre: ``[3]`` or ``[K, 3]`` (``None``: 0).
+        scale: scalar, ``[1]``, ``[3]``, ``[K, 1]`` or ``[K, 3]`` (``None``: 1). With the
+            half-extent of a model's box as its scale, the box maps to ``[-1, 1]^3``.
+
+    Raises:
+        ValueError: for shapes that do not broadcast per model, or a non-positive scale (checked
+            for CPU values; on an accelerator the check would cost a synchronisation).
+
+    Example:
+        >>> x = torch.tensor([[[2.0, 0.0, 1.0]], [[0.0, 0.0, 3.0]]])  # two models, one point each
+        >>> normalize(x, centre=torch.tensor([[1.0, 0, 0], [0, 0, 1]]), scale=torch.tensor([[2.0], [4.0]]))
+        tensor([[[0.5000, 0.0000, 0.5000]],
+        <BLANKLINE>
+                [[0.0000, 0.0000, 0.5000]]])
+    """
+    if x.shape[-1] != 3:
+        raise ValueError(
+            f"points must have 3 coordinates in the last dimension, got shape {tuple(x.shape)}"
+        )
+    if centre is not None:
+        c = _per_model(centre, x, "centre")
+        if c.dim() and c.shape[-1] != 3:
+            raise ValueError(f"centre must have 3 coordinates, got shape {tuple(c.shape)}")
+        x = x - c
+    if scale is not None:
+        s = _per_model(scale, x, "scale")
+        if s.device.type == "cpu" and bool((s <= 0).any()):
+            raise ValueError("scale must be positive")
+        x = x / s
+    return x
+
+
+def _bands(num_frequencies: int, min_exponent: int, base: float, like: Tensor) -> Tensor:
+    if (
+        isinstance(num_frequencies, bool)
+        or not isinstance(num_frequencies, int)
+        or num_frequencies < 1
+    ):
+        raise ValueError(f"num_frequencies must be a positive int, got {num_frequencies!r}")
+    exps = torch.arange(
+        min_exponent, min_exponent + num_frequencies, dtype=like.dtype, device=like.device
+    )
+    return base * 2.0**exps
+
+
+def frequency_encoding(
+    x: Tensor,
+    num_frequencies: int,
+    *,
+    min_exponent: int = 0,
+    base: float = math.pi,
+    include_input: bool = True,
+) -> Tensor:
+    """NeRF's positional encoding: ``[x, sin(f_0 x), cos(f_0 x), sin(f_1 x), cos(f_1 x), …]``.
+
+    Frequencies are ``f_l = base · 2^(min_exponent + l)`` for ``l = 0 … num_frequencies-1``.
+
+    Args:
+        x: ``[*, D]`` (any leading dimensions, e.g. ``[K, N, 3]``).
+        num_frequencies: number of bands ``L``.
+        min_exponent: exponent of the lowest band.
+        base: factor of every band (NeRF: π; mip-NeRF: 1).
+        include_input: prepend ``x`` itself.
+
+    Returns:
+        ``[*, D·(2L + include_input)]``; for each band the ``D`` sines, then the ``D`` cosines.
+
+    Example:
+        >>> frequency_encoding(torch.zeros(4, 3), num_frequencies=2).shape
+        torch.Size([4, 15])
+    """
+    freqs = _bands(num_frequencies, min_exponent, base, x)
+    scaled = x.unsqueeze(-2) * freqs.unsqueeze(-1)  # [*, L, D]
+    feats = torch.cat([torch.sin(scaled), torch.cos(scaled)], dim=-1).flatten(-2)  # [*, L·2D]
+    return torch.cat([x, feats], dim=-1) if include_input else feats
+
+
+def integrated_encoding(
+    mean: Tensor,
+    covariance: Tensor,
+    num_frequencies: int,
+    *,
+    min_exponent: int = 0,
+    base: float = math.pi,
+    include_input: bool = True,
+) -> Tensor:
+    """mip-NeRF's integrated positional encoding of Gaussians ``N(mean, covariance)``.
+
+    ``E[sin(f x)] = sin(f μ) exp(-½ f² σ²)`` (and the same for cos), per coordinate, with ``σ²`` the
+    diagonal of the covariance. Same band layout as :func:`frequency_encoding`, so a zero covariance
+    gives exactly the frequency encoding of the mean.
+
+    Args:
+        mean: ``[*, D]``.
+        covariance: diagonal variances ``[*, D]`` or full covariances ``[*, D, D]``.
+        num_frequencies, min_exponent, base, include_input: as for :func:`frequency_encoding`
+            (``include_input`` prepends the mean).
+
+    Example:
+        >>> mu = torch.rand(5, 3)
+        >>> torch.equal(integrated_encoding(mu, torch.zeros(5, 3), 4), frequency_encoding(mu, 4))
+        True
+    """
+    if covariance.shape == mean.shape + mean.shape[-1:]:
+        variance = torch.diagonal(covariance, dim1=-2, dim2=-1)
+    elif covariance.shape == mean.shape:
+        variance = covariance
+    else:
+        raise ValueError(
+            f"covariance has shape {tuple(covariance.shape)}; expected {tuple(mean.shape)} (diagonal) "
+            f"or {tuple(mean.shape + mean.shape[-1:])} (full) for a mean of shape {tuple(mean.shape)}"
+        )
+    if (variance < 0).any():
+        raise ValueError("covariance has negative variances")
+    freqs = _bands(num_frequencies, min_exponent, base, mean)
+    scaled = mean.unsqueeze(-2) * freqs.unsqueeze(-1)  # [*, L, D]
+    damping = torch.exp(-0.5 * variance.unsqueeze(-2) * freqs.square().unsqueeze(-1))
+    feats = torch.cat([torch.sin(scaled) * damping, torch.cos(scaled) * damping], dim=-1).flatten(
+        -2
+    )
+    return torch.cat([mean, feats], dim=-1) if include_input else feats
+
+
+class FrequencyEncoding(nn.Module):
+    """Module form of :func:`frequency_encoding` with per-model normalisation.
+
+    Example:
+        >>> enc = FrequencyEncoding(num_frequencies=6)
+        >>> enc.out_features
+        39
+        >>> x = torch.rand(2, 100, 3) * 4  # two models
+        >>> enc(x, centre=torch.tensor([[2.0, 2, 2], [1, 1, 1]]), scale=torch.tensor([[2.0], [3.0]])).shape
+        torch.Size([2, 100, 39])
+    """
+
+    def __init__(
+        self,
+        num_frequencies: int,
+        *,
+        in_features: int = 3,
+        min_exponent: int = 0,
+        base: float = math.pi,
+        include_input: bool = True,
+    ) -> None:
+        super().__init__()
+        _bands(num_frequencies, min_exponent, base, torch.zeros(()))
+        self.num_frequencies, self.min_exponent, self.base = num_frequencies, min_exponent, base
+        self.include_input, self.in_features = include_input, in_features
+        self.out_features = in_features * (2 * num_frequencies + int(include_input))
+
+    def forward(
+        self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
+    ) -> Tensor:
+        if centre is not None or scale is not None:
+            x = normalize(x, centre, scale)
+        return frequency_encoding(
+            x,
+            self.num_frequencies,
+            min_exponent=self.min_exponent,
+            base=self.base,
+            include_input=self.include_input,
+        )
+
+
+class IntegratedEncoding(FrequencyEncoding):
+    """Module form of :func:`integrated_encoding`; the covariance is scaled with the points.
+
+    With a per-model ``scale`` s, points are divided by s, so variances are divided by s².
+
+    Example:
+        >>> enc = IntegratedEncoding(num_frequencies=4)
+        >>> enc(torch.rand(10, 3), torch.full((10, 3), 1e-4)).shape
+        torch.Size([10, 27])
+    """
+
+    def forward(  # type: ignore[override]
+        self,
+        mean: Tensor,
+        covariance: Tensor,
+        centre: Tensor | None = None,
+        scale: Tensor | float | None = None,
+    ) -> Tensor:
+        if centre is not None or scale is not None:
+            mean_n = normalize(mean, centre, scale)
+            if scale is not None:
+                s = _per_model(scale, mean, "scale")
+                if covariance.shape == mean.shape:
+                    covariance = covariance / s**2
+                else:
+                    s = s.expand_as(mean) if s.dim() else s
+                    covariance = covariance / (
+                        s.unsqueeze(-1) * s.unsqueeze(-2) if s.dim() else s**2
+                    )
+            mean = mean_n
+        return integrated_encoding(
+            mean,
+            covariance,
+            self.num_frequencies,
+            min_exponent=self.min_exponent,
+            base=self.base,
+            include_input=self.include_input,
+        )
+
+
+def icosahedron_directions(dtype: torch.dtype = torch.float32) -> Tensor:
+    """The 21 axes of a once-subdivided icosahedron: ``[21, 3]`` unit vectors.
+
+    The 12 vertices of an icosahedron and the 30 midpoints of its edges, projected onto the sphere,
+    are 42 points in 21 antipodal pairs; one direction per pair is kept (the one whose first non-zero
+    coordinate is positive), ordered lexicographically.
+
+    Example:
+        >>> d = icosahedron_directions()
+        >>> d.shape, torch.allclose(d.norm(dim=1), torch.ones(21))
+        (torch.Size([21, 3]), True)
+    """
+    phi = (1 + 5**0.5) / 2
+    verts = []
+    for a in (-1.0, 1.0):
+        for b in (-phi, phi):
+            verts += [(0.0, a, b), (a, b, 0.0), (b, 0.0, a)]
+    v = torch.tensor(verts, dtype=torch.float64)
+    v = v / v.norm(dim=1, keepdim=True)
+    dist = torch.cdist(v, v)
+    edge = dist[dist > 1e-9].min()
+    i, j = torch.nonzero(torch.triu((dist - edge).abs() < 1e-9, diagonal=1), as_tuple=True)
+    mids = v[i] + v[j]
+    points = torch.cat([v, mids / mids.norm(dim=1, keepdim=True)])  # 12 + 30 = 42
+    first = torch.where(points.abs() > 1e-9, points, torch.zeros_like(points))
+    sign = torch.sign(first[torch.arange(42), (first != 0).int().argmax(dim=1)])
+    axes = torch.unique(torch.round(points * sign.unsqueeze(1), decimals=12), dim=0)
+    if axes.shape != (21, 3):  # pragma: no cover - a geometric invariant
+        raise RuntimeError(f"expected 21 icosahedral axes, found {axes.shape[0]}")
+    return axes.to(dtype)
+
+
+class IcosahedralEncoding(StackedModule):
+    """vMAP's encoding: sines of projections on the 21 icosahedral axes, split for two heads.
+
+    Features, frequency-major as in vMAP's released code, for bands ``l = 0 … L``:
+    ``[x (3), sin(π 2^0 d·x) (21), sin(π 2^1 d·x) (21), …, sin(π 2^L d·x) (21)]``. The first
+    ``3 + 21·(min(L, 3) + 1)`` features feed the occupancy trunk, the rest the colour head
+    (:attr:`trunk_features`, :attr:`colour_features`; vMAP: L = 5 → 87 and 42).
+
+    The directions are a parameter ``[21, 3]`` (trained, as in vMAP; ``trainable=False`` makes it a
+    buffer). In a bank each model has its own copy (``[K, 21, 3]``). All (band, direction)
+    projections are computed by one batched product with the band frequencies folded into the
+    directions, and the trunk and colour sines are produced as separate tensors — so the forward
+    returns pieces that :class:`~batchfield.nn.OccupancyColourMLP` consumes without any
+    concatenation.
+
+    Args:
+        num_frequencies: number of bands ``L + 1`` (vMAP: 6).
+        trunk_frequencies: bands that feed the trunk (vMAP: 4).
+        trainable: train the directions.
+
+    Returns:
+        ``forward(x, centre=None, scale=None)`` → ``((x_normalised, trunk_sines), colour_sines)``;
+        :meth:`features` gives the concatenated ``[*, 3 + 21·(L+1)]`` tensor.
+
+    Example:
+        >>> enc = IcosahedralEncoding()
+        >>> (xyz, trunk), colour = enc(torch.rand(64, 3))
+        >>> xyz.shape, trunk.shape, colour.shape
+        (torch.Size([64, 3]), torch.Size([64, 84]), torch.Size([64, 42]))
+        >>> enc.trunk_features, enc.colour_features, enc.out_features
+        (87, 42, 129)
+    """
+
+    def __init__(
+        self, num_frequencies: int = 6, trunk_frequencies: int = 4, *, trainable: bool = True
+    ) -> None:
+        super().__init__()
+        _bands(num_frequencies, 0, math.pi, torch.zeros(()))
+        if not 1 <= trunk_frequencies <= num_frequencies:
+            raise ValueError(
+                f"trunk_frequencies must lie in 1 … {num_frequencies}, got {trunk_frequencies}"
+            )
+        self.num_frequencies, self.trunk_frequencies = num_frequencies, trunk_frequencies
+        directions = icosahedron_directions()
+        if trainable:
+            self.directions = nn.Parameter(directions)
+        else:
+            self.register_buffer("directions", directions)
+        self.register_buffer(
+            "freqs", math.pi * 2.0 ** torch.arange(num_frequencies, dtype=torch.float64)
+        )
+        n = directions.shape[0]
+        self.trunk_features = 3 + n * trunk_frequencies
+        self.colour_features = n * (num_frequencies - trunk_frequencies)
+        self.out_features = 3 + n * num_frequencies
+
+    def reset_parameters(self) -> None:
+        """Reset the directions to the icosahedral axes."""
+        with torch.no_grad():
+            self.directions.copy_(icosahedron_directions(self.directions.dtype))
+
+    def _sines(self, x: Tensor, bands: slice) -> Tensor:
+        d = self.directions  # [21, 3] or [K, 21, 3]
+        f = self.freqs[bands].to(x.dtype)
+        wf = (f.view(-1, 1, 1) * d.unsqueeze(-3)).flatten(-3, -2)  # [B·21, 3] or [K, B·21, 3]
+        if d.dim() == 2:
+            return torch.sin(x @ wf.transpose(-1, -2))
+        flat = x.reshape(x.shape[0], -1, 3)
+        out = torch.sin(torch.bmm(flat, wf.transpose(1, 2)))
+        return out.reshape(*x.shape[:-1], out.shape[-1])
+
+    def forward(
+        self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
+    ) -> tuple[tuple[Tensor, Tensor], Tensor]:
+        x = normalize(x, centre, scale)
+        if self.directions.dim() == 3 and (x.dim() < 2 or x.shape[0] != self.directions.shape[0]):
+            raise ValueError(
+                f"points have shape {tuple(x.shape)} but the encoding holds {self.directions.shape[0]} models"
+            )
+        trunk = self._sines(x, slice(0, self.trunk_frequencies))
+        colour = self._sines(x, slice(self.trunk_frequencies, self.num_frequencies))
+        return (x, trunk), colour
+
+    def features(
+        self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
+    ) -> Tensor:
+        """All features concatenated, ``[*, 3 + 21·num_frequencies]`` (trunk first, then colour)."""
+        (xyz, trunk), colour = self(x, centre, scale)
+        return torch.cat([xyz, trunk, colour], dim=-1)
