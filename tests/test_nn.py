@@ -193,3 +193,30 @@ def test_bad_inputs_give_clear_errors():
         get_activation("swish2")
     with pytest.raises(ValueError, match="colour_input"):
         OccupancyColourMLP(4, 2, hidden_features=4)(torch.randn(3, 4))
+
+
+def test_stacked_modules_accept_extra_middle_dims():
+    torch.manual_seed(0)
+    net = OccupancyColourMLP(7, 4, hidden_features=8).double()
+    params = {
+        n: torch.randn(3, *p.shape, dtype=torch.float64, requires_grad=True)
+        for n, p in net.named_parameters()
+    }
+    x = torch.randn(3, 5, 2, 7, dtype=torch.float64, requires_grad=True)
+    c = torch.randn(3, 5, 2, 4, dtype=torch.float64)
+    logit, rgb = torch.func.functional_call(net, params, (x, c))
+    assert logit.shape == (3, 5, 2, 1) and rgb.shape == (3, 5, 2, 3)
+    flat_logit, flat_rgb = torch.func.functional_call(
+        net, params, (x.reshape(3, 10, 7), c.reshape(3, 10, 4))
+    )
+    torch.testing.assert_close(logit.reshape(3, 10, 1), flat_logit)
+    torch.testing.assert_close(rgb.reshape(3, 10, 3), flat_rgb)
+    (g4,) = torch.autograd.grad(logit.sum() + rgb.sum(), x)
+    (g3,) = torch.autograd.grad(flat_logit.sum() + flat_rgb.sum(), x)
+    torch.testing.assert_close(g4, g3)
+    with pytest.raises(ValueError, match="leading shape"):
+        torch.func.functional_call(
+            net.trunk,
+            {k[6:]: v for k, v in params.items() if k.startswith("trunk.")},
+            (x[..., :3], x[:, :4, :, 3:]),
+        )

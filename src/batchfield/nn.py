@@ -234,6 +234,28 @@ def get_activation(spec: str | nn.Module | None) -> nn.Module:
     )
 
 
+def _flatten_stacked(
+    inputs: Sequence[Tensor], weight: Tensor
+) -> tuple[tuple[Tensor, ...], torch.Size | None]:
+    """With stacked weights, view inputs ``[S, *, w]`` as ``[S, M, w]`` once at the module boundary
+    (so every layer output inside is a fresh tensor that activations may overwrite)."""
+    if weight.dim() != 3 or not inputs or inputs[0].dim() <= 3:
+        return tuple(inputs), None
+    lead = inputs[0].shape[:-1]
+    flat = []
+    for i, x in enumerate(inputs):
+        if x.shape[:-1] != lead:
+            raise ValueError(
+                f"input piece {i} has shape {tuple(x.shape)}; all pieces need the leading shape {tuple(lead)}"
+            )
+        flat.append(x.reshape(lead[0], -1, x.shape[-1]))
+    return tuple(flat), lead
+
+
+def _unflatten(x: Tensor, lead: torch.Size | None) -> Tensor:
+    return x if lead is None else x.reshape(*lead, x.shape[-1])
+
+
 def _activate(activation: nn.Module, z: Tensor) -> Tensor:
     """Apply ``activation``; ReLU runs in place on a fresh (non-view) layer output, which saves one
     ``[S, N, hidden]`` tensor per layer (autograd keeps only the result)."""
@@ -328,6 +350,7 @@ class StackedMLP(StackedModule):
         """
         if not inputs:
             raise ValueError("StackedMLP needs an input")
+        inputs, lead = _flatten_stacked(inputs, self.layers[0].weight)
         h: Tensor | None = None
         for i, layer in enumerate(self.layers):
             if h is None:
@@ -338,9 +361,8 @@ class StackedMLP(StackedModule):
                 z = layer(h)
             h = _activate(self.activation, z)
         assert h is not None
-        if self.head is None:
-            return (h, h) if return_hidden else h
-        out = self.output_activation(self.head(h))
+        out = h if self.head is None else self.output_activation(self.head(h))
+        out, h = _unflatten(out, lead), _unflatten(h, lead)
         return (out, h) if return_hidden else out
 
 
@@ -418,7 +440,6 @@ class OccupancyColourMLP(StackedModule):
         """Occupancy logit and colour; either input may be a tensor or a sequence of pieces
         (treated as their concatenation, without building it)."""
         trunk = (trunk_input,) if isinstance(trunk_input, Tensor) else tuple(trunk_input)
-        logit, h = self.trunk(*trunk, return_hidden=True)
         if colour_input is None:
             colour: tuple[Tensor, ...] = ()
         elif isinstance(colour_input, Tensor):
@@ -429,6 +450,10 @@ class OccupancyColourMLP(StackedModule):
             raise ValueError(
                 f"OccupancyColourMLP expects colour_input with {self.colour_features} features"
             )
-        c = self.colour_hidden(h, *colour)
-        c = _activate(self.activation, c)
-        return logit, torch.sigmoid(self.colour_out(c))
+        weight = self.colour_hidden.weight
+        trunk, lead = _flatten_stacked(trunk, weight)
+        colour, _ = _flatten_stacked(colour, weight)
+        logit, h = self.trunk(*trunk, return_hidden=True)
+        c = _activate(self.activation, self.colour_hidden(h, *colour))
+        rgb = torch.sigmoid(self.colour_out(c))
+        return _unflatten(logit, lead), _unflatten(rgb, lead)
