@@ -9,10 +9,14 @@ The core objects:
 * :mod:`batchfield.optim` — :class:`~batchfield.optim.BatchedAdamW` / ``BatchedAdam``;
 * :mod:`batchfield.encoding` — frequency, integrated and icosahedral encodings with per-model
   normalisation;
+* :mod:`batchfield.rays` — pinhole rays, frame transforms, batched ray–AABB / ray–OBB tests;
+* :mod:`batchfield.sampling` — stratified, surface and depth-guided samplers;
+* :mod:`batchfield.render` — occupancy rendering (termination weights, depth, colour, variance);
+* :mod:`batchfield.losses` — vMAP's per-model objective;
 * :mod:`batchfield.io` — atomic, tensors-only checkpoints.
 """
 
-from . import encoding, io, nn, optim, slots
+from . import encoding, io, losses, nn, optim, rays, render, sampling, slots
 from .bank import ModelBank
 from .io import load_bank, load_state, save_bank, save_state
 from .nn import OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
@@ -33,10 +37,14 @@ __all__ = [
     "__version__",
     "encoding",
     "io",
+    "losses",
     "load_bank",
     "load_state",
     "nn",
     "optim",
+    "rays",
+    "render",
+    "sampling",
     "save_bank",
     "save_state",
     "slots",

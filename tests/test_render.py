@@ -1,0 +1,110 @@
+"""Occupancy rendering against a per-ray Python loop; stability and gradient checks."""
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from batchfield.render import (
+    occupancy_from_logits,
+    render_rays,
+    termination_weights,
+    termination_weights_from_logits,
+)
+
+seeds = st.integers(0, 2**31 - 1)
+
+
+def loop_reference(occ, depths, colours):
+    """Per-ray Python loop of the paper's eq. 3 and the depth variance."""
+    out_w = torch.zeros_like(occ)
+    flat_o = occ.reshape(-1, occ.shape[-1])
+    flat_d = depths.reshape(-1, occ.shape[-1])
+    flat_c = colours.reshape(-1, occ.shape[-1], colours.shape[-1])
+    ws, op, dp, var, col = [], [], [], [], []
+    for o, d, c in zip(flat_o.tolist(), flat_d.tolist(), flat_c.tolist()):
+        free, w = 1.0, []
+        for oi in o:
+            w.append(oi * free)
+            free *= 1.0 - oi
+        D = sum(wi * di for wi, di in zip(w, d))
+        ws.append(w)
+        op.append(sum(w))
+        dp.append(D)
+        var.append(sum(wi * (di - D) ** 2 for wi, di in zip(w, d)))
+        col.append([sum(wi * ci[k] for wi, ci in zip(w, c)) for k in range(len(c[0]))])
+    shape = occ.shape[:-1]
+    t = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
+    return (
+        t(ws).reshape(out_w.shape),
+        t(op).reshape(shape),
+        t(dp).reshape(shape),
+        t(var).reshape(shape),
+        t(col).reshape(*shape, colours.shape[-1]),
+    )
+
+
+@given(shape=st.lists(st.integers(1, 4), min_size=1, max_size=2), S=st.integers(1, 12), seed=seeds)
+def test_rendering_matches_per_ray_loop(shape, S, seed):
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(*shape, S, generator=g, dtype=torch.float64) * 0.3
+    occ = occupancy_from_logits(logits)
+    depths = torch.sort(torch.rand(*shape, S, generator=g, dtype=torch.float64) * 5, dim=-1).values
+    colours = torch.rand(*shape, S, 3, generator=g, dtype=torch.float64)
+    w = termination_weights(occ)
+    out = render_rays(w, depths, colours)
+    ref_w, ref_o, ref_d, ref_v, ref_c = loop_reference(occ, depths, colours)
+    for got, want in (
+        (w, ref_w),
+        (out.opacity, ref_o),
+        (out.depth, ref_d),
+        (out.depth_variance, ref_v),
+        (out.colour, ref_c),
+    ):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(termination_weights_from_logits(logits), w, rtol=1e-10, atol=1e-12)
+    assert (w >= 0).all() and (out.opacity <= 1 + 1e-12).all()
+
+
+def test_saturated_and_long_rays_stay_finite():
+    logits = (
+        torch.cat([torch.full((1, 500), 50.0), torch.full((1, 500), -50.0)], dim=1)
+        .double()
+        .requires_grad_(True)
+    )
+    logits = logits.detach().requires_grad_(True)
+    w = termination_weights_from_logits(logits)
+    depths = torch.linspace(0.1, 8, 1000, dtype=torch.float64).unsqueeze(0)
+    out = render_rays(w, depths)
+    (out.depth + out.opacity + out.depth_variance).sum().backward()
+    assert torch.isfinite(w).all() and torch.isfinite(logits.grad).all()
+    assert abs(out.opacity.item() - 1) < 1e-12 and abs(out.depth.item() - 0.1) < 1e-12
+    # the occupancy form with exact 0/1 occupancies also has finite gradients
+    occ = torch.tensor([[0.0, 1.0, 1.0, 0.0, 1.0]], dtype=torch.float64, requires_grad=True)
+    termination_weights(occ).sum().backward()
+    assert torch.isfinite(occ.grad).all()
+
+
+def test_gradcheck_float64():
+    g = torch.Generator().manual_seed(0)
+    logits = (torch.randn(2, 3, 6, generator=g, dtype=torch.float64) * 0.2).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: termination_weights_from_logits(x), (logits,))
+    occ = torch.rand(2, 3, 6, generator=g, dtype=torch.float64).requires_grad_(True)
+    assert torch.autograd.gradcheck(termination_weights, (occ,))
+    depths = torch.rand(2, 3, 6, generator=g, dtype=torch.float64).requires_grad_(True)
+    colours = torch.rand(2, 3, 6, 3, generator=g, dtype=torch.float64).requires_grad_(True)
+
+    def f(o, d, c):
+        out = render_rays(termination_weights(o), d, c)
+        return out.opacity, out.depth, out.depth_variance, out.colour
+
+    assert torch.autograd.gradcheck(f, (occ, depths, colours))
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="same shape"):
+        render_rays(torch.rand(3, 4), torch.rand(3, 5))
+    with pytest.raises(ValueError, match=r"\[\.\.\., S, C\]"):
+        render_rays(torch.rand(3, 4), torch.rand(3, 4), torch.rand(3, 5, 3))
+    with pytest.raises(ValueError, match="sample dimension"):
+        termination_weights(torch.tensor(0.5))
