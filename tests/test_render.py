@@ -6,6 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from batchfield.render import (
+    composite_fields,
     occupancy_from_logits,
     render_rays,
     termination_weights,
@@ -108,3 +109,58 @@ def test_bad_inputs():
         render_rays(torch.rand(3, 4), torch.rand(3, 4), torch.rand(3, 5, 3))
     with pytest.raises(ValueError, match="sample dimension"):
         termination_weights(torch.tensor(0.5))
+
+
+def composite_loop(depth, opacity, colour, hit, mode, threshold):
+    K, R = depth.shape
+    out = []
+    for r in range(R):
+        fields = [k for k in range(K) if hit[k, r]]
+        if mode == "hard":
+            ok = [k for k in fields if opacity[k, r] >= threshold]
+            if not ok:
+                out.append((0.0, 0.0, [0.0] * colour.shape[-1], -1, {}))
+                continue
+            k = min(ok, key=lambda k: (depth[k, r].item(), k))
+            out.append((depth[k, r].item(), opacity[k, r].item(), colour[k, r].tolist(), k, {}))
+        else:
+            fields.sort(key=lambda k: depth[k, r].item())
+            free, d, o, c, contrib = 1.0, 0.0, 0.0, [0.0] * colour.shape[-1], {}
+            for k in fields:
+                w = opacity[k, r].item() * free
+                d += w * depth[k, r].item()
+                o += w
+                c = [ci + w * x for ci, x in zip(c, colour[k, r].tolist())]
+                contrib[k] = w
+                free *= 1.0 - opacity[k, r].item()
+            front = max(contrib, key=contrib.get) if contrib and o > 0 else -1
+            out.append((d, o, c, front, contrib))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["hard", "soft"])
+@given(K=st.integers(1, 5), R=st.integers(1, 10), seed=seeds, threshold=st.floats(0.1, 0.9))
+def test_composite_matches_per_ray_loop(mode, K, R, seed, threshold):
+    g = torch.Generator().manual_seed(seed)
+    depth = torch.rand(K, R, generator=g, dtype=torch.float64) * 5
+    opacity = torch.rand(K, R, generator=g, dtype=torch.float64)
+    colour = torch.rand(K, R, 3, generator=g, dtype=torch.float64)
+    hit = torch.rand(K, R, generator=g) < 0.7
+    out = composite_fields(depth, opacity, colour, hit=hit, mode=mode, threshold=threshold)
+    ref = composite_loop(depth, opacity, colour, hit, mode, threshold)
+    for r, (d, o, c, front, contrib) in enumerate(ref):
+        assert abs(out.depth[r].item() - d) < 1e-12 and abs(out.opacity[r].item() - o) < 1e-12
+        assert max(abs(a - b) for a, b in zip(out.colour[r].tolist(), c)) < 1e-12
+        if front == -1 or mode == "hard":
+            assert out.front[r].item() == front
+        else:  # the field contributing most (ties may pick either)
+            assert abs(contrib[out.front[r].item()] - max(contrib.values())) < 1e-12
+
+
+def test_composite_bad_inputs():
+    with pytest.raises(ValueError, match=r"\[K, R\]"):
+        composite_fields(torch.rand(3), torch.rand(3))
+    with pytest.raises(ValueError, match="mode"):
+        composite_fields(torch.rand(2, 3), torch.rand(2, 3), mode="max")
+    with pytest.raises(ValueError, match="hit must be"):
+        composite_fields(torch.rand(2, 3), torch.rand(2, 3), hit=torch.ones(2, 3))
