@@ -13,10 +13,12 @@ The core objects:
 * :mod:`batchfield.sampling` — stratified, surface and depth-guided samplers;
 * :mod:`batchfield.render` — occupancy rendering (termination weights, depth, colour, variance);
 * :mod:`batchfield.losses` — vMAP's per-model objective;
+* :mod:`batchfield.mesh` — batched grid queries in oriented boxes, marching cubes, PLY
+  (needs the ``mesh`` extra: scikit-image);
 * :mod:`batchfield.io` — atomic, tensors-only checkpoints.
 """
 
-from . import encoding, io, losses, nn, optim, rays, render, sampling, slots
+from . import encoding, io, losses, mesh, nn, optim, rays, render, sampling, slots
 from .bank import ModelBank
 from .io import load_bank, load_state, save_bank, save_state
 from .nn import OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
@@ -40,6 +42,7 @@ __all__ = [
     "load_bank",
     "load_state",
     "losses",
+    "mesh",
     "nn",
     "optim",
     "rays",

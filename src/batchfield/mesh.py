@@ -1,0 +1,269 @@
+"""Meshing many fields at once: batched grid queries inside oriented boxes, marching cubes, PLY.
+
+:func:`mesh_fields` evaluates ``K`` fields on dense grids inside their oriented boxes — one batched
+call per chunk of grid points for all models together, so memory is bounded by
+``K × chunk_points`` whatever the resolution — runs marching cubes per model (scikit-image, the
+optional extra ``batchfield[mesh]``) and maps the vertices back to world coordinates. Vertex colours
+come from a second batched query at the vertices.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["Mesh", "grid_resolution", "mesh_fields", "query_points"]
+
+#: A field evaluated for K models at once: world points ``[K, M, 3]`` → occupancy ``[K, M]`` or
+#: ``(occupancy [K, M], colour [K, M, 3])``.
+FieldFn = Callable[[Tensor], Tensor | tuple[Tensor, Tensor]]
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh as plain arrays.
+
+    Attributes:
+        vertices: ``[V, 3]`` float32 world coordinates.
+        faces: ``[F, 3]`` int64 vertex indices.
+        colours: ``[V, 3]`` float32 in ``[0, 1]``, or ``None``.
+    """
+
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    colours: np.ndarray | None = None
+
+    @property
+    def is_empty(self) -> bool:
+        """True when the mesh has no faces."""
+        return len(self.faces) == 0
+
+    def write_ply(self, path: str | os.PathLike) -> Path:
+        """Write a binary little-endian PLY (vertex colours as uchar when present).
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> mesh = Mesh(np.eye(3, dtype=np.float32), np.array([[0, 1, 2]]))
+            >>> p = mesh.write_ply(pathlib.Path(tempfile.mkdtemp()) / "tri.ply")
+            >>> p.read_bytes().split(b"end_header")[0].decode().splitlines()[2:4]
+            ['element vertex 3', 'property float x']
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        v = np.asarray(self.vertices, dtype="<f4")
+        f = np.asarray(self.faces, dtype="<i4")
+        header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
+        header += ["property float x", "property float y", "property float z"]
+        if self.colours is not None:
+            header += ["property uchar red", "property uchar green", "property uchar blue"]
+        header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+        if self.colours is not None:
+            rgb = np.clip(np.round(np.asarray(self.colours) * 255), 0, 255).astype(np.uint8)
+            vert_dtype = np.dtype([("p", "<f4", 3), ("c", "u1", 3)])
+            verts = np.empty(len(v), vert_dtype)
+            verts["p"], verts["c"] = v, rgb
+        else:
+            verts = v
+        faces = np.empty(len(f), np.dtype([("n", "u1"), ("i", "<i4", 3)]))
+        faces["n"], faces["i"] = 3, f
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        with open(tmp, "wb") as fh:
+            fh.write(("\n".join(header) + "\n").encode("ascii"))
+            fh.write(verts.tobytes())
+            fh.write(faces.tobytes())
+        os.replace(tmp, path)
+        return path
+
+
+def grid_resolution(
+    half_extents: Tensor, voxel_size: float, max_resolution: int = 256, min_resolution: int = 8
+) -> Tensor:
+    """Grid points per axis so that voxels are about ``voxel_size`` wide: ``[K, 3]`` int64.
+
+    Example:
+        >>> grid_resolution(torch.tensor([[0.5, 0.25, 2.0]]), voxel_size=0.05, max_resolution=64)
+        tensor([[21, 11, 64]])
+    """
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    n = torch.ceil(2 * half_extents / voxel_size).long() + 1
+    return n.clamp(min_resolution, max_resolution)
+
+
+def _grid_slice(res: Tensor, half: Tensor, start: int, stop: int) -> Tensor:
+    """Local coordinates ``[stop − start, 3]`` of the flat grid points ``start … stop−1``
+    (C order over the ``res`` axes), generated on demand so whole grids are never held."""
+    flat = torch.arange(start, stop, dtype=torch.long)
+    ny_nz = int(res[1] * res[2])
+    idx = torch.stack(
+        [flat // ny_nz, (flat // int(res[2])) % int(res[1]), flat % int(res[2])], dim=-1
+    )
+    step = 2 * half / (res - 1).to(torch.float64)
+    return idx.to(torch.float64) * step - half
+
+
+def query_points(
+    fn: FieldFn,
+    points: list[Tensor] | list[Callable[[int, int], Tensor]],
+    sizes: list[int] | None = None,
+    *,
+    chunk_points: int = 65536,
+    with_colour: bool = False,
+    dtype: torch.dtype = torch.float32,
+):
+    """Evaluate a K-model field on per-model point sets of different sizes, in batched chunks.
+
+    Args:
+        fn: the batched field (``[K, M, 3]`` world points → occupancy ``[K, M]``, or a pair with
+            colours ``[K, M, 3]``).
+        points: ``K`` tensors ``[n_k, 3]``, or ``K`` callables ``(start, stop) → [stop − start, 3]``
+            generating the points of a chunk on demand (then give ``sizes``).
+        sizes: the ``n_k`` when ``points`` are callables.
+        dtype: dtype of the points handed to ``fn``.
+        chunk_points: points per model per call (memory is bounded by ``K × chunk_points``).
+        with_colour: also return colours (``fn`` must return the pair).
+
+    Returns:
+        a list of ``K`` occupancy tensors ``[n_k]`` (and a list of colours ``[n_k, 3]``).
+    """
+    K = len(points)
+    if sizes is None:
+        sizes = [len(p) for p in points]  # type: ignore[arg-type]
+        getters = [lambda a, b, p=p: p[a:b] for p in points]
+    else:
+        getters = list(points)
+    longest = max(sizes, default=0)
+    occ = [torch.empty(n) for n in sizes]
+    col = [torch.empty(n, 3) for n in sizes] if with_colour else None
+    for start in range(0, longest, chunk_points):
+        stop = start + chunk_points
+        batch = torch.zeros(K, min(chunk_points, longest - start), 3, dtype=dtype)
+        for k, get in enumerate(getters):
+            if start < sizes[k]:
+                part = get(start, min(stop, sizes[k]))
+                batch[k, : len(part)] = part.to(dtype)
+        with torch.no_grad():
+            out = fn(batch)
+        o, c = out if isinstance(out, tuple) else (out, None)
+        if tuple(o.shape[:2]) != tuple(batch.shape[:2]):
+            raise ValueError(
+                f"the field returned occupancy of shape {tuple(o.shape)} for points {tuple(batch.shape)}"
+            )
+        o = o.reshape(K, -1).detach().float().cpu()
+        if with_colour and c is None:
+            raise ValueError("with_colour=True needs a field that returns (occupancy, colour)")
+        for k in range(K):
+            n = max(0, min(sizes[k], stop) - start)
+            occ[k][start : start + n] = o[k, :n]
+            if col is not None and c is not None:
+                col[k][start : start + n] = c[k, :n].detach().float().cpu()
+    return (occ, col) if with_colour else occ
+
+
+def mesh_fields(
+    fn: FieldFn,
+    box_to_world: Tensor,
+    half_extents: Tensor,
+    *,
+    resolution: int | Tensor | None = None,
+    voxel_size: float | None = None,
+    max_resolution: int = 256,
+    level: float = 0.5,
+    points_per_call: int = 2**19,
+    colour: bool = True,
+    dtype: torch.dtype = torch.float32,
+) -> list[Mesh]:
+    """Meshes of ``K`` fields, each extracted inside its oriented box.
+
+    Args:
+        fn: batched field, world points ``[K, M, 3]`` → occupancy ``[K, M]`` or ``(occupancy,
+            colour [K, M, 3])`` — e.g. a closure around a :class:`~batchfield.ModelBank`.
+        box_to_world: ``[K, 4, 4]`` rigid transforms of the boxes (rotation and centre).
+        half_extents: ``[K, 3]`` box half sizes.
+        resolution: grid points per axis (an int for all, or ``[K, 3]``); or give ``voxel_size``
+            (adaptive: ``grid_resolution(half_extents, voxel_size, max_resolution)``).
+        level: iso-level of marching cubes (occupancy 0.5).
+        points_per_call: grid points per field call, over all models together (each call gets
+            ``points_per_call // K`` points per model), which bounds the memory of a call.
+        colour: query vertex colours (``fn`` must return the pair).
+        dtype: dtype of the points handed to ``fn``.
+
+    Returns:
+        ``K`` :class:`Mesh` objects; a field that never crosses ``level`` inside its box gives an
+        empty mesh and a warning.
+
+    Example:
+        >>> def sphere(x):  # two models, spheres of radius 0.5 and 0.8 around the origin
+        ...     r = torch.tensor([0.5, 0.8]).view(2, 1)
+        ...     return torch.sigmoid((r - x.norm(dim=-1)) * 50)
+        >>> boxes = torch.eye(4).repeat(2, 1, 1)
+        >>> meshes = mesh_fields(sphere, boxes, torch.ones(2, 3), resolution=32, colour=False)
+        >>> [round(float(np.linalg.norm(m.vertices, axis=1).mean()), 2) for m in meshes]
+        [0.5, 0.8]
+    """
+    try:
+        from skimage.measure import marching_cubes
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("mesh_fields needs scikit-image: pip install 'batchfield[mesh]'") from err
+    if box_to_world.dim() != 3 or box_to_world.shape[1:] != (4, 4):
+        raise ValueError(f"box_to_world must be [K, 4, 4], got {tuple(box_to_world.shape)}")
+    K = box_to_world.shape[0]
+    if half_extents.shape != (K, 3) or bool((half_extents <= 0).any()):
+        raise ValueError(f"half_extents must be positive [{K}, 3], got {tuple(half_extents.shape)}")
+    if (resolution is None) == (voxel_size is None):
+        raise ValueError("give exactly one of resolution and voxel_size")
+    if voxel_size is not None:
+        res = grid_resolution(half_extents, voxel_size, max_resolution)
+    elif isinstance(resolution, int):
+        if resolution < 2:
+            raise ValueError(f"resolution must be at least 2, got {resolution}")
+        res = torch.full((K, 3), resolution, dtype=torch.long)
+    else:
+        res = torch.as_tensor(resolution, dtype=torch.long)
+        if res.shape != (K, 3) or bool((res < 2).any()):
+            raise ValueError(
+                f"resolution must be an int ≥ 2 or [{K}, 3] ints ≥ 2, got {tuple(res.shape)}"
+            )
+    chunk_points = max(1, points_per_call // K)
+    rot = box_to_world[:, :3, :3].double().cpu()
+    centre = box_to_world[:, :3, 3].double().cpu()
+    half = half_extents.double().cpu()
+    to_world = lambda k, local: local @ rot[k].T + centre[k]  # noqa: E731
+
+    sizes = [int(res[k].prod()) for k in range(K)]
+    getters = [lambda a, b, k=k: to_world(k, _grid_slice(res[k], half[k], a, b)) for k in range(K)]
+    occupancy = query_points(fn, getters, sizes, chunk_points=chunk_points, dtype=dtype)
+    meshes: list[Mesh] = []
+    for k in range(K):
+        volume = occupancy[k].reshape(*res[k].tolist()).numpy()
+        if not volume.min() < level < volume.max():
+            warnings.warn(
+                f"field {k} never crosses occupancy {level} inside its box: empty mesh",
+                stacklevel=2,
+            )
+            meshes.append(Mesh())
+            continue
+        spacing = tuple(float(2 * half[k, a] / (res[k, a] - 1)) for a in range(3))
+        verts, faces, _, _ = marching_cubes(volume, level=level, spacing=spacing)
+        local = torch.from_numpy(verts.astype(np.float64)) - half[k]
+        meshes.append(Mesh(to_world(k, local).float().numpy(), faces.astype(np.int64)))
+    if colour:
+        live = [k for k in range(K) if not meshes[k].is_empty]
+        if live:
+            pts = [
+                torch.from_numpy(meshes[k].vertices) if k in live else torch.zeros(0, 3)
+                for k in range(K)
+            ]
+            _, cols = query_points(
+                fn, pts, chunk_points=chunk_points, with_colour=True, dtype=dtype
+            )
+            for k in live:
+                meshes[k].colours = cols[k].clamp(0, 1).numpy()
+    return meshes

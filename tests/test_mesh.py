@@ -1,0 +1,125 @@
+"""Meshing many fields: analytic shapes come out within one voxel of the truth."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("skimage")
+
+from batchfield.mesh import Mesh, grid_resolution, mesh_fields, query_points
+
+
+def rotation_z(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def boxes(centres, angles):
+    pose = torch.eye(4).repeat(len(centres), 1, 1)
+    for k, (c, a) in enumerate(zip(centres, angles)):
+        pose[k, :3, :3] = rotation_z(a)
+        pose[k, :3, 3] = torch.tensor(c)
+    return pose
+
+
+def test_spheres_in_oriented_boxes_within_one_voxel():
+    centres = [[1.0, 2.0, 0.5], [-1.0, 0.0, 0.0]]
+    radii = torch.tensor([0.4, 0.7])
+    pose = boxes(centres, [0.3, -1.1])
+    half = torch.tensor([[0.6, 0.6, 0.6], [1.0, 0.9, 0.8]])
+    c = torch.tensor(centres)
+
+    def field(x):
+        d = (x - c.unsqueeze(1)).norm(dim=-1)
+        return torch.sigmoid((radii.view(2, 1) - d) * 200)
+
+    meshes = mesh_fields(field, pose, half, resolution=48, colour=False)
+    for k, m in enumerate(meshes):
+        voxel = float((2 * half[k] / 47).max())
+        dist = np.linalg.norm(m.vertices - np.asarray(centres[k]), axis=1)
+        assert np.abs(dist - radii[k].item()).max() <= voxel
+        assert len(m.faces) > 100 and m.faces.max() < len(m.vertices)
+
+
+def test_box_shape_and_vertex_colours():
+    pose = boxes([[0.0, 0.0, 0.0]], [0.7])
+    half = torch.ones(1, 3)
+    rot = pose[0, :3, :3]
+
+    def field(x):
+        local = x @ rot  # into the box frame
+        inside = (0.5 - local.abs().amax(-1)) * 100
+        colour = (x + 2) / 4  # a colour that varies with position
+        return torch.sigmoid(inside), colour
+
+    (mesh,) = mesh_fields(field, pose, half, voxel_size=0.04, max_resolution=64)
+    local = mesh.vertices @ rot.numpy()
+    assert np.abs(np.abs(local).max(axis=1) - 0.5).max() <= 0.04
+    np.testing.assert_allclose(mesh.colours, (mesh.vertices + 2) / 4, atol=1e-6)
+
+
+def test_empty_field_gives_empty_mesh_and_warning():
+    with pytest.warns(UserWarning, match="never crosses"):
+        (mesh,) = mesh_fields(
+            lambda x: torch.zeros(x.shape[:2]),
+            torch.eye(4).unsqueeze(0),
+            torch.ones(1, 3),
+            resolution=8,
+            colour=False,
+        )
+    assert mesh.is_empty and mesh.vertices.shape == (0, 3)
+
+
+def test_queries_are_chunked_and_bounded():
+    calls = []
+
+    def field(x):
+        calls.append(tuple(x.shape))
+        return torch.sigmoid((0.5 - x.norm(dim=-1)) * 50)
+
+    res = torch.tensor([[20, 20, 20], [10, 12, 14]])
+    mesh_fields(
+        field,
+        torch.eye(4).repeat(2, 1, 1),
+        torch.ones(2, 3),
+        resolution=res,
+        points_per_call=2000,
+        colour=False,
+    )
+    assert all(shape[0] == 2 and shape[1] <= 1000 for shape in calls)
+    assert len(calls) == math.ceil(8000 / 1000)
+
+
+def test_query_points_with_ragged_sets():
+    pts = [torch.rand(5, 3), torch.rand(0, 3), torch.rand(3, 3)]
+    occ = query_points(lambda x: x.sum(-1), pts, chunk_points=2)
+    for p, o in zip(pts, occ):
+        torch.testing.assert_close(o, p.sum(-1))
+
+
+def test_grid_resolution_and_errors():
+    res = grid_resolution(torch.tensor([[0.05, 1.0, 10.0]]), 0.1, max_resolution=50)
+    assert res.tolist() == [[8, 21, 50]]
+    with pytest.raises(ValueError, match="exactly one"):
+        mesh_fields(lambda x: x[..., 0], torch.eye(4).unsqueeze(0), torch.ones(1, 3))
+    with pytest.raises(ValueError, match="half_extents"):
+        mesh_fields(lambda x: x[..., 0], torch.eye(4).unsqueeze(0), torch.zeros(1, 3), resolution=8)
+    with pytest.raises(ValueError, match="returned occupancy"):
+        mesh_fields(lambda x: x[0], torch.eye(4).unsqueeze(0), torch.ones(1, 3), resolution=8)
+
+
+def test_ply_round_trip(tmp_path):
+    v = np.random.default_rng(0).random((4, 3)).astype(np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    c = np.random.default_rng(1).random((4, 3)).astype(np.float32)
+    path = Mesh(v, f, c).write_ply(tmp_path / "m.ply")
+    data = path.read_bytes()
+    header, body = data.split(b"end_header\n")
+    assert b"element vertex 4" in header and b"element face 2" in header
+    verts = np.frombuffer(body[: 4 * 15], dtype=np.dtype([("p", "<f4", 3), ("c", "u1", 3)]))
+    np.testing.assert_array_equal(verts["p"], v)
+    np.testing.assert_array_equal(verts["c"], np.round(c * 255).astype(np.uint8))
+    faces = np.frombuffer(body[4 * 15 :], dtype=np.dtype([("n", "u1"), ("i", "<i4", 3)]))
+    np.testing.assert_array_equal(faces["i"], f)
