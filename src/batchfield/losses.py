@@ -1,4 +1,4 @@
-"""vMAP's training objective, batched over models (paper eqs. 4–5).
+"""vMAP's training objective, batched over models (paper eqs. 4–7).
 
 For model ``k`` and the rays sampled in its 2-D box, each pixel has a *state*: ``OTHER`` (0, the
 pixel belongs to another model), ``THIS`` (1, inside model k's mask) or ``UNKNOWN`` (2, e.g. mask
