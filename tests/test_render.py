@@ -164,3 +164,55 @@ def test_composite_bad_inputs():
         composite_fields(torch.rand(2, 3), torch.rand(2, 3), mode="max")
     with pytest.raises(ValueError, match="hit must be"):
         composite_fields(torch.rand(2, 3), torch.rand(2, 3), hit=torch.ones(2, 3))
+
+
+@pytest.mark.parametrize("mode", ["hard", "soft"])
+def test_scene_rendering_pipeline_with_boxes(mode):
+    """Two sphere fields, each rendered only inside its own box, composited along shared rays:
+    the front field and the scene depth match the analytic ray–sphere intersection."""
+    from batchfield.rays import ray_obb_intersect
+    from batchfield.sampling import stratified_samples
+
+    centres = torch.tensor([[0.0, 0.0, 3.0], [0.3, 0.0, 5.0]], dtype=torch.float64)
+    radius = 0.5
+    pose = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    pose[:, :3, 3] = centres
+    half = torch.full((2, 3), 0.6, dtype=torch.float64)
+    u = torch.linspace(-0.25, 0.25, 41, dtype=torch.float64)
+    dirs = torch.stack(
+        [u, torch.zeros_like(u), torch.ones_like(u)], -1
+    )  # z-depth rays from the origin
+    origins = torch.zeros_like(dirs)
+    near, far, hit = ray_obb_intersect(origins, dirs, pose, half)  # [2, R]
+    t = stratified_samples(near, far, 400, jitter=False)  # [2, R, 400] inside each box only
+    points = origins.unsqueeze(0).unsqueeze(2) + t.unsqueeze(-1) * dirs.unsqueeze(0).unsqueeze(2)
+    logits = (radius - (points - centres.view(2, 1, 1, 3)).norm(dim=-1)) * 200  # sharp occupancy
+    weights = termination_weights_from_logits(logits) * hit.unsqueeze(-1)
+    colour = torch.zeros(2, *t.shape[1:], 3, dtype=torch.float64)
+    colour[0, ..., 0], colour[1, ..., 1] = 1.0, 1.0  # field 0 red, field 1 green
+    per_field = render_rays(weights, t, colour)
+    scene = composite_fields(
+        per_field.depth, per_field.opacity, per_field.colour, hit=hit, mode=mode
+    )
+
+    def first_hit(c):  # analytic z-depth parameter of the first ray-sphere intersection
+        a = (dirs * dirs).sum(-1)
+        b = -2 * (dirs * c).sum(-1)
+        q = (c * c).sum() - radius**2
+        disc = b * b - 4 * a * q
+        return torch.where(
+            disc >= 0, (-b - disc.clamp_min(0).sqrt()) / (2 * a), torch.full_like(a, float("inf"))
+        )
+
+    t0, t1 = first_hit(centres[0]), first_hit(centres[1])
+    expected_front = torch.where(torch.isfinite(t0), 0, torch.where(torch.isfinite(t1), 1, -1))
+    clear = ((t0 - t1).abs() > 0.05) & (torch.isfinite(t0) | torch.isfinite(t1))
+    # rays grazing a sphere's rim are soft in both modes: judge the opaque ones
+    solid = clear & (scene.opacity > 0.99)
+    assert solid.sum() >= 20
+    assert torch.equal(scene.front[solid], expected_front[solid])
+    expected_depth = torch.where(expected_front == 0, t0, t1)
+    assert (scene.depth[solid] - expected_depth[solid]).abs().max() < 0.02
+    assert (scene.colour[solid][expected_front[solid] == 0][:, 0] > 0.99).all()
+    misses = ~(torch.isfinite(t0) | torch.isfinite(t1)) & ~hit.any(0)
+    assert (scene.front[misses] == -1).all()

@@ -176,7 +176,7 @@ def mesh_fields(
     voxel_size: float | None = None,
     max_resolution: int = 256,
     level: float = 0.5,
-    points_per_call: int = 2**19,
+    points_per_call: int = 2**18,
     colour: bool = True,
     dtype: torch.dtype = torch.float32,
 ) -> list[Mesh]:
