@@ -1,0 +1,1 @@
+"""vMAP: object-level neural-field SLAM, built on batchfield's public API."""

@@ -1,0 +1,164 @@
+"""The vMAP example's data: the synthetic scene's ground truth and the Replica-format reader."""
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("PIL")
+pytest.importorskip("skimage")
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+
+from vmap_slam.data import PrefetchLoader, ReplicaReader, generate
+from vmap_slam.data.frames import Frame
+from vmap_slam.data.replica import write_replica_frame
+from vmap_slam.data.synthetic import load_scene, scene_room_sdf
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return generate("tiny", seed=3, out=tmp_path_factory.mktemp("tiny"))
+
+
+def world_points(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+    cam = frame.camera
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    valid = frame.depth > 0
+    z = frame.depth[valid].astype(np.float64)
+    x = (u[valid] - cam.cx) / cam.fx * z
+    y = (v[valid] - cam.cy) / cam.fy * z
+    p_cam = np.stack([x, y, z], -1)
+    return p_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3], frame.instance[valid]
+
+
+def test_depth_back_projects_onto_the_true_surfaces(tiny):
+    scene = load_scene(tiny)
+    reader = ReplicaReader(tiny)
+    assert len(reader) == 20
+    room = scene_room_sdf(scene)
+    errors, seen = [], set()
+    for frame in reader:
+        pts, inst = world_points(frame)
+        p = torch.from_numpy(pts)
+        sdf = torch.full((len(p),), np.inf, dtype=torch.float64)
+        bg = torch.from_numpy(inst == 0)
+        sdf[bg] = room(p[bg]).abs()
+        for obj in scene.objects:
+            sel = torch.from_numpy(inst == obj.instance)
+            if bool(sel.any()):
+                sdf[sel] = obj.sdf(p[sel]).abs()  # each pixel lies on its own object's surface
+                seen.add(obj.instance)
+        errors.append(sdf)
+    err = torch.cat(errors)
+    assert torch.isfinite(err).all(), "every pixel's instance exists in the scene"
+    assert err.median() < 0.002  # 16-bit depth in millimetres bounds the error
+    assert seen, "objects are visible"
+
+
+def test_every_instance_has_a_mesh_on_its_surface(tiny):
+    meta = json.loads((tiny / "scene.json").read_text())
+    scene = load_scene(tiny)
+    ids_in_images = set()
+    for frame in ReplicaReader(tiny):
+        ids_in_images |= set(np.unique(frame.instance).tolist())
+    ids_in_images.discard(0)
+    by_id = {o["instance"]: o for o in meta["objects"]}
+    assert ids_in_images <= set(by_id)
+    for obj in scene.objects:
+        path = tiny / by_id[obj.instance]["mesh"]
+        header, body = path.read_bytes().split(b"end_header\n")
+        n = int(
+            next(
+                line for line in header.decode().splitlines() if line.startswith("element vertex")
+            ).split()[-1]
+        )
+        verts = np.frombuffer(body[: 12 * n], dtype="<f4").reshape(n, 3).astype(np.float64)
+        assert n > 50
+        assert obj.sdf(torch.from_numpy(verts)).abs().max() < 0.005  # within half a 1 cm voxel
+    assert (tiny / "meshes" / "background.ply").exists()
+
+
+def test_generation_is_cached_and_deterministic(tiny, tmp_path):
+    stamp = (tiny / "rgb" / "rgb_0.png").stat().st_mtime_ns
+    assert generate("tiny", seed=3, out=tiny) == tiny
+    assert (tiny / "rgb" / "rgb_0.png").stat().st_mtime_ns == stamp
+    again = generate("tiny", seed=3, out=tmp_path / "again")
+    a, b = ReplicaReader(tiny)[5], ReplicaReader(again)[5]
+    assert (
+        np.array_equal(a.rgb, b.rgb)
+        and np.array_equal(a.depth, b.depth)
+        and np.array_equal(a.instance, b.instance)
+    )
+
+
+def test_reader_maps_unknown_and_background_classes(tmp_path, tiny):
+    seq = tmp_path / "seq"
+    shutil.copytree(tiny, seq)
+    frame = ReplicaReader(seq)[0]
+    inst = frame.instance.copy()
+    inst[:2, :2] = -1  # an unknown band
+    cls = frame.semantic.copy()
+    obj = int(inst.max())
+    cls[inst == obj] = 40  # pretend the object is floor: merged into the background
+    write_replica_frame(
+        seq, 0, {"rgb": frame.rgb, "depth": frame.depth, "instance": inst, "semantic": cls}
+    )
+    back = ReplicaReader(seq)[0]
+    assert (back.instance[:2, :2] == -1).all()
+    assert not (back.instance == obj).any()
+
+
+def test_prefetch_loader_keeps_order_and_reports_errors(tiny, tmp_path):
+    reader = ReplicaReader(tiny)
+    frames = list(PrefetchLoader(reader, indices=[4, 2, 9], depth=2))
+    assert [f.index for f in frames] == [4, 2, 9]
+    seq = tmp_path / "broken"
+    shutil.copytree(tiny, seq)
+    (seq / "depth" / "depth_1.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match=r"depth_1\.png"):
+        list(PrefetchLoader(ReplicaReader(seq)))
+
+
+def test_reader_errors_name_the_file(tmp_path, tiny):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        ReplicaReader(tmp_path / "nowhere")
+    seq = tmp_path / "seq"
+    shutil.copytree(tiny, seq)
+    (seq / "rgb" / "rgb_19.png").unlink()
+    with pytest.raises(ValueError, match="19 images in rgb/ but 20 poses"):
+        ReplicaReader(seq)
+    shutil.rmtree(seq)
+    shutil.copytree(tiny, seq)
+    lines = (seq / "traj_w_c.txt").read_text().splitlines()
+    lines[3] = " ".join(["2"] * 16)
+    (seq / "traj_w_c.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match="line 4: pose is not a rigid"):
+        ReplicaReader(seq)
+    shutil.rmtree(seq)
+    shutil.copytree(tiny, seq)
+    from PIL import Image
+
+    Image.fromarray(np.zeros((48, 64), np.uint8)).save(seq / "depth" / "depth_2.png")
+    with pytest.raises(ValueError, match=r"depth_2\.png must be a 16-bit image"):
+        ReplicaReader(seq)[2]
+    Image.fromarray(np.zeros((10, 10, 3), np.uint8)).save(seq / "rgb" / "rgb_3.png")
+    with pytest.raises(ValueError, match="frame 3 is 10x10, the camera is 64x48"):
+        ReplicaReader(seq)[3]
+    shutil.rmtree(seq / "semantic_class")
+    with pytest.raises(FileNotFoundError, match="missing folder semantic_class"):
+        ReplicaReader(seq)
+
+
+def test_frame_validates_its_arrays(tiny):
+    f = ReplicaReader(tiny)[0]
+    with pytest.raises(ValueError, match="depth must be float32"):
+        Frame(f.rgb, f.depth.astype(np.float64), f.instance, f.semantic, f.pose, f.camera, 0, 0.0)
+    bad = f.pose.copy()
+    bad[0, 0] = 3
+    with pytest.raises(ValueError, match="not a rigid"):
+        Frame(f.rgb, f.depth, f.instance, f.semantic, bad, f.camera, 0, 0.0)
