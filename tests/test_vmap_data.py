@@ -162,3 +162,46 @@ def test_frame_validates_its_arrays(tiny):
     bad[0, 0] = 3
     with pytest.raises(ValueError, match="not a rigid"):
         Frame(f.rgb, f.depth, f.instance, f.semantic, bad, f.camera, 0, 0.0)
+
+
+def test_realism_knobs(tmp_path):
+    from vmap_slam.data.synthetic import Realism
+
+    knobs = Realism(
+        depth_noise=0.002,
+        depth_dropout=0.02,
+        mask_noise=0.5,
+        unknown_band=True,
+        shuffle_ids=True,
+        miss_rate=0.1,
+        spurious_rate=0.5,
+        pose_noise=0.005,
+    )
+    root = generate("tiny", seed=3, out=tmp_path / "noisy", realism=knobs)
+    clean = generate("tiny", seed=3, out=tmp_path / "clean")
+    noisy_r, clean_r = ReplicaReader(root), ReplicaReader(clean)
+    gt_poses = np.loadtxt(root / "traj_gt.txt").reshape(-1, 4, 4)
+    np.testing.assert_allclose(gt_poses, clean_r.poses, atol=1e-9)
+    assert 1e-4 < np.abs(noisy_r.poses[:, :3, 3] - gt_poses[:, :3, 3]).mean() < 0.02
+    from PIL import Image
+
+    changed_ids = unknown = dropped = 0
+    for i in range(len(clean_r)):
+        a, b = clean_r[i], noisy_r[i]
+        both = (a.depth > 0) & (b.depth > 0)
+        err = np.abs(a.depth[both] - b.depth[both])
+        assert 0.0005 < np.median(err) < 0.02
+        dropped += int(((a.depth > 0) & (b.depth == 0)).sum())
+        unknown += int((b.instance == -1).sum())
+        gt = np.asarray(Image.open(root / "gt_instance" / f"gt_instance_{i}.png")).astype(np.int32)
+        assert np.array_equal(gt, a.instance), "the exact ids are kept beside the shuffled ones"
+        obj = (gt > 0) & (b.instance > 0)
+        changed_ids += int((gt[obj] != b.instance[obj]).sum())
+        np.testing.assert_array_equal(
+            a.semantic[(b.instance == a.instance) & (a.instance > 0)],
+            b.semantic[(b.instance == a.instance) & (a.instance > 0)],
+        )
+    assert dropped > 0 and unknown > 0 and changed_ids > 0
+    # same knobs and seed: the cache is reused; the clean folder is untouched
+    assert generate("tiny", seed=3, out=root, realism=knobs) == root
+    assert not (clean / "gt_instance").exists()

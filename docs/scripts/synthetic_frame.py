@@ -32,7 +32,9 @@ def main() -> None:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, nargs="+", default=[0, 60, 120])
-    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "images" / "synthetic_frame.png")
+    parser.add_argument(
+        "--out", type=Path, default=ROOT / "docs" / "images" / "synthetic_frame.png"
+    )
     args = parser.parse_args()
     reader = ReplicaReader(generate(args.preset, args.seed))
     rows = []

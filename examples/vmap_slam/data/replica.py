@@ -46,6 +46,10 @@ def write_replica_frame(root: Path, i: int, images: dict[str, np.ndarray]) -> No
     Image.fromarray(images["semantic"].astype(np.uint16)).save(
         root / "semantic_class" / f"semantic_class_{i}.png"
     )
+    if "gt_instance" in images:  # exact ids beside noisy / shuffled ones (synthetic data only)
+        (root / "gt_instance").mkdir(exist_ok=True)
+        gt = images["gt_instance"].astype(np.uint16)
+        Image.fromarray(gt).save(root / "gt_instance" / f"gt_instance_{i}.png")
 
 
 def write_replica_meta(root: Path, poses: np.ndarray, camera: PinholeCamera) -> None:
