@@ -134,6 +134,8 @@ class ReplicaReader(Sequence[Frame]):
             )
         self.camera = camera
         self.background_classes = np.asarray(list(background_classes), dtype=np.int64)
+        #: frame timestamps (the format has none: the frame index)
+        self.timestamps = np.arange(len(self.poses), dtype=np.float64)
 
     def __len__(self) -> int:
         return len(self.poses)
