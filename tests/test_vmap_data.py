@@ -205,3 +205,33 @@ def test_realism_knobs(tmp_path):
     # same knobs and seed: the cache is reused; the clean folder is untouched
     assert generate("tiny", seed=3, out=root, realism=knobs) == root
     assert not (clean / "gt_instance").exists()
+
+
+def test_oriented_boxes_hold_their_objects(tiny):
+    meta = json.loads((tiny / "scene.json").read_text())
+    scene = load_scene(tiny)
+    assert len(scene.objects) == len(meta["objects"])
+    for entry in meta["objects"]:
+        rot = np.asarray(entry["box_rotation"])
+        np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
+        # sample points on the object's surface via its mesh and check they lie inside the box
+        header, body = (tiny / entry["mesh"]).read_bytes().split(b"end_header\n")
+        n = int(
+            next(
+                line for line in header.decode().splitlines() if line.startswith("element vertex")
+            ).split()[-1]
+        )
+        verts = np.frombuffer(body[: 12 * n], dtype="<f4").reshape(n, 3).astype(np.float64)
+        local = (verts - np.asarray(entry["box_centre"])) @ rot
+        assert (np.abs(local) <= np.asarray(entry["box_half_extents"]) + 0.02).all()
+
+
+def test_capsule_parts_render_exactly():
+    from vmap_slam.data.synthetic import Part, _pose
+
+    part = Part("capsule", [0.1, 0.2], _pose(0.0, 0.0, 0.0, 0.3, 0.7))
+    o = torch.tensor([[2.0, 0.0, 0.02], [2.0, 5.0, 0.0]], dtype=torch.float64)
+    d = torch.tensor([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=torch.float64)
+    t = part.intersect(o, d)
+    assert torch.isfinite(t[0]) and not torch.isfinite(t[1])
+    assert part.sdf(o[:1] + t[:1, None] * d[:1]).abs().item() < 1e-6

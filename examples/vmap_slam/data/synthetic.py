@@ -1,9 +1,9 @@
 """A built-in synthetic RGB-D scene with exact ground truth (no download needed).
 
 A room (floor, four walls, ceiling) as background and objects made of analytic primitives — boxes,
-spheres, capped cylinders and tori — alone or composed (a table with legs, a chair, a shelf, a mug
-with a handle). Frames are rendered by exact ray casting: boxes through batchfield's ray–OBB slab
-test, spheres and cylinders in closed form, tori by sphere tracing to 1e-6 m. Colours are procedural
+spheres, capped cylinders, capsules and tori — alone or composed (a table with legs, a chair, a
+shelf, a mug with a handle, a lamp). Frames are rendered by exact ray casting: boxes through batchfield's ray–OBB slab
+test, spheres and cylinders in closed form, tori and capsules by sphere tracing to 1e-6 m. Colours are procedural
 textures (stripes, checkers, gradients) with Lambert shading. Ground truth: per-object meshes
 (marching cubes of the exact signed distance, with batchfield's mesher), the room mesh, oriented
 boxes and classes in ``scene.json``.
@@ -43,6 +43,7 @@ CLASSES = {
     "ball": 106,
     "vase": 107,
     "ring": 108,
+    "lamp": 109,
 }
 BACKGROUND_CLASSES = (31, 40, 93)
 
@@ -71,6 +72,8 @@ class Part:
             return torch.full((3,), s[0], dtype=torch.float64)
         if self.kind == "cylinder":
             return torch.tensor([s[0], s[0], s[1]], dtype=torch.float64)
+        if self.kind == "capsule":  # (r, half length of the axis segment)
+            return torch.tensor([s[0], s[0], s[1] + s[0]], dtype=torch.float64)
         return torch.tensor([s[0] + s[1], s[0] + s[1], s[1]], dtype=torch.float64)
 
     def local(self, p: Tensor) -> Tensor:
@@ -89,6 +92,10 @@ class Part:
         if self.kind == "cylinder":
             d = torch.stack([q[..., :2].norm(dim=-1) - s[0], q[..., 2].abs() - s[1]], -1)
             return d.clamp_min(0).norm(dim=-1) + d.amax(-1).clamp_max(0)
+        if self.kind == "capsule":
+            axis = torch.zeros_like(q)
+            axis[..., 2] = q[..., 2].clamp(-s[1], s[1])
+            return (q - axis).norm(dim=-1) - s[0]
         ring = torch.stack([q[..., :2].norm(dim=-1) - s[0], q[..., 2]], -1)
         return ring.norm(dim=-1) - s[1]
 
@@ -131,7 +138,7 @@ class Part:
                 ok = (t >= 0) & (p[:, 0] ** 2 + p[:, 1] ** 2 <= r * r)
                 caps = torch.minimum(caps, torch.where(ok, t, inf))
             return torch.where(hit, torch.minimum(side, caps), inf)
-        # torus: sphere tracing of the rays that enter its bounding box (the SDF is exact, so the
+        # torus and capsule: sphere tracing of the rays that enter its bounding box (the SDF is exact, so the
         # steps never overshoot the surface)
         out = inf.clone()
         idx = hit.nonzero().squeeze(-1)
@@ -170,15 +177,19 @@ class SceneObject:
     colour: list[float]
     pattern: str = "plain"
     frequency: float = 8.0
+    #: world-from-object transform (the object stands upright: yaw about z only)
+    pose: list[list[float]] = field(default_factory=lambda: np.eye(4).tolist())
 
     def sdf(self, p: Tensor) -> Tensor:
         return torch.stack([part.sdf(p) for part in self.parts]).amin(0)
 
-    def bounds(self) -> tuple[Tensor, Tensor]:
-        """World axis-aligned bounding box (min, max) from the parts' boxes."""
+    def bounds(self, frame: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Bounding box (min, max) of the parts' boxes, axis-aligned in world coordinates or, with
+        ``frame`` (a world-from-frame transform), in that frame."""
         lo, hi = [], []
+        inv = torch.linalg.inv(frame) if frame is not None else torch.eye(4, dtype=torch.float64)
         for part in self.parts:
-            m = part.matrix()
+            m = inv @ part.matrix()
             h = part.half_extents()
             corners = (
                 torch.tensor(
@@ -269,6 +280,11 @@ def make_object(
     elif kind == "ring":
         R, r = rng.uniform(0.08, 0.15), rng.uniform(0.025, 0.05)
         parts.append(("torus", [R, r], _pose(0, 0, r)))
+    elif kind == "lamp":  # a base disc, a thin pole and a capsule shade
+        h = rng.uniform(0.3, 0.6)
+        parts.append(("cylinder", [0.08, 0.01], _pose(0, 0, 0.01)))
+        parts.append(("cylinder", [0.01, h / 2], _pose(0, 0, h / 2)))
+        parts.append(("capsule", [0.06, 0.05], _pose(0, 0, h + 0.06)))
     else:
         raise ValueError(f"unknown object kind {kind!r}")
     world = [Part(k, s, _local_to_world(base, p)) for k, s, p in parts]
@@ -280,6 +296,7 @@ def make_object(
         rng.uniform(0.15, 0.95, 3).tolist(),
         pattern,
         float(rng.uniform(4, 16)),
+        base,
     )
 
 
@@ -303,7 +320,7 @@ PRESETS = {
         200,
         10,
         (6.0, 5.0, 2.8),
-        ("table", "chair", "shelf", "mug", "box", "ball", "vase", "ring"),
+        ("table", "chair", "shelf", "mug", "box", "ball", "vase", "ring", "lamp"),
     ),
     "many": Preset(
         320,
@@ -311,7 +328,7 @@ PRESETS = {
         300,
         50,
         (10.0, 8.0, 3.0),
-        ("table", "chair", "shelf", "mug", "box", "ball", "vase", "ring"),
+        ("table", "chair", "shelf", "mug", "box", "ball", "vase", "ring", "lamp"),
     ),
     "clutter": Preset(
         320,
@@ -571,15 +588,18 @@ def scene_json(scene: Scene) -> dict:
         "objects": [],
     }
     for obj in scene.objects:
-        lo, hi = obj.bounds()
+        frame = torch.tensor(obj.pose, dtype=torch.float64)
+        lo, hi = obj.bounds(frame)  # tight box in the object's own (yawed) frame
+        centre = frame[:3, :3] @ ((lo + hi) / 2) + frame[:3, 3]
         out["objects"].append(
             {
                 "instance": obj.instance,
                 "class": obj.class_name,
                 "class_id": CLASSES[obj.class_name],
-                "box_centre": ((lo + hi) / 2).tolist(),
+                "box_centre": centre.tolist(),
                 "box_half_extents": ((hi - lo) / 2).tolist(),
-                "box_rotation": np.eye(3).tolist(),
+                "box_rotation": frame[:3, :3].tolist(),
+                "pose": obj.pose,
                 "mesh": f"meshes/object_{obj.instance}.ply",
                 "parts": [asdict(p) for p in obj.parts],
             }
@@ -804,5 +824,7 @@ def load_scene(root: str | Path) -> Scene:
     scene = Scene(tuple(meta["room"]))
     for o in meta["objects"]:
         parts = [Part(p["kind"], p["size"], p["pose"]) for p in o["parts"]]
-        scene.objects.append(SceneObject(o["instance"], o["class"], parts, [0.5, 0.5, 0.5]))
+        scene.objects.append(
+            SceneObject(o["instance"], o["class"], parts, [0.5, 0.5, 0.5], pose=o["pose"])
+        )
     return scene
