@@ -1,0 +1,147 @@
+"""Run vMAP on the built-in synthetic scene (default) or a sequence in vMAP's Replica format.
+
+    python -m vmap_slam --preset tiny --out outputs/vmap_tiny
+    python -m vmap_slam --data /path/to/replica/room_0 --out outputs/room_0
+
+Writes per-object meshes (PLY), a checkpoint of both banks and ``summary.json`` (timings; for the
+synthetic scene also object-level accuracy / completion against the exact ground truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import batchfield as bf
+
+from .config import VMapConfig
+from .data import PrefetchLoader, ReplicaReader, generate
+from .data.synthetic import load_scene
+from .mapper import Mapper
+
+
+def object_metrics(meshes, root: Path) -> dict:
+    """Object-level accuracy / completion [m] and completion ratio (< 1 cm, < 5 cm) against the
+    synthetic scene's exact geometry (distances from mesh vertices to the exact surfaces, and from
+    exact-mesh vertices to the reconstruction)."""
+    scene = load_scene(root)
+    out = {}
+    for obj in scene.objects:
+        mesh = meshes.get(obj.instance)
+        if mesh is None or mesh.is_empty:
+            continue
+        rec = torch.from_numpy(mesh.vertices.astype(np.float64))
+        acc = obj.sdf(rec).abs()
+        gt = _read_ply_vertices(root / "meshes" / f"object_{obj.instance}.ply")
+        comp = torch.cat(
+            [torch.cdist(chunk, rec).amin(1) for chunk in torch.from_numpy(gt).split(4096)]
+        )
+        out[obj.instance] = {
+            "class": obj.class_name,
+            "accuracy": float(acc.mean()),
+            "completion": float(comp.mean()),
+            "completion_ratio_1cm": float((comp < 0.01).double().mean()),
+            "completion_ratio_5cm": float((comp < 0.05).double().mean()),
+        }
+    return out
+
+
+def _read_ply_vertices(path: Path) -> np.ndarray:
+    header, body = path.read_bytes().split(b"end_header\n", 1)
+    n = int(
+        next(
+            line for line in header.decode().splitlines() if line.startswith("element vertex")
+        ).split()[-1]
+    )
+    return np.frombuffer(body[: 12 * n], dtype="<f4").reshape(n, 3).astype(np.float64)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        prog="python -m vmap_slam", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "--preset", default="tiny", help="synthetic preset (tiny, default, many, clutter)"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--data", type=Path, default=None, help="a sequence in vMAP's Replica format instead"
+    )
+    parser.add_argument("--frames", type=int, default=None, help="use only the first N frames")
+    parser.add_argument(
+        "--iters", type=int, default=None, help="training steps per frame (default 20)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("outputs/vmap"))
+    args = parser.parse_args(argv)
+
+    root = args.data if args.data is not None else generate(args.preset, args.seed)
+    reader = ReplicaReader(root)
+    cfg = VMapConfig(seed=args.seed)
+    if args.iters is not None:
+        cfg.iters_per_frame = args.iters
+    n = len(reader) if args.frames is None else min(args.frames, len(reader))
+    mapper = Mapper(cfg)
+    print(f"vMAP on {root} ({n} frames, {reader.camera.width}x{reader.camera.height})")
+    t0 = time.perf_counter()
+    for frame in PrefetchLoader(reader, range(n)):
+        mapper.add_frame(frame)
+        if frame.index % max(1, n // 10) == 0:
+            print(
+                f"frame {frame.index:4d}: {len(mapper.objects)} objects, {mapper.steps} steps, {time.perf_counter() - t0:.1f} s"
+            )
+    seconds = time.perf_counter() - t0
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    meshes = mapper.meshes()
+    for instance, mesh in meshes.items():
+        if not mesh.is_empty:
+            mesh.write_ply(args.out / "meshes" / f"object_{instance}.ply")
+    bf.save_bank(
+        mapper.objects_bank,
+        args.out / "objects.pt",
+        extra={
+            "instances": {str(o.instance): o.slot for o in mapper.objects.values()},
+            "boxes": {
+                str(o.instance): [o.lo.tolist(), o.hi.tolist()] for o in mapper.objects.values()
+            },
+        },
+    )
+    bf.save_bank(mapper.background_bank, args.out / "background.pt")
+    summary = {
+        "data": str(root),
+        "frames": n,
+        "objects": len(mapper.objects),
+        "steps": mapper.steps,
+        "seconds": seconds,
+        "ms_per_frame": 1000 * seconds / max(n, 1),
+        "ms_per_step": 1000 * mapper.timings["train"] / max(mapper.steps, 1),
+        "params_per_object": mapper.objects_bank.parameters_per_model(),
+    }
+    if args.data is None:
+        per_object = object_metrics(meshes, root)
+        summary["per_object"] = per_object
+        if per_object:
+            for key in ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm"):
+                summary[f"object_{key}"] = float(np.mean([m[key] for m in per_object.values()]))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(
+        f"{summary['objects']} objects, {summary['ms_per_frame']:.0f} ms per frame, {summary['ms_per_step']:.1f} ms per step"
+        + (
+            f"; object accuracy {100 * summary['object_accuracy']:.2f} cm, completion {100 * summary['object_completion']:.2f} cm, "
+            f"completion ratio <5 cm {100 * summary['object_completion_ratio_5cm']:.1f}%"
+            if "object_accuracy" in summary
+            else ""
+        )
+    )
+    print(f"wrote {args.out}/meshes/, objects.pt, background.pt, summary.json")
+    return summary
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
