@@ -56,3 +56,53 @@ def test_cli_runs_and_reconstructs(tiny, tmp_path, monkeypatch):
     assert list((tmp_path / "meshes").glob("object_*.ply"))
     assert summary["object_accuracy"] < 0.15  # metres; a short run, but shapes are in place
     assert (tmp_path / "objects.pt").exists() and (tmp_path / "background.pt").exists()
+
+
+def test_association_recovers_objects_from_shuffled_ids(tmp_path):
+    from PIL import Image
+
+    from vmap_slam.data import Realism
+
+    root = generate("tiny", seed=0, out=tmp_path / "shuffled", realism=Realism(shuffle_ids=True))
+    reader = ReplicaReader(root)
+    mapper = Mapper(VMapConfig(iters_per_frame=0, association="predicted"))
+    correct = total = 0
+    pairs = {}
+    for i in range(len(reader)):
+        mapper.add_frame(reader[i])
+        gt = np.asarray(Image.open(root / "gt_instance" / f"gt_instance_{i}.png")).astype(np.int64)
+        got = mapper.frames[-1].instance
+        sel = (gt > 0) & (got > 0)
+        for g, m in zip(gt[sel], got[sel]):
+            pairs[(int(g), int(m))] = pairs.get((int(g), int(m)), 0) + 1
+    # each map object stands for the ground-truth object it overlaps most
+    best = {}
+    for (g, m), n in pairs.items():
+        if n > best.get(m, (0, 0))[1]:
+            best[m] = (g, n)
+    for (g, m), n in pairs.items():
+        total += n
+        correct += n if best[m][0] == g else 0
+    splits = len(best) - len({g for g, _ in best.values()})
+    assert correct / total > 0.95, (correct, total)
+    assert splits <= 1
+    assert len(mapper.objects) <= len({g for g, _ in pairs}) + 1
+
+
+def test_association_unit_cases():
+    from vmap_slam.association import Detection, Track, associate, detections
+
+    inst = np.array([[1, 1, 0], [2, 2, -1]])
+    sem = np.array([[5, 5, 40], [6, 6, 0]])
+    world = np.random.default_rng(0).random((2, 3, 3))
+    valid = np.ones((2, 3), bool)
+    dets = detections(inst, sem, world, valid, min_points=2)
+    assert [(d.frame_id, d.class_id) for d in dets] == [(1, 5), (2, 6)]
+    assert detections(inst, sem, world, np.zeros((2, 3), bool)) == []  # no valid depth: nothing
+    assert detections(np.full((2, 3), -1), sem, world, valid) == []  # only unknown pixels
+    track = Track(9, 5, np.zeros(3), np.ones(3))
+    # two detections of the same class compete for one object: the better one wins
+    a = Detection(1, 5, np.full((10, 3), 0.5))
+    b = Detection(2, 5, np.vstack([np.full((6, 3), 0.5), np.full((4, 3), 3.0)]))
+    assert associate([a, b], [track]) == {1: 9, 2: None}
+    assert associate([b], [track], threshold=0.7) == {2: None}

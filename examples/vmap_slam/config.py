@@ -28,6 +28,11 @@ class VMapConfig:
     min_box_pixels: int = 10  #: objects whose 2-D box is at most this wide are skipped in a frame
     min_depth: float = 0.0  #: depth at or below is invalid
     max_depth: float = 8.0  #: the far bound of rays with invalid depth
+    # association
+    association: str = (
+        "gt"  #: "gt": dataset ids as they are; "predicted": per-frame ids, associated
+    )
+    association_threshold: float = 0.5  #: fraction of a detection's points inside an object's box
     # bounds
     voxel_size: float = 0.01  #: point-cloud downsampling voxel (metres)
     min_extent: float = 0.1  #: each box extent is at least 10 cm

@@ -8,6 +8,7 @@ vMAP-specific: which pixels an object trains on, and when.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -22,6 +23,7 @@ from batchfield.nn import OccupancyColourMLP, StackedModule
 from batchfield.render import render_rays, termination_weights_from_logits
 from batchfield.sampling import depth_guided_samples
 
+from .association import Track, associate, detections
 from .config import VMapConfig
 from .data.frames import Frame
 
@@ -53,6 +55,7 @@ class MapObject:
     hi: np.ndarray = field(default_factory=lambda: np.zeros(3))
     keyframes: list[int] = field(default_factory=list)
     last_seen: int = -1
+    class_id: int = 0
 
     def add_points(self, pts: np.ndarray, voxel: float, min_extent: float) -> None:
         """Merge points into the voxel-downsampled cloud (one point per voxel) and refit the box."""
@@ -102,6 +105,7 @@ class Mapper:
         self.live: int = -1
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.timings: dict[str, float] = {"data": 0.0, "train": 0.0}
+        self._next_id = 1
         self.steps = 0
 
     # ------------------------------------------------------------------ per frame
@@ -109,11 +113,15 @@ class Mapper:
         """Integrate a frame: update objects, bounds and keyframes, then train ``iters_per_frame`` steps."""
         t0 = time.perf_counter()
         cfg = self.cfg
+        pts_cam, valid = _back_project(frame)
+        world = pts_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3]
+        if cfg.association == "predicted":
+            frame = self._associate(frame, world, valid)
+        elif cfg.association != "gt":
+            raise ValueError(f"association must be 'gt' or 'predicted', got {cfg.association!r}")
         self.frames.append(frame)
         k = len(self.frames) - 1
         self.live = k
-        pts_cam, valid = _back_project(frame)
-        world = pts_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3]
         ids = [int(i) for i in np.unique(frame.instance) if i > 0]
         for i in ids:
             mask = (frame.instance == i) & valid
@@ -122,7 +130,8 @@ class Mapper:
             obj = self.objects.get(i)
             if obj is None:  # a new object: a fresh slot, no effect on the others
                 (slot,) = self.objects_bank.add()
-                obj = self.objects[i] = MapObject(i, slot)
+                classes, counts = np.unique(frame.semantic[mask], return_counts=True)
+                obj = self.objects[i] = MapObject(i, slot, class_id=int(classes[counts.argmax()]))
             obj.add_points(world[mask], cfg.voxel_size, cfg.min_extent)
             obj.last_seen = k
             if not obj.keyframes or k - obj.keyframes[-1] >= cfg.object_keyframe_every:
@@ -144,6 +153,20 @@ class Mapper:
         for _ in range(cfg.iters_per_frame):
             self.train_step()
         self.timings["train"] += time.perf_counter() - t0
+
+    def _associate(self, frame: Frame, world: np.ndarray, valid: np.ndarray) -> Frame:
+        """Rewrite the frame's per-frame instance ids as map object ids (new ids for new objects);
+        instances too small to associate become unknown."""
+        dets = detections(frame.instance, frame.semantic, world, valid)
+        tracks = [Track(o.instance, o.class_id, o.lo, o.hi) for o in self.objects.values()]
+        matches = associate(dets, tracks, threshold=self.cfg.association_threshold)
+        remapped = np.where(frame.instance > 0, -1, frame.instance).astype(np.int32)
+        for frame_id, object_id in matches.items():
+            if object_id is None:
+                object_id = self._next_id
+                self._next_id += 1
+            remapped[frame.instance == frame_id] = object_id
+        return dataclasses.replace(frame, instance=remapped)
 
     # ------------------------------------------------------------------ training
     def _norm(self, objs: list[MapObject]) -> tuple[Tensor, Tensor]:
