@@ -106,3 +106,22 @@ def test_association_unit_cases():
     b = Detection(2, 5, np.vstack([np.full((6, 3), 0.5), np.full((4, 3), 3.0)]))
     assert associate([a, b], [track]) == {1: 9, 2: None}
     assert associate([b], [track], threshold=0.7) == {2: None}
+
+
+def test_imap_mode_and_freezing(tiny):
+    reader = ReplicaReader(tiny)
+    imap = Mapper(VMapConfig(mode="imap", iters_per_frame=1, background_rays=200))
+    for i in range(3):
+        imap.add_frame(reader[i])
+    assert not imap.objects and imap.background_bank.parameters_per_model() > 100_000  # hidden 256
+    mapper = Mapper(VMapConfig(iters_per_frame=1, freeze_after=0))
+    mapper.add_frame(reader[0])
+    first = set(mapper.objects)
+    mapper.add_frame(reader[10])  # objects of frame 0 not in frame 10 are now frozen
+    visible = {int(v) for v in np.unique(reader[10].instance) if v > 0}
+    for i, obj in mapper.objects.items():
+        assert mapper.objects_bank.is_frozen(obj.slot) == (
+            i in first and i not in visible and obj.last_seen < 1
+        )
+    with pytest.raises(ValueError, match="mode must be"):
+        Mapper(VMapConfig(mode="nerf"))

@@ -78,11 +78,17 @@ def main(argv: list[str] | None = None) -> dict:
         "--iters", type=int, default=None, help="training steps per frame (default 20)"
     )
     parser.add_argument("--out", type=Path, default=Path("outputs/vmap"))
+    parser.add_argument(
+        "--mode", choices=["vmap", "imap"], default="vmap", help="imap: one model for the scene"
+    )
+    parser.add_argument(
+        "--association", choices=["gt", "predicted"], default="gt", help="predicted: per-frame ids"
+    )
     args = parser.parse_args(argv)
 
     root = args.data if args.data is not None else generate(args.preset, args.seed)
     reader = ReplicaReader(root)
-    cfg = VMapConfig(seed=args.seed)
+    cfg = VMapConfig(seed=args.seed, mode=args.mode, association=args.association)
     if args.iters is not None:
         cfg.iters_per_frame = args.iters
     n = len(reader) if args.frames is None else min(args.frames, len(reader))
@@ -99,6 +105,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     args.out.mkdir(parents=True, exist_ok=True)
     meshes = mapper.meshes()
+    scene = mapper.scene_mesh()
+    if not scene.is_empty:
+        scene.write_ply(
+            args.out / "meshes" / ("scene.ply" if cfg.mode == "imap" else "background.ply")
+        )
     for instance, mesh in meshes.items():
         if not mesh.is_empty:
             mesh.write_ply(args.out / "meshes" / f"object_{instance}.ply")
@@ -115,6 +126,7 @@ def main(argv: list[str] | None = None) -> dict:
     bf.save_bank(mapper.background_bank, args.out / "background.pt")
     summary = {
         "data": str(root),
+        "mode": cfg.mode,
         "frames": n,
         "objects": len(mapper.objects),
         "steps": mapper.steps,

@@ -10,6 +10,12 @@ class VMapConfig:
     """Every setting of the mapping loop; defaults from the paper / vMAP's released Replica config."""
 
     # models
+    mode: str = (
+        "vmap"  #: "vmap": one model per object + background; "imap": the whole scene as one model
+    )
+    imap_hidden: int = (
+        256  #: hidden width of the single scene model in iMAP mode (the paper's iMAP*)
+    )
     object_hidden: int = 32  #: hidden width of every object MLP (paper: 32)
     background_hidden: int = 128  #: hidden width of the background MLP (paper: 128)
     num_layers: int = 4  #: MLP depth (paper: 4)
@@ -42,6 +48,7 @@ class VMapConfig:
     keyframe_buffer: int = 20
     window: int = 5  #: frames sampled per object step (its keyframes + the live frame)
     iters_per_frame: int = 20
+    freeze_after: int | None = None  #: freeze objects unseen for this many frames (None: never)
     lr: float = 1e-3
     weight_decay: float = 0.013
     colour_weight: float = 5.0  #: λ1

@@ -90,8 +90,11 @@ class Mapper:
             device=self.device,
             seed=cfg.seed,
         )
+        if cfg.mode not in ("vmap", "imap"):
+            raise ValueError(f"mode must be 'vmap' or 'imap', got {cfg.mode!r}")
+        scene_hidden = cfg.imap_hidden if cfg.mode == "imap" else cfg.background_hidden
         self.background_bank = bf.ModelBank(
-            lambda: ObjectField(cfg.background_hidden, cfg.num_layers),
+            lambda: ObjectField(scene_hidden, cfg.num_layers),
             capacity=1,
             lr=cfg.lr,
             weight_decay=cfg.weight_decay,
@@ -115,7 +118,9 @@ class Mapper:
         cfg = self.cfg
         pts_cam, valid = _back_project(frame)
         world = pts_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3]
-        if cfg.association == "predicted":
+        if cfg.mode == "imap":  # one model for everything: every pixel is the scene's
+            frame = dataclasses.replace(frame, instance=np.zeros_like(frame.instance))
+        elif cfg.association == "predicted":
             frame = self._associate(frame, world, valid)
         elif cfg.association != "gt":
             raise ValueError(f"association must be 'gt' or 'predicted', got {cfg.association!r}")
@@ -137,6 +142,13 @@ class Mapper:
             if not obj.keyframes or k - obj.keyframes[-1] >= cfg.object_keyframe_every:
                 obj.keyframes.append(k)
                 _prune(obj.keyframes, cfg.keyframe_buffer, self.rng)
+        if (
+            cfg.freeze_after is not None
+        ):  # stop training objects not seen for long; resume when seen
+            for obj in self.objects.values():
+                stale = k - obj.last_seen > cfg.freeze_after
+                if stale != self.objects_bank.is_frozen(obj.slot):
+                    (self.objects_bank.freeze if stale else self.objects_bank.unfreeze)([obj.slot])
         bg = self.background
         bg_mask = (frame.instance == 0) & valid
         if bg_mask.any():
@@ -242,7 +254,11 @@ class Mapper:
     def train_step(self) -> None:
         """One vectorised step: all objects in one batched call, the background in its own bank."""
         cfg = self.cfg
-        objs = [o for o in self.objects.values() if o.keyframes]
+        objs = [
+            o
+            for o in self.objects.values()
+            if o.keyframes and not self.objects_bank.is_frozen(o.slot)
+        ]
         for bank, group, rays, strat, whole in (
             (self.objects_bank, objs, cfg.object_rays, cfg.object_stratified, False),
             (
@@ -273,6 +289,18 @@ class Mapper:
             return torch.sigmoid(self.cfg.occupancy_scale * logit.squeeze(-1)).cpu(), rgb.cpu()
 
         return fn
+
+    def scene_mesh(self) -> bf.mesh.Mesh:
+        """The background (in iMAP mode: the whole scene) model's mesh inside its box."""
+        bg = self.background
+        pose = torch.eye(4).unsqueeze(0)
+        pose[0, :3, 3] = torch.tensor((bg.lo + bg.hi) / 2, dtype=torch.float32)
+        half = torch.tensor((bg.hi - bg.lo) / 2, dtype=torch.float32).unsqueeze(0)
+        fn = self.field_fn([bg], self.background_bank, [0])
+        (mesh,) = bf.mesh.mesh_fields(
+            fn, pose, half, voxel_size=self.cfg.mesh_voxel * 2, max_resolution=160
+        )
+        return mesh
 
     def meshes(self) -> dict[int, bf.mesh.Mesh]:
         """One mesh per object (instance id → mesh), extracted inside each object's box."""
