@@ -40,7 +40,12 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
     for obj in mapper.objects.values():
         assert (obj.hi - obj.lo >= 0.1 - 1e-9).all(), "each box extent is at least 10 cm"
         assert len(obj.keyframes) <= 3 and obj.keyframes == sorted(obj.keyframes)
-    assert len(mapper.frames) == 10  # one shared store, each frame once
+    assert mapper.frames_seen == 10
+    # one shared store, each frame once, holding only what a keyframe list or the live slot uses
+    referenced = {mapper.live, *mapper.background.keyframes}.union(
+        *(o.keyframes for o in mapper.objects.values())
+    )
+    assert set(mapper.frames) == referenced
     assert mapper.steps == 20
 
 
@@ -71,7 +76,7 @@ def test_association_recovers_objects_from_shuffled_ids(tmp_path):
     for i in range(len(reader)):
         mapper.add_frame(reader[i])
         gt = np.asarray(Image.open(root / "gt_instance" / f"gt_instance_{i}.png")).astype(np.int64)
-        got = mapper.frames[-1].instance
+        got = mapper.frames[mapper.live].instance
         sel = (gt > 0) & (got > 0)
         for g, m in zip(gt[sel], got[sel]):
             pairs[(int(g), int(m))] = pairs.get((int(g), int(m)), 0) + 1
@@ -125,3 +130,32 @@ def test_imap_mode_and_freezing(tiny):
         )
     with pytest.raises(ValueError, match="mode must be"):
         Mapper(VMapConfig(mode="nerf"))
+
+
+def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
+    import torch
+
+    import vmap_slam.__main__ as cli
+
+    monkeypatch.setattr(cli, "generate", lambda preset, seed: tiny)
+    common = ["--frames", "8", "--iters", "3", "--checkpoint-every", "4"]
+    full = main([*common, "--out", str(tmp_path / "full")])
+    # an interrupted run: stop after 4 frames (its checkpoint is the 4-frame one), then resume
+    part = tmp_path / "part"
+    original = cli.Mapper.add_frame
+
+    def crash_after_four(self, frame):
+        if self.frames_seen == 4:
+            raise KeyboardInterrupt
+        return original(self, frame)
+
+    monkeypatch.setattr(cli.Mapper, "add_frame", crash_after_four)
+    with pytest.raises(KeyboardInterrupt):
+        main([*common, "--out", str(part)])
+    monkeypatch.setattr(cli.Mapper, "add_frame", original)
+    resumed = main(["--resume", str(part)])
+    assert resumed["steps"] == full["steps"] == 24
+    a = cli.bf.load_state(tmp_path / "full" / "checkpoint.pt")["mapper"]["objects_bank"]["params"]
+    b = cli.bf.load_state(part / "checkpoint.pt")["mapper"]["objects_bank"]["params"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert resumed["object_accuracy"] == full["object_accuracy"]

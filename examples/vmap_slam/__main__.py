@@ -84,26 +84,48 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--association", choices=["gt", "predicted"], default="gt", help="predicted: per-frame ids"
     )
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=50, help="frames between checkpoints"
+    )
+    parser.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
     args = parser.parse_args(argv)
 
-    root = args.data if args.data is not None else generate(args.preset, args.seed)
-    reader = ReplicaReader(root)
-    cfg = VMapConfig(seed=args.seed, mode=args.mode, association=args.association)
-    if args.iters is not None:
-        cfg.iters_per_frame = args.iters
-    n = len(reader) if args.frames is None else min(args.frames, len(reader))
-    mapper = Mapper(cfg)
+    if args.resume is not None:  # continue an interrupted run from its last checkpoint
+        saved = bf.load_state(args.resume / "checkpoint.pt")
+        run = saved["run"]
+        root, n, synthetic, args.out = (
+            Path(run["data"]),
+            run["frames"],
+            run["synthetic"],
+            args.resume,
+        )
+        cfg = VMapConfig(**saved["mapper"]["config"])
+        mapper = Mapper(cfg)
+        mapper.load_state_dict(saved["mapper"])
+        reader = ReplicaReader(root)
+    else:
+        synthetic = args.data is None
+        root = args.data if args.data is not None else generate(args.preset, args.seed)
+        reader = ReplicaReader(root)
+        cfg = VMapConfig(seed=args.seed, mode=args.mode, association=args.association)
+        if args.iters is not None:
+            cfg.iters_per_frame = args.iters
+        n = len(reader) if args.frames is None else min(args.frames, len(reader))
+        mapper = Mapper(cfg)
+    run = {"data": str(root), "frames": n, "synthetic": synthetic}
     print(f"vMAP on {root} ({n} frames, {reader.camera.width}x{reader.camera.height})")
     t0 = time.perf_counter()
-    for frame in PrefetchLoader(reader, range(n)):
+    args.out.mkdir(parents=True, exist_ok=True)
+    for frame in PrefetchLoader(reader, range(mapper.frames_seen, n)):
         mapper.add_frame(frame)
+        if mapper.frames_seen % args.checkpoint_every == 0 or mapper.frames_seen == n:
+            bf.save_state({"mapper": mapper.state_dict(), "run": run}, args.out / "checkpoint.pt")
         if frame.index % max(1, n // 10) == 0:
             print(
                 f"frame {frame.index:4d}: {len(mapper.objects)} objects, {mapper.steps} steps, {time.perf_counter() - t0:.1f} s"
             )
     seconds = time.perf_counter() - t0
 
-    args.out.mkdir(parents=True, exist_ok=True)
     meshes = mapper.meshes()
     scene = mapper.scene_mesh()
     if not scene.is_empty:
@@ -135,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
         "ms_per_step": 1000 * mapper.timings["train"] / max(mapper.steps, 1),
         "params_per_object": mapper.objects_bank.parameters_per_model(),
     }
-    if args.data is None:
+    if synthetic:
         per_object = object_metrics(meshes, root)
         summary["per_object"] = per_object
         if per_object:

@@ -104,7 +104,10 @@ class Mapper:
         self.background_bank.add()
         self.background = MapObject(0, 0)
         self.objects: dict[int, MapObject] = {}
-        self.frames: list[Frame] = []  # the shared keyframe store: each frame stored once
+        #: the shared keyframe store: each frame stored once, kept while a keyframe list or the
+        #: live slot refers to it (memory O(frames), independent of the number of objects)
+        self.frames: dict[int, Frame] = {}
+        self.frames_seen = 0
         self.live: int = -1
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.timings: dict[str, float] = {"data": 0.0, "train": 0.0}
@@ -124,8 +127,9 @@ class Mapper:
             frame = self._associate(frame, world, valid)
         elif cfg.association != "gt":
             raise ValueError(f"association must be 'gt' or 'predicted', got {cfg.association!r}")
-        self.frames.append(frame)
-        k = len(self.frames) - 1
+        k = self.frames_seen
+        self.frames_seen += 1
+        self.frames[k] = frame
         self.live = k
         ids = [int(i) for i in np.unique(frame.instance) if i > 0]
         for i in ids:
@@ -160,6 +164,9 @@ class Mapper:
         if not bg.keyframes or k - bg.keyframes[-1] >= cfg.background_keyframe_every:
             bg.keyframes.append(k)
             _prune(bg.keyframes, cfg.keyframe_buffer, self.rng)
+        referenced = {k, *bg.keyframes}.union(*(o.keyframes for o in self.objects.values()))
+        for old in [j for j in self.frames if j not in referenced]:
+            del self.frames[old]
         self.timings["data"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         for _ in range(cfg.iters_per_frame):
@@ -279,6 +286,94 @@ class Mapper:
             bank.zero_grad()
         self.steps += 1
 
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue the run bit for bit (tensors and plain values only)."""
+
+        def obj_state(o: MapObject) -> dict:
+            return {
+                "instance": o.instance,
+                "slot": o.slot,
+                "class_id": o.class_id,
+                "last_seen": o.last_seen,
+                "keys": torch.from_numpy(o.keys.copy()),
+                "points": torch.from_numpy(o.points.copy()),
+                "lo": torch.from_numpy(o.lo.copy()),
+                "hi": torch.from_numpy(o.hi.copy()),
+                "keyframes": list(o.keyframes),
+            }
+
+        def frame_state(f: Frame) -> dict:
+            return {
+                "rgb": torch.from_numpy(f.rgb.copy()),
+                "depth": torch.from_numpy(f.depth.copy()),
+                "instance": torch.from_numpy(f.instance.copy()),
+                "semantic": torch.from_numpy(f.semantic.copy()),
+                "pose": torch.from_numpy(f.pose.copy()),
+                "index": f.index,
+                "timestamp": f.timestamp,
+                "camera": dataclasses.asdict(f.camera),
+            }
+
+        return {
+            "config": dataclasses.asdict(self.cfg),
+            "objects_bank": self.objects_bank.state_dict(),
+            "background_bank": self.background_bank.state_dict(),
+            "objects": [obj_state(o) for o in self.objects.values()],
+            "background": obj_state(self.background),
+            "frames": {str(k): frame_state(f) for k, f in self.frames.items()},
+            "frames_seen": self.frames_seen,
+            "live": self.live,
+            "rng": self.rng.get_state(),
+            "next_id": self._next_id,
+            "steps": self.steps,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` into a mapper built with the same config."""
+        if state["config"] != dataclasses.asdict(self.cfg):
+            raise ValueError("the checkpoint was written with a different configuration")
+
+        def obj(d: dict) -> MapObject:
+            return MapObject(
+                d["instance"],
+                d["slot"],
+                d["keys"].numpy(),
+                d["points"].numpy(),
+                d["lo"].numpy(),
+                d["hi"].numpy(),
+                list(d["keyframes"]),
+                d["last_seen"],
+                d["class_id"],
+            )
+
+        from batchfield.rays import PinholeCamera
+
+        self.objects_bank.load_state_dict(state["objects_bank"])
+        self.background_bank.load_state_dict(state["background_bank"])
+        self.objects = {d["instance"]: obj(d) for d in state["objects"]}
+        self.background = obj(state["background"])
+        self.frames = {
+            int(k): Frame(
+                f["rgb"].numpy(),
+                f["depth"].numpy(),
+                f["instance"].numpy(),
+                f["semantic"].numpy(),
+                f["pose"].numpy(),
+                PinholeCamera(**f["camera"]),
+                f["index"],
+                f["timestamp"],
+            )
+            for k, f in state["frames"].items()
+        }
+        self.frames_seen, self.live, self._next_id, self.steps = (
+            state["frames_seen"],
+            state["live"],
+            state["next_id"],
+            state["steps"],
+        )
+        self.rng.set_state(state["rng"])
+
     # ------------------------------------------------------------------ outputs
     def field_fn(self, objs: list[MapObject], bank: bf.ModelBank, ids: list[int]):
         centre, scale = self._norm(objs)
@@ -372,7 +467,7 @@ def _sample_pixels(
             continue
         v = torch.randint(y0, y1, (m,), generator=rng)
         u = torch.randint(x0, x1, (m,), generator=rng)
-        cam, pose = f.camera, torch.from_numpy(f.pose).float()
+        cam, pose = f.camera, torch.from_numpy(f.pose.copy()).float()
         d_cam = torch.stack(
             [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, torch.ones(m)], -1
         ).float()
