@@ -61,6 +61,18 @@ def test_cli_runs_and_reconstructs(tiny, tmp_path, monkeypatch):
     assert list((tmp_path / "meshes").glob("object_*.ply"))
     assert summary["object_accuracy"] < 0.15  # metres; a short run, but shapes are in place
     assert (tmp_path / "objects.pt").exists() and (tmp_path / "background.pt").exists()
+    for name in (
+        "config.json",
+        "boxes.json",
+        "timings.csv",
+        "meshes/combined.ply",
+        "checkpoint.pt",
+    ):
+        assert (tmp_path / name).exists(), name
+    rows = (tmp_path / "timings.csv").read_text().splitlines()
+    assert rows[0] == "frame,objects,data_s,train_s,total_s" and len(rows) == 13
+    boxes = json.loads((tmp_path / "boxes.json").read_text())
+    assert len(boxes) == summary["objects"]
 
 
 def test_association_recovers_objects_from_shuffled_ids(tmp_path):

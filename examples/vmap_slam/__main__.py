@@ -10,6 +10,7 @@ synthetic scene also object-level accuracy / completion against the exact ground
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -146,6 +147,45 @@ def main(argv: list[str] | None = None) -> dict:
         },
     )
     bf.save_bank(mapper.background_bank, args.out / "background.pt")
+    combined = [m for m in meshes.values() if not m.is_empty] + (
+        [scene] if not scene.is_empty else []
+    )
+    if combined:
+        offsets = np.cumsum([0] + [len(m.vertices) for m in combined])[:-1]
+        bf.mesh.Mesh(
+            np.concatenate([m.vertices for m in combined]),
+            np.concatenate([m.faces + o for m, o in zip(combined, offsets)]),
+            np.concatenate(
+                [
+                    m.colours
+                    if m.colours is not None
+                    else np.full((len(m.vertices), 3), 0.5, np.float32)
+                    for m in combined
+                ]
+            ),
+        ).write_ply(args.out / "meshes" / "combined.ply")
+    (args.out / "boxes.json").write_text(
+        json.dumps(
+            {
+                str(o.instance): {
+                    "class_id": o.class_id,
+                    "min": o.lo.tolist(),
+                    "max": o.hi.tolist(),
+                }
+                for o in mapper.objects.values()
+            },
+            indent=1,
+        )
+    )
+    (args.out / "config.json").write_text(
+        json.dumps(
+            {"batchfield": bf.__version__, "data": str(root), **dataclasses.asdict(cfg)}, indent=1
+        )
+    )
+    if mapper.frame_log:
+        keys = list(mapper.frame_log[0])
+        rows = [",".join(keys)] + [",".join(f"{r[k]:.6g}" for k in keys) for r in mapper.frame_log]
+        (args.out / "timings.csv").write_text("\n".join(rows) + "\n")
     summary = {
         "data": str(root),
         "mode": cfg.mode,

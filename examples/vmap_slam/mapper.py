@@ -112,12 +112,15 @@ class Mapper:
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.timings: dict[str, float] = {"data": 0.0, "train": 0.0}
         self._next_id = 1
+        #: one row per frame: objects, data (association, bounds, keyframes), training and total seconds
+        self.frame_log: list[dict[str, float]] = []
         self.steps = 0
 
     # ------------------------------------------------------------------ per frame
     def add_frame(self, frame: Frame) -> None:
         """Integrate a frame: update objects, bounds and keyframes, then train ``iters_per_frame`` steps."""
-        t0 = time.perf_counter()
+        t0 = start = time.perf_counter()
+        data_before = self.timings["data"]
         cfg = self.cfg
         pts_cam, valid = _back_project(frame)
         world = pts_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3]
@@ -171,7 +174,17 @@ class Mapper:
         t0 = time.perf_counter()
         for _ in range(cfg.iters_per_frame):
             self.train_step()
-        self.timings["train"] += time.perf_counter() - t0
+        train = time.perf_counter() - t0
+        self.timings["train"] += train
+        self.frame_log.append(
+            {
+                "frame": frame.index,
+                "objects": len(self.objects),
+                "data_s": self.timings["data"] - data_before,
+                "train_s": train,
+                "total_s": time.perf_counter() - start,
+            }
+        )
 
     def _associate(self, frame: Frame, world: np.ndarray, valid: np.ndarray) -> Frame:
         """Rewrite the frame's per-frame instance ids as map object ids (new ids for new objects);
@@ -327,6 +340,7 @@ class Mapper:
             "rng": self.rng.get_state(),
             "next_id": self._next_id,
             "steps": self.steps,
+            "frame_log": [dict(r) for r in self.frame_log],
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -373,6 +387,7 @@ class Mapper:
             state["steps"],
         )
         self.rng.set_state(state["rng"])
+        self.frame_log = [dict(r) for r in state.get("frame_log", [])]
 
     # ------------------------------------------------------------------ outputs
     def field_fn(self, objs: list[MapObject], bank: bf.ModelBank, ids: list[int]):
