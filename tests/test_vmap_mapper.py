@@ -171,3 +171,18 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
     b = cli.bf.load_state(part / "checkpoint.pt")["mapper"]["objects_bank"]["params"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert resumed["object_accuracy"] == full["object_accuracy"]
+
+
+def test_rendered_view_matches_the_scene(tiny):
+    reader = ReplicaReader(tiny)
+    mapper = Mapper(VMapConfig(iters_per_frame=10))
+    for i in range(12):
+        mapper.add_frame(reader[i])
+    frame = reader[6]
+    view = mapper.render_view(frame.pose, frame.camera)
+    assert view["rgb"].shape == frame.rgb.shape and view["instance"].shape == frame.instance.shape
+    valid = frame.depth > 0
+    assert np.median(np.abs(view["depth"][valid] - frame.depth[valid])) < 0.05
+    seen = frame.instance > 0
+    if seen.any():
+        assert (view["instance"][seen] == frame.instance[seen]).mean() > 0.5

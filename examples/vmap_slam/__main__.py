@@ -53,6 +53,26 @@ def object_metrics(meshes, root: Path) -> dict:
     return out
 
 
+def render_views(mapper: Mapper, reader, n: int, views: int, out: Path) -> None:
+    """PNG panels (rendered RGB | depth | object ids) of the final map at evenly spaced poses."""
+    from PIL import Image
+
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(7)
+    palette = rng.integers(
+        40, 255, size=(max(mapper._next_id, max(mapper.objects, default=0)) + 2, 3)
+    ).astype(np.uint8)
+    palette[0] = 50
+    for i in np.linspace(0, n - 1, views).round().astype(int) if views > 0 else []:
+        frame = reader[int(i)]
+        view = mapper.render_view(frame.pose, frame.camera)
+        depth = view["depth"]
+        grey = (255 * (1 - np.clip(depth / max(float(depth.max()), 1e-6), 0, 1))).astype(np.uint8)
+        ids = palette[np.clip(view["instance"], 0, len(palette) - 1)]
+        panel = np.concatenate([view["rgb"], np.stack([grey] * 3, -1), ids], axis=1)
+        Image.fromarray(panel).save(out / f"view_{int(i):05d}.png")
+
+
 def _read_ply_vertices(path: Path) -> np.ndarray:
     header, body = path.read_bytes().split(b"end_header\n", 1)
     n = int(
@@ -89,6 +109,9 @@ def main(argv: list[str] | None = None) -> dict:
         "--checkpoint-every", type=int, default=50, help="frames between checkpoints"
     )
     parser.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
+    parser.add_argument(
+        "--views", type=int, default=3, help="render the final map at this many poses"
+    )
     args = parser.parse_args(argv)
 
     if args.resume is not None:  # continue an interrupted run from its last checkpoint
@@ -164,6 +187,7 @@ def main(argv: list[str] | None = None) -> dict:
                 ]
             ),
         ).write_ply(args.out / "meshes" / "combined.ply")
+    render_views(mapper, reader, n, args.views, args.out / "renders")
     (args.out / "boxes.json").write_text(
         json.dumps(
             {

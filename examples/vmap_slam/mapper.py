@@ -9,6 +9,7 @@ vMAP-specific: which pixels an object trains on, and when.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -399,6 +400,76 @@ class Mapper:
             return torch.sigmoid(self.cfg.occupancy_scale * logit.squeeze(-1)).cpu(), rgb.cpu()
 
         return fn
+
+    @torch.no_grad()
+    def render_view(
+        self, pose: np.ndarray, camera, spacing: float = 0.02, chunk: int = 1024
+    ) -> dict[str, np.ndarray]:
+        """Render the map from a camera pose: every object only inside its own box, composited
+        nearest-first with the background (the paper's scene rendering).
+
+        Returns ``rgb uint8 [H, W, 3]``, ``depth float32 [H, W]`` and ``instance int32 [H, W]``
+        (the front object's id, 0 for the background). Samples are ``spacing`` apart along each
+        ray inside each box (at most 512 per box), since a novel view has no depth to guide them.
+        """
+        objs = list(self.objects.values())
+        groups = []
+        if objs:
+            groups.append((objs, self.objects_bank, [o.slot for o in objs]))
+        if len(self.background.points):
+            groups.append(([self.background], self.background_bank, [0]))
+        dirs = bf.rays.camera_rays(camera).reshape(-1, 3)
+        origins, dirs = bf.rays.transform_rays(torch.from_numpy(pose).float(), dirs)
+        out_d, out_c, out_i = [], [], []
+        for start in range(0, len(dirs), chunk):
+            o, d = origins[start : start + chunk], dirs[start : start + chunk]
+            depth, opacity, colour, hits, labels = [], [], [], [], []
+            for group, bank, ids in groups:
+                centre, scale = self._norm(group)
+                pose_k = torch.eye(4).repeat(len(group), 1, 1)
+                pose_k[:, :3, 3] = centre
+                # boxes hug the observed surfaces; pad them so the occupied side of every surface
+                # is sampled too (the background's walls and floor lie on its box's faces)
+                half = torch.tensor(
+                    np.stack([(g.hi - g.lo) / 2 for g in group]), dtype=torch.float32
+                )
+                half = half + self.cfg.surface_eps
+                near, far, hit = bf.rays.ray_obb_intersect(o, d, pose_k, half)
+                n = int(min(512, max(16, math.ceil(float((far - near).amax()) / spacing))))
+                t = bf.sampling.stratified_samples(near, far, n, jitter=False)
+                pts = o.unsqueeze(0).unsqueeze(2) + t.unsqueeze(-1) * d.unsqueeze(0).unsqueeze(2)
+                x = (pts - centre.view(-1, 1, 1, 3)) / scale.view(-1, 1, 1, 1)
+                logit, rgb = bank(x.to(self.device), ids=ids)
+                w = termination_weights_from_logits(
+                    logit.squeeze(-1).cpu(), self.cfg.occupancy_scale
+                )
+                r = render_rays(w * hit.unsqueeze(-1), t, rgb.cpu())
+                depth.append(r.depth)
+                opacity.append(r.opacity)
+                colour.append(r.colour)
+                hits.append(hit)
+                labels += [g.instance for g in group]
+            scene = bf.render.composite_fields(
+                torch.cat(depth),
+                torch.cat(opacity),
+                torch.cat(colour),
+                hit=torch.cat(hits),
+                mode="hard",
+            )
+            lut = torch.tensor([*labels, 0])
+            out_d.append(scene.depth)
+            out_c.append(scene.colour)
+            out_i.append(lut[scene.front])  # front −1 (nothing) → index −1 → the appended 0
+        H, W = camera.height, camera.width
+        return {
+            "rgb": (torch.cat(out_c).clamp(0, 1) * 255)
+            .round()
+            .to(torch.uint8)
+            .reshape(H, W, 3)
+            .numpy(),
+            "depth": torch.cat(out_d).reshape(H, W).numpy().astype(np.float32),
+            "instance": torch.cat(out_i).reshape(H, W).numpy().astype(np.int32),
+        }
 
     def scene_mesh(self) -> bf.mesh.Mesh:
         """The background (in iMAP mode: the whole scene) model's mesh inside its box."""
