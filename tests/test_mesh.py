@@ -123,3 +123,12 @@ def test_ply_round_trip(tmp_path):
     np.testing.assert_array_equal(verts["c"], np.round(c * 255).astype(np.uint8))
     faces = np.frombuffer(body[4 * 15 :], dtype=np.dtype([("n", "u1"), ("i", "<i4", 3)]))
     np.testing.assert_array_equal(faces["i"], f)
+    back = Mesh.read_ply(path)
+    np.testing.assert_array_equal(back.vertices, v)
+    np.testing.assert_array_equal(back.faces, f)
+    np.testing.assert_allclose(back.colours, np.round(c * 255) / 255, atol=1e-6)
+    plain = Mesh.read_ply(Mesh(v, f).write_ply(tmp_path / "plain.ply"))
+    assert plain.colours is None and len(plain.faces) == 2
+    (tmp_path / "bad.ply").write_bytes(data[:-5])
+    with pytest.raises(ValueError, match="truncated"):
+        Mesh.read_ply(tmp_path / "bad.ply")

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from batchfield.mesh import Mesh
+
 pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 
@@ -71,13 +73,8 @@ def test_every_instance_has_a_mesh_on_its_surface(tiny):
     assert ids_in_images <= set(by_id)
     for obj in scene.objects:
         path = tiny / by_id[obj.instance]["mesh"]
-        header, body = path.read_bytes().split(b"end_header\n")
-        n = int(
-            next(
-                line for line in header.decode().splitlines() if line.startswith("element vertex")
-            ).split()[-1]
-        )
-        verts = np.frombuffer(body[: 12 * n], dtype="<f4").reshape(n, 3).astype(np.float64)
+        verts = Mesh.read_ply(path).vertices.astype(np.float64)
+        n = len(verts)
         assert n > 50
         assert obj.sdf(torch.from_numpy(verts)).abs().max() < 0.005  # within half a 1 cm voxel
     assert (tiny / "meshes" / "background.ply").exists()
@@ -215,13 +212,7 @@ def test_oriented_boxes_hold_their_objects(tiny):
         rot = np.asarray(entry["box_rotation"])
         np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
         # sample points on the object's surface via its mesh and check they lie inside the box
-        header, body = (tiny / entry["mesh"]).read_bytes().split(b"end_header\n")
-        n = int(
-            next(
-                line for line in header.decode().splitlines() if line.startswith("element vertex")
-            ).split()[-1]
-        )
-        verts = np.frombuffer(body[: 12 * n], dtype="<f4").reshape(n, 3).astype(np.float64)
+        verts = Mesh.read_ply(tiny / entry["mesh"]).vertices.astype(np.float64)
         local = (verts - np.asarray(entry["box_centre"])) @ rot
         assert (np.abs(local) <= np.asarray(entry["box_half_extents"]) + 0.02).all()
 

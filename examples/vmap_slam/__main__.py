@@ -39,7 +39,9 @@ def object_metrics(meshes, root: Path) -> dict:
             continue
         rec = torch.from_numpy(mesh.vertices.astype(np.float64))
         acc = obj.sdf(rec).abs()
-        gt = _read_ply_vertices(root / "meshes" / f"object_{obj.instance}.ply")
+        gt = bf.mesh.Mesh.read_ply(root / "meshes" / f"object_{obj.instance}.ply").vertices.astype(
+            np.float64
+        )
         comp = torch.cat(
             [torch.cdist(chunk, rec).amin(1) for chunk in torch.from_numpy(gt).split(4096)]
         )
@@ -71,16 +73,6 @@ def render_views(mapper: Mapper, reader, n: int, views: int, out: Path) -> None:
         ids = palette[np.clip(view["instance"], 0, len(palette) - 1)]
         panel = np.concatenate([view["rgb"], np.stack([grey] * 3, -1), ids], axis=1)
         Image.fromarray(panel).save(out / f"view_{int(i):05d}.png")
-
-
-def _read_ply_vertices(path: Path) -> np.ndarray:
-    header, body = path.read_bytes().split(b"end_header\n", 1)
-    n = int(
-        next(
-            line for line in header.decode().splitlines() if line.startswith("element vertex")
-        ).split()[-1]
-    )
-    return np.frombuffer(body[: 12 * n], dtype="<f4").reshape(n, 3).astype(np.float64)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -109,6 +109,9 @@ class Mapper:
         #: live slot refers to it (memory O(frames), independent of the number of objects)
         self.frames: dict[int, Frame] = {}
         self.frames_seen = 0
+        self._boxes: dict[
+            int, dict[int, tuple[int, int, int, int]]
+        ] = {}  # derived: 2-D boxes per stored frame
         self.live: int = -1
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.timings: dict[str, float] = {"data": 0.0, "train": 0.0}
@@ -171,6 +174,7 @@ class Mapper:
         referenced = {k, *bg.keyframes}.union(*(o.keyframes for o in self.objects.values()))
         for old in [j for j in self.frames if j not in referenced]:
             del self.frames[old]
+            self._boxes.pop(old, None)
         self.timings["data"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         for _ in range(cfg.iters_per_frame):
@@ -217,7 +221,7 @@ class Mapper:
         for obj in objs:
             frames = [*obj.keyframes[-(cfg.window - 1) :], self.live]
             rays = _sample_pixels(
-                self.frames, frames, obj.instance, n_rays, cfg, self.rng, whole_image
+                self.frames, frames, obj.instance, n_rays, cfg, self.rng, whole_image, self._boxes
             )
             if rays is not None:
                 kept.append(obj)
@@ -388,6 +392,7 @@ class Mapper:
             state["steps"],
         )
         self.rng.set_state(state["rng"])
+        self._boxes = {}
         self.frame_log = [dict(r) for r in state.get("frame_log", [])]
 
     # ------------------------------------------------------------------ outputs
@@ -515,17 +520,35 @@ def _prune(keyframes: list[int], size: int, rng: torch.Generator) -> None:
         del keyframes[k]
 
 
+def frame_boxes(instance: np.ndarray, cfg: VMapConfig) -> dict[int, tuple[int, int, int, int]]:
+    """Every instance's 2-D box ``(y0, y1, x0, x1)`` enlarged by ``bbox_scale``, in one pass over
+    the image; boxes at most ``min_box_pixels`` wide are left out."""
+    H, W = instance.shape
+    ys, xs = np.nonzero(instance > 0)
+    ids = instance[ys, xs]
+    out = {}
+    for i in np.unique(ids):
+        sel = ids == i
+        y0, y1, x0, x1 = ys[sel].min(), ys[sel].max() + 1, xs[sel].min(), xs[sel].max() + 1
+        if max(y1 - y0, x1 - x0) <= cfg.min_box_pixels:
+            continue
+        dy, dx = int((y1 - y0) * cfg.bbox_scale / 2), int((x1 - x0) * cfg.bbox_scale / 2)
+        out[int(i)] = (max(0, y0 - dy), min(H, y1 + dy), max(0, x0 - dx), min(W, x1 + dx))
+    return out
+
+
 def _sample_pixels(
-    frames: list[Frame],
+    frames: dict[int, Frame],
     which: list[int],
     instance: int,
     n: int,
     cfg: VMapConfig,
     rng: torch.Generator,
     whole_image: bool,
+    boxes: dict[int, dict[int, tuple[int, int, int, int]]],
 ):
     """``n`` pixels spread over the given frames, inside the object's enlarged 2-D box (or the whole
-    image), with their rays, measurements and pixel states."""
+    image), with their rays, measurements and pixel states. ``boxes`` caches each frame's boxes."""
     per_frame = []
     for k in dict.fromkeys(which):
         f = frames[k]
@@ -533,14 +556,11 @@ def _sample_pixels(
         if whole_image:
             box = (0, H, 0, W)
         else:
-            ys, xs = np.nonzero(f.instance == instance)
-            if len(ys) == 0:
+            if k not in boxes:
+                boxes[k] = frame_boxes(f.instance, cfg)
+            box = boxes[k].get(instance)
+            if box is None:
                 continue
-            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-            if max(y1 - y0, x1 - x0) <= cfg.min_box_pixels:
-                continue
-            dy, dx = int((y1 - y0) * cfg.bbox_scale / 2), int((x1 - x0) * cfg.bbox_scale / 2)
-            box = (max(0, y0 - dy), min(H, y1 + dy), max(0, x0 - dx), min(W, x1 + dx))
         per_frame.append((f, box))
     if not per_frame:
         return None

@@ -45,6 +45,41 @@ class Mesh:
         """True when the mesh has no faces."""
         return len(self.faces) == 0
 
+    @classmethod
+    def read_ply(cls, path: str | os.PathLike) -> Mesh:
+        """Read a binary little-endian PLY as written by :meth:`write_ply`.
+
+        Raises:
+            ValueError: naming the file when it is not such a PLY.
+        """
+        path = Path(path)
+        data = path.read_bytes()
+        head, sep, body = data.partition(b"end_header\n")
+        lines = head.decode("ascii", errors="replace").splitlines()
+        if (
+            not sep
+            or not lines
+            or lines[0] != "ply"
+            or "format binary_little_endian 1.0" not in lines
+        ):
+            raise ValueError(f"{path} is not a binary little-endian PLY")
+        try:
+            n_vert = int(next(x for x in lines if x.startswith("element vertex")).split()[-1])
+            n_face = int(next(x for x in lines if x.startswith("element face")).split()[-1])
+        except (StopIteration, ValueError):
+            raise ValueError(f"{path}: PLY header without vertex and face counts") from None
+        coloured = "property uchar red" in lines
+        vert_dtype = (
+            np.dtype([("p", "<f4", 3), ("c", "u1", 3)]) if coloured else np.dtype([("p", "<f4", 3)])
+        )
+        face_dtype = np.dtype([("n", "u1"), ("i", "<i4", 3)])
+        if len(body) != n_vert * vert_dtype.itemsize + n_face * face_dtype.itemsize:
+            raise ValueError(f"{path}: truncated PLY body")
+        verts = np.frombuffer(body, vert_dtype, count=n_vert)
+        faces = np.frombuffer(body, face_dtype, count=n_face, offset=n_vert * vert_dtype.itemsize)
+        colours = verts["c"].astype(np.float32) / 255 if coloured else None
+        return cls(verts["p"].astype(np.float32), faces["i"].astype(np.int64), colours)
+
     def write_ply(self, path: str | os.PathLike) -> Path:
         """Write a binary little-endian PLY (vertex colours as uchar when present).
 
