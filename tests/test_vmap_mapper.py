@@ -186,3 +186,32 @@ def test_rendered_view_matches_the_scene(tiny):
     seen = frame.instance > 0
     if seen.any():
         assert (view["instance"][seen] == frame.instance[seen]).mean() > 0.5
+
+
+def test_cli_reads_other_formats_with_external_poses(tiny, tmp_path):
+    from vmap_slam.data.readers import write_tum_trajectory
+
+    reader = ReplicaReader(tiny)
+    write_tum_trajectory(tmp_path / "orb.txt", np.arange(len(reader), dtype=float), reader.poses)
+    summary = main(
+        [
+            "--data",
+            str(tiny),
+            "--format",
+            "replica",
+            "--poses",
+            str(tmp_path / "orb.txt"),
+            "--frames",
+            "4",
+            "--iters",
+            "2",
+            "--views",
+            "1",
+            "--out",
+            str(tmp_path / "run"),
+        ]
+    )
+    assert summary["frames"] == 4 and summary["objects"] >= 1
+    assert "object_accuracy" not in summary  # real data: no exact ground truth to score against
+    with pytest.raises(SystemExit):
+        main(["--data", str(tiny), "--format", "kitti", "--out", str(tmp_path / "x")])

@@ -22,9 +22,35 @@ import torch
 import batchfield as bf
 
 from .config import VMapConfig
-from .data import PrefetchLoader, ReplicaReader, generate
+from .data import (
+    ExternalMasks,
+    ExternalPoses,
+    ImapReplicaReader,
+    PrefetchLoader,
+    ReplicaReader,
+    ScanNetReader,
+    TumReader,
+    generate,
+)
 from .data.synthetic import load_scene
 from .mapper import Mapper
+
+READERS = {
+    "replica": ReplicaReader,
+    "replica-imap": ImapReplicaReader,
+    "scannet": ScanNetReader,
+    "tum": TumReader,
+}
+
+
+def open_reader(root: Path, fmt: str, poses: str | None, masks: str | None):
+    """The dataset reader for ``fmt``, optionally with external poses and masks."""
+    reader = READERS[fmt](root)
+    if poses:
+        reader = ExternalPoses(reader, poses)
+    if masks:
+        reader = ExternalMasks(reader, masks)
+    return reader
 
 
 def object_metrics(meshes, root: Path) -> dict:
@@ -88,6 +114,15 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     parser.add_argument(
+        "--format", choices=sorted(READERS), default="replica", help="layout of --data"
+    )
+    parser.add_argument(
+        "--poses", type=Path, default=None, help="external poses (TUM format, e.g. ORB-SLAM3)"
+    )
+    parser.add_argument(
+        "--masks", type=Path, default=None, help="external instance masks (PNG + JSON per frame)"
+    )
+    parser.add_argument(
         "--iters", type=int, default=None, help="training steps per frame (default 20)"
     )
     parser.add_argument("--out", type=Path, default=Path("outputs/vmap"))
@@ -118,17 +153,28 @@ def main(argv: list[str] | None = None) -> dict:
         cfg = VMapConfig(**saved["mapper"]["config"])
         mapper = Mapper(cfg)
         mapper.load_state_dict(saved["mapper"])
-        reader = ReplicaReader(root)
+        fmt, poses, masks = run["format"], run["poses"], run["masks"]
+        reader = open_reader(root, fmt, poses, masks)
     else:
         synthetic = args.data is None
         root = args.data if args.data is not None else generate(args.preset, args.seed)
-        reader = ReplicaReader(root)
+        fmt = args.format if args.data is not None else "replica"
+        poses = str(args.poses) if args.poses else None
+        masks = str(args.masks) if args.masks else None
+        reader = open_reader(root, fmt, poses, masks)
         cfg = VMapConfig(seed=args.seed, mode=args.mode, association=args.association)
         if args.iters is not None:
             cfg.iters_per_frame = args.iters
         n = len(reader) if args.frames is None else min(args.frames, len(reader))
         mapper = Mapper(cfg)
-    run = {"data": str(root), "frames": n, "synthetic": synthetic}
+    run = {
+        "data": str(root),
+        "frames": n,
+        "synthetic": synthetic,
+        "format": fmt,
+        "poses": poses,
+        "masks": masks,
+    }
     print(f"vMAP on {root} ({n} frames, {reader.camera.width}x{reader.camera.height})")
     t0 = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)

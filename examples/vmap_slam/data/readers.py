@@ -327,6 +327,7 @@ class ExternalPoses(Sequence[Frame]):
         self, reader: Sequence[Frame], trajectory: str | Path, max_dt: float = 0.02
     ) -> None:
         self.reader = reader
+        self.camera = getattr(reader, "camera", None)
         times, self.poses = read_tum_trajectory(trajectory)
         if hasattr(reader, "timestamps"):
             frame_times = np.asarray(reader.timestamps, dtype=np.float64)
@@ -360,6 +361,7 @@ class ExternalMasks(Sequence[Frame]):
     """
 
     def __init__(self, reader: Sequence[Frame], folder: str | Path, min_score: float = 0.0) -> None:
+        self.camera = getattr(reader, "camera", None)
         self.reader, self.folder, self.min_score = (
             reader,
             _require(Path(folder), "mask folder"),
