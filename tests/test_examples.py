@@ -56,3 +56,27 @@ def test_bank_step_benchmark_quick(tmp_path):
             assert row[name] > 0
     assert result["bytes_per_model"]["params"] == 11_363 * 4
     assert [r["K"] for r in result["add"]] == [10, 50]
+
+
+def test_mapping_benchmark_quick(tmp_path):
+    out = tmp_path / "mapping.json"
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "mapping.py"),
+            "--preset",
+            "tiny",
+            "--frames",
+            "2",
+            "--iters",
+            "1",
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    rows = {r["mode"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows["vmap"]["params_per_object"] == 11_363 and rows["imap"]["objects"] == 0
+    assert rows["imap"]["params_total"] > rows["vmap"]["params_per_object"]
