@@ -15,7 +15,6 @@ the batched product reads the transposed view, which costs no copy.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -42,15 +41,6 @@ class StackedModule(nn.Module):
     that broadcast over a leading slot dimension), and must accept inputs whose first dimension is
     the slot dimension whenever the parameters have one.
     """
-
-
-def _linear_init_default(weight: Tensor, bias: Tensor | None) -> None:
-    # Exactly nn.Linear.reset_parameters: kaiming_uniform(a=sqrt(5)) and U(-1/sqrt(fan_in), ...).
-    nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
-    if bias is not None:
-        fan_in = weight.shape[1]
-        bound = 1 / math.sqrt(fan_in) if fan_in > 0 else 0.0
-        nn.init.uniform_(bias, -bound, bound)
 
 
 def _xavier_normal(weight: Tensor, bias: Tensor | None) -> None:

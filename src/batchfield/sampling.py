@@ -25,18 +25,20 @@ def _as_like(value: Tensor | float, like: Tensor, name: str) -> Tensor:
         ) from None
 
 
-def _uniform(
+def _draw(
     shape: tuple[int, ...],
     like: Tensor,
     generator: torch.Generator | None,
     noise: Tensor | None,
-    name: str,
+    normal: bool = False,
 ) -> Tensor:
+    """Explicit ``noise`` (checked against ``shape``) or fresh uniform / standard-normal draws."""
     if noise is not None:
         if tuple(noise.shape) != shape:
-            raise ValueError(f"{name} must have shape {shape}, got {tuple(noise.shape)}")
+            raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
         return noise.to(dtype=like.dtype, device=like.device)
-    return torch.rand(shape, generator=generator, dtype=like.dtype, device=like.device)
+    draw = torch.randn if normal else torch.rand
+    return draw(shape, generator=generator, dtype=like.dtype, device=like.device)
 
 
 def stratified_samples(
@@ -78,7 +80,7 @@ def stratified_samples(
         raise ValueError("far must not be smaller than near")
     shape = (*near.shape, n)
     u = (
-        _uniform(shape, near, generator, noise, "noise")
+        _draw(shape, near, generator, noise)
         if jitter
         else torch.full(shape, 0.5, dtype=near.dtype, device=near.device)
     )
@@ -117,12 +119,7 @@ def surface_samples(
     if depth.device.type == "cpu" and bool((std < 0).any()):
         raise ValueError("std must be non-negative")
     shape = (*depth.shape, n)
-    if noise is not None:
-        if tuple(noise.shape) != shape:
-            raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
-        z = noise.to(dtype=depth.dtype, device=depth.device)
-    else:
-        z = torch.randn(shape, generator=generator, dtype=depth.dtype, device=depth.device)
+    z = _draw(shape, depth, generator, noise, normal=True)
     t = depth.unsqueeze(-1) + z.clamp(-clip, clip) * std.unsqueeze(-1)
     return torch.sort(t, dim=-1).values
 
