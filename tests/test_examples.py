@@ -80,3 +80,10 @@ def test_mapping_benchmark_quick(tmp_path):
     rows = {r["mode"]: r for r in json.loads(out.read_text())["rows"]}
     assert rows["vmap"]["params_per_object"] == 11_363 and rows["imap"]["objects"] == 0
     assert rows["imap"]["params_total"] > rows["vmap"]["params_per_object"]
+    assert set(rows["vmap"]["ms_per_frame_by_phase"]) == {
+        "association",
+        "bounds",
+        "sampling",
+        "training",
+    }
+    assert rows["vmap"]["total_s"] > 0 and rows["vmap"]["median_ms_per_step"] > 0

@@ -1,26 +1,52 @@
 """The vMAP mapping loop end to end on the tiny synthetic scene (a few frames, few steps)."""
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("PIL")
 pytest.importorskip("skimage")
+pytest.importorskip("tyro")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
-from vmap_slam.__main__ import main
+import vmap_slam.cli as cli
+from vmap_slam.association import AssociationReport
+from vmap_slam.cli import main
 from vmap_slam.config import VMapConfig
-from vmap_slam.data import ReplicaReader, generate
-from vmap_slam.mapper import Mapper
+from vmap_slam.data import Realism, ReplicaReader, generate
+from vmap_slam.mapper import Mapper, Recompose
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     return generate("tiny", seed=0, out=tmp_path_factory.mktemp("tiny"))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny, tmp_path_factory):
+    """One CLI run on the tiny scene (20 frames, 8 steps each), shared by the output tests."""
+    out = tmp_path_factory.mktemp("run")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
+        summary = main(
+            [
+                "run",
+                "--data.preset",
+                "tiny",
+                "--iters-per-frame",
+                "8",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+    return out, summary
 
 
 def test_objects_get_slots_bounds_and_keyframes(tiny):
@@ -34,80 +60,189 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
             for v in np.unique(f.instance)
             if v > 0 and ((f.instance == v) & (f.depth > 0)).sum() >= 4
         }
-        mapper.add_frame(f)
+        row = mapper.add_frame(f)
         assert mapper.objects_bank.num_live == len(mapper.objects)
+        assert row["objects"] == len(mapper.objects) and np.isfinite(row["loss"])
     assert set(mapper.objects) == seen
     for obj in mapper.objects.values():
-        assert (obj.hi - obj.lo >= 0.1 - 1e-9).all(), "each box extent is at least 10 cm"
-        assert len(obj.keyframes) <= 3 and obj.keyframes == sorted(obj.keyframes)
+        assert (2 * obj.box.half >= 0.1 - 1e-9).all(), "each box extent is at least 10 cm"
+        assert obj.box.contains(obj.bounds.points, 1e-9).all()
+        kfs = mapper.keyframes(obj.instance)
+        assert 1 <= len(kfs) <= 3 and kfs == sorted(kfs)
     assert mapper.frames_seen == 10
     # one shared store, each frame once, holding only what a keyframe list or the live slot uses
-    referenced = {mapper.live, *mapper.background.keyframes}.union(
-        *(o.keyframes for o in mapper.objects.values())
+    referenced = {mapper.live, *mapper.keyframes(0)}.union(
+        *(mapper.keyframes(o.instance) for o in mapper.objects.values())
     )
     assert set(mapper.frames) == referenced
+    assert len(mapper.store) == len(referenced) <= mapper.store.capacity
     assert mapper.steps == 20
 
 
-def test_cli_runs_and_reconstructs(tiny, tmp_path, monkeypatch):
-    import vmap_slam.__main__ as cli
-
-    monkeypatch.setattr(cli, "generate", lambda preset, seed: tiny)
-    summary = main(["--preset", "tiny", "--frames", "12", "--iters", "8", "--out", str(tmp_path)])
-    assert summary["objects"] >= 2 and summary["steps"] == 12 * 8
-    assert summary["params_per_object"] == 11_363
-    saved = json.loads((tmp_path / "summary.json").read_text())
-    assert saved["objects"] == summary["objects"]
-    assert list((tmp_path / "meshes").glob("object_*.ply"))
-    assert summary["object_accuracy"] < 0.15  # metres; a short run, but shapes are in place
-    assert (tmp_path / "objects.pt").exists() and (tmp_path / "background.pt").exists()
+def test_cli_run_writes_every_output(tiny_run):
+    out, summary = tiny_run
+    assert summary["objects"] >= 2 and summary["steps"] == 20 * 8
+    assert summary["params_per_object"] == 11_363 and summary["bytes_per_object"] == 4 * 11_363
+    assert json.loads((out / "summary.json").read_text())["objects"] == summary["objects"]
     for name in (
         "config.json",
         "boxes.json",
         "timings.csv",
-        "meshes/combined.ply",
         "checkpoint.pt",
+        "objects.pt",
+        "background.pt",
+        "meshes/combined.ply",
+        "meshes/background.ply",
+        "renders/view_00000.png",
+        "renders/view_00019.npz",
     ):
-        assert (tmp_path / name).exists(), name
-    rows = (tmp_path / "timings.csv").read_text().splitlines()
-    assert rows[0] == "frame,objects,data_s,train_s,total_s" and len(rows) == 13
-    boxes = json.loads((tmp_path / "boxes.json").read_text())
+        assert (out / name).exists(), name
+    meshes = list((out / "meshes").glob("object_*.ply"))
+    assert len(meshes) >= 0.75 * summary["objects"], "most objects have a non-empty mesh"
+    # a short run, but the shapes are in place (the issue's loose bound)
+    assert summary["object_completion_ratio_5cm"] > 0.5
+    assert summary["object_accuracy"] < 0.1
+    rows = (out / "timings.csv").read_text().splitlines()
+    assert rows[0].split(",") == [
+        "frame",
+        "objects",
+        "data_s",
+        "association_s",
+        "bounds_s",
+        "sampling_s",
+        "training_s",
+        "total_s",
+        "loss",
+    ]
+    assert len(rows) == 21
+    boxes = json.loads((out / "boxes.json").read_text())
     assert len(boxes) == summary["objects"]
+    for box in boxes.values():
+        r = np.asarray(box["rotation"])
+        assert box["kind"] == "obb" and np.allclose(r @ r.T, np.eye(3), atol=1e-9)
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["iters_per_frame"] == 8 and "batchfield" in config
 
 
-def test_association_recovers_objects_from_shuffled_ids(tmp_path):
+def test_mesh_and_render_subcommands(tiny_run, tmp_path):
+    out, summary = tiny_run
+    (tmp_path / "edit.json").write_text(json.dumps({"1": "remove"}))
+    counts = main(
+        [
+            "mesh",
+            str(out),
+            "--out",
+            str(tmp_path / "m"),
+            "--transforms",
+            str(tmp_path / "edit.json"),
+        ]
+    )
+    assert 1 not in counts and len(counts) == summary["objects"] - 1
+    assert (tmp_path / "m" / "combined.ply").exists()
+    written = main(["render", str(out), "--frames", "3", "--out", str(tmp_path / "r")])
+    assert [p.name for p in written] == ["frame_00003.png"] and written[0].exists()
+    pose = tmp_path / "pose.txt"
+    np.savetxt(
+        pose, ReplicaReader(json.loads((out / "config.json").read_text())["run"]["root"])[5].pose
+    )
+    (written,) = main(
+        ["render", str(out), "--pose", str(pose), "--scale", "0.5", "--out", str(tmp_path / "p")]
+    )
     from PIL import Image
 
-    from vmap_slam.data import Realism
+    assert Image.open(written).size == (3 * 32, 24)  # three panels of the half-size camera
+    # bad input: clear errors that name what is wrong, no traceback from deep inside
+    (tmp_path / "bad.json").write_text(json.dumps({"999": "remove"}))
+    with pytest.raises(SystemExit):
+        main(["render", str(out), "--transforms", str(tmp_path / "bad.json")])
+    with pytest.raises(SystemExit):
+        main(["mesh", str(tmp_path / "not_a_run")])
+    with pytest.raises(SystemExit):
+        main(["render", str(out), "--frames", "500"])
 
+
+def test_recomposition_removes_and_moves_objects(tiny_run):
+    out, _ = tiny_run
+    mapper, run = cli.load_run(out, torch.device("cpu"))
+    reader = ReplicaReader(run["root"])
+    camera = reader.camera.scaled(2.0)
+    frame = reader[6]
+    base = mapper.render_view(frame.pose, camera)
+    ids, counts = np.unique(base["instance"][base["instance"] > 0], return_counts=True)
+    target = int(ids[counts.argmax()])  # the most visible object
+    mask = base["instance"] == target
+    removed = mapper.render_view(frame.pose, camera, edit=Recompose(remove={target}))
+    assert not (removed["instance"] == target).any()
+    # its pixels now show what was behind it: farther away
+    assert np.median(removed["depth"][mask] - base["depth"][mask]) > 0.05
+    # move it 0.25 m along the camera's x axis: its mask moves right by ≈ fx · 0.25 / z pixels
+    shift = np.eye(4)
+    shift[:3, 3] = frame.pose[:3, 0] * 0.25
+    moved = mapper.render_view(frame.pose, camera, edit=Recompose(move={target: shift}))
+    after = moved["instance"] == target
+    assert after.sum() > 0.5 * mask.sum()
+    z = np.median(base["depth"][mask])
+    expected = camera.fx * 0.25 / z
+    got = np.nonzero(after)[1].mean() - np.nonzero(mask)[1].mean()
+    assert abs(got - expected) < 0.35 * expected + 1.0, (got, expected)
+    # edits are checked
+    with pytest.raises(KeyError, match="no such objects"):
+        mapper.render_view(frame.pose, camera, edit=Recompose(remove={999}))
+    with pytest.raises(ValueError, match="rigid"):
+        mapper.render_view(frame.pose, camera, edit=Recompose(move={target: 2 * np.eye(4)}))
+    # the JSON form: rotation about the box centre and a shift
+    path = out / "edit_test.json"
+    path.write_text(
+        json.dumps({str(target): {"rotation_deg": [0, 0, 90], "translation": [0.1, 0, 0]}})
+    )
+    edit = cli.load_edit(path, mapper)
+    m = edit.move[target]
+    c = mapper.objects[target].box.centre
+    assert np.allclose(m[:3, :3] @ c + m[:3, 3], c + np.array([0.1, 0, 0]))
+    assert np.allclose(m[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+
+
+def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
     root = generate("tiny", seed=0, out=tmp_path / "shuffled", realism=Realism(shuffle_ids=True))
-    reader = ReplicaReader(root)
-    mapper = Mapper(VMapConfig(iters_per_frame=0, association="predicted"))
-    correct = total = 0
-    pairs = {}
-    for i in range(len(reader)):
-        mapper.add_frame(reader[i])
-        gt = np.asarray(Image.open(root / "gt_instance" / f"gt_instance_{i}.png")).astype(np.int64)
-        got = mapper.frames[mapper.live].instance
-        sel = (gt > 0) & (got > 0)
-        for g, m in zip(gt[sel], got[sel]):
-            pairs[(int(g), int(m))] = pairs.get((int(g), int(m)), 0) + 1
-    # each map object stands for the ground-truth object it overlaps most
-    best = {}
-    for (g, m), n in pairs.items():
-        if n > best.get(m, (0, 0))[1]:
-            best[m] = (g, n)
-    for (g, m), n in pairs.items():
-        total += n
-        correct += n if best[m][0] == g else 0
-    splits = len(best) - len({g for g, _ in best.values()})
-    assert correct / total > 0.95, (correct, total)
-    assert splits <= 1
-    assert len(mapper.objects) <= len({g for g, _ in pairs}) + 1
+    monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: root)
+    summary = main(
+        [
+            "run",
+            "--data.preset",
+            "tiny",
+            "--data.realism.shuffle-ids",
+            "--association",
+            "predicted",
+            "--iters-per-frame",
+            "0",
+            "--views",
+            "0",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ]
+    )
+    report = json.loads((tmp_path / "run" / "association.json").read_text())
+    assert summary["association"]["pixel_accuracy"] == report["pixel_accuracy"] > 0.95
+    assert report["splits"] <= 1 and report["merges"] == 0
+    assert summary["objects"] <= report["gt_objects"] + 1
+
+
+def test_association_report_counts_splits_and_merges():
+    report = AssociationReport()
+    gt = np.array([1, 1, 1, 1, 2, 2, 2, 2, 3, 3])
+    pred = np.array([5, 5, 6, 6, 7, 7, 7, 7, 7, -1])  # 1 split in two; 2 and 3 merged into 7
+    report.update(gt, pred)
+    s = report.summary()
+    assert s["splits"] == 1 and s["merges"] == 1 and s["map_objects"] == 3
+    assert s["pixel_accuracy"] == pytest.approx(8 / 9) and s["unassigned"] == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="shapes differ"):
+        report.update(gt, pred[:3])
 
 
 def test_association_unit_cases():
     from vmap_slam.association import Detection, Track, associate, detections
+    from vmap_slam.bounds import Box3D
 
     inst = np.array([[1, 1, 0], [2, 2, -1]])
     sem = np.array([[5, 5, 40], [6, 6, 0]])
@@ -117,12 +252,19 @@ def test_association_unit_cases():
     assert [(d.frame_id, d.class_id) for d in dets] == [(1, 5), (2, 6)]
     assert detections(inst, sem, world, np.zeros((2, 3), bool)) == []  # no valid depth: nothing
     assert detections(np.full((2, 3), -1), sem, world, valid) == []  # only unknown pixels
-    track = Track(9, 5, np.zeros(3), np.ones(3))
+    track = Track(9, 5, Box3D(np.eye(3), np.full(3, 0.5), np.full(3, 0.5)))
     # two detections of the same class compete for one object: the better one wins
     a = Detection(1, 5, np.full((10, 3), 0.5))
     b = Detection(2, 5, np.vstack([np.full((6, 3), 0.5), np.full((4, 3), 3.0)]))
     assert associate([a, b], [track]) == {1: 9, 2: None}
     assert associate([b], [track], threshold=0.7) == {2: None}
+    # an oriented box: points along its long diagonal axis are inside, the AABB corner is not
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    long = Track(4, 5, Box3D(rot, np.zeros(3), np.array([1.0, 0.05, 0.05])))
+    diag = Detection(1, 5, np.array([[0.5, 0.5, 0.0], [-0.6, -0.6, 0.0]]))
+    corner = Detection(2, 5, np.array([[0.6, -0.6, 0.0]]))
+    assert associate([diag, corner], [long], margin=0.0) == {1: 4, 2: None}
 
 
 def test_imap_mode_and_freezing(tiny):
@@ -144,13 +286,63 @@ def test_imap_mode_and_freezing(tiny):
         Mapper(VMapConfig(mode="nerf"))
 
 
+def test_edge_cases_no_depth_no_objects_only_unknown(tiny):
+    reader = ReplicaReader(tiny)
+    frame = reader[3]
+    obj = int(frame.instance.max())
+    mapper = Mapper(VMapConfig(iters_per_frame=1, background_rays=64, object_rays=16))
+    # a frame whose depth is all invalid: no object, no background points, nothing to train
+    blind = dataclasses.replace(frame, depth=np.zeros_like(frame.depth))
+    row = mapper.add_frame(blind)
+    assert not mapper.objects and not len(mapper.background.bounds) and np.isnan(row["loss"])
+    # a mask with only unknown pixels
+    unknown = dataclasses.replace(frame, instance=np.full_like(frame.instance, -1))
+    mapper.add_frame(unknown)
+    assert not mapper.objects and not len(mapper.background.bounds)
+    # an object with no valid depth: seen in the mask, but it gets no slot
+    depth = frame.depth.copy()
+    depth[frame.instance == obj] = 0
+    mapper.add_frame(dataclasses.replace(frame, depth=depth))
+    assert obj not in mapper.objects and mapper.objects_bank.num_live == len(mapper.objects)
+    # a frame with no objects at all: the background alone trains
+    before = mapper.background_bank.params.clone()
+    row = mapper.add_frame(dataclasses.replace(frame, instance=np.zeros_like(frame.instance)))
+    assert np.isfinite(row["loss"])
+    after = mapper.background_bank.params
+    assert any(not torch.equal(before[k], after[k]) for k in before.keys(True, True))
+    # and then the object appears with depth
+    mapper.add_frame(frame)
+    assert obj in mapper.objects
+    # frames of another size are refused with the frame named
+    small = reader.camera.scaled(0.5)
+    odd = dataclasses.replace(
+        frame,
+        rgb=frame.rgb[::2, ::2].copy(),
+        depth=frame.depth[::2, ::2].copy(),
+        instance=frame.instance[::2, ::2].copy(),
+        semantic=frame.semantic[::2, ::2].copy(),
+        camera=small,
+    )
+    with pytest.raises(ValueError, match="image size"):
+        mapper.add_frame(odd)
+
+
 def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
-    import torch
-
-    import vmap_slam.__main__ as cli
-
-    monkeypatch.setattr(cli, "generate", lambda preset, seed: tiny)
-    common = ["--frames", "8", "--iters", "3", "--checkpoint-every", "4"]
+    monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
+    common = [
+        "run",
+        "--data.preset",
+        "tiny",
+        "--data.frames",
+        "8",
+        "--iters-per-frame",
+        "3",
+        "--checkpoint-every",
+        "4",
+        "--views",
+        "1",
+        "--no-progress",
+    ]
     full = main([*common, "--out", str(tmp_path / "full")])
     # an interrupted run: stop after 4 frames (its checkpoint is the 4-frame one), then resume
     part = tmp_path / "part"
@@ -165,20 +357,22 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         main([*common, "--out", str(part)])
     monkeypatch.setattr(cli.Mapper, "add_frame", original)
-    resumed = main(["--resume", str(part)])
+    resumed = main(["run", "--resume", str(part), "--no-progress"])
     assert resumed["steps"] == full["steps"] == 24
-    a = cli.bf.load_state(tmp_path / "full" / "checkpoint.pt")["mapper"]["objects_bank"]["params"]
-    b = cli.bf.load_state(part / "checkpoint.pt")["mapper"]["objects_bank"]["params"]
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    a = cli.bf.load_state(tmp_path / "full" / "checkpoint.pt")["mapper"]
+    b = cli.bf.load_state(part / "checkpoint.pt")["mapper"]
+    pa, pb = a["objects_bank"]["params"], b["objects_bank"]["params"]
+    assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
+    qa, qb = a["background_bank"]["params"], b["background_bank"]["params"]
+    assert all(torch.equal(qa[k], qb[k]) for k in qa)
     assert resumed["object_accuracy"] == full["object_accuracy"]
+    assert [r["loss"] for r in a["frame_log"]] == [r["loss"] for r in b["frame_log"]]
 
 
-def test_rendered_view_matches_the_scene(tiny):
-    reader = ReplicaReader(tiny)
-    mapper = Mapper(VMapConfig(iters_per_frame=10))
-    for i in range(12):
-        mapper.add_frame(reader[i])
-    frame = reader[6]
+def test_rendered_view_matches_the_scene(tiny_run):
+    out, _ = tiny_run
+    mapper, run = cli.load_run(out, torch.device("cpu"))
+    frame = ReplicaReader(run["root"])[6]
     view = mapper.render_view(frame.pose, frame.camera)
     assert view["rgb"].shape == frame.rgb.shape and view["instance"].shape == frame.instance.shape
     valid = frame.depth > 0
@@ -195,23 +389,49 @@ def test_cli_reads_other_formats_with_external_poses(tiny, tmp_path):
     write_tum_trajectory(tmp_path / "orb.txt", np.arange(len(reader), dtype=float), reader.poses)
     summary = main(
         [
+            "run",
             "--data",
-            str(tiny),
-            "--format",
             "replica",
-            "--poses",
+            "--data.path",
+            str(tiny),
+            "--data.poses",
             str(tmp_path / "orb.txt"),
-            "--frames",
+            "--data.frames",
             "4",
-            "--iters",
+            "--iters-per-frame",
             "2",
             "--views",
             "1",
             "--out",
             str(tmp_path / "run"),
+            "--no-progress",
         ]
     )
     assert summary["frames"] == 4 and summary["objects"] >= 1
     assert "object_accuracy" not in summary  # real data: no exact ground truth to score against
+    with pytest.raises(SystemExit):  # not a format
+        main(["run", "--data", "kitti", "--data.path", str(tiny), "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit):  # a recorded format needs a path
+        main(["run", "--data", "scannet", "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit):
-        main(["--data", str(tiny), "--format", "kitti", "--out", str(tmp_path / "x")])
+        main(
+            [
+                "run",
+                "--device",
+                "cuda:7" if torch.cuda.is_available() else "cuda",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_mapper_on_cuda_matches_shapes(tiny):
+    reader = ReplicaReader(tiny)
+    mapper = Mapper(VMapConfig(iters_per_frame=2), device="cuda")
+    for i in range(3):
+        row = mapper.add_frame(reader[i])
+    assert np.isfinite(row["loss"])
+    view = mapper.render_view(reader[1].pose, reader.camera)
+    assert view["depth"].shape == reader[1].depth.shape

@@ -2,7 +2,7 @@
 
 The paper's two criteria: a detection continues a map object when (i) their semantic classes agree
 and (ii) they are spatially consistent — here, when most of the detection's 3-D points fall inside the
-object's (slightly enlarged) 3-D box. Otherwise the detection starts a new object. Each map object
+object's (slightly enlarged, possibly oriented) 3-D box. Otherwise the detection starts a new object. Each map object
 takes at most one detection per frame (greedy by score).
 """
 
@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from .bounds import Box3D
 
 
 @dataclass
@@ -28,8 +30,7 @@ class Track:
 
     object_id: int
     class_id: int
-    lo: np.ndarray
-    hi: np.ndarray
+    box: Box3D
 
 
 def detections(
@@ -63,7 +64,7 @@ def associate(
 
     Example:
         >>> pts = np.random.default_rng(0).uniform(0, 1, (100, 3))
-        >>> track = Track(7, class_id=3, lo=np.zeros(3), hi=np.ones(3))
+        >>> track = Track(7, class_id=3, box=Box3D(np.eye(3), np.full(3, 0.5), np.full(3, 0.5)))
         >>> associate([Detection(1, 3, pts), Detection(2, 5, pts)], [track])
         {1: 7, 2: None}
     """
@@ -72,8 +73,7 @@ def associate(
         for t_idx, track in enumerate(tracks):
             if det.class_id != track.class_id:
                 continue
-            inside = ((det.points >= track.lo - margin) & (det.points <= track.hi + margin)).all(1)
-            score = float(inside.mean())
+            score = float(track.box.contains(det.points, margin).mean())
             if score > threshold:
                 pairs.append((score, d_idx, t_idx))
     matches: dict[int, int | None] = {det.frame_id: None for det in dets}
@@ -85,3 +85,65 @@ def associate(
         used_t.add(t_idx)
         matches[dets[d_idx].frame_id] = tracks[t_idx].object_id
     return matches
+
+
+class AssociationReport:
+    """How well predicted map ids follow ground-truth instances, accumulated pixel by pixel.
+
+    Every map object stands for the ground-truth object it covers most. Summary:
+
+    - ``pixel_accuracy``: of the ground-truth object pixels given a map id, the fraction whose map
+      object stands for their own ground-truth object;
+    - ``unassigned``: fraction of ground-truth object pixels given no map object;
+    - ``splits``: map objects beyond one per ground-truth object (an object mapped twice);
+    - ``merges``: map objects of which at least ``merge_share`` of the pixels belong to a second
+      ground-truth object (two objects mapped as one).
+
+    Example:
+        >>> report = AssociationReport()
+        >>> report.update(np.array([1, 1, 2, 2, 0]), np.array([5, 5, 6, 7, 0]))
+        >>> s = report.summary()
+        >>> s["pixel_accuracy"], s["splits"], s["merges"], s["map_objects"]
+        (1.0, 1, 0, 3)
+    """
+
+    def __init__(self, merge_share: float = 0.1) -> None:
+        self.merge_share = merge_share
+        self.pairs: dict[tuple[int, int], int] = {}
+        self.gt_pixels = 0
+        self.unassigned_pixels = 0
+
+    def update(self, gt: np.ndarray, predicted: np.ndarray) -> None:
+        """Add one frame: ``gt`` and ``predicted`` instance images of one shape (ids > 0 objects)."""
+        if gt.shape != predicted.shape:
+            raise ValueError(f"gt {gt.shape} and predicted {predicted.shape} shapes differ")
+        obj = gt > 0
+        self.gt_pixels += int(obj.sum())
+        self.unassigned_pixels += int((obj & (predicted <= 0)).sum())
+        sel = obj & (predicted > 0)
+        pairs, counts = np.unique(
+            np.stack([gt[sel], predicted[sel]]).astype(np.int64), axis=1, return_counts=True
+        )
+        for (g, m), n in zip(pairs.T.tolist(), counts.tolist()):
+            self.pairs[(g, m)] = self.pairs.get((g, m), 0) + n
+
+    def summary(self) -> dict:
+        per_map: dict[int, dict[int, int]] = {}
+        for (g, m), n in self.pairs.items():
+            per_map.setdefault(m, {})[g] = n
+        stands_for = {m: max(c, key=c.get) for m, c in per_map.items()}
+        assigned = sum(self.pairs.values())
+        correct = sum(c[stands_for[m]] for m, c in per_map.items())
+        merges = sum(
+            1
+            for c in per_map.values()
+            if len(c) > 1 and sorted(c.values())[-2] >= self.merge_share * sum(c.values())
+        )
+        return {
+            "pixel_accuracy": correct / assigned if assigned else 0.0,
+            "unassigned": self.unassigned_pixels / self.gt_pixels if self.gt_pixels else 0.0,
+            "splits": len(stands_for) - len(set(stands_for.values())),
+            "merges": merges,
+            "map_objects": len(per_map),
+            "gt_objects": len({g for g, _ in self.pairs}),
+        }

@@ -3,56 +3,65 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
 class VMapConfig:
     """Every setting of the mapping loop; defaults from the paper / vMAP's released Replica config."""
 
-    # models
-    mode: str = (
-        "vmap"  #: "vmap": one model per object + background; "imap": the whole scene as one model
-    )
-    imap_hidden: int = (
-        256  #: hidden width of the single scene model in iMAP mode (the paper's iMAP*)
-    )
-    object_hidden: int = 32  #: hidden width of every object MLP (paper: 32)
-    background_hidden: int = 128  #: hidden width of the background MLP (paper: 128)
-    num_layers: int = 4  #: MLP depth (paper: 4)
-    occupancy_scale: float = 10.0  #: o = sigmoid(10 · logit)
-    # normalisation: coordinates are divided by the box half-size × this margin
-    box_margin: float = 1.1
-    # sampling
-    object_rays: int = 120  #: rays per object per step (paper: 120)
-    background_rays: int = 1200  #: background rays per step (paper: 1200)
-    object_stratified: int = 1  #: camera→surface samples per object ray (released config: 1)
-    background_stratified: int = 5  #: … per background ray (released config: 5)
-    surface_samples: int = 9  #: samples near the surface (released config: 9)
-    surface_eps: float = 0.1  #: surface samples: std eps/3, clipped to ±eps (metres)
-    other_eps: float = 0.05  #: how far behind another object's surface its rays are sampled
-    bbox_scale: float = 0.2  #: 2-D boxes are enlarged by 20% for pixel sampling
-    min_box_pixels: int = 10  #: objects whose 2-D box is at most this wide are skipped in a frame
-    min_depth: float = 0.0  #: depth at or below is invalid
-    max_depth: float = 8.0  #: the far bound of rays with invalid depth
-    # association
-    association: str = (
-        "gt"  #: "gt": dataset ids as they are; "predicted": per-frame ids, associated
-    )
-    association_threshold: float = 0.5  #: fraction of a detection's points inside an object's box
-    # bounds
-    voxel_size: float = 0.01  #: point-cloud downsampling voxel (metres)
-    min_extent: float = 0.1  #: each box extent is at least 10 cm
-    # keyframes and training
-    object_keyframe_every: int = 25
-    background_keyframe_every: int = 50
-    keyframe_buffer: int = 20
-    window: int = 5  #: frames sampled per object step (its keyframes + the live frame)
-    iters_per_frame: int = 20
-    freeze_after: int | None = None  #: freeze objects unseen for this many frames (None: never)
-    lr: float = 1e-3
-    weight_decay: float = 0.013
-    colour_weight: float = 5.0  #: λ1
-    occupancy_weight: float = 10.0  #: λ2
-    # outputs
-    mesh_voxel: float = 0.02
-    seed: int = 0
+    mode: Literal["vmap", "imap"] = "vmap"
+    """vmap: a model per object + the background; imap: one model for the whole scene (iMAP*)."""
+    imap_hidden: int = 256  # hidden width of the single scene model in iMAP mode
+    object_hidden: int = 32  # hidden width of every object MLP (paper: 32)
+    background_hidden: int = 128  # hidden width of the background MLP (paper: 128)
+    num_layers: int = 4  # MLP depth (paper: 4)
+    occupancy_scale: float = 10.0  # occupancy = sigmoid(scale · logit) (paper: 10)
+    box_margin: float = 1.1  # coordinates are divided by the box's largest half extent × this
+    object_rays: int = 120  # rays per object per step (paper: 120)
+    background_rays: int = 1200  # background rays per step (paper: 1200)
+    object_stratified: int = 1  # camera→surface samples per object ray (released config: 1)
+    background_stratified: int = 5  # camera→surface samples per background ray (released config: 5)
+    surface_samples: int = 9  # samples near the surface per ray (released config: 9)
+    surface_eps: float = 0.1  # surface samples: std eps/3, clipped to ±eps (metres)
+    other_eps: float = 0.05  # how far behind another object's surface its rays are sampled (m)
+    bbox_scale: float = 0.2  # 2-D boxes are enlarged by 20% for pixel sampling
+    min_box_pixels: int = 10  # objects whose 2-D box is at most this wide are skipped in a frame
+    min_depth: float = 0.0  # depth at or below this is invalid
+    max_depth: float = 8.0  # the far bound of rays with invalid depth (m)
+    association: Literal["gt", "predicted"] = "gt"
+    """gt: dataset ids used as they are; predicted: per-frame ids, associated to map objects."""
+    association_threshold: float = 0.5  # fraction of a detection's points inside an object's box
+    voxel_size: float = 0.01  # point-cloud downsampling voxel (m)
+    min_extent: float = 0.1  # each box extent is at least this (paper: 10 cm)
+    box: Literal["obb", "aabb"] = "obb"  # object boxes: oriented (principal axes) or axis-aligned
+    background_box: Literal["obb", "aabb"] = "aabb"  # the background's (room's) box
+    box_hysteresis: float = 0.1  # keep an OBB's rotation unless a refit is this much smaller
+    min_points: int = 4  # valid depth pixels an instance needs to start or grow an object
+    object_keyframe_every: int = 25  # frames between an object's keyframes (paper: 25)
+    background_keyframe_every: int = 50  # frames between the background's keyframes (paper: 50)
+    keyframe_buffer: int = 20  # keyframes kept per object, pruned at random but the latest two
+    window: int = 5  # frames sampled per object step: its latest keyframes + the live frame
+    iters_per_frame: int = 20  # vectorised training steps per incoming frame
+    freeze_after: int | None = None  # freeze objects unseen for this many frames (None: never)
+    lr: float = 1e-3  # AdamW learning rate (released config: 1e-3)
+    weight_decay: float = 0.013  # AdamW weight decay (released config: 0.013)
+    colour_weight: float = 5.0  # λ1: weight of the colour loss
+    occupancy_weight: float = 10.0  # λ2: weight of the occupancy loss
+    mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)
+    seed: int = 0  # seeds model initialisation and all sampling
+
+    def __post_init__(self) -> None:
+        for name, allowed in (
+            ("mode", ("vmap", "imap")),
+            ("association", ("gt", "predicted")),
+            ("box", ("obb", "aabb")),
+            ("background_box", ("obb", "aabb")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("object_rays", "background_rays", "window", "keyframe_buffer", "num_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.keyframe_buffer < 2:
+            raise ValueError(f"keyframe_buffer must be >= 2, got {self.keyframe_buffer}")

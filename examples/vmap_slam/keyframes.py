@@ -1,0 +1,316 @@
+"""Keyframes: one shared store of frames, per-object keyframe lists, and batched pixel sampling.
+
+vMAP keeps, per object, a buffer of keyframes (a new one every 25 frames for objects, 50 for the
+background; 20 at most, pruned at random but never the latest two) and trains every object on
+pixels of its keyframes plus the live frame. vMAP's released code copies the images into every
+object's buffer; here each frame is stored **once**, in preallocated tensors on the mapping device,
+and kept exactly while some keyframe list (or the live slot) refers to it, so memory is
+O(frames kept), independent of the number of objects.
+
+:meth:`KeyframeStore.sample` draws the rays of all objects of a step at once: a table of (object,
+frame, 2-D box) built from cached per-frame boxes, one random draw for every pixel of every object,
+and one gather from the stacked images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from batchfield.losses import OTHER, THIS, UNKNOWN
+
+from .data.frames import Frame
+
+Box2D = tuple[int, int, int, int]  #: ``(y0, y1, x0, x1)``, end-exclusive
+
+
+def frame_boxes(instance: np.ndarray, scale: float = 0.2, min_pixels: int = 10) -> dict[int, Box2D]:
+    """Every instance's (> 0) 2-D box enlarged by ``scale`` (20%: 10% on each side), clipped to the
+    image, in one pass; instances whose box is at most ``min_pixels`` wide are left out.
+
+    Example:
+        >>> inst = np.zeros((40, 40), np.int32)
+        >>> inst[10:30, 20:40] = 3
+        >>> inst[0, 0] = 4  # one pixel: too small
+        >>> frame_boxes(inst)
+        {3: (8, 32, 18, 40)}
+    """
+    H, W = instance.shape
+    ys, xs = np.nonzero(instance > 0)
+    ids = instance[ys, xs]
+    out = {}
+    for i in np.unique(ids):
+        sel = ids == i
+        y0, y1, x0, x1 = ys[sel].min(), ys[sel].max() + 1, xs[sel].min(), xs[sel].max() + 1
+        if max(y1 - y0, x1 - x0) <= min_pixels:
+            continue
+        dy, dx = int((y1 - y0) * scale / 2), int((x1 - x0) * scale / 2)
+        out[int(i)] = (
+            int(max(0, y0 - dy)),
+            int(min(H, y1 + dy)),
+            int(max(0, x0 - dx)),
+            int(min(W, x1 + dx)),
+        )
+    return out
+
+
+def prune(keyframes: list[int], size: int, rng: torch.Generator) -> None:
+    """Keep at most ``size`` keyframes: drop random ones, never the latest two (in place)."""
+    if size < 2:
+        raise ValueError(f"keyframe buffer must hold at least 2 frames, got {size}")
+    while len(keyframes) > size:
+        k = int(torch.randint(0, len(keyframes) - 2, (1,), generator=rng))
+        del keyframes[k]
+
+
+class KeyframeStore:
+    """Frames kept for training, each stored once, and every owner's keyframe list.
+
+    Owners are object ids (> 0) and the background (0). Frames are numbered in arrival order.
+
+    Args:
+        buffer: keyframes per owner (paper / released config: 20).
+        device: where the images live (and rays are drawn).
+        box_scale, min_box_pixels: see :func:`frame_boxes`.
+
+    Example:
+        >>> from batchfield.rays import PinholeCamera
+        >>> cam = PinholeCamera(fx=20.0, fy=20.0, cx=15.5, cy=11.5, width=32, height=24)
+        >>> inst = np.zeros((24, 32), np.int32); inst[4:20, 8:24] = 1
+        >>> f = Frame(np.zeros((24, 32, 3), np.uint8), np.ones((24, 32), np.float32), inst,
+        ...           np.zeros((24, 32), np.int32), np.eye(4), cam, 0, 0.0)
+        >>> store = KeyframeStore(buffer=4)
+        >>> k = store.insert(f)
+        >>> store.add_keyframe(1, k, every=25), store.add_keyframe(1, k, every=25)
+        (True, False)
+        >>> rays = store.sample([1], [[k]], 8, torch.Generator().manual_seed(0))
+        >>> rays["dirs"].shape, rays["state"].shape, bool(rays["kept"][0])
+        (torch.Size([1, 8, 3]), torch.Size([1, 8]), True)
+    """
+
+    def __init__(
+        self,
+        buffer: int = 20,
+        device: str | torch.device = "cpu",
+        box_scale: float = 0.2,
+        min_box_pixels: int = 10,
+        rng: torch.Generator | None = None,
+    ) -> None:
+        if buffer < 2:
+            raise ValueError(f"keyframe buffer must hold at least 2 frames, got {buffer}")
+        self.buffer, self.device = buffer, torch.device(device)
+        self.box_scale, self.min_box_pixels = box_scale, min_box_pixels
+        self.rng = rng if rng is not None else torch.Generator().manual_seed(0)
+        self.keyframes: dict[int, list[int]] = {}
+        self.live = -1
+        self.count = 0
+        self.frames: dict[int, Frame] = {}  #: frame number → the frame (host copy, for outputs)
+        self.rows: dict[int, int] = {}  #: frame number → row in the image tensors
+        self.boxes: dict[int, dict[int, Box2D]] = {}  #: frame number → instance → 2-D box
+        self._free: list[int] = []
+        self._shape: tuple[int, int] | None = None
+        self.rgb = self.depth = self.instance = self.pose = self.intrinsics = None
+
+    # ------------------------------------------------------------------ storage
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __contains__(self, k: int) -> bool:
+        return k in self.rows
+
+    @property
+    def capacity(self) -> int:
+        return 0 if self.depth is None else len(self.depth)
+
+    def _allocate(self, capacity: int, H: int, W: int) -> None:
+        dev = self.device
+
+        def grow(old: Tensor | None, *shape: int, dtype: torch.dtype) -> Tensor:
+            new = torch.zeros(capacity, *shape, dtype=dtype, device=dev)
+            if old is not None:
+                new[: len(old)] = old
+            return new
+
+        self.rgb = grow(self.rgb, H, W, 3, dtype=torch.uint8)
+        self.depth = grow(self.depth, H, W, dtype=torch.float32)
+        self.instance = grow(self.instance, H, W, dtype=torch.int32)
+        self.pose = grow(self.pose, 4, 4, dtype=torch.float32)
+        self.intrinsics = grow(self.intrinsics, 4, dtype=torch.float32)
+
+    def insert(self, frame: Frame) -> int:
+        """Store ``frame`` as the live frame; returns its number. All frames must share a size."""
+        H, W = frame.depth.shape
+        if self._shape is None:
+            self._shape = (H, W)
+        elif self._shape != (H, W):
+            raise ValueError(
+                f"frame {frame.index}: image size {W}x{H} differs from the sequence's "
+                f"{self._shape[1]}x{self._shape[0]}"
+            )
+        if not self._free:
+            old = self.capacity
+            self._allocate(max(8, 2 * old), H, W)
+            self._free = list(range(self.capacity - 1, old - 1, -1))
+        row = self._free.pop()
+        k = self.count
+        self.count += 1
+        cam = frame.camera
+        self.rgb[row] = torch.tensor(frame.rgb, device=self.device)
+        self.depth[row] = torch.from_numpy(frame.depth.astype(np.float32)).to(self.device)
+        self.instance[row] = torch.from_numpy(frame.instance.astype(np.int32)).to(self.device)
+        self.pose[row] = torch.from_numpy(frame.pose.astype(np.float32)).to(self.device)
+        self.intrinsics[row] = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], device=self.device)
+        self.rows[k], self.frames[k] = row, frame
+        self.boxes[k] = frame_boxes(frame.instance, self.box_scale, self.min_box_pixels)
+        self.live = k
+        return k
+
+    def add_keyframe(self, owner: int, k: int, every: int) -> bool:
+        """Make frame ``k`` a keyframe of ``owner`` if it has none yet or its last one is at least
+        ``every`` frames old; prunes the owner's list to the buffer size. Returns whether added."""
+        if k not in self.rows:
+            raise KeyError(f"frame {k} is not in the store")
+        kfs = self.keyframes.setdefault(owner, [])
+        if kfs and k - kfs[-1] < every:
+            return False
+        kfs.append(k)
+        prune(kfs, self.buffer, self.rng)
+        return True
+
+    def release(self) -> list[int]:
+        """Drop frames no keyframe list and not the live slot refers to; returns their numbers."""
+        referenced = {self.live}.union(*self.keyframes.values())
+        gone = [k for k in self.rows if k not in referenced]
+        for k in gone:
+            self._free.append(self.rows.pop(k))
+            del self.frames[k], self.boxes[k]
+        return gone
+
+    def window(self, owner: int, size: int) -> list[int]:
+        """The owner's latest ``size − 1`` keyframes and the live frame (no repeats)."""
+        kfs = self.keyframes.get(owner, [])
+        recent = kfs[-(size - 1) :] if size > 1 else []
+        return list(dict.fromkeys([*recent, self.live]))
+
+    # ------------------------------------------------------------------ sampling
+    def sample(
+        self,
+        owners: list[int],
+        windows: list[list[int]],
+        n: int,
+        generator: torch.Generator,
+        whole_image: bool = False,
+    ) -> dict[str, Tensor]:
+        """``n`` rays for each owner, spread evenly over the frames of its window, uniformly inside
+        its enlarged 2-D box there (or the whole image when ``whole_image``).
+
+        Frames in which the owner has no box are skipped; an owner with none in its whole window
+        gets ``kept = False`` (its rows are filled but must not be trained on).
+
+        Returns:
+            ``origins, dirs [K, n, 3]`` (world; ``dirs`` have unit z in the camera, so ray
+            parameters are z-depths), ``depth [K, n]``, ``rgb [K, n, 3]`` in [0, 1], ``state [K, n]``
+            (THIS where the pixel's instance is the owner, UNKNOWN where it is unknown, OTHER
+            elsewhere), ``kept bool [K]``.
+        """
+        if len(owners) != len(windows):
+            raise ValueError(f"{len(owners)} owners but {len(windows)} windows")
+        H, W = self._shape
+        K, F = len(owners), max((len(w) for w in windows), default=1)
+        table = np.zeros((K, F, 5), np.int64)  # row, y0, y1, x0, x1
+        used = np.zeros(K, np.int64)
+        for i, (owner, frames) in enumerate(zip(owners, windows)):
+            for k in frames:
+                box = (0, H, 0, W) if whole_image else self.boxes[k].get(owner)
+                if box is not None:
+                    table[i, used[i]] = (self.rows[k], *box)
+                    used[i] += 1
+        dev = self.device
+        table_t = torch.from_numpy(table).to(dev)
+        used_t = torch.from_numpy(used).to(dev)
+        # ray j of an owner with m frames goes to frame ⌊j·m/n⌋: counts differ by at most one
+        slot = (torch.arange(n, device=dev).unsqueeze(0) * used_t.unsqueeze(1)) // n  # [K, n]
+        pick = table_t.gather(1, slot.unsqueeze(-1).expand(K, n, 5))
+        row, y0, y1, x0, x1 = pick.unbind(-1)
+        r = torch.rand(K, n, 2, generator=generator, device=dev)
+        v = torch.minimum(y0 + (r[..., 0] * (y1 - y0)).long(), (y1 - 1).clamp_min(0))
+        u = torch.minimum(x0 + (r[..., 1] * (x1 - x0)).long(), (x1 - 1).clamp_min(0))
+        flat = (row * H + v) * W + u
+        intr = self.intrinsics[row]  # [K, n, 4]
+        d_cam = torch.stack(
+            [
+                (u - intr[..., 2]) / intr[..., 0],
+                (v - intr[..., 3]) / intr[..., 1],
+                torch.ones_like(intr[..., 0]),
+            ],
+            -1,
+        )
+        pose = self.pose[row]  # [K, n, 4, 4]
+        dirs = (pose[..., :3, :3] @ d_cam.unsqueeze(-1)).squeeze(-1)
+        inst = self.instance.view(-1)[flat].long()
+        target = torch.tensor(owners, device=dev).unsqueeze(1)
+        state = torch.where(
+            inst == target,
+            THIS,
+            torch.where(inst < 0, UNKNOWN, OTHER),
+        )
+        return {
+            "origins": pose[..., :3, 3].contiguous(),
+            "dirs": dirs,
+            "depth": self.depth.view(-1)[flat],
+            "rgb": self.rgb.view(-1, 3)[flat].float() / 255,
+            "state": state,
+            "kept": used_t > 0,
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Numbers, lists, boxes and the host frames (tensors and plain values only)."""
+        return {
+            "count": self.count,
+            "live": self.live,
+            "keyframes": {str(o): list(v) for o, v in self.keyframes.items()},
+            "frames": {str(k): _frame_state(f) for k, f in self.frames.items()},
+            "rng": self.rng.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` (the image tensors are rebuilt from the frames)."""
+        self.__init__(self.buffer, self.device, self.box_scale, self.min_box_pixels, self.rng)
+        for k, f in sorted(state["frames"].items(), key=lambda kv: int(kv[0])):
+            self.count = int(k)
+            self.insert(_frame_from_state(f))
+        self.count, self.live = state["count"], state["live"]
+        self.keyframes = {int(o): list(v) for o, v in state["keyframes"].items()}
+        self.rng.set_state(state["rng"])
+
+
+def _frame_state(f: Frame) -> dict:
+    import dataclasses
+
+    return {
+        "rgb": torch.from_numpy(f.rgb.copy()),
+        "depth": torch.from_numpy(f.depth.copy()),
+        "instance": torch.from_numpy(f.instance.copy()),
+        "semantic": torch.from_numpy(f.semantic.copy()),
+        "pose": torch.from_numpy(f.pose.copy()),
+        "index": f.index,
+        "timestamp": f.timestamp,
+        "camera": dataclasses.asdict(f.camera),
+    }
+
+
+def _frame_from_state(f: dict) -> Frame:
+    from batchfield.rays import PinholeCamera
+
+    return Frame(
+        f["rgb"].numpy(),
+        f["depth"].numpy(),
+        f["instance"].numpy(),
+        f["semantic"].numpy(),
+        f["pose"].numpy(),
+        PinholeCamera(**f["camera"]),
+        f["index"],
+        f["timestamp"],
+    )
