@@ -16,7 +16,7 @@ pytest.importorskip("skimage")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
-from vmap_slam.data import PrefetchLoader, ReplicaReader, generate
+from vmap_slam.data import PRESETS, PrefetchLoader, ReplicaReader, generate
 from vmap_slam.data.frames import Frame
 from vmap_slam.data.replica import write_replica_frame
 from vmap_slam.data.synthetic import load_scene, scene_room_sdf
@@ -226,3 +226,14 @@ def test_capsule_parts_render_exactly():
     t = part.intersect(o, d)
     assert torch.isfinite(t[0]) and not torch.isfinite(t[1])
     assert part.sdf(o[:1] + t[:1, None] * d[:1]).abs().item() < 1e-6
+
+
+def test_generator_writes_held_out_views(tiny):
+    novel = ReplicaReader(tiny / "novel")
+    mapped = ReplicaReader(tiny)
+    assert len(novel) == PRESETS["tiny"].novel_views and novel.camera == mapped.camera
+    # a second trajectory: no held-out camera sits where a mapped one did
+    gaps = np.linalg.norm(novel.poses[:, None, :3, 3] - mapped.poses[None, :, :3, 3], axis=-1)
+    assert gaps.min() > 0.1
+    frame = novel[0]
+    assert (frame.depth > 0).mean() > 0.9 and frame.rgb.std() > 5

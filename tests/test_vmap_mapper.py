@@ -435,3 +435,66 @@ def test_mapper_on_cuda_matches_shapes(tiny):
     assert np.isfinite(row["loss"])
     view = mapper.render_view(reader[1].pose, reader.camera)
     assert view["depth"].shape == reader[1].depth.shape
+
+
+def test_eval_subcommand_scores_the_run(tiny_run, tmp_path):
+    out, summary = tiny_run
+    result = main(["eval", str(out), "--scene-samples", "20000", "--out", str(tmp_path)])
+    assert json.loads((tmp_path / "eval.json").read_text())["object_mean"] == result["object_mean"]
+    assert "| run" in (tmp_path / "eval.md").read_text()
+    # the same object-level numbers the run reported (same meshes, same samples)
+    assert result["object_mean"]["completion"] == pytest.approx(summary["object_completion"])
+    assert result["scene"]["completion_ratio_5cm"] > 0.3
+    views = result["novel_views"]  # the held-out second trajectory, rendered from the checkpoint
+    assert len(views["views"]) == 8
+    assert views["mean"]["depth_l1"] < 0.15 and views["mean"]["psnr"] > 12
+    with pytest.raises(SystemExit):
+        main(["eval", str(tmp_path)])  # not a run folder and no --gt
+
+
+def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
+    try:
+        import open3d  # noqa: F401
+
+        methods = ["vmap", "imap", "tsdf"]
+    except ImportError:
+        methods = ["vmap", "imap"]  # TSDF-Fusion needs the optional Open3D
+    result = main(
+        [
+            "compare",
+            "--data.preset",
+            "tiny",
+            "--data.frames",
+            "6",
+            "--iters-per-frame",
+            "3",
+            "--methods",
+            *methods,
+            "--scene-samples",
+            "20000",
+            "--object-samples",
+            "2000",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
+    assert list(result["methods"]) == methods and result["frames"] == 6
+    table = (tmp_path / "compare.md").read_text()
+    assert all(f"| {m} |" in table for m in methods) and "vMAP (paper, Replica)" in table
+    for m in methods:
+        assert result["methods"][m]["scene"]["completion_ratio_5cm"] > 0.02, m  # 6 frames: a corner
+    assert result["novel_views"]["vmap"]["mean"]["psnr"] > 5
+    assert json.loads((tmp_path / "compare.json").read_text())["frames"] == 6
+    # the results report: tables and pictures from this folder
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import results_report
+
+    doc = results_report.main(
+        [str(tmp_path), "--out", str(tmp_path / "docs" / "results.md"), "--objects", "2"]
+    )
+    text = doc.read_text()
+    assert "| vMAP |" in text and "vMAP (paper, Replica)" in text and "What the numbers say" in text
+    for name in ("meshes.png", "errors.png", "novel_view.png"):
+        assert (tmp_path / "docs" / "images" / "results" / name).stat().st_size > 1000, name

@@ -27,6 +27,7 @@ import torch
 import tyro
 
 import batchfield as bf
+from batchfield.mesh import Mesh as BfMesh
 
 from .association import AssociationReport
 from .config import VMapConfig
@@ -41,7 +42,14 @@ from .data import (
     TumReader,
     generate,
 )
-from .data.synthetic import load_scene
+from .evaluate import (
+    evaluate,
+    format_table,
+    format_view_table,
+    load_ground_truth,
+    load_reconstruction,
+    novel_view_metrics,
+)
 from .mapper import Mapper, Recompose
 
 log = logging.getLogger("vmap_slam")
@@ -136,10 +144,54 @@ class Render:
     log_level: LogLevel = "info"
 
 
+@dataclass
+class Eval:
+    """Accuracy, completion and completion ratio (scene and object level) of a run's meshes or any
+    folder of meshes against ground truth (vMAP / iMAP / NICE-SLAM convention)."""
+
+    meshes: tyro.conf.Positional[Path]
+    """a run folder or a folder of PLY meshes (object_<id>.ply are used per object)."""
+    gt: Path | None = None
+    """the ground-truth folder (synthetic scene or Replica); default: the run's synthetic scene."""
+    scene_samples: int = 200_000
+    object_samples: int = 10_000
+    seed: int = 0
+    novel: bool = True
+    """also render held-out views (the synthetic scene's novel/ folder) from a run's checkpoint and
+    report depth L1, PSNR and SSIM."""
+    out: Path | None = None
+    """where to write eval.json and eval.md (default: the meshes folder)."""
+    log_level: LogLevel = "info"
+
+
+@dataclass
+class Compare:
+    """Run vMAP, iMAP* and TSDF-Fusion on the same frames and print the paper's Table 2."""
+
+    data: DataArgs = field(default_factory=DataArgs)
+    config: Annotated[VMapConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=VMapConfig)
+    methods: tuple[Literal["vmap", "imap", "tsdf"], ...] = ("vmap", "imap", "tsdf")
+    out: Path = Path("outputs/compare")
+    """one run folder per method inside, and compare.json / compare.md."""
+    gt: Path | None = None
+    """ground truth for recorded data (default: the synthetic scene's)."""
+    tsdf_voxel: float = 0.01
+    """TSDF-Fusion voxel (m)."""
+    tsdf_truncation: float = 0.04
+    """TSDF-Fusion truncation (m)."""
+    scene_samples: int = 200_000
+    object_samples: int = 10_000
+    device: str = "cpu"
+    progress: bool = True
+    log_level: LogLevel = "info"
+
+
 Command = (
     Annotated[Run, tyro.conf.subcommand("run")]
     | Annotated[Mesh, tyro.conf.subcommand("mesh")]
     | Annotated[Render, tyro.conf.subcommand("render")]
+    | Annotated[Eval, tyro.conf.subcommand("eval")]
+    | Annotated[Compare, tyro.conf.subcommand("compare")]
 )
 
 
@@ -190,32 +242,14 @@ def _setup_logging(level: str) -> None:
     logging.getLogger("vmap_slam").setLevel(getattr(logging, level.upper()))
 
 
-def object_metrics(meshes, root: Path) -> dict:
-    """Object-level accuracy / completion [m] and completion ratio (< 1 cm, < 5 cm) against the
-    synthetic scene's exact geometry (distances from mesh vertices to the exact surfaces, and from
-    exact-mesh vertices to the reconstruction)."""
-    scene = load_scene(root)
-    out = {}
-    for obj in scene.objects:
-        mesh = meshes.get(obj.instance)
-        if mesh is None or mesh.is_empty:
-            continue
-        rec = torch.from_numpy(mesh.vertices.astype(np.float64))
-        acc = obj.sdf(rec).abs()
-        gt = bf.mesh.Mesh.read_ply(root / "meshes" / f"object_{obj.instance}.ply").vertices.astype(
-            np.float64
-        )
-        comp = torch.cat(
-            [torch.cdist(chunk, rec).amin(1) for chunk in torch.from_numpy(gt).split(4096)]
-        )
-        out[obj.instance] = {
-            "class": obj.class_name,
-            "accuracy": float(acc.mean()),
-            "completion": float(comp.mean()),
-            "completion_ratio_1cm": float((comp < 0.01).double().mean()),
-            "completion_ratio_5cm": float((comp < 0.05).double().mean()),
-        }
-    return out
+def object_metrics(meshes: dict, root: Path) -> dict:
+    """Object-level metrics of the run's object meshes against the synthetic scene's ground truth
+    (:func:`vmap_slam.evaluate.evaluate`, 10k samples per object, KD-tree distances)."""
+    gt = load_ground_truth(root)
+    result = evaluate(
+        {i: m for i, m in meshes.items() if not m.is_empty}, BfMesh(), gt, scene_samples=0
+    )
+    return result
 
 
 def _palette(n: int) -> np.ndarray:
@@ -332,9 +366,14 @@ def load_run(folder: Path, device: torch.device) -> tuple[Mapper, dict]:
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: is {folder} a vmap-slam run folder?")
     saved = bf.load_state(path)
-    mapper = Mapper(VMapConfig(**saved["mapper"]["config"]), device)
-    mapper.load_state_dict(saved["mapper"])
-    return mapper, saved["run"]
+    try:
+        mapper = Mapper(VMapConfig(**saved["mapper"]["config"]), device)
+        mapper.load_state_dict(saved["mapper"])
+        return mapper, saved["run"]
+    except (KeyError, TypeError) as err:
+        raise ValueError(
+            f"{path} is not a checkpoint of this vmap-slam version (no or unexpected entry {err})"
+        ) from None
 
 
 def _data_from(run: dict) -> DataArgs:
@@ -352,10 +391,11 @@ def run(args: Run) -> dict:
     if args.resume is not None:  # continue an interrupted run from its last checkpoint
         mapper, saved_run = load_run(args.resume, device)
         data, out = _data_from(saved_run), Path(args.resume)
-        checkpoint_every = saved_run["checkpoint_every"]
+        checkpoint_every, views = saved_run["checkpoint_every"], saved_run["views"]
         log.info("resuming %s after frame %d", out, mapper.frames_seen)
     else:
         data, out, checkpoint_every = args.data, args.out, args.checkpoint_every
+        views = args.views
         mapper = Mapper(dataclasses.replace(args.config), device)
     reader, root = open_reader(data)
     n = len(reader) if data.frames is None else min(data.frames, len(reader))
@@ -371,7 +411,7 @@ def run(args: Run) -> dict:
         "root": str(root),
         "frames": n,
         "checkpoint_every": checkpoint_every,
-        "views": args.views,
+        "views": views,
     }
     cam = reader.camera
     log.info(
@@ -428,7 +468,7 @@ def run(args: Run) -> dict:
     )
     bf.save_bank(mapper.background_bank, out / "background.pt")
     palette = _palette(max(mapper.objects, default=0))
-    for i in np.linspace(0, n - 1, args.views).round().astype(int) if args.views > 0 else []:
+    for i in np.linspace(0, n - 1, views).round().astype(int) if views > 0 else []:
         f = reader[int(i)]
         save_view(
             mapper.render_view(f.pose, f.camera), out / "renders" / f"view_{int(i):05d}", palette
@@ -493,11 +533,11 @@ def run(args: Run) -> dict:
     if (out / "association.json").exists() and report is not None:
         summary["association"] = json.loads((out / "association.json").read_text())
     if synthetic:
-        per_object = object_metrics(meshes, root)
-        summary["per_object"] = per_object
-        if per_object:
-            for key in ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm"):
-                summary[f"object_{key}"] = float(np.mean([m[key] for m in per_object.values()]))
+        result = object_metrics(meshes, root)
+        summary["per_object"] = result["objects"]
+        summary["unobserved_objects"] = result["unobserved"]
+        for key, value in (result["object_mean"] or {}).items():
+            summary[f"object_{key}"] = value
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     log.info(
         "%d frames, %d objects in %.1f s: median %.0f ms per frame, %.1f ms per step; %d parameters (%.1f KB) per object",
@@ -605,11 +645,148 @@ def render(args: Render) -> list[Path]:
     return written
 
 
+def _novel_views(run_folder: Path, gt_root: Path) -> dict:
+    mapper, _ = load_run(run_folder, torch.device("cpu"))
+    return novel_view_metrics(mapper.render_view, ReplicaReader(gt_root / "novel"))
+
+
+def evaluate_command(args: Eval) -> dict:
+    """Evaluate meshes against ground truth; writes ``eval.json`` and ``eval.md``."""
+    folder = Path(args.meshes)
+    gt_root = args.gt
+    if gt_root is None:
+        config = folder / "config.json"
+        if not config.exists():
+            raise ValueError(f"{folder} is not a run folder: give the ground truth with --gt")
+        run_info = json.loads(config.read_text())["run"]
+        if run_info["data"]["format"] != "synthetic":
+            raise ValueError(f"{folder} ran on recorded data: give its ground truth with --gt")
+        gt_root = Path(run_info["root"])
+    objects, scene = load_reconstruction(folder)
+    result = evaluate(
+        objects,
+        scene,
+        load_ground_truth(gt_root),
+        scene_samples=args.scene_samples,
+        object_samples=args.object_samples,
+        seed=args.seed,
+    )
+    out = args.out or (folder if folder.is_dir() else folder.parent)
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table({folder.name: result})
+    if args.novel and (folder / "checkpoint.pt").exists() and (Path(gt_root) / "novel").is_dir():
+        result["novel_views"] = _novel_views(folder, Path(gt_root))
+        table += "\n\nHeld-out views:\n\n" + format_view_table({folder.name: result["novel_views"]})
+    (out / "eval.json").write_text(json.dumps(result, indent=1))
+    (out / "eval.md").write_text(table + "\n")
+    log.info("evaluation against %s:\n%s", gt_root, table)
+    if result["unobserved"]:
+        log.info("objects never reconstructed: %s", result["unobserved"])
+    return result
+
+
+#: the paper's Table 2 (Replica, object level averaged over objects) for reference
+PAPER_REPLICA = {
+    "vMAP (paper, Replica)": {
+        "scene": {"completion": 0.0239, "completion_ratio_5cm": 0.9299},
+        "object_mean": {
+            "accuracy": 0.0223,
+            "completion": 0.0144,
+            "completion_ratio_1cm": 0.6923,
+            "completion_ratio_5cm": 0.9455,
+        },
+    }
+}
+
+
+def compare(args: Compare) -> dict:
+    """Map with each method, evaluate all against the same ground truth, write the table."""
+    if args.gt is None and args.data.format != "synthetic":
+        raise ValueError("compare on recorded data needs its ground truth: --gt FOLDER")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    reader, root = open_reader(args.data)
+    gt = load_ground_truth(args.gt or root)
+    n = len(reader) if args.data.frames is None else min(args.data.frames, len(reader))
+    rows, timing, novel = {}, {}, {}
+    for method in args.methods:
+        t0 = time.perf_counter()
+        folder = out / method
+        if method in ("vmap", "imap"):
+            config = dataclasses.replace(args.config, mode=method)
+            run(
+                Run(
+                    data=args.data,
+                    config=config,
+                    out=folder,
+                    device=args.device,
+                    views=0,
+                    progress=args.progress,
+                    log_level=args.log_level,
+                )
+            )
+            objects, scene = load_reconstruction(folder)
+            if method == "imap":
+                objects = {}  # one scene model: objects are cropped from its mesh
+        else:
+            from .baselines import TSDFFusion
+
+            fusion = TSDFFusion(args.tsdf_voxel, args.tsdf_truncation, args.config.max_depth)
+            bar = _progress(n, 0, args.progress)
+            for frame in PrefetchLoader(reader, range(n)):
+                fusion.integrate(frame)
+                if bar is not None:
+                    bar.update(1)
+            if bar is not None:
+                bar.close()
+            scene, objects = fusion.meshes()
+            (folder / "meshes").mkdir(parents=True, exist_ok=True)
+            scene.write_ply(folder / "meshes" / "scene.ply")
+            for i, m in objects.items():
+                if not m.is_empty:
+                    m.write_ply(folder / "meshes" / f"object_{i}.ply")
+        views = None
+        if method in ("vmap", "imap") and (Path(root) / "novel").is_dir():
+            views = _novel_views(folder, Path(root))
+        timing[method] = time.perf_counter() - t0
+        novel[method] = views
+        rows[method] = evaluate(
+            objects,
+            scene,
+            gt,
+            scene_samples=args.scene_samples,
+            object_samples=args.object_samples,
+        )
+        log.info("%s: mapped and evaluated in %.0f s", method, timing[method])
+    table = format_table({**rows, **PAPER_REPLICA})
+    if any(novel.values()):
+        table += "\n\nHeld-out views (TSDF-Fusion has no renderer here):\n\n" + format_view_table(
+            novel
+        )
+    result = {
+        "frames": n,
+        "data": str(root),
+        "seconds": timing,
+        "methods": rows,
+        "novel_views": novel,
+    }
+    (out / "compare.json").write_text(json.dumps(result, indent=1))
+    (out / "compare.md").write_text(
+        f"{n} frames of {root}; the last row is the paper's Replica result (different data).\n\n"
+        + table
+        + "\n"
+    )
+    log.info("comparison on %d frames of %s:\n%s", n, root, table)
+    return result
+
+
 def main(argv: list[str] | None = None):
     """Entry point of ``vmap-slam`` and ``python -m vmap_slam``; returns the command's result."""
     args = tyro.cli(Command, args=argv, prog="vmap-slam", description=__doc__.splitlines()[0])
     _setup_logging(args.log_level)
-    command = {Run: run, Mesh: mesh, Render: render}[type(args)]
+    command = {Run: run, Mesh: mesh, Render: render, Eval: evaluate_command, Compare: compare}[
+        type(args)
+    ]
     try:
         return command(args)
     except (ValueError, FileNotFoundError) as err:

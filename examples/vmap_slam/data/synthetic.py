@@ -310,6 +310,7 @@ class Preset:
     room: tuple[float, float, float]
     kinds: tuple[str, ...]
     radius: float = 0.55  # trajectory radius as a fraction of the room half size
+    novel_views: int = 8  # held-out views on a second trajectory (novel/), for view synthesis
 
 
 PRESETS = {
@@ -417,20 +418,29 @@ def _boxes_overlap(lo1: Tensor, hi1: Tensor, lo2: Tensor, hi2: Tensor) -> bool:
     return bool(((lo1 < hi2) & (lo2 < hi1)).all())
 
 
-def trajectory(preset: Preset, seed: int) -> np.ndarray:
-    """A smooth orbit around the room centre with height and look-at jitter: ``[F, 4, 4]``."""
+def trajectory(preset: Preset, seed: int, held_out: bool = False) -> np.ndarray:
+    """A smooth orbit around the room centre with height and look-at jitter: ``[F, 4, 4]``.
+
+    ``held_out=True`` gives ``preset.novel_views`` poses of a second orbit through the same room —
+    a smaller radius, another height and phase — so none coincides with a mapped frame.
+    """
     rng = np.random.default_rng(seed + 1)
     X, Y, _ = preset.room
     centre = np.array([X / 2, Y / 2, 0.6])
     phases = rng.uniform(0, 2 * math.pi, 4)
+    count, radius, height, shift = (
+        (preset.novel_views, 0.7 * preset.radius, 1.1, math.pi / preset.novel_views)
+        if held_out
+        else (preset.frames, preset.radius, 1.3, 0.0)
+    )
     poses = []
-    for i in range(preset.frames):
-        a = 2 * math.pi * i / preset.frames
+    for i in range(count):
+        a = 2 * math.pi * i / count + shift
         eye = np.array(
             [
-                X / 2 + preset.radius * X / 2 * math.cos(a),
-                Y / 2 + preset.radius * Y / 2 * math.sin(a),
-                1.3 + 0.2 * math.sin(2 * a + phases[0]),
+                X / 2 + radius * X / 2 * math.cos(a),
+                Y / 2 + radius * Y / 2 * math.sin(a),
+                height + 0.2 * math.sin(2 * a + phases[0]),
             ]
         )
         target = centre + 0.4 * np.array(
@@ -753,8 +763,9 @@ def generate(
     """Generate (or reuse) a synthetic sequence in vMAP's Replica format; returns its folder.
 
     The folder holds ``rgb/``, ``depth/``, ``semantic_instance/``, ``semantic_class/``,
-    ``traj_w_c.txt``, ``camera.json``, ``scene.json`` and ``meshes/`` (one PLY per object plus
-    ``background.ply``); with realism knobs on, also ``gt_instance/`` (exact ids) and
+    ``traj_w_c.txt``, ``camera.json``, ``scene.json``, ``meshes/`` (one PLY per object plus
+    ``background.ply``) and ``novel/`` (exact held-out views on a second trajectory, itself a
+    folder in the same format); with realism knobs on, also ``gt_instance/`` (exact ids) and
     ``traj_gt.txt`` (exact poses). With ``cache=True`` an existing complete folder made with the
     same preset, seed and knobs is returned as it is.
     """
@@ -803,6 +814,11 @@ def generate(
     write_replica_meta(root, written, camera)
     if realism.active:
         np.savetxt(root / "traj_gt.txt", poses.reshape(len(poses), 16), fmt="%.10f")
+    if preset.novel_views:  # exact held-out views (no realism): a Replica-format folder of its own
+        novel = trajectory(preset, seed, held_out=True)
+        for i, pose in enumerate(novel):
+            write_replica_frame(root / "novel", i, render(scene, camera, pose))
+        write_replica_meta(root / "novel", novel, camera)
     (root / "meshes").mkdir(exist_ok=True)
     for obj, mesh in zip(scene.objects, object_meshes(scene)):
         mesh.write_ply(root / "meshes" / f"object_{obj.instance}.ply")

@@ -1,0 +1,467 @@
+"""3-D reconstruction metrics as in vMAP / iMAP / NICE-SLAM: accuracy, completion, completion ratio.
+
+- **Accuracy**: mean distance from points sampled on the reconstruction to the ground truth.
+- **Completion**: mean distance from points sampled on the ground truth to the reconstruction.
+- **Completion ratio**: the fraction of ground-truth samples within 1 cm and within 5 cm.
+
+Distances are point-to-point nearest neighbours between dense surface samples (area-weighted,
+uniform on triangles), found exactly with a KD-tree (``scipy.spatial.cKDTree``); samples are drawn
+from a seeded generator (the same seed on both sides, so a mesh against itself scores exactly 0 /
+0 / 100%), so a metric is deterministic. Point-to-point distances have a floor of about half the
+sample spacing (~3 mm for 10k samples on a 0.5 m object). Scene level: all meshes together, 200k
+samples each side. Object level: per ground-truth object, 10k samples on its mesh, the
+reconstruction cropped to the object's oriented box enlarged by 1/0.9; objects without any
+reconstructed surface in their box are listed as ``unobserved`` and left out of the averages
+(reported, not dropped silently).
+
+Ground truth: a folder with ``scene.json`` and ``meshes/`` (the synthetic generator's), or a
+Replica scene with ``info_semantic.json`` and per-instance ``mesh_semantic.ply_<id>.ply`` files.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from batchfield.mesh import Mesh
+
+from .bounds import Box3D
+
+#: Replica classes that are background (not objects) in vMAP's object-level evaluation
+REPLICA_BACKGROUND = {
+    "wall",
+    "floor",
+    "ceiling",
+    "undefined",
+    "window",
+    "door",
+    "beam",
+    "base-cabinet",
+}
+
+
+def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
+    """``[n, 3]`` points uniform on the mesh surface (triangles chosen by area).
+
+    Example:
+        >>> square = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32),
+        ...               np.array([[0, 1, 2], [0, 2, 3]]))
+        >>> pts = sample_surface(square, 1000)
+        >>> pts.shape, bool((pts[:, 2] == 0).all()), bool((pts >= 0).all() and (pts <= 1).all())
+        ((1000, 3), True, True)
+    """
+    if mesh.is_empty:
+        raise ValueError("cannot sample an empty mesh")
+    v = mesh.vertices.astype(np.float64)
+    tri = v[mesh.faces]  # [F, 3, 3]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not area.sum() > 0:
+        raise ValueError("the mesh has no area")
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    a, b, c = 1 - s, s * (1 - r2), s * r2
+    t = tri[pick]
+    return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
+
+
+def point_metrics(rec: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """Accuracy and completion (metres) and completion ratios (fractions) between point sets.
+
+    Example:
+        >>> gt = np.random.default_rng(0).random((2000, 3))
+        >>> m = point_metrics(gt + [0.02, 0, 0], gt)
+        >>> round(m["completion"], 3) <= 0.02, m["completion_ratio_5cm"]
+        (True, 1.0)
+    """
+    from scipy.spatial import cKDTree
+
+    if len(rec) == 0 or len(gt) == 0:
+        raise ValueError(f"need points on both sides, got {len(rec)} reconstructed, {len(gt)} gt")
+    acc = cKDTree(gt).query(rec, k=1)[0]
+    comp = cKDTree(rec).query(gt, k=1)[0]
+    return {
+        "accuracy": float(acc.mean()),
+        "completion": float(comp.mean()),
+        "completion_ratio_1cm": float((comp < 0.01).mean()),
+        "completion_ratio_5cm": float((comp < 0.05).mean()),
+    }
+
+
+def merge(meshes: list[Mesh]) -> Mesh:
+    """One mesh of several (empty ones skipped)."""
+    meshes = [m for m in meshes if not m.is_empty]
+    if not meshes:
+        return Mesh()
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])[:-1]
+    return Mesh(
+        np.concatenate([m.vertices for m in meshes]).astype(np.float32),
+        np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]),
+    )
+
+
+@dataclass
+class GroundTruth:
+    """A scene's ground-truth meshes: ``objects`` (id → mesh), their oriented ``boxes`` and
+    ``classes``, and ``background`` (walls, floor, …)."""
+
+    objects: dict[int, Mesh]
+    boxes: dict[int, Box3D]
+    classes: dict[int, str] = field(default_factory=dict)
+    background: Mesh = field(default_factory=Mesh)
+
+    def scene(self) -> Mesh:
+        return merge([self.background, *self.objects.values()])
+
+
+def load_ground_truth(root: str | Path) -> GroundTruth:
+    """Read the synthetic generator's folder or a Replica scene (see the module docs).
+
+    Raises:
+        FileNotFoundError / ValueError: naming the folder or file at fault.
+    """
+    root = Path(root)
+    if (root / "scene.json").exists():
+        meta = json.loads((root / "scene.json").read_text())
+        objects, boxes, classes = {}, {}, {}
+        for o in meta["objects"]:
+            i = int(o["instance"])
+            objects[i] = Mesh.read_ply(root / o["mesh"])
+            boxes[i] = Box3D(
+                np.asarray(o["box_rotation"], float),
+                np.asarray(o["box_centre"], float),
+                np.asarray(o["box_half_extents"], float),
+            )
+            classes[i] = o["class"]
+        bg = root / "meshes" / "background.ply"
+        return GroundTruth(objects, boxes, classes, Mesh.read_ply(bg) if bg.exists() else Mesh())
+    if (root / "info_semantic.json").exists():
+        return _replica_ground_truth(root)
+    raise FileNotFoundError(
+        f"{root}: no scene.json (synthetic) or info_semantic.json (Replica) ground truth"
+    )
+
+
+def _replica_ground_truth(root: Path) -> GroundTruth:
+    info = json.loads((root / "info_semantic.json").read_text())
+    objects, boxes, classes, background = {}, {}, {}, []
+    for o in info.get("objects", []):
+        i = int(o["id"])
+        path = root / f"mesh_semantic.ply_{i}.ply"
+        if not path.exists():
+            continue
+        mesh = read_any_ply(path)
+        name = o.get("class_name", "")
+        if name in REPLICA_BACKGROUND:
+            background.append(mesh)
+            continue
+        objects[i], classes[i] = mesh, name
+        obb = o.get("oriented_bbox")
+        if obb is not None:
+            quat = np.asarray(obb["orientation"]["rotation"], float)  # (x, y, z, w)
+            rot = _quat_to_matrix(quat)
+            centre = rot @ np.asarray(obb["abb"]["center"], float) + np.asarray(
+                obb["orientation"]["translation"], float
+            )
+            boxes[i] = Box3D(rot, centre, np.asarray(obb["abb"]["sizes"], float) / 2)
+        else:  # fall back to the mesh's own axis-aligned box
+            lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+            boxes[i] = Box3D(np.eye(3), (lo + hi) / 2, (hi - lo) / 2)
+    if not objects:
+        raise ValueError(
+            f"{root}: info_semantic.json lists no object with a mesh_semantic.ply_<id>.ply"
+        )
+    return GroundTruth(objects, boxes, classes, merge(background))
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def read_any_ply(path: str | Path) -> Mesh:
+    """A PLY in any of the standard encodings (ascii, binary little or big endian), vertices
+    ``x y z`` plus any other properties, faces as index lists (polygons are fanned into
+    triangles) — e.g. Replica's per-instance meshes."""
+    path = Path(path)
+    data = path.read_bytes()
+    head, sep, body = data.partition(b"end_header")
+    body = body[1:] if body[:1] == b"\n" else body[2:] if body[:2] == b"\r\n" else body
+    lines = head.decode("ascii", errors="replace").splitlines()
+    if not sep or not lines or lines[0].strip() != "ply":
+        raise ValueError(f"{path} is not a PLY file")
+    fmt = next((x.split()[1] for x in lines if x.startswith("format")), None)
+    elements: list[tuple[str, int, list[tuple[str, ...]]]] = []
+    for line in lines:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[:1] == ["property"] and elements:
+            elements[-1][2].append(tuple(parts[1:]))
+    types = {
+        "char": "i1",
+        "int8": "i1",
+        "uchar": "u1",
+        "uint8": "u1",
+        "short": "i2",
+        "int16": "i2",
+        "ushort": "u2",
+        "uint16": "u2",
+        "int": "i4",
+        "int32": "i4",
+        "uint": "u4",
+        "uint32": "u4",
+        "float": "f4",
+        "float32": "f4",
+        "double": "f8",
+        "float64": "f8",
+    }
+    try:
+        if fmt == "ascii":
+            return _ply_ascii(body.decode("ascii").split(), elements)
+        if fmt not in ("binary_little_endian", "binary_big_endian"):
+            raise ValueError(f"unknown PLY format {fmt!r}")
+        end = "<" if fmt == "binary_little_endian" else ">"
+        return _ply_binary(body, elements, types, end)
+    except (ValueError, KeyError, IndexError, StopIteration) as err:
+        raise ValueError(f"{path}: cannot read PLY ({err})") from None
+
+
+def _ply_binary(body: bytes, elements, types, end) -> Mesh:
+    offset, verts, faces = 0, None, []
+    for name, count, props in elements:
+        if all(p[0] != "list" for p in props):
+            dtype = np.dtype([(p[1], end + types[p[0]]) for p in props])
+            arr = np.frombuffer(body, dtype, count, offset)
+            offset += dtype.itemsize * count
+            if name == "vertex":
+                verts = np.stack([arr["x"], arr["y"], arr["z"]], 1).astype(np.float32)
+            continue
+        # elements with a list property (faces): read row by row
+        for _ in range(count):
+            for p in props:
+                if p[0] == "list":
+                    ct, it = np.dtype(end + types[p[1]]), np.dtype(end + types[p[2]])
+                    n = int(np.frombuffer(body, ct, 1, offset)[0])
+                    offset += ct.itemsize
+                    idx = np.frombuffer(body, it, n, offset)
+                    offset += it.itemsize * n
+                    if name == "face" and p[-1] in ("vertex_indices", "vertex_index"):
+                        faces.append(idx)
+                else:
+                    offset += np.dtype(types[p[0]]).itemsize
+    return _mesh(verts, faces)
+
+
+def _ply_ascii(tokens: list[str], elements) -> Mesh:
+    pos, verts, faces = 0, None, []
+    for name, count, props in elements:
+        rows = []
+        for _ in range(count):
+            row = []
+            for p in props:
+                if p[0] == "list":
+                    n = int(tokens[pos])
+                    idx = np.array(tokens[pos + 1 : pos + 1 + n], dtype=np.int64)
+                    pos += 1 + n
+                    if name == "face":
+                        faces.append(idx)
+                else:
+                    row.append(float(tokens[pos]))
+                    pos += 1
+            rows.append(row)
+        if name == "vertex":
+            names = [p[1] for p in props if p[0] != "list"]
+            arr = np.asarray(rows, dtype=np.float64).reshape(count, len(names))
+            verts = arr[:, [names.index(c) for c in "xyz"]].astype(np.float32)
+    return _mesh(verts, faces)
+
+
+def _mesh(verts, faces) -> Mesh:
+    if verts is None:
+        raise ValueError("no vertex element")
+    tris = [np.stack([f[0:1].repeat(len(f) - 2), f[1:-1], f[2:]], 1) for f in faces if len(f) >= 3]
+    return Mesh(
+        verts, np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
+    )
+
+
+def load_reconstruction(folder: str | Path) -> tuple[dict[int, Mesh], Mesh]:
+    """Per-object meshes (``object_<id>.ply``) and the full reconstruction (every mesh in the
+    folder, or its ``meshes/`` subfolder; ``combined.ply`` is used alone when present)."""
+    folder = Path(folder)
+    if (folder / "meshes").is_dir():
+        folder = folder / "meshes"
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder} is not a folder of meshes")
+    objects = {
+        int(p.stem.split("_")[1]): read_any_ply(p)
+        for p in sorted(folder.glob("object_*.ply"))
+        if p.stem.split("_")[1].isdigit()
+    }
+    if (folder / "combined.ply").exists():
+        scene = read_any_ply(folder / "combined.ply")
+    else:
+        scene = merge([read_any_ply(p) for p in sorted(folder.glob("*.ply"))])
+    if scene.is_empty and not objects:
+        raise FileNotFoundError(f"{folder} holds no meshes (*.ply)")
+    return objects, scene
+
+
+def evaluate(
+    objects: dict[int, Mesh],
+    scene: Mesh,
+    gt: GroundTruth,
+    *,
+    scene_samples: int = 200_000,
+    object_samples: int = 10_000,
+    box_scale: float = 1 / 0.9,
+    seed: int = 0,
+    per_object_meshes: bool = True,
+) -> dict:
+    """Scene- and object-level metrics of a reconstruction against ``gt``.
+
+    Args:
+        objects: per-object meshes by ground-truth id (vMAP's own object meshes); used for the
+            object level when ``per_object_meshes`` and the id is present, else ``scene`` is.
+        scene: the whole reconstruction.
+        gt: the ground truth.
+        box_scale: ground-truth boxes are enlarged by this for cropping (vMAP: 1 / 0.9).
+
+    Returns:
+        ``{"scene": metrics, "objects": {id: metrics + class}, "object_mean": metrics,
+        "unobserved": [ids]}`` (distances in metres, ratios as fractions).
+    """
+    out: dict = {"scene": None, "objects": {}, "unobserved": []}
+    gt_scene = gt.scene()
+    if not scene.is_empty and not gt_scene.is_empty:
+        out["scene"] = point_metrics(
+            sample_surface(scene, scene_samples, seed),
+            sample_surface(gt_scene, scene_samples, seed + 1),
+        )
+    for i, gt_mesh in sorted(gt.objects.items()):
+        box = gt.boxes[i]
+        source = objects.get(i) if per_object_meshes and i in objects else scene
+        crop = _crop(source, Box3D(box.rotation, box.centre, box.half * box_scale))
+        if crop is None:
+            out["unobserved"].append(i)
+            continue
+        rec = sample_surface(crop, object_samples, seed + i)
+        metrics = point_metrics(rec, sample_surface(gt_mesh, object_samples, seed + i))
+        out["objects"][i] = {"class": gt.classes.get(i, ""), **metrics}
+    if out["objects"]:
+        keys = ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm")
+        out["object_mean"] = {
+            k: float(np.mean([m[k] for m in out["objects"].values()])) for k in keys
+        }
+    else:
+        out["object_mean"] = None
+    return out
+
+
+def _crop(mesh: Mesh, box: Box3D) -> Mesh | None:
+    """The faces of ``mesh`` with all three vertices inside ``box`` (``None`` when no area)."""
+    if mesh.is_empty:
+        return None
+    inside = box.contains(mesh.vertices.astype(np.float64))
+    keep = inside[mesh.faces].all(1)
+    if not keep.any():
+        return None
+    faces = mesh.faces[keep]
+    v = mesh.vertices[faces].astype(np.float64)
+    if not (np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1) > 0).any():
+        return None
+    return Mesh(mesh.vertices, faces)
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """A Markdown table in the shape of the paper's Table 2 (cm and %), one row per method."""
+    lines = [
+        "| method | scene Acc [cm] | scene Comp [cm] | scene C.R. <5cm [%] | object Acc [cm] "
+        "| object Comp [cm] | object C.R. <1cm [%] | object C.R. <5cm [%] | unobserved |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        s, o = r.get("scene") or {}, r.get("object_mean") or {}
+
+        def cm(d, k):
+            return f"{100 * d[k]:.2f}" if k in d else "—"
+
+        def pc(d, k):
+            return f"{100 * d[k]:.1f}" if k in d else "—"
+
+        lines.append(
+            f"| {name} | {cm(s, 'accuracy')} | {cm(s, 'completion')} | {pc(s, 'completion_ratio_5cm')} "
+            f"| {cm(o, 'accuracy')} | {cm(o, 'completion')} | {pc(o, 'completion_ratio_1cm')} "
+            f"| {pc(o, 'completion_ratio_5cm')} | {len(r.get('unobserved', []))} |"
+        )
+    return "\n".join(lines)
+
+
+def view_metrics(rendered: dict[str, np.ndarray], rgb: np.ndarray, depth: np.ndarray) -> dict:
+    """Image metrics of one rendered view against ground truth.
+
+    Returns ``depth_l1`` (metres, mean over pixels with valid ground-truth depth), ``psnr`` (dB,
+    colours in [0, 1]) and ``ssim`` (scikit-image's, over the RGB image).
+
+    Example:
+        >>> rgb = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
+        >>> d = np.ones((32, 32), np.float32)
+        >>> m = view_metrics({"rgb": rgb, "depth": d + 0.01}, rgb, d)
+        >>> round(m["depth_l1"], 4), m["psnr"], round(m["ssim"], 4)
+        (0.01, inf, 1.0)
+    """
+    from skimage.metrics import structural_similarity
+
+    if rendered["rgb"].shape != rgb.shape or rendered["depth"].shape != depth.shape:
+        raise ValueError(
+            f"rendered {rendered['rgb'].shape} / {rendered['depth'].shape} and ground truth "
+            f"{rgb.shape} / {depth.shape} differ in shape"
+        )
+    a = rendered["rgb"].astype(np.float64) / 255
+    b = rgb.astype(np.float64) / 255
+    mse = float(np.mean((a - b) ** 2))
+    valid = depth > 0
+    return {
+        "depth_l1": float(np.abs(rendered["depth"][valid] - depth[valid]).mean())
+        if valid.any()
+        else float("nan"),
+        "psnr": float("inf") if mse == 0 else float(-10 * np.log10(mse)),
+        "ssim": float(structural_similarity(a, b, channel_axis=2, data_range=1.0)),
+    }
+
+
+def novel_view_metrics(render, frames) -> dict:
+    """Render each ground-truth frame's pose with ``render(pose, camera) → {"rgb", "depth"}`` and
+    score it (:func:`view_metrics`); returns per-view metrics and their means. LPIPS is not
+    reported: its network weights do not ship in a package and are not downloaded at run time."""
+    views = []
+    for frame in frames:
+        view = render(frame.pose, frame.camera)
+        views.append({"frame": frame.index, **view_metrics(view, frame.rgb, frame.depth)})
+    if not views:
+        raise ValueError("no held-out views to evaluate")
+    keys = ("depth_l1", "psnr", "ssim")
+    return {"views": views, "mean": {k: float(np.mean([v[k] for v in views])) for k in keys}}
+
+
+def format_view_table(rows: dict[str, dict | None]) -> str:
+    """A Markdown table of novel-view metrics (means), one row per method."""
+    lines = ["| method | depth L1 [cm] | PSNR [dB] | SSIM |", "|---|---|---|---|"]
+    for name, r in rows.items():
+        if not r:
+            lines.append(f"| {name} | — | — | — |")
+            continue
+        m = r["mean"]
+        lines.append(f"| {name} | {100 * m['depth_l1']:.2f} | {m['psnr']:.2f} | {m['ssim']:.3f} |")
+    return "\n".join(lines)

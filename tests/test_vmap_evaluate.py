@@ -1,0 +1,209 @@
+"""Reconstruction metrics: exact nearest neighbours, known answers, cropping, PLY reading."""
+
+import json
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("scipy")
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+
+from batchfield.mesh import Mesh
+from vmap_slam.bounds import Box3D
+from vmap_slam.evaluate import (
+    GroundTruth,
+    evaluate,
+    format_table,
+    load_ground_truth,
+    point_metrics,
+    read_any_ply,
+    sample_surface,
+)
+
+
+def quad(z=0.0, size=1.0, x0=0.0):
+    v = np.array([[x0, 0, z], [x0 + size, 0, z], [x0 + size, size, z], [x0, size, z]], np.float32)
+    return Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def cube(centre, half):
+    c = np.array(centre, np.float32)
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
+    v = c + signs * np.float32(half)
+    faces = []
+    for axis in range(3):
+        for side in (0, 1):
+            idx = [i for i in range(8) if (signs[i, axis] > 0) == side]
+            a, b, cc, d = idx[0], idx[1], idx[3], idx[2]
+            faces += [[a, b, cc], [a, cc, d]]
+    return Mesh(v.astype(np.float32), np.array(faces))
+
+
+def test_a_mesh_against_itself_and_shifted_by_2cm():
+    plane = quad(size=1.0)
+    same = point_metrics(sample_surface(plane, 50_000, 0), sample_surface(plane, 50_000, 0))
+    assert same == {
+        "accuracy": 0.0,
+        "completion": 0.0,
+        "completion_ratio_1cm": 1.0,
+        "completion_ratio_5cm": 1.0,
+    }
+    shifted = quad(z=0.02)
+    m = point_metrics(sample_surface(shifted, 100_000, 1), sample_surface(plane, 100_000, 2))
+    assert m["accuracy"] == pytest.approx(0.02, abs=5e-4)
+    assert m["completion"] == pytest.approx(0.02, abs=5e-4)
+    assert m["completion_ratio_1cm"] == 0.0 and m["completion_ratio_5cm"] == 1.0
+
+
+def test_sampling_is_area_weighted_and_seeded():
+    big, small = quad(size=2.0), quad(size=1.0, x0=5.0)
+    both = Mesh(
+        np.concatenate([big.vertices, small.vertices]),
+        np.concatenate([big.faces, small.faces + 4]),
+    )
+    pts = sample_surface(both, 50_000, 3)
+    assert (pts[:, 0] >= 5).mean() == pytest.approx(1 / 5, abs=0.01)  # area 1 of 5
+    assert np.array_equal(pts, sample_surface(both, 50_000, 3))
+    with pytest.raises(ValueError, match="empty"):
+        sample_surface(Mesh(), 10)
+
+
+def test_object_level_crops_to_the_enlarged_box_and_reports_unobserved():
+    obj_a, obj_b = cube([0, 0, 0.5], 0.2), cube([3, 0, 0.5], 0.2)
+    floor = Mesh(
+        np.array([[-5, -5, 0.29], [5, -5, 0.29], [5, 5, 0.29], [-5, 5, 0.29]], np.float32),
+        np.array([[0, 1, 2], [0, 2, 3]]),
+    )
+    gt = GroundTruth(
+        {1: obj_a, 2: obj_b},
+        {
+            1: Box3D(np.eye(3), np.array([0, 0, 0.5]), np.full(3, 0.2)),
+            2: Box3D(np.eye(3), np.array([3, 0, 0.5]), np.full(3, 0.2)),
+        },
+        {1: "box", 2: "box"},
+        floor,
+    )
+    # a scene reconstruction holding object 1 exactly and the floor, but not object 2
+    from vmap_slam.evaluate import merge
+
+    scene = merge([obj_a, floor])
+    r = evaluate({}, scene, gt, scene_samples=20_000, object_samples=5_000)
+    assert r["unobserved"] == [2] and set(r["objects"]) == {1}
+    # the floor's faces reach outside the enlarged box, so they are cropped away: object 1 is
+    # scored against itself (different samples: the point-to-point floor of ~half the spacing)
+    assert r["objects"][1]["accuracy"] < 0.01 and r["objects"][1]["completion_ratio_1cm"] > 0.9
+    alone = evaluate({1: obj_a}, Mesh(), gt, object_samples=5_000)
+    assert (
+        alone["objects"][1]["accuracy"] == 0.0
+        and alone["objects"][1]["completion_ratio_1cm"] == 1.0
+    )
+    assert r["scene"]["completion_ratio_5cm"] < 1.0  # object 2 is missing from the scene
+    # per-object meshes take precedence for their own ids
+    r2 = evaluate({2: obj_b}, scene, gt, scene_samples=1000, object_samples=2000)
+    assert r2["unobserved"] == [] and r2["objects"][2]["completion"] < 5e-3
+    table = format_table({"vmap": r2, "nothing": {"scene": None, "object_mean": None}})
+    assert table.count("\n") == 3 and "| nothing | — |" in table
+
+
+def write_ply_ascii(path, verts, faces, extra=True):
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(verts)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
+    if extra:
+        lines += ["property uchar red", "property uchar green", "property uchar blue"]
+    lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    for v in verts:
+        lines.append(" ".join(map(str, v)) + (" 10 20 30" if extra else ""))
+    for f in faces:
+        lines.append(f"{len(f)} " + " ".join(map(str, f)))
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def test_read_any_ply_ascii_and_big_endian_with_quads(tmp_path):
+    verts = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]
+    write_ply_ascii(tmp_path / "a.ply", verts, [[0, 1, 2, 3]])
+    m = read_any_ply(tmp_path / "a.ply")
+    assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3]] and np.allclose(m.vertices, verts)
+    # binary big endian: x y z as doubles, an extra int, faces with an extra per-face property
+    head = (
+        "ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
+        "property double z\nproperty int label\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "property int object_id\nend_header\n"
+    )
+    body = b"".join(struct.pack(">dddi", *v, 7) for v in verts)
+    body += struct.pack(">B4ii", 4, 0, 1, 2, 3, 42)
+    (tmp_path / "b.ply").write_bytes(head.encode() + body)
+    b = read_any_ply(tmp_path / "b.ply")
+    assert b.faces.tolist() == m.faces.tolist() and np.allclose(b.vertices, verts)
+    # our own writer's files read the same
+    m.write_ply(tmp_path / "c.ply")
+    c = read_any_ply(tmp_path / "c.ply")
+    assert np.array_equal(c.faces, m.faces)
+    (tmp_path / "bad.ply").write_text("not a ply")
+    with pytest.raises(ValueError, match=r"bad\.ply"):
+        read_any_ply(tmp_path / "bad.ply")
+
+
+def test_ground_truth_readers(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no scene\.json"):
+        load_ground_truth(tmp_path)
+    # Replica layout: info_semantic.json + per-instance meshes; walls are background
+    c = cube([1, 2, 0.5], 0.25)
+    write_ply_ascii(tmp_path / "mesh_semantic.ply_3.ply", c.vertices.tolist(), c.faces.tolist())
+    write_ply_ascii(
+        tmp_path / "mesh_semantic.ply_4.ply", quad().vertices.tolist(), quad().faces.tolist()
+    )
+    s = np.sin(np.pi / 8)
+    info = {
+        "objects": [
+            {
+                "id": 3,
+                "class_name": "chair",
+                "oriented_bbox": {
+                    "abb": {"center": [0, 0, 0], "sizes": [0.5, 0.5, 0.5]},
+                    "orientation": {
+                        "rotation": [0, 0, s, np.cos(np.pi / 8)],
+                        "translation": [1, 2, 0.5],
+                    },
+                },
+            },
+            {"id": 4, "class_name": "wall"},
+            {"id": 5, "class_name": "lamp"},  # no mesh file: skipped
+        ]
+    }
+    (tmp_path / "info_semantic.json").write_text(json.dumps(info))
+    gt = load_ground_truth(tmp_path)
+    assert set(gt.objects) == {3} and gt.classes[3] == "chair" and len(gt.background.faces) == 2
+    box = gt.boxes[3]
+    assert np.allclose(box.centre, [1, 2, 0.5]) and np.allclose(box.half, 0.25)
+    assert np.allclose(box.rotation[:, 0], [np.cos(np.pi / 4), np.sin(np.pi / 4), 0])  # 45° yaw
+
+
+def test_tsdf_fusion_reconstructs_the_observed_surfaces(tmp_path):
+    pytest.importorskip(
+        "open3d", reason="TSDF-Fusion is an optional baseline (pip install open3d-cpu)"
+    )
+    from vmap_slam.baselines import tsdf_fusion
+    from vmap_slam.data import ReplicaReader, generate
+
+    root = generate("tiny", seed=0, out=tmp_path / "tiny")
+    gt = load_ground_truth(root)
+    scene, objects = tsdf_fusion(ReplicaReader(root), voxel_size=0.02, truncation=0.06)
+    assert not scene.is_empty and set(objects) <= set(gt.objects) and objects
+    r = evaluate(objects, scene, gt, scene_samples=20_000, object_samples=5_000)
+    # fused surfaces lie on the true ones (accuracy); what was never seen stays a hole
+    assert r["scene"]["accuracy"] < 0.05  # coarse 64x48 frames: ~10 cm pixel footprints
+    assert r["object_mean"]["accuracy"] < 0.03
+    with pytest.raises(ValueError, match="must be > 0"):
+        from vmap_slam.baselines import TSDFFusion
+
+        TSDFFusion(voxel_size=0)
