@@ -498,3 +498,23 @@ def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatc
     assert "| vMAP |" in text and "vMAP (paper, Replica)" in text and "What the numbers say" in text
     for name in ("meshes.png", "errors.png", "novel_view.png"):
         assert (tmp_path / "docs" / "images" / "results" / name).stat().st_size > 1000, name
+
+
+def test_console_script_exit_codes_and_clean_errors(tmp_path):
+    import shutil
+    import subprocess
+
+    script = shutil.which("vmap-slam", path=str(Path(sys.executable).parent))
+    if script is None:
+        pytest.skip("the vmap-slam console script is not installed (pip install -e examples)")
+    ok = subprocess.run([script, "run", "--help"], capture_output=True, text=True)
+    assert ok.returncode == 0 and "--iters-per-frame" in ok.stdout
+    bad = subprocess.run(
+        [script, "mesh", str(tmp_path / "nowhere")], capture_output=True, text=True
+    )
+    assert bad.returncode == 2
+    assert "does not exist" in bad.stderr and "Traceback" not in bad.stderr
+    module = subprocess.run(
+        [sys.executable, "-m", "vmap_slam", "render", "--help"], capture_output=True, text=True
+    )
+    assert module.returncode == 0 and "--transforms" in module.stdout

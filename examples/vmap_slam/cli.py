@@ -792,3 +792,8 @@ def main(argv: list[str] | None = None):
     except (ValueError, FileNotFoundError) as err:
         log.error("%s", err)
         raise SystemExit(2) from err
+
+
+def entry() -> None:
+    """The console script: runs :func:`main` and exits 0 (errors exit 2 with a message)."""
+    main()
