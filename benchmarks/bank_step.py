@@ -1,4 +1,4 @@
-"""Benchmark: one vMAP training step for K object models, four ways, plus the cost of adding a model.
+"""Benchmark: one vMAP training step for K object models, six ways, plus the cost of adding a model.
 
 The step (identical for every implementation, checked to give the same loss at the first step):
 points of 120 rays x 10 samples per model → vMAP's icosahedral encoding with trainable directions
@@ -13,6 +13,7 @@ Implementations compared in one run:
   all their parameters;
 * ``torch.func``: ``stack_module_state`` + ``vmap(functional_call)``, ``torch.optim.AdamW(foreach=True)``
   on the stacked tensors (the approach of vMAP's released code);
+* ``tensordict + vmap``: ``TensorDict.from_modules`` + ``to_module`` inside ``torch.vmap``;
 * ``bank (stacked)``: :class:`batchfield.ModelBank` fast path (batched matmuls, no vmap);
 * ``bank (vmap)``: :class:`batchfield.ModelBank` generic path.
 
@@ -200,11 +201,46 @@ class TorchFunc:
         return loss.item()
 
 
+class TensorDictVmap:
+    """``TensorDict.from_modules`` + ``to_module`` inside ``torch.vmap`` (tensordict's ensembling)."""
+
+    name = "tensordict + vmap"
+
+    def __init__(self, models: list[ObjectField]) -> None:
+        from tensordict import TensorDict
+
+        copies = [plain_copy(m) for m in models]
+        self.params = TensorDict.from_modules(*copies)
+        self.base = copy.deepcopy(copies[0]).to("meta")
+        leaves = [p for p in self.params.values(True, True) if p.requires_grad]
+        self.opt = torch.optim.AdamW(leaves, lr=LR, weight_decay=WD, foreach=True)
+
+        def one(p, x):
+            with p.to_module(self.base):
+                return self.base(x)
+
+        self.fn = torch.vmap(one, (0, 0))
+
+    def step(self, b: dict[str, Tensor]) -> float:
+        self.opt.zero_grad(set_to_none=True)
+        logit, rgb = self.fn(self.params, b["points"])
+        loss = render_loss(logit, rgb, b["z"], b["depth"], b["colour"], b["mask"])
+        loss.backward()
+        self.opt.step()
+        return loss.item()
+
+
 class Bank:
     def __init__(self, models: list[nn.Module], backend: str) -> None:
         self.name = f"bank ({backend})"
+        hidden = models[0].decoder.trunk.hidden_features
         self.bank = bf.ModelBank(
-            ObjectField, capacity=len(models), lr=LR, weight_decay=WD, backend=backend, seed=0
+            lambda: ObjectField(hidden),
+            capacity=len(models),
+            lr=LR,
+            weight_decay=WD,
+            backend=backend,
+            seed=0,
         )
         self.bank.add(len(models), init=models)
 
@@ -217,20 +253,38 @@ class Bank:
         return loss.item()
 
 
-def bench_steps(Ks: list[int], budget_s: float, rounds: int) -> list[dict]:
+IMPLEMENTATIONS = (
+    "loop",
+    "torch.func",
+    "torch.func (batchfield layers)",
+    "tensordict + vmap",
+    "bank (stacked)",
+    "bank (vmap)",
+)
+
+
+def make_impls(models: list[ObjectField], names=IMPLEMENTATIONS) -> list:
+    build = {
+        "loop": lambda: Loop(models),
+        "torch.func": lambda: TorchFunc(models),
+        "torch.func (batchfield layers)": lambda: TorchFunc(models, plain=False),
+        "tensordict + vmap": lambda: TensorDictVmap(models),
+        "bank (stacked)": lambda: Bank(models, "stacked"),
+        "bank (vmap)": lambda: Bank(models, "vmap"),
+    }
+    return [build[n]() for n in names]
+
+
+def bench_steps(
+    Ks: list[int], budget_s: float, rounds: int, hidden: int = 32, names=IMPLEMENTATIONS
+) -> list[dict]:
     """Time every implementation in round-robin rounds (so machine noise hits all alike)."""
     rows = []
     for K in Ks:
         torch.manual_seed(K)
-        models = [ObjectField() for _ in range(K)]
+        models = [ObjectField(hidden) for _ in range(K)]
         batch = make_batch(K, seed=K)
-        impls = [
-            Loop(models),
-            TorchFunc(models),
-            TorchFunc(models, plain=False),
-            Bank(models, "stacked"),
-            Bank(models, "vmap"),
-        ]
+        impls = make_impls(models, names)
         first = {impl.name: impl.step(batch) for impl in impls}  # same weights, same batch
         t0 = time.perf_counter()
         for impl in impls:
@@ -243,20 +297,21 @@ def bench_steps(Ks: list[int], budget_s: float, rounds: int) -> list[dict]:
                 t = time.perf_counter()
                 impl.step(batch)
                 times[impl.name].append((time.perf_counter() - t) * 1e3)
-        ref = first["loop"]
-        row: dict = {"K": K, "rounds": n}
+        ref = first[impls[0].name]
+        row: dict = {"K": K, "hidden": hidden, "rounds": n}
         for name, ts in times.items():
             row[name] = statistics.median(ts)
             row[name + " min"] = min(ts)
         row["max_rel_loss_diff"] = max(abs(v - ref) / abs(ref) for v in first.values())
-        row["speedup_vs_loop"] = row["loop"] / row["bank (stacked)"]
-        row["speedup_vs_torch.func"] = row["torch.func"] / row["bank (stacked)"]
+        fast = row.get("bank (stacked)")
+        if fast and "loop" in row:
+            row["speedup_vs_loop"] = row["loop"] / fast
+        if fast and "torch.func" in row:
+            row["speedup_vs_torch.func"] = row["torch.func"] / fast
         rows.append(row)
+        timings = "  ".join(f"{name} {row[name]:.1f}" for name in times)
         print(
-            f"K={K:4d} ({n} rounds, median ms)  loop {row['loop']:7.1f}  torch.func {row['torch.func']:7.1f}  "
-            f"torch.func+bf layers {row['torch.func (batchfield layers)']:7.1f}  "
-            f"bank stacked {row['bank (stacked)']:7.1f}  bank vmap {row['bank (vmap)']:7.1f}   "
-            f"x{row['speedup_vs_loop']:.2f} vs loop, x{row['speedup_vs_torch.func']:.2f} vs torch.func   "
+            f"K={K:4d} hidden {hidden} ({n} rounds, median ms)  {timings}  "
             f"(first-step losses agree to {row['max_rel_loss_diff']:.1e})",
             flush=True,
         )
@@ -350,14 +405,14 @@ def main() -> None:
 
     print(
         "\n| K | loop + AdamW | torch.func + vmap | torch.func + vmap, batchfield layers "
-        "| bank, stacked | bank, vmap | stacked vs loop | stacked vs torch.func |"
+        "| tensordict + vmap | bank, stacked | bank, vmap | stacked vs loop | stacked vs torch.func |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in steps:
         print(
             f"| {r['K']} | {r['loop']:.1f} | {r['torch.func']:.1f} "
-            f"| {r['torch.func (batchfield layers)']:.1f} | {r['bank (stacked)']:.1f} "
-            f"| {r['bank (vmap)']:.1f} | {r['speedup_vs_loop']:.2f}x "
+            f"| {r['torch.func (batchfield layers)']:.1f} | {r['tensordict + vmap']:.1f} "
+            f"| {r['bank (stacked)']:.1f} | {r['bank (vmap)']:.1f} | {r['speedup_vs_loop']:.2f}x "
             f"| {r['speedup_vs_torch.func']:.2f}x |"
         )
     print(

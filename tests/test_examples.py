@@ -87,3 +87,31 @@ def test_mapping_benchmark_quick(tmp_path):
         "training",
     }
     assert rows["vmap"]["total_s"] > 0 and rows["vmap"]["median_ms_per_step"] > 0
+
+
+def test_performance_suite_quick(tmp_path):
+    out = tmp_path / "suite.json"
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "suite.py"),
+            "--quick",
+            "--out",
+            str(out),
+            "--plots",
+            str(tmp_path / "plots"),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    result = json.loads(out.read_text())
+    assert [r["K"] for r in result["step_vs_models"]] == [1, 3]
+    assert [r["hidden"] for r in result["step_vs_hidden"]] == [16, 32]
+    for row in result["step_vs_models"] + result["step_vs_hidden"]:
+        assert row["max_rel_loss_diff"] < 1e-5  # every implementation computes the same step
+    assert "tensordict + vmap" in result["step_vs_models"][0]
+    roof = result["roofline"]
+    assert roof["ceiling"]["mm_2048"] > 0 and roof["step_gflop"] > 0
+    assert set(result["peak_memory_mb"]) >= {"loop", "bank (stacked)"}
+    assert (tmp_path / "plots" / "step_vs_models.png").stat().st_size > 1000

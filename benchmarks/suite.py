@@ -1,0 +1,226 @@
+"""The performance suite: every way to train many small fields, measured in one run, with plots.
+
+1. Step time vs number of models K for vMAP's object model (the paper's Fig. 7, left), six
+   implementations (``bank_step.py``), each checked to compute the same loss.
+2. Step time vs hidden width at K = 50 (Fig. 7, right).
+3. Roofline: the FLOPs of one training step (2·N·in·out per linear layer forward, 3× for forward +
+   backward) over this machine's measured fp32 matmul rate — a large ``torch.mm``, and
+   ``torch.bmm`` at the step's own shapes — so each implementation's share of the ceiling shows.
+4. Memory: parameters + optimiser state per model; peak resident memory of the step at the
+   largest K (each implementation in a fresh process); the cost of adding a model (``bank_step``).
+5. Plots (PNG) of 1 and 2 in the style of the paper's figure.
+
+Run: ``python benchmarks/suite.py`` (``--quick`` for a smoke run). Prints tables, writes
+``benchmarks/results/suite.json`` and ``docs/images/perf/*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import bank_step  # noqa: E402
+from bank_step import COLOUR_IN, IMPLEMENTATIONS, RAYS, SAMPLES, TRUNK_IN  # noqa: E402
+
+
+def layer_shapes(hidden: int) -> list[tuple[int, int]]:
+    """``(in, out)`` of every matmul of vMAP's object model per point (encoding projection first)."""
+    return [
+        (3, 21),  # the icosahedral projection onto the 21 trainable directions
+        (TRUNK_IN, hidden),
+        (hidden, hidden),
+        (hidden + TRUNK_IN, hidden),  # input re-injected
+        (hidden, hidden),
+        (hidden, 1),  # occupancy head
+        (hidden + COLOUR_IN, hidden),  # colour head
+        (hidden, 3),
+    ]
+
+
+def step_flops(K: int, hidden: int) -> float:
+    """FLOPs of one training step: 3 × Σ 2·N·in·out (forward, and two matmuls per layer backward)."""
+    N = K * RAYS * SAMPLES
+    return 3 * sum(2 * N * i * o for i, o in layer_shapes(hidden))
+
+
+def _rate(fn, flops: float, seconds: float = 1.0) -> float:
+    fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds or n < 3:
+        fn()
+        n += 1
+    return flops * n / (time.perf_counter() - t0) / 1e9
+
+
+def roofline(K: int, hidden: int, seconds: float) -> dict:
+    """Measured fp32 GFLOP/s: a large square ``mm``, and ``bmm`` at the step's shapes (forward
+    ``[K, N, in] @ [K, in, out]`` and the weight gradient ``[K, in, N] @ [K, N, out]``)."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    out = {"mm_2048": _rate(lambda: a @ b, 2 * 2048**3, seconds)}
+    N = RAYS * SAMPLES
+    total_flops = total_time = 0.0
+    shapes = {}
+    for i, o in layer_shapes(hidden):
+        x, w, g = torch.randn(K, N, i), torch.randn(K, i, o), torch.randn(K, N, o)
+        flops = 2 * K * N * i * o
+        fwd = _rate(lambda x=x, w=w: torch.bmm(x, w), flops, seconds / 4)
+        grad_w = _rate(lambda x=x, g=g: torch.bmm(x.transpose(1, 2), g), flops, seconds / 4)
+        grad_x = _rate(lambda g=g, w=w: torch.bmm(g, w.transpose(1, 2)), flops, seconds / 4)
+        shapes[f"{i}x{o}"] = {"forward": fwd, "grad_weight": grad_w, "grad_input": grad_x}
+        for r in (fwd, grad_w, grad_x):
+            total_flops += flops
+            total_time += flops / (r * 1e9)
+    out["bmm_step_shapes"] = total_flops / total_time / 1e9  # the rate of all of them in sequence
+    out["bmm_by_shape"] = shapes
+    return out
+
+
+def peak_memory(impl: str, K: int) -> float:
+    """Peak resident memory (MB) of a fresh process over 3 steps of ``impl`` at K models, above
+    its resident memory before building the models (Linux: ``/proc`` and ``ru_maxrss``)."""
+    code = "\n".join(
+        [
+            "import resource, sys, torch",
+            f"sys.path.insert(0, {str(HERE)!r})",
+            "import bank_step as b",
+            "import os",
+            "base = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 1024",
+            f"torch.manual_seed(0); models = [b.ObjectField() for _ in range({K})]",
+            f"batch = b.make_batch({K}, 0); (impl,) = b.make_impls(models, [{impl!r}])",
+            "for _ in range(3): impl.step(batch)",
+            "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024)",
+        ]
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(res.stdout.strip().splitlines()[-1])
+
+
+def plot(rows_k: list[dict], rows_h: list[dict], names, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for rows, key, xlabel, name, logx in (
+        (rows_k, "K", "number of models K", "step_vs_models.png", False),
+        (rows_h, "hidden", "hidden width (K = 50)", "step_vs_hidden.png", True),
+    ):
+        if not rows:
+            continue
+        fig, ax = plt.subplots(figsize=(4.6, 3.4))
+        for impl in [n for n in names if n in rows[0]]:
+            ax.plot([r[key] for r in rows], [r[impl] for r in rows], marker="o", ms=3, label=impl)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("training step [ms]")
+        if logx:
+            ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=130)
+        plt.close(fig)
+        paths.append(out_dir / name)
+    return paths
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ks", type=int, nargs="+", default=[1, 10, 25, 50, 100, 150, 200, 400])
+    parser.add_argument("--hidden", type=int, nargs="+", default=[16, 32, 64, 128, 256, 512, 1024])
+    parser.add_argument("--hidden-k", type=int, default=50)
+    parser.add_argument("--budget", type=float, default=12.0, help="seconds of rounds per point")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", type=Path, default=HERE / "results" / "suite.json")
+    parser.add_argument("--plots", type=Path, default=HERE.parent / "docs" / "images" / "perf")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.ks, args.hidden, args.hidden_k, args.budget, args.rounds = [1, 3], [16, 32], 2, 0.2, 1
+    bank_step.keep_freed_memory()
+    names = list(IMPLEMENTATIONS)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
+    rows_k = bank_step.bench_steps(args.ks, args.budget, args.rounds, hidden=32, names=names)
+    # the loop at large hidden widths costs minutes: the width sweep leaves it out
+    wide = [n for n in names if n != "loop"]
+    rows_h = [
+        bank_step.bench_steps([args.hidden_k], args.budget, args.rounds, hidden=h, names=wide)[0]
+        for h in args.hidden
+    ]
+    K = max(args.ks)
+    ceiling = roofline(K, 32, 0.3 if args.quick else 2.0)
+    flops = step_flops(K, 32)
+    row_big = next(r for r in rows_k if r["K"] == K)
+    achieved = {n: flops / (row_big[n] / 1e3) / 1e9 for n in names}
+    memory = {
+        n: peak_memory(n, K) for n in ("loop", "torch.func", "tensordict + vmap", "bank (stacked)")
+    }
+    per_model = bank_step.bf.ModelBank(bank_step.ObjectField, seed=0).bytes_per_model()
+    plots = plot(rows_k, rows_h, names, args.plots)
+
+    print(f"\nstep vs K (hidden 32; median ms; {RAYS} rays x {SAMPLES} samples per model):")
+    print("| K | " + " | ".join(names) + " | stacked vs loop | stacked vs torch.func |")
+    print("|---" * (len(names) + 3) + "|")
+    for r in rows_k:
+        cells = " | ".join(f"{r[n]:.1f}" for n in names)
+        print(
+            f"| {r['K']} | {cells} | {r['speedup_vs_loop']:.2f}x | {r['speedup_vs_torch.func']:.2f}x |"
+        )
+    print(f"\nstep vs hidden width (K = {args.hidden_k}; median ms):")
+    print("| hidden | " + " | ".join(wide) + " |")
+    print("|---" * (len(wide) + 1) + "|")
+    for r in rows_h:
+        print(f"| {r['hidden']} | " + " | ".join(f"{r[n]:.1f}" for n in wide) + " |")
+    print(
+        f"\nroofline at K = {K}: one step = {flops / 1e9:.2f} GFLOP; machine fp32: mm 2048² "
+        f"{ceiling['mm_2048']:.0f} GFLOP/s, bmm at the step's shapes {ceiling['bmm_step_shapes']:.0f} GFLOP/s"
+    )
+    print("| implementation | ms | GFLOP/s | % of mm ceiling | % of bmm-at-step-shapes |")
+    print("|---|---|---|---|---|")
+    for n in names:
+        print(
+            f"| {n} | {row_big[n]:.1f} | {achieved[n]:.1f} | {100 * achieved[n] / ceiling['mm_2048']:.1f} "
+            f"| {100 * achieved[n] / ceiling['bmm_step_shapes']:.1f} |"
+        )
+    print(f"\npeak memory of the step at K = {K} [MB, fresh process]: {memory}")
+    print(f"per model: {per_model}")
+    result = {
+        "machine": {
+            "processor": platform.processor(),
+            "machine": platform.machine(),
+            "threads": torch.get_num_threads(),
+        },
+        "torch": torch.__version__,
+        "command": "python benchmarks/suite.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "step_vs_models": rows_k,
+        "step_vs_hidden": rows_h,
+        "roofline": {
+            "K": K,
+            "step_gflop": flops / 1e9,
+            "ceiling": ceiling,
+            "achieved_gflops": achieved,
+        },
+        "peak_memory_mb": memory,
+        "bytes_per_model": per_model,
+        "plots": [str(p) for p in plots],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"\nwrote {args.out} and {len(plots)} plots")
+    return result
+
+
+if __name__ == "__main__":
+    main()
