@@ -5,8 +5,11 @@ size and pose inside [-1, 1]^3). While training, new shapes arrive (their models
 bank without disturbing the others), some models are removed, converged ones are frozen, and the
 models use different learning rates. At the end every model is scored against its shape (IoU on
 held-out points), one model is exported as a plain ``nn.Module`` and the bank is checkpointed.
+Finally the same step is timed both ways: the bank (one batched call) against a Python loop over
+independent ``nn.Module``s with one ``torch.optim.AdamW`` each.
 
 Run:  python examples/fit_many_fields.py --out outputs/fit_many_fields
+The walkthrough of this script is docs/tutorial_many_fields.md.
 """
 
 from __future__ import annotations
@@ -71,9 +74,46 @@ def iou(bank: bf.ModelBank, shapes: dict[int, Shape], g: torch.Generator) -> dic
     return out
 
 
+def time_against_loop(bank: bf.ModelBank, points: int, steps: int = 10) -> dict[str, float]:
+    """Median ms of one training step of all live models: the bank vs a loop over exported copies
+    (each with its own ``torch.optim.AdamW``), on the same inputs."""
+    import statistics
+
+    ids = bank.live_ids
+    x = torch.rand(len(ids), points, 3) * 2 - 1
+    target = (x.norm(dim=-1) < 0.5).float()
+    models = [bank.export(i) for i in ids]
+    opts = [torch.optim.AdamW(m.parameters(), lr=1e-3, weight_decay=1e-4) for m in models]
+    probe = bf.ModelBank(field, capacity=len(ids), lr=1e-3, weight_decay=1e-4)
+    probe.add(len(ids), init=models)
+
+    def bank_step() -> None:
+        logits = probe(x).squeeze(-1)
+        F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean(
+            -1
+        ).sum().backward()
+        probe.step()
+        probe.zero_grad()
+
+    def loop_step() -> None:
+        for j, (m, opt) in enumerate(zip(models, opts)):
+            loss = F.binary_cross_entropy_with_logits(m(x[j]).squeeze(-1), target[j])
+            loss.backward()
+            opt.step()
+            opt.zero_grad()
+
+    times: dict[str, list[float]] = {"bank": [], "loop": []}
+    for _ in range(steps):  # alternate, so machine noise hits both alike
+        for name, fn in (("bank", bank_step), ("loop", loop_step)):
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(1e3 * (time.perf_counter() - t0))
+    return {f"{k}_ms_per_step": statistics.median(v[1:]) for k, v in times.items()}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--num-fields", type=int, default=48)
+    parser.add_argument("--num-fields", type=int, default=64)
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument(
         "--points", type=int, default=1024, help="training points per model per step"
@@ -149,6 +189,12 @@ def main(argv: list[str] | None = None) -> dict:
         "shapes": {str(i): asdict(s) for i, s in shapes.items()},
         "frozen": [i for i in bank.live_ids if bank.is_frozen(i)],
     }
+    metrics.update(time_against_loop(bank, args.points))
+    print(
+        f"one step of {len(bank.live_ids)} fields: bank {metrics['bank_ms_per_step']:.1f} ms, "
+        f"Python loop {metrics['loop_ms_per_step']:.1f} ms "
+        f"({metrics['loop_ms_per_step'] / metrics['bank_ms_per_step']:.1f}x)"
+    )
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(f"wrote {args.out}/bank.pt, {args.out}/field_{best}.pt and {args.out}/metrics.json")
     return metrics

@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
 import fit_many_fields  # noqa: E402
+import render_fields  # noqa: E402
 
 
 def test_fit_many_fields_learns_and_writes_outputs(tmp_path):
@@ -21,6 +22,7 @@ def test_fit_many_fields_learns_and_writes_outputs(tmp_path):
     )
     assert metrics["fields"] == 8 - 2 + 0  # 6 at first, 2 more arrive, 2 removed
     assert metrics["mean_iou"] > 0.5, metrics["iou"]
+    assert metrics["bank_ms_per_step"] > 0 and metrics["loop_ms_per_step"] > 0
     assert (tmp_path / "metrics.json").exists()
     bank = bf.load_bank(tmp_path / "bank.pt", fit_many_fields.field)
     assert len(bank) == 6
@@ -115,3 +117,12 @@ def test_performance_suite_quick(tmp_path):
     assert roof["ceiling"]["mm_2048"] > 0 and roof["step_gflop"] > 0
     assert set(result["peak_memory_mb"]) >= {"loop", "bank (stacked)"}
     assert (tmp_path / "plots" / "step_vs_models.png").stat().st_size > 1000
+
+
+def test_rendering_tutorial_script(tmp_path):
+
+    summary = render_fields.main(["--out", str(tmp_path), "--width", "64", "--height", "48"])
+    assert 0.1 < summary["covered"] < 0.6
+    assert all(n > 20 for n in summary["pixels_per_field"]), summary  # every field is seen
+    for path in summary["figures"]:
+        assert Path(path).stat().st_size > 1000

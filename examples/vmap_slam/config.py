@@ -11,7 +11,7 @@ class VMapConfig:
     """Every setting of the mapping loop; defaults from the paper / vMAP's released Replica config."""
 
     mode: Literal["vmap", "imap"] = "vmap"
-    """vmap: a model per object + the background; imap: one model for the whole scene (iMAP*)."""
+    """A model per object plus the background ("vmap"), or one model for the whole scene ("imap", the paper's iMAP*)."""
     imap_hidden: int = 256  # hidden width of the single scene model in iMAP mode
     object_hidden: int = 32  # hidden width of every object MLP (paper: 32)
     background_hidden: int = 128  # hidden width of the background MLP (paper: 128)
@@ -30,7 +30,7 @@ class VMapConfig:
     min_depth: float = 0.0  # depth at or below this is invalid
     max_depth: float = 8.0  # the far bound of rays with invalid depth (m)
     association: Literal["gt", "predicted"] = "gt"
-    """gt: dataset ids used as they are; predicted: per-frame ids, associated to map objects."""
+    """Use the dataset's ids as they are ("gt"), or associate per-frame ids to map objects ("predicted")."""
     association_threshold: float = 0.5  # fraction of a detection's points inside an object's box
     voxel_size: float = 0.01  # point-cloud downsampling voxel (m)
     min_extent: float = 0.1  # each box extent is at least this (paper: 10 cm)
