@@ -11,6 +11,7 @@ import batchfield as bf
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import fit_many_fields  # noqa: E402
 import render_fields  # noqa: E402
@@ -126,3 +127,13 @@ def test_rendering_tutorial_script(tmp_path):
     assert all(n > 20 for n in summary["pixels_per_field"]), summary  # every field is seen
     for path in summary["figures"]:
         assert Path(path).stat().st_size > 1000
+
+
+def test_mapping_step_benchmark_quick(tmp_path):
+    import mapping_step
+
+    result = mapping_step.main(
+        ["--preset", "tiny", "--frames", "4", "--iters", "1", "--out", str(tmp_path / "m.json")]
+    )
+    assert result["rows"] and all(r["step_ms"] > 0 and r["forward_ms"] > 0 for r in result["rows"])
+    assert json.loads((tmp_path / "m.json").read_text())["preset"] == "tiny"

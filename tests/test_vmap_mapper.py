@@ -111,6 +111,9 @@ def test_cli_run_writes_every_output(tiny_run):
         "bounds_s",
         "sampling_s",
         "training_s",
+        "forward_s",
+        "backward_s",
+        "optimiser_s",
         "total_s",
         "loss",
     ]
@@ -518,3 +521,9 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
         [sys.executable, "-m", "vmap_slam", "render", "--help"], capture_output=True, text=True
     )
     assert module.returncode == 0 and "--transforms" in module.stdout
+
+
+def test_docs_list_every_config_field():
+    text = (Path(__file__).resolve().parents[1] / "docs" / "vmap_system.md").read_text()
+    for f in dataclasses.fields(VMapConfig):
+        assert f"| `--{f.name.replace('_', '-')}` | `{f.default}` |" in text, f.name

@@ -504,6 +504,9 @@ def run(args: Run) -> dict:
             "bounds_s",
             "sampling_s",
             "training_s",
+            "forward_s",
+            "backward_s",
+            "optimiser_s",
             "total_s",
             "loss",
         ]

@@ -84,7 +84,9 @@ class Mapper:
         config: the settings (paper defaults).
         device: where the banks, the keyframe images and all sampling live.
 
-    Each :meth:`add_frame` appends one row to :attr:`frame_log` (seconds per phase, objects, loss).
+    Each :meth:`add_frame` appends one row to :attr:`frame_log`: objects, seconds per phase
+    (association, bounds + keyframes, sampling, training — split into forward, backward and
+    optimiser), and the last step's loss. On CUDA each phase boundary synchronises the device.
     """
 
     def __init__(
@@ -215,6 +217,9 @@ class Mapper:
             "bounds_s": clock.get("bounds_s", 0.0),
             "sampling_s": clock.get("sampling_s", 0.0),
             "training_s": clock.get("train_s", 0.0) - clock.get("sampling_s", 0.0),
+            "forward_s": clock.get("forward_s", 0.0),
+            "backward_s": clock.get("backward_s", 0.0),
+            "optimiser_s": clock.get("optimiser_s", 0.0),
             "total_s": time.perf_counter() - start,
             "loss": float(loss) if loss is not None else float("nan"),
         }
@@ -338,11 +343,15 @@ class Mapper:
             if sampled is None:
                 continue
             kept, batch = sampled
+            t0 = time.perf_counter()
             centre, scale = self._norm(kept)
             loss = self._loss(bank, [o.slot for o in kept], batch, centre, scale)
+            t0 = self._tick("forward_s", t0)
             loss.backward()
+            t0 = self._tick("backward_s", t0)
             bank.step()
             bank.zero_grad()
+            self._tick("optimiser_s", t0)
             total = loss.detach() if total is None else total + loss.detach()
         self.steps += 1
         return total
