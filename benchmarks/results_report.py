@@ -170,7 +170,13 @@ def main(argv: list[str] | None = None) -> Path:
         for i in sorted(sizes, key=sizes.get)
         if all(str(i) in m["objects"] for m in methods.values())
     ]
-    ids = observed[: args.objects]
+    # one object per class (its smallest), so the figure shows the variety of shapes
+    ids, seen_classes = [], set()
+    for i in observed:
+        if gt.classes.get(i) not in seen_classes:
+            ids.append(i)
+            seen_classes.add(gt.classes.get(i))
+    ids = (ids + [i for i in observed if i not in ids])[: args.objects]
     mesh_figure(args.compare, gt, ids, images / "meshes.png")
     error_figure(args.compare, gt, ids, images / "errors.png")
     if (root / "novel").is_dir():
@@ -194,7 +200,7 @@ def main(argv: list[str] | None = None) -> Path:
                     f"{100 * o['completion']:.2f} cm, completion ratio < 5 cm {100 * v['completion_ratio_5cm']:.1f}% vs "
                     f"{100 * o['completion_ratio_5cm']:.1f}% — vMAP {'better on both' if better else 'not better on both'}."
                 )
-        small = ids[:2]
+        small = observed[:2]
         if "imap" in methods and small:
             for i in small:
                 a = methods["vmap"]["objects"][str(i)]
@@ -221,7 +227,10 @@ What the numbers say:
 
 {chr(10).join(lines) if lines else "- (no vMAP row)"}
 
-Per-object meshes (ground truth, then each method), the smallest objects of the scene:
+Per-object meshes (ground truth, then each method; the smallest object of each class). vMAP's
+meshes are marching cubes at the run's `mesh_voxel` (2 cm) — coarse on 10 cm objects — and keep
+some floaters in box corners that no training ray crosses (vMAP supervises an object only
+through its 2-D box); TSDF-Fusion's are exact where seen and open where not:
 
 ![meshes](images/results/meshes.png)
 
