@@ -212,7 +212,7 @@ class KeyframeStore:
             ``origins, dirs [K, n, 3]`` (world; ``dirs`` have unit z in the camera, so ray
             parameters are z-depths), ``depth [K, n]``, ``rgb [K, n, 3]`` in [0, 1], ``state [K, n]``
             (THIS where the pixel's instance is the owner, UNKNOWN where it is unknown, OTHER
-            elsewhere), ``kept bool [K]``.
+            elsewhere), and ``kept bool [K]`` (a CPU tensor, so checking it needs no device sync).
         """
         if len(owners) != len(windows):
             raise ValueError(f"{len(owners)} owners but {len(windows)} windows")
@@ -261,7 +261,7 @@ class KeyframeStore:
             "depth": self.depth.view(-1)[flat],
             "rgb": self.rgb.view(-1, 3)[flat].float() / 255,
             "state": state,
-            "kept": used_t > 0,
+            "kept": torch.from_numpy(used > 0),  # on the host: reading it never syncs
         }
 
     # ------------------------------------------------------------------ checkpoints

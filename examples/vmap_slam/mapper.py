@@ -260,7 +260,7 @@ class Mapper:
         batch = self.store.sample(
             [o.instance for o in objs], windows, n_rays, self.gen, whole_image=whole_image
         )
-        kept_mask = batch.pop("kept").cpu().numpy()
+        kept_mask = batch.pop("kept").numpy()  # host-side: no device sync per step
         if not kept_mask.any():
             return None
         kept = [o for o, keep in zip(objs, kept_mask) if keep]
