@@ -1,4 +1,4 @@
-"""Benchmark: one vMAP training step for K object models, six ways, plus the cost of adding a model.
+"""Benchmark: one vMAP training step for K object models, seven ways, plus the cost of adding a model.
 
 The step (identical for every implementation, checked to give the same loss at the first step):
 points of 120 rays x 10 samples per model → vMAP's icosahedral encoding with trainable directions
@@ -15,7 +15,9 @@ Implementations compared in one run:
   on the stacked tensors (the approach of vMAP's released code);
 * ``tensordict + vmap``: ``TensorDict.from_modules`` + ``to_module`` inside ``torch.vmap``;
 * ``bank (stacked)``: :class:`batchfield.ModelBank` fast path (batched matmuls, no vmap);
-* ``bank (vmap)``: :class:`batchfield.ModelBank` generic path.
+* ``bank (vmap)``: :class:`batchfield.ModelBank` generic path;
+* ``bank (fused)``: :class:`batchfield.ModelBank` with :class:`batchfield.fused.OccupancyColourField`'s
+  fused C++ kernel (one model per thread, cache-resident, no autograd graph).
 
 Run: ``python benchmarks/bank_step.py`` (``--quick`` for a short smoke run). Prints tables and
 writes ``benchmarks/results/bank_step.json``.
@@ -38,8 +40,8 @@ import torch
 from torch import Tensor, nn
 
 import batchfield as bf
-from batchfield.encoding import IcosahedralEncoding, icosahedron_directions
-from batchfield.nn import OccupancyColourMLP, StackedModule
+from batchfield.encoding import icosahedron_directions
+from batchfield.fused import OccupancyColourField
 
 RAYS, SAMPLES = 120, 10
 N_DIRS, N_FREQ = 21, 6
@@ -49,21 +51,16 @@ COLOUR_IN = N_DIRS * (N_FREQ - TRUNK_FREQS)  # 42
 LR, WD = 1e-3, 0.013
 
 
-class ObjectField(StackedModule):
-    """vMAP's object model in batchfield layers: icosahedral encoding + occupancy/colour decoder.
+class ObjectField(OccupancyColourField):
+    """vMAP's object model in batchfield layers (:class:`batchfield.fused.OccupancyColourField`
+    with the fused kernel off): icosahedral encoding + occupancy/colour decoder.
 
     The encoding hands trunk and colour features to the decoder in pieces, so neither the encoded
     input nor the skip / colour-head inputs are ever concatenated.
     """
 
-    def __init__(self, hidden: int = 32) -> None:
-        super().__init__()
-        self.encoding = IcosahedralEncoding(N_FREQ, TRUNK_FREQS)
-        self.decoder = OccupancyColourMLP(TRUNK_IN, COLOUR_IN, hidden_features=hidden)
-
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        trunk, colour = self.encoding(x)
-        return self.decoder(trunk, colour)
+    def __init__(self, hidden: int = 32, fused: bool = False) -> None:
+        super().__init__(hidden, num_frequencies=N_FREQ, trunk_frequencies=TRUNK_FREQS, fused=fused)
 
 
 class _PlainEncoding(nn.Module):
@@ -231,11 +228,11 @@ class TensorDictVmap:
 
 
 class Bank:
-    def __init__(self, models: list[nn.Module], backend: str) -> None:
-        self.name = f"bank ({backend})"
+    def __init__(self, models: list[nn.Module], backend: str, fused: bool = False) -> None:
+        self.name = "bank (fused)" if fused else f"bank ({backend})"
         hidden = models[0].decoder.trunk.hidden_features
         self.bank = bf.ModelBank(
-            lambda: ObjectField(hidden),
+            lambda: ObjectField(hidden, fused=fused),
             capacity=len(models),
             lr=LR,
             weight_decay=WD,
@@ -260,7 +257,10 @@ IMPLEMENTATIONS = (
     "tensordict + vmap",
     "bank (stacked)",
     "bank (vmap)",
+    "bank (fused)",
 )
+#: batchfield's own paths; the fastest of them is compared with the loop and torch.func
+BANK_IMPLEMENTATIONS = ("bank (stacked)", "bank (vmap)", "bank (fused)")
 
 
 def make_impls(models: list[ObjectField], names=IMPLEMENTATIONS) -> list:
@@ -271,6 +271,7 @@ def make_impls(models: list[ObjectField], names=IMPLEMENTATIONS) -> list:
         "tensordict + vmap": lambda: TensorDictVmap(models),
         "bank (stacked)": lambda: Bank(models, "stacked"),
         "bank (vmap)": lambda: Bank(models, "vmap"),
+        "bank (fused)": lambda: Bank(models, "stacked", fused=True),
     }
     return [build[n]() for n in names]
 
@@ -303,7 +304,10 @@ def bench_steps(
             row[name] = statistics.median(ts)
             row[name + " min"] = min(ts)
         row["max_rel_loss_diff"] = max(abs(v - ref) / abs(ref) for v in first.values())
-        fast = row.get("bank (stacked)")
+        ours = [n for n in BANK_IMPLEMENTATIONS if n in row]
+        fast = min(row[n] for n in ours) if ours else None
+        if ours:
+            row["fastest_bank"] = min(ours, key=lambda n: row[n])
         if fast and "loop" in row:
             row["speedup_vs_loop"] = row["loop"] / fast
         if fast and "torch.func" in row:
@@ -403,16 +407,13 @@ def main() -> None:
     steps = bench_steps(args.ks, args.budget, args.rounds)
     adds = bench_add(args.add_ks, adds=50 if not args.quick else 5)
 
-    print(
-        "\n| K | loop + AdamW | torch.func + vmap | torch.func + vmap, batchfield layers "
-        "| tensordict + vmap | bank, stacked | bank, vmap | stacked vs loop | stacked vs torch.func |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|")
+    names = [n for n in IMPLEMENTATIONS if n in steps[0]]
+    print("\n| K | " + " | ".join(names) + " | fastest bank path | vs loop | vs torch.func |")
+    print("|---" * (len(names) + 4) + "|")
     for r in steps:
+        cells = " | ".join(f"{r[n]:.1f}" for n in names)
         print(
-            f"| {r['K']} | {r['loop']:.1f} | {r['torch.func']:.1f} "
-            f"| {r['torch.func (batchfield layers)']:.1f} | {r['tensordict + vmap']:.1f} "
-            f"| {r['bank (stacked)']:.1f} | {r['bank (vmap)']:.1f} | {r['speedup_vs_loop']:.2f}x "
+            f"| {r['K']} | {cells} | {r['fastest_bank']} | {r['speedup_vs_loop']:.2f}x "
             f"| {r['speedup_vs_torch.func']:.2f}x |"
         )
     print(

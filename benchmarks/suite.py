@@ -1,6 +1,6 @@
 """The performance suite: every way to train many small fields, measured in one run, with plots.
 
-1. Step time vs number of models K for vMAP's object model (the paper's Fig. 7, left), six
+1. Step time vs number of models K for vMAP's object model (the paper's Fig. 7, left), seven
    implementations (``bank_step.py``), each checked to compute the same loss.
 2. Step time vs hidden width at K = 50 (Fig. 7, right).
 3. Roofline: the FLOPs of one training step (2·N·in·out per linear layer forward, 3× for forward +
@@ -165,18 +165,20 @@ def main(argv: list[str] | None = None) -> dict:
     row_big = next(r for r in rows_k if r["K"] == K)
     achieved = {n: flops / (row_big[n] / 1e3) / 1e9 for n in names}
     memory = {
-        n: peak_memory(n, K) for n in ("loop", "torch.func", "tensordict + vmap", "bank (stacked)")
+        n: peak_memory(n, K)
+        for n in ("loop", "torch.func", "tensordict + vmap", "bank (stacked)", "bank (fused)")
     }
     per_model = bank_step.bf.ModelBank(bank_step.ObjectField, seed=0).bytes_per_model()
     plots = plot(rows_k, rows_h, names, args.plots)
 
     print(f"\nstep vs K (hidden 32; median ms; {RAYS} rays x {SAMPLES} samples per model):")
-    print("| K | " + " | ".join(names) + " | stacked vs loop | stacked vs torch.func |")
-    print("|---" * (len(names) + 3) + "|")
+    print("| K | " + " | ".join(names) + " | fastest bank path | vs loop | vs torch.func |")
+    print("|---" * (len(names) + 4) + "|")
     for r in rows_k:
         cells = " | ".join(f"{r[n]:.1f}" for n in names)
         print(
-            f"| {r['K']} | {cells} | {r['speedup_vs_loop']:.2f}x | {r['speedup_vs_torch.func']:.2f}x |"
+            f"| {r['K']} | {cells} | {r['fastest_bank']} | {r['speedup_vs_loop']:.2f}x "
+            f"| {r['speedup_vs_torch.func']:.2f}x |"
         )
     print(f"\nstep vs hidden width (K = {args.hidden_k}; median ms):")
     print("| hidden | " + " | ".join(wide) + " |")

@@ -19,9 +19,8 @@ import torch
 from torch import Tensor
 
 import batchfield as bf
-from batchfield.encoding import IcosahedralEncoding
+from batchfield.fused import OccupancyColourField
 from batchfield.losses import OTHER, vmap_loss
-from batchfield.nn import OccupancyColourMLP, StackedModule
 from batchfield.render import render_rays, termination_weights_from_logits
 from batchfield.sampling import depth_guided_samples
 
@@ -34,21 +33,6 @@ from .keyframes import KeyframeStore
 log = logging.getLogger(__name__)
 
 BACKGROUND_ID = 0  #: the background's owner id in the keyframe store
-
-
-class ObjectField(StackedModule):
-    """vMAP's per-object model: icosahedral encoding → occupancy/colour MLP (stackable)."""
-
-    def __init__(self, hidden: int = 32, num_layers: int = 4) -> None:
-        super().__init__()
-        self.encoding = IcosahedralEncoding()
-        self.decoder = OccupancyColourMLP(
-            self.encoding.trunk_features, self.encoding.colour_features, hidden, num_layers
-        )
-
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        trunk, colour = self.encoding(x)
-        return self.decoder(trunk, colour)
 
 
 @dataclass
@@ -95,7 +79,7 @@ class Mapper:
         self.cfg = cfg = config or VMapConfig()
         self.device = torch.device(device)
         self.objects_bank = bf.ModelBank(
-            lambda: ObjectField(cfg.object_hidden, cfg.num_layers),
+            lambda: OccupancyColourField(cfg.object_hidden, cfg.num_layers),
             capacity=8,
             lr=cfg.lr,
             weight_decay=cfg.weight_decay,
@@ -104,7 +88,7 @@ class Mapper:
         )
         scene_hidden = cfg.imap_hidden if cfg.mode == "imap" else cfg.background_hidden
         self.background_bank = bf.ModelBank(
-            lambda: ObjectField(scene_hidden, cfg.num_layers),
+            lambda: OccupancyColourField(scene_hidden, cfg.num_layers),
             capacity=1,
             lr=cfg.lr,
             weight_decay=cfg.weight_decay,
@@ -590,4 +574,4 @@ def _back_project(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     return pts, frame.depth > 0
 
 
-__all__ = ["MapObject", "Mapper", "ObjectField", "Recompose"]
+__all__ = ["MapObject", "Mapper", "Recompose"]

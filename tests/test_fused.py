@@ -1,0 +1,179 @@
+"""The fused occupancy-colour field equals the layer path and a per-model reference."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import batchfield as bf
+from batchfield import fused
+from batchfield.encoding import IcosahedralEncoding
+from batchfield.fused import OccupancyColourField, fused_kernel, fused_kernel_error
+from batchfield.nn import OccupancyColourMLP
+
+KERNEL = fused_kernel()
+if KERNEL is None and os.environ.get("CI"):  # CI must build the kernel: never skip there
+    raise RuntimeError(f"the fused kernel did not build in CI: {fused_kernel_error()}")
+needs_kernel = pytest.mark.skipif(
+    KERNEL is None, reason=f"fused kernel unavailable: {fused_kernel_error()}"
+)
+
+
+def reference(model: OccupancyColourField, x: torch.Tensor):
+    """The same network written out for one model: features by torch.sin per band, torch.cat."""
+    enc, dec = model.encoding, model.decoder
+    proj = x @ enc.directions.T
+    bands = [torch.sin(f * proj) for f in enc.freqs.tolist()]
+    trunk_in = torch.cat([x, *bands[: enc.trunk_frequencies]], -1)
+    colour_in = torch.cat([x[..., :0], *bands[enc.trunk_frequencies :]], -1)
+    h = trunk_in
+    for i, layer in enumerate(dec.trunk.layers):
+        inp = torch.cat([h, trunk_in], -1) if i in dec.trunk.skip_layers and i > 0 else h
+        h = torch.relu(inp @ layer.weight.T + layer.bias)
+    logit = h @ dec.trunk.head.weight.T + dec.trunk.head.bias
+    c = torch.relu(
+        torch.cat([h, colour_in], -1) @ dec.colour_hidden.weight.T + dec.colour_hidden.bias
+    )
+    rgb = torch.sigmoid(c @ dec.colour_out.weight.T + dec.colour_out.bias)
+    return logit, rgb
+
+
+architectures = st.tuples(
+    st.integers(1, 12),  # hidden
+    st.integers(1, 4),  # num_layers
+    st.integers(1, 6),  # num_frequencies
+    st.data(),
+)
+
+
+@needs_kernel
+@settings(max_examples=40, deadline=None)
+@given(arch=architectures, K=st.integers(1, 5), N=st.integers(1, 9), seed=st.integers(0, 2**16))
+def test_fused_bank_equals_per_model_reference(arch, K, N, seed):
+    hidden, layers, freqs, data = arch
+    trunk_freqs = data.draw(st.integers(1, freqs))
+    skips = tuple(data.draw(st.sets(st.integers(1, layers - 1))) if layers > 1 else ())
+    samples = data.draw(st.sampled_from([None, 1, 3]))
+
+    def factory():
+        return OccupancyColourField(
+            hidden,
+            layers,
+            num_frequencies=freqs,
+            trunk_frequencies=trunk_freqs,
+            skip_layers=skips,
+            fused=True,
+        )
+
+    bank = bf.ModelBank(factory, capacity=K, seed=seed, dtype=torch.float64)
+    bank.add(K)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():  # move off the icosahedral axes and the zero bias: a generic point
+        for p in bank.leaves.values():
+            p.add_(0.1 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+    shape = (K, N, 3) if samples is None else (K, N, samples, 3)
+    x = torch.rand(shape, generator=g, dtype=torch.float64) * 2 - 1
+    logit, rgb = bank(x)
+    assert logit.shape == (*shape[:-1], 1) and rgb.shape == (*shape[:-1], 3)
+    up_l = torch.randn(logit.shape, generator=g, dtype=torch.float64)
+    up_c = torch.randn(rgb.shape, generator=g, dtype=torch.float64)
+    ((logit * up_l).sum() + (rgb * up_c).sum()).backward()
+    for k in range(K):
+        model = bank.export(k).double()
+        params = dict(model.named_parameters())
+        ref_logit, ref_rgb = reference(model, x[k])
+        torch.testing.assert_close(logit[k], ref_logit, rtol=1e-9, atol=1e-10)
+        torch.testing.assert_close(rgb[k], ref_rgb, rtol=1e-9, atol=1e-10)
+        ((ref_logit * up_l[k]).sum() + (ref_rgb * up_c[k]).sum()).backward()
+        for name, p in params.items():
+            torch.testing.assert_close(
+                bank.leaves[name].grad[k], p.grad, rtol=1e-8, atol=1e-9, msg=name
+            )
+
+
+@needs_kernel
+def test_fused_matches_layer_path_at_vmap_sizes_float32():
+    """vMAP's sizes in float32 (K = 6, 120 rays x 10 samples): outputs and gradients agree."""
+    banks = []
+    for use in (True, False):
+        bank = bf.ModelBank(lambda use=use: OccupancyColourField(fused=use), capacity=6, seed=3)
+        bank.add(6)
+        banks.append(bank)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(6, 120, 10, 3, generator=g) * 2 - 1
+    target = torch.rand(6, 120, 10, 3, generator=g)
+    outs = []
+    for bank in banks:
+        logit, rgb = bank(x)
+        (torch.sigmoid(10 * logit).mean() + (rgb - target).abs().mean()).backward()
+        outs.append((logit, rgb))
+    for a, b in zip(*outs):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    for name in banks[0].leaves:
+        ga, gb = banks[0].leaves[name].grad, banks[1].leaves[name].grad
+        assert (ga - gb).abs().max() <= 1e-4 * gb.abs().max() + 1e-9, name
+
+
+def test_parameter_names_match_the_hand_composed_modules():
+    field = OccupancyColourField(16, 3, skip_layers=(1,))
+    enc = IcosahedralEncoding()
+    dec = OccupancyColourMLP(enc.trunk_features, enc.colour_features, 16, 3, skip_layers=(1,))
+    composed = {f"encoding.{k}": v.shape for k, v in enc.state_dict().items()}
+    composed |= {f"decoder.{k}": v.shape for k, v in dec.state_dict().items()}
+    assert {k: v.shape for k, v in field.state_dict().items()} == composed
+    with pytest.raises(ValueError, match="fused must be"):
+        OccupancyColourField(fused="yes")  # type: ignore[arg-type]
+
+
+@needs_kernel
+def test_layer_path_where_the_kernel_does_not_apply():
+    bank = bf.ModelBank(lambda: OccupancyColourField(8, 2, skip_layers=(1,)), capacity=2, seed=0)
+    bank.add(2)
+    x = (torch.rand(2, 30, 3) * 2 - 1).requires_grad_(True)  # gradient to the points wanted
+    logit, _ = bank(x)
+    logit.sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    model = bank.export(0)  # one plain model: the layer path, same numbers
+    ref, _ = reference(model, x[0].detach())
+    torch.testing.assert_close(model(x[0].detach())[0], ref, rtol=1e-5, atol=1e-6)
+    # normalisation by a per-model centre and scale is applied before the kernel
+    centre, scale = torch.rand(2, 3), torch.rand(2, 1) + 1
+    out, _ = bank(x.detach() * scale.unsqueeze(1) + centre.unsqueeze(1), centre=centre, scale=scale)
+    torch.testing.assert_close(out, bank(x.detach())[0], rtol=1e-5, atol=1e-5)
+
+
+def test_disabled_kernel_falls_back_or_raises(monkeypatch):
+    monkeypatch.setenv("BATCHFIELD_FUSED", "0")
+    assert fused_kernel() is None and "BATCHFIELD_FUSED" in fused_kernel_error()
+    monkeypatch.setattr(OccupancyColourField, "_warned", False, raising=False)
+    bank = bf.ModelBank(OccupancyColourField, capacity=2, seed=0)
+    bank.add(2)
+    with pytest.warns(RuntimeWarning, match="layer path"):
+        logit, rgb = bank(torch.rand(2, 5, 3))
+    assert logit.shape == (2, 5, 1) and rgb.shape == (2, 5, 3)
+    strict = bf.ModelBank(lambda: OccupancyColourField(fused=True), capacity=1, seed=0)
+    strict.add(1)
+    with pytest.raises(RuntimeError, match=r"fused=True.*BATCHFIELD_FUSED=0"):
+        strict(torch.rand(1, 5, 3))
+
+
+@needs_kernel
+def test_dtype_mismatch_is_named():
+    bank = bf.ModelBank(OccupancyColourField, capacity=1, seed=0)
+    bank.add(1)
+    with pytest.raises(ValueError, match="dtype"):
+        bank(torch.rand(1, 5, 3, dtype=torch.float64))
+
+
+def test_build_failure_is_reported(monkeypatch, tmp_path):
+    monkeypatch.setattr(fused, "_tried", False)
+    monkeypatch.setattr(fused, "_kernel", None)
+    monkeypatch.setattr(fused, "_error", None)
+    monkeypatch.setattr(fused, "_SOURCE", tmp_path / "missing.cpp")
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "ext"))
+    assert fused_kernel() is None
+    assert fused_kernel_error()
