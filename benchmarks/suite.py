@@ -86,23 +86,36 @@ def roofline(K: int, hidden: int, seconds: float) -> dict:
 
 
 def peak_memory(impl: str, K: int) -> float:
-    """Peak resident memory (MB) of a fresh process over 3 steps of ``impl`` at K models, above
-    its resident memory before building the models (Linux: ``/proc`` and ``ru_maxrss``)."""
+    """Peak resident memory (MB) of 3 steps of ``impl`` at K models in a fresh process, above its
+    resident memory before building the models. Linux: the peak (``VmHWM``) is reset through
+    ``/proc/self/clear_refs`` first, since a child inherits its parent's high-water mark."""
     code = "\n".join(
         [
-            "import resource, sys, torch",
+            "import sys, torch",
             f"sys.path.insert(0, {str(HERE)!r})",
             "import bank_step as b",
-            "import os",
-            "base = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 1024",
+            "def status(key):",
+            "    line = next(x for x in open('/proc/self/status') if x.startswith(key + ':'))",
+            "    return int(line.split()[1])  # kB",
+            "open('/proc/self/clear_refs', 'w').write('5')",
+            "base = status('VmRSS')",
             f"torch.manual_seed(0); models = [b.ObjectField() for _ in range({K})]",
             f"batch = b.make_batch({K}, 0); (impl,) = b.make_impls(models, [{impl!r}])",
             "for _ in range(3): impl.step(batch)",
-            "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024)",
+            "print((status('VmHWM') - base) / 1024)",
         ]
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(res.stdout.strip().splitlines()[-1])
+
+
+MEMORY_IMPLEMENTATIONS = (
+    "loop",
+    "torch.func",
+    "tensordict + vmap",
+    "bank (stacked)",
+    "bank (fused)",
+)
 
 
 def plot(rows_k: list[dict], rows_h: list[dict], names, out_dir: Path) -> list[Path]:
@@ -143,12 +156,25 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--hidden-k", type=int, default=50)
     parser.add_argument("--budget", type=float, default=12.0, help="seconds of rounds per point")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--memory-k", type=int, default=200, help="K of the peak-memory runs")
+    parser.add_argument(
+        "--memory-only",
+        action="store_true",
+        help="re-measure only the peak memory and update it in an existing --out JSON",
+    )
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "suite.json")
     parser.add_argument("--plots", type=Path, default=HERE.parent / "docs" / "images" / "perf")
     args = parser.parse_args(argv)
     if args.quick:
         args.ks, args.hidden, args.hidden_k, args.budget, args.rounds = [1, 3], [16, 32], 2, 0.2, 1
+    if args.memory_only:
+        result = json.loads(args.out.read_text())
+        memory = {n: peak_memory(n, args.memory_k) for n in MEMORY_IMPLEMENTATIONS}
+        result["peak_memory_mb"] = {"K": args.memory_k, **memory}
+        args.out.write_text(json.dumps(result, indent=1))
+        print(f"peak memory of the step at K = {args.memory_k} [MB, fresh process]: {memory}")
+        return result
     bank_step.keep_freed_memory()
     names = list(IMPLEMENTATIONS)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
@@ -164,11 +190,12 @@ def main(argv: list[str] | None = None) -> dict:
     flops = step_flops(K, 32)
     row_big = next(r for r in rows_k if r["K"] == K)
     achieved = {n: flops / (row_big[n] / 1e3) / 1e9 for n in names}
-    memory = {
-        n: peak_memory(n, K)
-        for n in ("loop", "torch.func", "tensordict + vmap", "bank (stacked)", "bank (fused)")
-    }
+    memory_k = args.memory_k if args.memory_k in args.ks else K
+    memory = {n: peak_memory(n, memory_k) for n in MEMORY_IMPLEMENTATIONS}
     per_model = bank_step.bf.ModelBank(bank_step.ObjectField, seed=0).bytes_per_model()
+    adds = bank_step.bench_add(
+        [10, 50] if args.quick else [10, 100, 1000], adds=5 if args.quick else 30
+    )
     plots = plot(rows_k, rows_h, names, args.plots)
 
     print(f"\nstep vs K (hidden 32; median ms; {RAYS} rays x {SAMPLES} samples per model):")
@@ -196,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"| {n} | {row_big[n]:.1f} | {achieved[n]:.1f} | {100 * achieved[n] / ceiling['mm_2048']:.1f} "
             f"| {100 * achieved[n] / ceiling['bmm_step_shapes']:.1f} |"
         )
-    print(f"\npeak memory of the step at K = {K} [MB, fresh process]: {memory}")
+    print(f"\npeak memory of the step at K = {memory_k} [MB, fresh process]: {memory}")
     print(f"per model: {per_model}")
     result = {
         "machine": {
@@ -214,8 +241,9 @@ def main(argv: list[str] | None = None) -> dict:
             "ceiling": ceiling,
             "achieved_gflops": achieved,
         },
-        "peak_memory_mb": memory,
+        "peak_memory_mb": {"K": memory_k, **memory},
         "bytes_per_model": per_model,
+        "add_model": adds,
         "plots": [str(p) for p in plots],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

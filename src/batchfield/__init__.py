@@ -6,6 +6,9 @@ The core objects:
   fly, each with its own AdamW state and hyper-parameters;
 * :mod:`batchfield.nn` — stacked layers (:class:`~batchfield.nn.StackedLinear`,
   :class:`~batchfield.nn.StackedMLP`, :class:`~batchfield.nn.OccupancyColourMLP`);
+* :mod:`batchfield.fused` — :class:`~batchfield.fused.OccupancyColourField`, vMAP's object model
+  (encoding + decoder) as one module whose stacked CPU forward and backward run in a fused C++
+  kernel;
 * :mod:`batchfield.optim` — :class:`~batchfield.optim.BatchedAdamW` / ``BatchedAdam``;
 * :mod:`batchfield.encoding` — frequency, integrated and icosahedral encodings with per-model
   normalisation;
@@ -18,8 +21,9 @@ The core objects:
 * :mod:`batchfield.io` — atomic, tensors-only checkpoints.
 """
 
-from . import encoding, io, losses, mesh, nn, optim, rays, render, sampling, slots
+from . import encoding, fused, io, losses, mesh, nn, optim, rays, render, sampling, slots
 from .bank import ModelBank
+from .fused import OccupancyColourField
 from .io import load_bank, load_state, save_bank, save_state
 from .nn import OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
 from .optim import BatchedAdam, BatchedAdamW
@@ -31,6 +35,7 @@ __all__ = [
     "BatchedAdam",
     "BatchedAdamW",
     "ModelBank",
+    "OccupancyColourField",
     "OccupancyColourMLP",
     "SlotTable",
     "StackedLinear",
@@ -38,6 +43,7 @@ __all__ = [
     "StackedModule",
     "__version__",
     "encoding",
+    "fused",
     "io",
     "load_bank",
     "load_state",

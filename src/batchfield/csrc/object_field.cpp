@@ -3,7 +3,7 @@
 // The network is IcosahedralEncoding followed by OccupancyColourMLP (vMAP's object model):
 //   P0 = x (f0 D)^T                      [N, nd]      (f0 = pi, D the model's 21 directions)
 //   S_l = sin(2^l P0), l = 0 .. F-1      trunk bands l < T, colour bands l >= T
-//   E = [x, S_0 .. S_{T-1}]              [N, 3 + nd T], the trunk input
+//   E = [x, S_0 .. S_{T-1}]              [N, 3 + nd T], the trunk input (kept feature-major)
 //   h_0 = relu(E W_0^T + b_0), h_i = relu(h_{i-1} W_i^T (+ E W_i'^T on skip layers) + b_i)
 //   logit = h W_head^T + b_head,  c = relu([h, S_T .. S_{F-1}] W_c^T + b_c),
 //   rgb = sigmoid(c W_o^T + b_o).
@@ -19,6 +19,7 @@
 
 #include <ATen/Parallel.h>
 
+#include <atomic>
 #include <tuple>
 #include <vector>
 
@@ -91,60 +92,69 @@ void relu_backward(T* __restrict g, const T* __restrict h, T* __restrict gb, int
   }
 }
 
-// Band 0 of the encoding for one model: P0 = x (f0 D)^T, [N, nd], with its sine and cosine.
+// Band 0 of the encoding for one model, feature-major: P0^T = (f0 D) x^T, [nd, N], with its sine
+// and cosine (fresh tensors the recursions below overwrite).
 std::tuple<Tensor, Tensor> base_band(const Tensor& xk, const Tensor& dk, double f0) {
-  Tensor p0 = at::mm(xk, (dk * f0).t());
+  Tensor p0 = at::mm(dk * f0, xk.t());
   return {at::sin(p0), at::cos(p0)};
 }
 
-// All bands' sines by the double-angle recursion. Band l < TB goes to trunk[n, 3 + l*nd + j]
-// (row stride ts), band l >= TB to colour[n, (l - TB)*nd + j] (row stride cs).
+// All bands' sines by the double-angle recursion, feature-major (one row of N values per feature,
+// so every loop runs over N contiguous values). Band l < TB goes to row 3 + l*nd + j of trunk,
+// band l >= TB to row (l - TB)*nd + j of colour. s, c ([nd, N]) are consumed.
 template <typename T>
-void sines_forward(const T* __restrict s0, const T* __restrict c0, int64_t N, int64_t nd,
-                   int64_t F, int64_t TB, T* trunk, int64_t ts, T* colour, int64_t cs,
-                   T* __restrict s, T* __restrict c) {
-  for (int64_t n = 0; n < N; ++n) {
-    for (int64_t j = 0; j < nd; ++j) {
-      s[j] = s0[n * nd + j];
-      c[j] = c0[n * nd + j];
-    }
+void sines_forward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, T* trunk,
+                   T* colour) {
+  for (int64_t j = 0; j < nd; ++j) {
+    T* __restrict sj = s + j * N;
+    T* __restrict cj = c + j * N;
     for (int64_t l = 0; l < F; ++l) {
-      T* __restrict dst = l < TB ? trunk + n * ts + 3 + l * nd : colour + n * cs + (l - TB) * nd;
-      for (int64_t j = 0; j < nd; ++j) {
-        const T sj = s[j], cj = c[j];
-        dst[j] = sj;
-        s[j] = T(2) * sj * cj;
-        c[j] = (cj - sj) * (cj + sj);
+      T* __restrict dst = l < TB ? trunk + (3 + l * nd + j) * N : colour + ((l - TB) * nd + j) * N;
+      for (int64_t n = 0; n < N; ++n) {
+        const T sv = sj[n], cv = cj[n];
+        dst[n] = sv;
+        sj[n] = T(2) * sv * cv;
+        cj[n] = (cv - sv) * (cv + sv);
       }
     }
   }
 }
 
-// dL/dP0[n, j] = sum_l 2^l dL/dS_l[n, j] cos(2^l P0[n, j]), cosines from the same recursion.
+// dL/dP0^T[j, n] = sum_l 2^l dL/dS_l[j, n] cos(2^l P0[j, n]), cosines from the same recursion.
+// gtrunk: [nd*TB, N] (trunk sines only), gcolour: [nd*(F-TB), N]; s, c are consumed.
 template <typename T>
-void sines_backward(const T* __restrict s0, const T* __restrict c0, int64_t N, int64_t nd,
-                    int64_t F, int64_t TB, const T* gtrunk, int64_t gts, const T* gcolour,
-                    int64_t gcs, T* gp0, T* __restrict s, T* __restrict c) {
-  for (int64_t n = 0; n < N; ++n) {
-    T* __restrict acc = gp0 + n * nd;
-    for (int64_t j = 0; j < nd; ++j) {
-      s[j] = s0[n * nd + j];
-      c[j] = c0[n * nd + j];
-      acc[j] = T(0);
-    }
+void sines_backward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, const T* gtrunk,
+                    const T* gcolour, T* gp0) {
+  for (int64_t j = 0; j < nd; ++j) {
+    T* __restrict sj = s + j * N;
+    T* __restrict cj = c + j * N;
+    T* __restrict acc = gp0 + j * N;
+    for (int64_t n = 0; n < N; ++n) acc[n] = T(0);
     T scale = T(1);
     for (int64_t l = 0; l < F; ++l) {
-      const T* __restrict g =
-          l < TB ? gtrunk + n * gts + l * nd : gcolour + n * gcs + (l - TB) * nd;
-      for (int64_t j = 0; j < nd; ++j) {
-        const T sj = s[j], cj = c[j];
-        acc[j] += scale * g[j] * cj;
-        s[j] = T(2) * sj * cj;
-        c[j] = (cj - sj) * (cj + sj);
+      const T* __restrict g = l < TB ? gtrunk + (l * nd + j) * N : gcolour + ((l - TB) * nd + j) * N;
+      for (int64_t n = 0; n < N; ++n) {
+        const T sv = sj[n], cv = cj[n];
+        acc[n] += scale * g[n] * cv;
+        sj[n] = T(2) * sv * cv;
+        cj[n] = (cv - sv) * (cv + sv);
       }
       scale *= T(2);
     }
   }
+}
+
+// Run body(k) for k in [0, K) on the intra-op threads, handing out models one at a time, so a
+// thread slowed down (a busy core) takes fewer models instead of holding up the others.
+template <typename F>
+void for_each_model(int64_t K, const F& body) {
+  std::atomic<int64_t> next{0};
+  const int64_t tasks = std::min<int64_t>(K, at::get_num_threads());
+  at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
+    // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
+    at::AutoDispatchBelowADInplaceOrView guard;
+    for (int64_t k = next.fetch_add(1); k < K; k = next.fetch_add(1)) body(k);
+  });
 }
 
 struct Dims {
@@ -168,54 +178,49 @@ Dims dims(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
 
 }  // namespace
 
-// Returns {logit [K,N,1], rgb [K,N,3], E [K,N,te], Sc [K,N,ce], hidden [nl,K,N,H], c [K,N,H]}:
-// the outputs and what the backward reads.
+// Returns {logit [K,N,1], rgb [K,N,3], E [K,te,N], Sc [K,ce,N], hidden [nl,K,N,H], c [K,N,H]}:
+// the outputs and what the backward reads (the encoded inputs E, Sc feature-major).
 std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
                             int64_t trunk_bands, const std::vector<Tensor>& params,
                             const std::vector<int64_t>& skip_layers) {
   const Net net = unpack(params, skip_layers);
   const Dims d = dims(x, dirs, freqs, trunk_bands, net);
   auto opts = x.options();
-  Tensor E = at::empty({d.K, d.N, d.te}, opts), Sc = at::empty({d.K, d.N, d.ce}, opts);
+  Tensor E = at::empty({d.K, d.te, d.N}, opts), Sc = at::empty({d.K, d.ce, d.N}, opts);
   Tensor hidden = at::empty({d.nl, d.K, d.N, d.H}, opts), c = at::empty({d.K, d.N, d.H}, opts);
   Tensor logit = at::empty({d.K, d.N, 1}, opts), rgb = at::empty({d.K, d.N, 3}, opts);
-  at::parallel_for(0, d.K, 1, [&](int64_t begin, int64_t end) {
-    // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
-    at::AutoDispatchBelowADInplaceOrView guard;
-    AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_forward", [&] {
-      std::vector<scalar_t> s(d.nd), cc(d.nd);
-      for (int64_t k = begin; k < end; ++k) {
-        Tensor xk = x[k], Ek = E[k], Sck = Sc[k];
-        Ek.narrow(1, 0, 3).copy_(xk);
-        auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
-        sines_forward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
-                                d.TB, Ek.data_ptr<scalar_t>(), d.te,
-                                d.ce > 0 ? Sck.data_ptr<scalar_t>() : nullptr, d.ce, s.data(),
-                                cc.data());
-        Tensor h;
-        for (int64_t i = 0; i < d.nl; ++i) {
-          Tensor out = hidden[i][k], w = net.w[i][k];
-          if (i == 0) {
-            mm_into(out, Ek, w.t());
-          } else if (net.skip[i]) {
-            mm_into(out, h, w.narrow(1, 0, d.H).t());
-            out.addmm_(Ek, w.narrow(1, d.H, d.te).t());
-          } else {
-            mm_into(out, h, w.t());
-          }
-          bias_relu<scalar_t>(out.data_ptr<scalar_t>(), net.b[i][k].data_ptr<scalar_t>(), d.N,
-                              d.H);
-          h = out;
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_forward", [&] {
+    for_each_model(d.K, [&](int64_t k) {
+      Tensor xk = x[k], EkT = E[k], SckT = Sc[k];
+      EkT.narrow(0, 0, 3).copy_(xk.t());
+      auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
+      sines_forward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
+                              d.TB, EkT.data_ptr<scalar_t>(),
+                              d.ce > 0 ? SckT.data_ptr<scalar_t>() : nullptr);
+      Tensor Ek = EkT.t(), Sck = SckT.t();  // [N, te], [N, ce] views for the products
+      Tensor h;
+      for (int64_t i = 0; i < d.nl; ++i) {
+        Tensor out = hidden[i][k], w = net.w[i][k];
+        if (i == 0) {
+          mm_into(out, Ek, w.t());
+        } else if (net.skip[i]) {
+          mm_into(out, h, w.narrow(1, 0, d.H).t());
+          out.addmm_(Ek, w.narrow(1, d.H, d.te).t());
+        } else {
+          mm_into(out, h, w.t());
         }
-        addmm_into(logit[k], net.hb[k], h, net.hw[k].t());
-        Tensor ck = c[k], cw = net.cw[k];
-        mm_into(ck, h, cw.narrow(1, 0, d.H).t());
-        if (d.ce > 0) ck.addmm_(Sck, cw.narrow(1, d.H, d.ce).t());
-        bias_relu<scalar_t>(ck.data_ptr<scalar_t>(), net.cb[k].data_ptr<scalar_t>(), d.N, d.H);
-        Tensor rk = rgb[k];
-        addmm_into(rk, net.ob[k], ck, net.ow[k].t());
-        rk.sigmoid_();
+        bias_relu<scalar_t>(out.data_ptr<scalar_t>(), net.b[i][k].data_ptr<scalar_t>(), d.N,
+                            d.H);
+        h = out;
       }
+      addmm_into(logit[k], net.hb[k], h, net.hw[k].t());
+      Tensor ck = c[k], cw = net.cw[k];
+      mm_into(ck, h, cw.narrow(1, 0, d.H).t());
+      if (d.ce > 0) ck.addmm_(Sck, cw.narrow(1, d.H, d.ce).t());
+      bias_relu<scalar_t>(ck.data_ptr<scalar_t>(), net.cb[k].data_ptr<scalar_t>(), d.N, d.H);
+      Tensor rk = rgb[k];
+      addmm_into(rk, net.ob[k], ck, net.ow[k].t());
+      rk.sigmoid_();
     });
   });
   return {logit, rgb, E, Sc, hidden, c};
@@ -239,72 +244,69 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
   Tensor gcw = at::empty_like(net.cw), gcb = at::empty_like(net.cb);
   Tensor gow = at::empty_like(net.ow), gob = at::empty_like(net.ob);
   Tensor gdirs = need_dirs ? at::empty_like(dirs) : Tensor();
-  at::parallel_for(0, d.K, 1, [&](int64_t begin, int64_t end) {
-    at::AutoDispatchBelowADInplaceOrView guard;
-    AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_backward", [&] {
-      std::vector<scalar_t> s(d.nd), cc(d.nd);
-      for (int64_t k = begin; k < end; ++k) {
-        Tensor h_last = hidden[d.nl - 1][k], ck = c[k], Ek = E[k];
-        // colour head
-        Tensor go = at::sigmoid_backward(grad_rgb[k], rgb[k]);  // [N, 3]
-        mm_into(gow[k], go.t(), ck);
-        sum_rows_into(gob[k], go);
-        Tensor gc = at::mm(go, net.ow[k]);  // [N, H]
-        relu_backward<scalar_t>(gc.data_ptr<scalar_t>(), ck.data_ptr<scalar_t>(),
-                                gcb[k].data_ptr<scalar_t>(), d.N, d.H);
-        Tensor cw = net.cw[k], gcwk = gcw[k];
-        mm_into(gcwk.narrow(1, 0, d.H), gc.t(), h_last);
-        Tensor gh = at::mm(gc, cw.narrow(1, 0, d.H));  // [N, H]
-        Tensor gSc;
-        if (d.ce > 0) {
-          mm_into(gcwk.narrow(1, d.H, d.ce), gc.t(), Sc[k]);
-          if (need_dirs) gSc = at::mm(gc, cw.narrow(1, d.H, d.ce));
-        }
-        // occupancy head
-        Tensor gl = grad_logit[k];  // [N, 1]
-        mm_into(ghw[k], gl.t(), h_last);
-        sum_rows_into(ghb[k], gl);
-        gh.addmm_(gl, net.hw[k]);
-        // trunk, last layer first; gS collects dL/d(trunk sines) from every layer reading them
-        Tensor gS;
-        auto add_gS = [&](const Tensor& gz, const Tensor& w_sines) {
-          if (gS.defined()) {
-            gS.addmm_(gz, w_sines);
-          } else {
-            gS = at::mm(gz, w_sines);
-          }
-        };
-        for (int64_t i = d.nl - 1; i >= 0; --i) {
-          Tensor gz = gh;  // made the pre-activation gradient in place
-          relu_backward<scalar_t>(gz.data_ptr<scalar_t>(), hidden[i][k].data_ptr<scalar_t>(),
-                                  gb[i][k].data_ptr<scalar_t>(), d.N, d.H);
-          Tensor w = net.w[i][k], gwk = gw[i][k];
-          if (i == 0) {
-            mm_into(gwk, gz.t(), Ek);
-            if (need_dirs) add_gS(gz, w.narrow(1, 3, d.te - 3));
-          } else if (net.skip[i]) {
-            mm_into(gwk.narrow(1, 0, d.H), gz.t(), hidden[i - 1][k]);
-            mm_into(gwk.narrow(1, d.H, d.te), gz.t(), Ek);
-            if (need_dirs) add_gS(gz, w.narrow(1, d.H + 3, d.te - 3));
-            gh = at::mm(gz, w.narrow(1, 0, d.H));
-          } else {
-            mm_into(gwk, gz.t(), hidden[i - 1][k]);
-            gh = at::mm(gz, w);
-          }
-        }
-        if (!need_dirs) continue;
-        // encoding: dD = f0 (dL/dP0)^T x
-        Tensor xk = x[k];
-        auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
-        Tensor gp0 = at::empty_like(s0);
-        sines_backward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
-                                 d.TB, gS.data_ptr<scalar_t>(), d.te - 3,
-                                 d.ce > 0 ? gSc.data_ptr<scalar_t>() : nullptr, d.ce,
-                                 gp0.data_ptr<scalar_t>(), s.data(), cc.data());
-        Tensor gd = gdirs[k];
-        mm_into(gd, gp0.t(), xk);
-        gd.mul_(freqs[0]);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_backward", [&] {
+    for_each_model(d.K, [&](int64_t k) {
+      Tensor h_last = hidden[d.nl - 1][k], ck = c[k], Ek = E[k].t(), Sck = Sc[k].t();
+      // colour head
+      Tensor go = at::sigmoid_backward(grad_rgb[k], rgb[k]);  // [N, 3]
+      mm_into(gow[k], go.t(), ck);
+      sum_rows_into(gob[k], go);
+      Tensor gc = at::mm(go, net.ow[k]);  // [N, H]
+      relu_backward<scalar_t>(gc.data_ptr<scalar_t>(), ck.data_ptr<scalar_t>(),
+                              gcb[k].data_ptr<scalar_t>(), d.N, d.H);
+      Tensor cw = net.cw[k], gcwk = gcw[k];
+      mm_into(gcwk.narrow(1, 0, d.H), gc.t(), h_last);
+      Tensor gh = at::mm(gc, cw.narrow(1, 0, d.H));  // [N, H]
+      Tensor gSc;
+      if (d.ce > 0) {
+        mm_into(gcwk.narrow(1, d.H, d.ce), gc.t(), Sck);
+        if (need_dirs) gSc = at::mm(cw.narrow(1, d.H, d.ce).t(), gc.t());  // [ce, N]
       }
+      // occupancy head
+      Tensor gl = grad_logit[k];  // [N, 1]
+      mm_into(ghw[k], gl.t(), h_last);
+      sum_rows_into(ghb[k], gl);
+      gh.addmm_(gl, net.hw[k]);
+      // trunk, last layer first; gS ([nd*TB, N]) collects dL/d(trunk sines) from every layer
+      // that reads them
+      Tensor gS;
+      auto add_gS = [&](const Tensor& gz, const Tensor& w_sines) {
+        if (gS.defined()) {
+          gS.addmm_(w_sines.t(), gz.t());
+        } else {
+          gS = at::mm(w_sines.t(), gz.t());
+        }
+      };
+      for (int64_t i = d.nl - 1; i >= 0; --i) {
+        Tensor gz = gh;  // made the pre-activation gradient in place
+        relu_backward<scalar_t>(gz.data_ptr<scalar_t>(), hidden[i][k].data_ptr<scalar_t>(),
+                                gb[i][k].data_ptr<scalar_t>(), d.N, d.H);
+        Tensor w = net.w[i][k], gwk = gw[i][k];
+        if (i == 0) {
+          mm_into(gwk, gz.t(), Ek);
+          if (need_dirs) add_gS(gz, w.narrow(1, 3, d.te - 3));
+        } else if (net.skip[i]) {
+          mm_into(gwk.narrow(1, 0, d.H), gz.t(), hidden[i - 1][k]);
+          mm_into(gwk.narrow(1, d.H, d.te), gz.t(), Ek);
+          if (need_dirs) add_gS(gz, w.narrow(1, d.H + 3, d.te - 3));
+          gh = at::mm(gz, w.narrow(1, 0, d.H));
+        } else {
+          mm_into(gwk, gz.t(), hidden[i - 1][k]);
+          gh = at::mm(gz, w);
+        }
+      }
+      if (!need_dirs) return;
+      // encoding: dD = f0 (dL/dP0)^T x
+      Tensor xk = x[k];
+      auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
+      Tensor gp0 = at::empty_like(s0);  // [nd, N]
+      sines_backward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
+                               d.TB, gS.data_ptr<scalar_t>(),
+                               d.ce > 0 ? gSc.data_ptr<scalar_t>() : nullptr,
+                               gp0.data_ptr<scalar_t>());
+      Tensor gd = gdirs[k];
+      mm_into(gd, gp0, xk);
+      gd.mul_(freqs[0]);
     });
   });
   std::vector<Tensor> grads{gdirs};
