@@ -117,7 +117,7 @@ def plain_copy(model: ObjectField) -> PlainObjectField:
     result = plain.load_state_dict(state, strict=False)
     if result.missing_keys != ["freqs"] or result.unexpected_keys:  # only the constant bands differ
         raise RuntimeError(f"weights do not transfer to the plain model: {result}")
-    return plain
+    return plain.to(model.encoding.directions.device)
 
 
 def render_loss(
@@ -137,18 +137,20 @@ def render_loss(
     return (l_depth + 5.0 * l_colour + 10.0 * l_occ).sum()
 
 
-def make_batch(K: int, seed: int) -> dict[str, Tensor]:
+def make_batch(K: int, seed: int, device: str | torch.device = "cpu") -> dict[str, Tensor]:
+    """The step's inputs for K models (drawn on the CPU, so every device sees the same batch)."""
     g = torch.Generator().manual_seed(seed)
     z = torch.sort(torch.rand(K, RAYS, SAMPLES, generator=g) * 2.0 + 0.1, dim=-1).values
     dirs = torch.nn.functional.normalize(torch.randn(K, RAYS, 3, generator=g), dim=-1)
     pts = dirs.unsqueeze(2) * z.unsqueeze(-1) - 1.0
-    return {
+    batch = {
         "points": pts,
         "z": z,
         "depth": torch.rand(K, RAYS, generator=g) * 2.0 + 0.1,
         "colour": torch.rand(K, RAYS, 3, generator=g),
         "mask": (torch.rand(K, RAYS, generator=g) > 0.5).float(),
     }
+    return {k: v.to(device) for k, v in batch.items()}
 
 
 class Loop:
@@ -237,6 +239,7 @@ class Bank:
             lr=LR,
             weight_decay=WD,
             backend=backend,
+            device=models[0].encoding.directions.device,
             seed=0,
         )
         self.bank.add(len(models), init=models)
@@ -277,14 +280,23 @@ def make_impls(models: list[ObjectField], names=IMPLEMENTATIONS) -> list:
 
 
 def bench_steps(
-    Ks: list[int], budget_s: float, rounds: int, hidden: int = 32, names=IMPLEMENTATIONS
+    Ks: list[int],
+    budget_s: float,
+    rounds: int,
+    hidden: int = 32,
+    names=IMPLEMENTATIONS,
+    device: str | torch.device = "cpu",
 ) -> list[dict]:
-    """Time every implementation in round-robin rounds (so machine noise hits all alike)."""
+    """Time every implementation in round-robin rounds (so machine noise hits all alike).
+
+    Every step ends with ``loss.item()``, which waits for the device, so wall-clock times are
+    complete on CUDA too.
+    """
     rows = []
     for K in Ks:
         torch.manual_seed(K)
-        models = [ObjectField(hidden) for _ in range(K)]
-        batch = make_batch(K, seed=K)
+        models = [ObjectField(hidden).to(device) for _ in range(K)]
+        batch = make_batch(K, seed=K, device=device)
         impls = make_impls(models, names)
         first = {impl.name: impl.step(batch) for impl in impls}  # same weights, same batch
         t0 = time.perf_counter()
@@ -385,6 +397,9 @@ def main() -> None:
         help="'keep': tell glibc to keep freed memory (no page faults on re-allocation), for every implementation",
     )
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--device", default="cpu", help="cpu or cuda (the fused kernel is CPU-only)"
+    )
     parser.add_argument("--quick", action="store_true", help="tiny smoke run")
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "bank_step.json"
@@ -404,7 +419,8 @@ def main() -> None:
     print(
         f"per model: {bf.ModelBank(ObjectField, seed=0).parameters_per_model()} parameters, {memory}"
     )
-    steps = bench_steps(args.ks, args.budget, args.rounds)
+    names = [n for n in IMPLEMENTATIONS if not (args.device != "cpu" and n == "bank (fused)")]
+    steps = bench_steps(args.ks, args.budget, args.rounds, names=names, device=args.device)
     adds = bench_add(args.add_ks, adds=50 if not args.quick else 5)
 
     names = [n for n in IMPLEMENTATIONS if n in steps[0]]
@@ -432,6 +448,8 @@ def main() -> None:
             "machine": platform.machine(),
             "threads": torch.get_num_threads(),
             "malloc": args.malloc,
+            "device": str(args.device),
+            "gpu": torch.cuda.get_device_name() if str(args.device).startswith("cuda") else None,
         },
         "command": "python benchmarks/bank_step.py " + " ".join(sys.argv[1:]),
         "torch": torch.__version__,

@@ -66,13 +66,14 @@ def main() -> None:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--frames", type=int, default=None, help="default: the whole sequence")
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--modes", nargs="+", choices=["vmap", "imap"], default=["vmap", "imap"])
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "mapping.json"
     )
     args = parser.parse_args()
     reader = ReplicaReader(generate(args.preset, 0))
     frames = len(reader) if args.frames is None else min(args.frames, len(reader))
-    rows = [run(mode, reader, frames, args.iters) for mode in ("vmap", "imap")]
+    rows = [run(mode, reader, frames, args.iters) for mode in args.modes]
     print(
         f"{args.preset} preset, {frames} frames, {args.iters} steps per frame, torch {torch.__version__}, {torch.get_num_threads()} threads"
     )

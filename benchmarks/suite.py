@@ -53,29 +53,40 @@ def step_flops(K: int, hidden: int) -> float:
     return 3 * sum(2 * N * i * o for i, o in layer_shapes(hidden))
 
 
-def _rate(fn, flops: float, seconds: float = 1.0) -> float:
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _rate(fn, flops: float, seconds: float = 1.0, device: torch.device | None = None) -> float:
+    device = device or torch.device("cpu")
     fn()
+    _sync(device)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds or n < 3:
         fn()
         n += 1
+        _sync(device)
     return flops * n / (time.perf_counter() - t0) / 1e9
 
 
-def roofline(K: int, hidden: int, seconds: float) -> dict:
+def roofline(K: int, hidden: int, seconds: float, device: str | torch.device = "cpu") -> dict:
     """Measured fp32 GFLOP/s: a large square ``mm``, and ``bmm`` at the step's shapes (forward
     ``[K, N, in] @ [K, in, out]`` and the weight gradient ``[K, in, N] @ [K, N, out]``)."""
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    out = {"mm_2048": _rate(lambda: a @ b, 2 * 2048**3, seconds)}
+    device = torch.device(device)
+    size = 8192 if device.type == "cuda" else 2048
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    out = {"mm_2048": _rate(lambda: a @ b, 2 * size**3, seconds, device), "mm_size": size}
     N = RAYS * SAMPLES
     total_flops = total_time = 0.0
     shapes = {}
     for i, o in layer_shapes(hidden):
-        x, w, g = torch.randn(K, N, i), torch.randn(K, i, o), torch.randn(K, N, o)
+        x, w, g = (torch.randn(s, device=device) for s in ((K, N, i), (K, i, o), (K, N, o)))
         flops = 2 * K * N * i * o
-        fwd = _rate(lambda x=x, w=w: torch.bmm(x, w), flops, seconds / 4)
-        grad_w = _rate(lambda x=x, g=g: torch.bmm(x.transpose(1, 2), g), flops, seconds / 4)
-        grad_x = _rate(lambda g=g, w=w: torch.bmm(g, w.transpose(1, 2)), flops, seconds / 4)
+        t = seconds / 4
+        fwd = _rate(lambda x=x, w=w: torch.bmm(x, w), flops, t, device)
+        grad_w = _rate(lambda x=x, g=g: torch.bmm(x.transpose(1, 2), g), flops, t, device)
+        grad_x = _rate(lambda g=g, w=w: torch.bmm(g, w.transpose(1, 2)), flops, t, device)
         shapes[f"{i}x{o}"] = {"forward": fwd, "grad_weight": grad_w, "grad_input": grad_x}
         for r in (fwd, grad_w, grad_x):
             total_flops += flops
@@ -107,6 +118,22 @@ def peak_memory(impl: str, K: int) -> float:
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(res.stdout.strip().splitlines()[-1])
+
+
+def peak_memory_cuda(impl: str, K: int, device: str | torch.device) -> float:
+    """Peak CUDA memory (MB) allocated over 3 steps of ``impl`` at K models, in this process."""
+    torch.cuda.empty_cache()
+    base = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    torch.manual_seed(0)
+    models = [bank_step.ObjectField().to(device) for _ in range(K)]
+    batch = bank_step.make_batch(K, 0, device=device)
+    (built,) = bank_step.make_impls(models, [impl])
+    for _ in range(3):
+        built.step(batch)
+    peak = torch.cuda.max_memory_allocated(device) - base
+    del built, models, batch
+    return peak / 2**20
 
 
 MEMORY_IMPLEMENTATIONS = (
@@ -158,6 +185,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--memory-k", type=int, default=200, help="K of the peak-memory runs")
     parser.add_argument(
+        "--device", default="cpu", help="cpu or cuda (the fused kernel is CPU-only)"
+    )
+    parser.add_argument(
         "--memory-only",
         action="store_true",
         help="re-measure only the peak memory and update it in an existing --out JSON",
@@ -175,23 +205,51 @@ def main(argv: list[str] | None = None) -> dict:
         args.out.write_text(json.dumps(result, indent=1))
         print(f"peak memory of the step at K = {args.memory_k} [MB, fresh process]: {memory}")
         return result
-    bank_step.keep_freed_memory()
-    names = list(IMPLEMENTATIONS)
+    cuda = str(args.device).startswith("cuda")
+    if not cuda:
+        bank_step.keep_freed_memory()
+    names = [n for n in IMPLEMENTATIONS if not (cuda and n == "bank (fused)")]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
-    rows_k = bank_step.bench_steps(args.ks, args.budget, args.rounds, hidden=32, names=names)
+    rows_k = bank_step.bench_steps(
+        args.ks, args.budget, args.rounds, hidden=32, names=names, device=args.device
+    )
     # the loop at large hidden widths costs minutes: the width sweep leaves it out
     wide = [n for n in names if n != "loop"]
     rows_h = [
-        bank_step.bench_steps([args.hidden_k], args.budget, args.rounds, hidden=h, names=wide)[0]
+        bank_step.bench_steps(
+            [args.hidden_k], args.budget, args.rounds, hidden=h, names=wide, device=args.device
+        )[0]
         for h in args.hidden
     ]
     K = max(args.ks)
-    ceiling = roofline(K, 32, 0.3 if args.quick else 2.0)
+    ceiling = roofline(K, 32, 0.3 if args.quick else 2.0, args.device)
     flops = step_flops(K, 32)
     row_big = next(r for r in rows_k if r["K"] == K)
     achieved = {n: flops / (row_big[n] / 1e3) / 1e9 for n in names}
+    # the same for every K of the sweep: GFLOP/s and share of the large-mm ceiling
+    by_k = [
+        {
+            "K": r["K"],
+            **{
+                n: {
+                    "gflops": step_flops(r["K"], 32) / (r[n] / 1e3) / 1e9,
+                    "pct_of_mm": 100
+                    * step_flops(r["K"], 32)
+                    / (r[n] / 1e3)
+                    / 1e9
+                    / ceiling["mm_2048"],
+                }
+                for n in names
+            },
+        }
+        for r in rows_k
+    ]
     memory_k = args.memory_k if args.memory_k in args.ks else K
-    memory = {n: peak_memory(n, memory_k) for n in MEMORY_IMPLEMENTATIONS}
+    memory = {
+        n: peak_memory_cuda(n, memory_k, args.device) if cuda else peak_memory(n, memory_k)
+        for n in MEMORY_IMPLEMENTATIONS
+        if n in names
+    }
     per_model = bank_step.bf.ModelBank(bank_step.ObjectField, seed=0).bytes_per_model()
     adds = bank_step.bench_add(
         [10, 50] if args.quick else [10, 100, 1000], adds=5 if args.quick else 30
@@ -213,7 +271,7 @@ def main(argv: list[str] | None = None) -> dict:
     for r in rows_h:
         print(f"| {r['hidden']} | " + " | ".join(f"{r[n]:.1f}" for n in wide) + " |")
     print(
-        f"\nroofline at K = {K}: one step = {flops / 1e9:.2f} GFLOP; machine fp32: mm 2048² "
+        f"\nroofline at K = {K}: one step = {flops / 1e9:.2f} GFLOP; machine fp32: mm {ceiling['mm_size']}² "
         f"{ceiling['mm_2048']:.0f} GFLOP/s, bmm at the step's shapes {ceiling['bmm_step_shapes']:.0f} GFLOP/s"
     )
     print("| implementation | ms | GFLOP/s | % of mm ceiling | % of bmm-at-step-shapes |")
@@ -230,6 +288,9 @@ def main(argv: list[str] | None = None) -> dict:
             "processor": platform.processor(),
             "machine": platform.machine(),
             "threads": torch.get_num_threads(),
+            "device": str(args.device),
+            "gpu": torch.cuda.get_device_name() if cuda else None,
+            "float32_matmul_precision": torch.get_float32_matmul_precision(),
         },
         "torch": torch.__version__,
         "command": "python benchmarks/suite.py " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -240,6 +301,7 @@ def main(argv: list[str] | None = None) -> dict:
             "step_gflop": flops / 1e9,
             "ceiling": ceiling,
             "achieved_gflops": achieved,
+            "achieved_by_K": by_k,
         },
         "peak_memory_mb": {"K": memory_k, **memory},
         "bytes_per_model": per_model,

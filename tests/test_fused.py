@@ -79,6 +79,10 @@ def test_fused_bank_equals_per_model_reference(arch, K, N, seed):
     x = torch.rand(shape, generator=g, dtype=torch.float64) * 2 - 1
     logit, rgb = bank(x)
     assert logit.shape == (*shape[:-1], 1) and rgb.shape == (*shape[:-1], 3)
+    with torch.no_grad():  # inference saves nothing (per-model scratch): the same numbers
+        inf_logit, inf_rgb = bank(x)
+    torch.testing.assert_close(inf_logit, logit.detach(), rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(inf_rgb, rgb.detach(), rtol=1e-12, atol=1e-13)
     up_l = torch.randn(logit.shape, generator=g, dtype=torch.float64)
     up_c = torch.randn(rgb.shape, generator=g, dtype=torch.float64)
     ((logit * up_l).sum() + (rgb * up_c).sum()).backward()
@@ -133,7 +137,7 @@ def test_parameter_names_match_the_hand_composed_modules():
 def test_layer_path_where_the_kernel_does_not_apply():
     bank = bf.ModelBank(lambda: OccupancyColourField(8, 2, skip_layers=(1,)), capacity=2, seed=0)
     bank.add(2)
-    x = (torch.rand(2, 30, 3) * 2 - 1).requires_grad_(True)  # gradient to the points wanted
+    x = (torch.rand(2, 30, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1).requires_grad_()
     logit, _ = bank(x)
     logit.sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
@@ -141,9 +145,19 @@ def test_layer_path_where_the_kernel_does_not_apply():
     ref, _ = reference(model, x[0].detach())
     torch.testing.assert_close(model(x[0].detach())[0], ref, rtol=1e-5, atol=1e-6)
     # normalisation by a per-model centre and scale is applied before the kernel
-    centre, scale = torch.rand(2, 3), torch.rand(2, 1) + 1
-    out, _ = bank(x.detach() * scale.unsqueeze(1) + centre.unsqueeze(1), centre=centre, scale=scale)
-    torch.testing.assert_close(out, bank(x.detach())[0], rtol=1e-5, atol=1e-5)
+    g = torch.Generator().manual_seed(0)
+    bank64 = bf.ModelBank(
+        lambda: OccupancyColourField(8, 2, skip_layers=(1,)),
+        capacity=2,
+        seed=0,
+        dtype=torch.float64,
+    )
+    bank64.add(2)
+    x64 = torch.rand(2, 30, 3, generator=g, dtype=torch.float64) * 2 - 1
+    centre = torch.rand(2, 3, generator=g, dtype=torch.float64)
+    scale = torch.rand(2, 1, generator=g, dtype=torch.float64) + 1
+    out, _ = bank64(x64 * scale.unsqueeze(1) + centre.unsqueeze(1), centre=centre, scale=scale)
+    torch.testing.assert_close(out, bank64(x64)[0], rtol=1e-10, atol=1e-10)
 
 
 def test_disabled_kernel_falls_back_or_raises(monkeypatch):

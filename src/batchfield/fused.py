@@ -117,7 +117,7 @@ class _FusedField(torch.autograd.Function):
         *params: Tensor,
     ) -> tuple[Tensor, Tensor]:
         logit, rgb, trunk_in, colour_in, hidden, colour_hidden = kernel.forward(
-            x, directions, freqs, trunk_bands, list(params), skips
+            x, directions, freqs, trunk_bands, list(params), skips, True
         )
         ctx.save_for_backward(
             x, directions, trunk_in, colour_in, hidden, colour_hidden, rgb, *params
@@ -292,13 +292,28 @@ class OccupancyColourField(StackedModule):
         freqs = enc.freqs.tolist()
         if any(b != 2.0 * a for a, b in itertools.pairwise(freqs)):
             raise ValueError(f"the encoding's bands must double from one to the next, got {freqs}")
+        skips = list(self.decoder.trunk.skip_layers)
+        if not (
+            torch.is_grad_enabled()
+            and (enc.directions.requires_grad or any(p.requires_grad for p in params))
+        ):  # inference: nothing is saved, memory does not grow with the number of models
+            logit, rgb, *_ = kernel.forward(
+                flat,
+                enc.directions.contiguous(),
+                freqs,
+                enc.trunk_frequencies,
+                [p.contiguous() for p in params],
+                skips,
+                False,
+            )
+            return logit.reshape(*lead, 1), rgb.reshape(*lead, 3)
         logit, rgb = _FusedField.apply(
             flat,
             enc.directions.contiguous(),
             kernel,
             freqs,
             enc.trunk_frequencies,
-            list(self.decoder.trunk.skip_layers),
+            skips,
             *(p.contiguous() for p in params),
         )
         return logit.reshape(*lead, 1), rgb.reshape(*lead, 3)

@@ -145,11 +145,17 @@ void sines_backward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, co
 }
 
 // Run body(k) for k in [0, K) on the intra-op threads, handing out models one at a time, so a
-// thread slowed down (a busy core) takes fewer models instead of holding up the others.
+// thread slowed down (a busy core) takes fewer models instead of holding up the others. With a
+// single model the operations inside parallelise instead.
 template <typename F>
 void for_each_model(int64_t K, const F& body) {
   std::atomic<int64_t> next{0};
   const int64_t tasks = std::min<int64_t>(K, at::get_num_threads());
+  if (tasks <= 1) {  // one model (or one thread): run here, and let each operation use the threads
+    at::AutoDispatchBelowADInplaceOrView guard;
+    for (int64_t k = 0; k < K; ++k) body(k);
+    return;
+  }
   at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
     // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
     at::AutoDispatchBelowADInplaceOrView guard;
@@ -179,19 +185,24 @@ Dims dims(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
 }  // namespace
 
 // Returns {logit [K,N,1], rgb [K,N,3], E [K,te,N], Sc [K,ce,N], hidden [nl,K,N,H], c [K,N,H]}:
-// the outputs and what the backward reads (the encoded inputs E, Sc feature-major).
+// the outputs and what the backward reads (the encoded inputs E, Sc feature-major). With
+// save = false (inference) the last four are empty and each model's intermediates live only
+// while that model is evaluated, so memory grows with the threads, not with K.
 std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
                             int64_t trunk_bands, const std::vector<Tensor>& params,
-                            const std::vector<int64_t>& skip_layers) {
+                            const std::vector<int64_t>& skip_layers, bool save) {
   const Net net = unpack(params, skip_layers);
   const Dims d = dims(x, dirs, freqs, trunk_bands, net);
   auto opts = x.options();
-  Tensor E = at::empty({d.K, d.te, d.N}, opts), Sc = at::empty({d.K, d.ce, d.N}, opts);
-  Tensor hidden = at::empty({d.nl, d.K, d.N, d.H}, opts), c = at::empty({d.K, d.N, d.H}, opts);
+  const int64_t S = save ? d.K : 0;
+  Tensor E = at::empty({S, d.te, d.N}, opts), Sc = at::empty({S, d.ce, d.N}, opts);
+  Tensor hidden = at::empty({d.nl, S, d.N, d.H}, opts), c = at::empty({S, d.N, d.H}, opts);
   Tensor logit = at::empty({d.K, d.N, 1}, opts), rgb = at::empty({d.K, d.N, 3}, opts);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_forward", [&] {
     for_each_model(d.K, [&](int64_t k) {
-      Tensor xk = x[k], EkT = E[k], SckT = Sc[k];
+      Tensor xk = x[k];
+      Tensor EkT = save ? E[k] : at::empty({d.te, d.N}, opts);
+      Tensor SckT = save ? Sc[k] : at::empty({d.ce, d.N}, opts);
       EkT.narrow(0, 0, 3).copy_(xk.t());
       auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
       sines_forward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
@@ -200,7 +211,7 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
       Tensor Ek = EkT.t(), Sck = SckT.t();  // [N, te], [N, ce] views for the products
       Tensor h;
       for (int64_t i = 0; i < d.nl; ++i) {
-        Tensor out = hidden[i][k], w = net.w[i][k];
+        Tensor out = save ? hidden[i][k] : at::empty({d.N, d.H}, opts), w = net.w[i][k];
         if (i == 0) {
           mm_into(out, Ek, w.t());
         } else if (net.skip[i]) {
@@ -214,7 +225,7 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
         h = out;
       }
       addmm_into(logit[k], net.hb[k], h, net.hw[k].t());
-      Tensor ck = c[k], cw = net.cw[k];
+      Tensor ck = save ? c[k] : at::empty({d.N, d.H}, opts), cw = net.cw[k];
       mm_into(ck, h, cw.narrow(1, 0, d.H).t());
       if (d.ce > 0) ck.addmm_(Sck, cw.narrow(1, d.H, d.ce).t());
       bias_relu<scalar_t>(ck.data_ptr<scalar_t>(), net.cb[k].data_ptr<scalar_t>(), d.N, d.H);
