@@ -58,6 +58,7 @@ def test_fused_bank_equals_per_model_reference(arch, K, N, seed):
     trunk_freqs = data.draw(st.integers(1, freqs))
     skips = tuple(data.draw(st.sets(st.integers(1, layers - 1))) if layers > 1 else ())
     samples = data.draw(st.sampled_from([None, 1, 3]))
+    trainable = data.draw(st.booleans())
 
     def factory():
         return OccupancyColourField(
@@ -66,6 +67,7 @@ def test_fused_bank_equals_per_model_reference(arch, K, N, seed):
             num_frequencies=freqs,
             trunk_frequencies=trunk_freqs,
             skip_layers=skips,
+            trainable_directions=trainable,
             fused=True,
         )
 

@@ -230,8 +230,8 @@ class OccupancyColourField(StackedModule):
 
     def _fused_reason(self, x: Tensor) -> str | None:
         """Why the fused kernel does not apply to this call (``None``: it applies)."""
-        directions = self.encoding.directions
-        if directions.dim() != 3:
+        weight = self.decoder.colour_out.weight
+        if weight.dim() != 3:
             return "the parameters are not stacked (a single model, or inside torch.vmap)"
         if x.device.type != "cpu":
             return f"the points are on {x.device}"
@@ -239,7 +239,7 @@ class OccupancyColourField(StackedModule):
             return f"dtype {x.dtype}"
         if x.requires_grad:
             return "the points require a gradient"
-        if x.dim() < 2 or x.shape[0] != directions.shape[0]:
+        if x.dim() < 2 or x.shape[0] != weight.shape[0]:
             return "the points' first dimension is not the models'"
         d = self.decoder
         if not (
@@ -293,13 +293,16 @@ class OccupancyColourField(StackedModule):
         if any(b != 2.0 * a for a, b in itertools.pairwise(freqs)):
             raise ValueError(f"the encoding's bands must double from one to the next, got {freqs}")
         skips = list(self.decoder.trunk.skip_layers)
+        directions = enc.directions
+        if directions.dim() == 2:  # frozen directions: one shared buffer
+            directions = directions.expand(flat.shape[0], -1, -1)
         if not (
             torch.is_grad_enabled()
             and (enc.directions.requires_grad or any(p.requires_grad for p in params))
         ):  # inference: nothing is saved, memory does not grow with the number of models
             logit, rgb, *_ = kernel.forward(
                 flat,
-                enc.directions.contiguous(),
+                directions.contiguous(),
                 freqs,
                 enc.trunk_frequencies,
                 [p.contiguous() for p in params],
@@ -309,7 +312,7 @@ class OccupancyColourField(StackedModule):
             return logit.reshape(*lead, 1), rgb.reshape(*lead, 3)
         logit, rgb = _FusedField.apply(
             flat,
-            enc.directions.contiguous(),
+            directions.contiguous(),
             kernel,
             freqs,
             enc.trunk_frequencies,
