@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+import batchfield as bf
+
 pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 pytest.importorskip("tyro")
@@ -125,6 +127,8 @@ def test_cli_run_writes_every_output(tiny_run):
         assert box["kind"] == "obb" and np.allclose(r @ r.T, np.eye(3), atol=1e-9)
     config = json.loads((out / "config.json").read_text())
     assert config["config"]["iters_per_frame"] == 8 and "batchfield" in config
+    # the fields ran in the fused CPU kernel exactly when it is available here
+    assert config["fused_kernel"]["used"] is (bf.fused.fused_kernel() is not None)
 
 
 def test_mesh_and_render_subcommands(tiny_run, tmp_path):

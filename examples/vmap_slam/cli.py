@@ -196,6 +196,16 @@ Command = (
 
 
 # ---------------------------------------------------------------------------------------- helpers
+
+
+def fused_kernel_status(device: torch.device) -> dict:
+    """Whether the fields ran in batchfield's fused CPU kernel, and if not, why."""
+    if torch.device(device).type != "cpu":
+        return {"used": False, "reason": f"device {device} (the kernel is CPU-only)"}
+    kernel = bf.fused.fused_kernel()
+    return {"used": kernel is not None, "reason": None if kernel else bf.fused.fused_kernel_error()}
+
+
 def open_reader(data: DataArgs):
     """The reader for ``data`` (generating the synthetic scene if needed), with external poses and
     masks applied. Returns ``(reader, root)``."""
@@ -488,6 +498,8 @@ def run(args: Run) -> dict:
                 "batchfield": bf.__version__,
                 "torch": torch.__version__,
                 "device": str(device),
+                # batchfield's fused CPU kernel for the object / background fields (docs/fused.md)
+                "fused_kernel": fused_kernel_status(device),
                 "run": saved_run,
                 "config": dataclasses.asdict(mapper.cfg),
             },
