@@ -124,6 +124,37 @@ def test_fused_matches_layer_path_at_vmap_sizes_float32():
         assert (ga - gb).abs().max() <= 1e-4 * gb.abs().max() + 1e-9, name
 
 
+@needs_kernel
+@pytest.mark.parametrize("K", [1, 3])
+def test_fewer_models_than_threads_split_rows(K):
+    """With fewer models than threads each model's points are cut into row blocks whose weight
+    gradients are summed: still the per-model reference (float64)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(4, threads))
+    try:
+        bank = bf.ModelBank(
+            lambda: OccupancyColourField(16, fused=True), capacity=K, seed=1, dtype=torch.float64
+        )
+        bank.add(K)
+        g = torch.Generator().manual_seed(2)
+        x = torch.rand(K, 200, 7, 3, generator=g, dtype=torch.float64) * 2 - 1  # 1400 points
+        logit, rgb = bank(x)
+        up = torch.randn(rgb.shape, generator=g, dtype=torch.float64)
+        (logit.sum() + (rgb * up).sum()).backward()
+        for k in range(K):
+            model = bank.export(k).double()
+            ref_logit, ref_rgb = reference(model, x[k])
+            torch.testing.assert_close(logit[k], ref_logit, rtol=1e-9, atol=1e-10)
+            torch.testing.assert_close(rgb[k], ref_rgb, rtol=1e-9, atol=1e-10)
+            (ref_logit.sum() + (ref_rgb * up[k]).sum()).backward()
+            for name, p in model.named_parameters():
+                torch.testing.assert_close(
+                    bank.leaves[name].grad[k], p.grad, rtol=1e-8, atol=1e-9, msg=name
+                )
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_parameter_names_match_the_hand_composed_modules():
     field = OccupancyColourField(16, 3, skip_layers=(1,))
     enc = IcosahedralEncoding()

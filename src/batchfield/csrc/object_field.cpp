@@ -101,15 +101,16 @@ std::tuple<Tensor, Tensor> base_band(const Tensor& xk, const Tensor& dk, double 
 
 // All bands' sines by the double-angle recursion, feature-major (one row of N values per feature,
 // so every loop runs over N contiguous values). Band l < TB goes to row 3 + l*nd + j of trunk,
-// band l >= TB to row (l - TB)*nd + j of colour. s, c ([nd, N]) are consumed.
+// band l >= TB to row (l - TB)*nd + j of colour (rows ld apart). s, c ([nd, N]) are consumed.
 template <typename T>
 void sines_forward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, T* trunk,
-                   T* colour) {
+                   T* colour, int64_t ld) {
   for (int64_t j = 0; j < nd; ++j) {
     T* __restrict sj = s + j * N;
     T* __restrict cj = c + j * N;
     for (int64_t l = 0; l < F; ++l) {
-      T* __restrict dst = l < TB ? trunk + (3 + l * nd + j) * N : colour + ((l - TB) * nd + j) * N;
+      T* __restrict dst =
+          l < TB ? trunk + (3 + l * nd + j) * ld : colour + ((l - TB) * nd + j) * ld;
       for (int64_t n = 0; n < N; ++n) {
         const T sv = sj[n], cv = cj[n];
         dst[n] = sv;
@@ -144,22 +145,38 @@ void sines_backward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, co
   }
 }
 
-// Run body(k) for k in [0, K) on the intra-op threads, handing out models one at a time, so a
-// thread slowed down (a busy core) takes fewer models instead of holding up the others. With a
-// single model the operations inside parallelise instead.
+// How many row blocks each model's N points are cut into: one when there are at least as many
+// models as threads; otherwise enough blocks to give every thread work (at least 256 rows each).
+int64_t row_blocks(int64_t K, int64_t N) {
+  const int64_t threads = at::get_num_threads();
+  if (K >= threads) return 1;
+  const int64_t want = (threads + K - 1) / K;
+  return std::max<int64_t>(1, std::min<int64_t>(want, N / 256));
+}
+
+// Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its points on the
+// intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
+// fewer of them instead of holding up the others.
 template <typename F>
-void for_each_model(int64_t K, const F& body) {
-  std::atomic<int64_t> next{0};
-  const int64_t tasks = std::min<int64_t>(K, at::get_num_threads());
-  if (tasks <= 1) {  // one model (or one thread): run here, and let each operation use the threads
+void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body) {
+  const int64_t rows = (N + blocks - 1) / blocks;
+  auto run = [&](int64_t t) {
+    const int64_t k = t / blocks, block = t % blocks, n0 = block * rows;
+    const int64_t n = std::min(rows, N - n0);
+    if (n > 0) body(k, block, n0, n);
+  };
+  const int64_t count = K * blocks;
+  const int64_t tasks = std::min<int64_t>(count, at::get_num_threads());
+  if (tasks <= 1) {
     at::AutoDispatchBelowADInplaceOrView guard;
-    for (int64_t k = 0; k < K; ++k) body(k);
+    for (int64_t t = 0; t < count; ++t) run(t);
     return;
   }
+  std::atomic<int64_t> next{0};
   at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
     // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
     at::AutoDispatchBelowADInplaceOrView guard;
-    for (int64_t k = next.fetch_add(1); k < K; k = next.fetch_add(1)) body(k);
+    for (int64_t t = next.fetch_add(1); t < count; t = next.fetch_add(1)) run(t);
   });
 }
 
@@ -199,19 +216,20 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
   Tensor hidden = at::empty({d.nl, S, d.N, d.H}, opts), c = at::empty({S, d.N, d.H}, opts);
   Tensor logit = at::empty({d.K, d.N, 1}, opts), rgb = at::empty({d.K, d.N, 3}, opts);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_forward", [&] {
-    for_each_model(d.K, [&](int64_t k) {
-      Tensor xk = x[k];
-      Tensor EkT = save ? E[k] : at::empty({d.te, d.N}, opts);
-      Tensor SckT = save ? Sc[k] : at::empty({d.ce, d.N}, opts);
+    for_each_task(d.K, d.N, row_blocks(d.K, d.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+      Tensor xk = x[k].narrow(0, n0, n);
+      Tensor EkT = save ? E[k].narrow(1, n0, n) : at::empty({d.te, n}, opts);
+      Tensor SckT = save ? Sc[k].narrow(1, n0, n) : at::empty({d.ce, n}, opts);
       EkT.narrow(0, 0, 3).copy_(xk.t());
       auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
-      sines_forward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
+      sines_forward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), n, d.nd, d.F,
                               d.TB, EkT.data_ptr<scalar_t>(),
-                              d.ce > 0 ? SckT.data_ptr<scalar_t>() : nullptr);
-      Tensor Ek = EkT.t(), Sck = SckT.t();  // [N, te], [N, ce] views for the products
+                              d.ce > 0 ? SckT.data_ptr<scalar_t>() : nullptr, EkT.stride(0));
+      Tensor Ek = EkT.t(), Sck = SckT.t();  // [n, te], [n, ce] views for the products
       Tensor h;
       for (int64_t i = 0; i < d.nl; ++i) {
-        Tensor out = save ? hidden[i][k] : at::empty({d.N, d.H}, opts), w = net.w[i][k];
+        Tensor out = save ? hidden[i][k].narrow(0, n0, n) : at::empty({n, d.H}, opts);
+        Tensor w = net.w[i][k];
         if (i == 0) {
           mm_into(out, Ek, w.t());
         } else if (net.skip[i]) {
@@ -220,16 +238,15 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
         } else {
           mm_into(out, h, w.t());
         }
-        bias_relu<scalar_t>(out.data_ptr<scalar_t>(), net.b[i][k].data_ptr<scalar_t>(), d.N,
-                            d.H);
+        bias_relu<scalar_t>(out.data_ptr<scalar_t>(), net.b[i][k].data_ptr<scalar_t>(), n, d.H);
         h = out;
       }
-      addmm_into(logit[k], net.hb[k], h, net.hw[k].t());
-      Tensor ck = save ? c[k] : at::empty({d.N, d.H}, opts), cw = net.cw[k];
+      addmm_into(logit[k].narrow(0, n0, n), net.hb[k], h, net.hw[k].t());
+      Tensor ck = save ? c[k].narrow(0, n0, n) : at::empty({n, d.H}, opts), cw = net.cw[k];
       mm_into(ck, h, cw.narrow(1, 0, d.H).t());
       if (d.ce > 0) ck.addmm_(Sck, cw.narrow(1, d.H, d.ce).t());
-      bias_relu<scalar_t>(ck.data_ptr<scalar_t>(), net.cb[k].data_ptr<scalar_t>(), d.N, d.H);
-      Tensor rk = rgb[k];
+      bias_relu<scalar_t>(ck.data_ptr<scalar_t>(), net.cb[k].data_ptr<scalar_t>(), n, d.H);
+      Tensor rk = rgb[k].narrow(0, n0, n);
       addmm_into(rk, net.ob[k], ck, net.ow[k].t());
       rk.sigmoid_();
     });
@@ -246,25 +263,42 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
                              const Tensor& rgb, bool need_dirs) {
   const Net net = unpack(params, skip_layers);
   const Dims d = dims(x, dirs, freqs, trunk_bands, net);
-  std::vector<Tensor> gw, gb;
-  for (int64_t i = 0; i < d.nl; ++i) {
-    gw.push_back(at::empty_like(net.w[i]));
-    gb.push_back(at::empty_like(net.b[i]));
+  // one set of gradients per row block (summed at the end when a model's rows are split)
+  const int64_t blocks = row_blocks(d.K, d.N);
+  struct Grads {
+    std::vector<Tensor> w, b;
+    Tensor hw, hb, cw, cb, ow, ob, dirs;
+  };
+  std::vector<Grads> parts(blocks);
+  for (int64_t p = 0; p < blocks; ++p) {
+    // every task writes its rows of its block's set; later sets start at zero all the same
+    auto like = [&](const Tensor& t) { return p == 0 ? at::empty_like(t) : at::zeros_like(t); };
+    Grads& g = parts[p];
+    for (int64_t i = 0; i < d.nl; ++i) {
+      g.w.push_back(like(net.w[i]));
+      g.b.push_back(like(net.b[i]));
+    }
+    g.hw = like(net.hw), g.hb = like(net.hb), g.cw = like(net.cw), g.cb = like(net.cb);
+    g.ow = like(net.ow), g.ob = like(net.ob);
+    g.dirs = need_dirs ? like(dirs) : Tensor();
   }
-  Tensor ghw = at::empty_like(net.hw), ghb = at::empty_like(net.hb);
-  Tensor gcw = at::empty_like(net.cw), gcb = at::empty_like(net.cb);
-  Tensor gow = at::empty_like(net.ow), gob = at::empty_like(net.ob);
-  Tensor gdirs = need_dirs ? at::empty_like(dirs) : Tensor();
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_backward", [&] {
-    for_each_model(d.K, [&](int64_t k) {
-      Tensor h_last = hidden[d.nl - 1][k], ck = c[k], Ek = E[k].t(), Sck = Sc[k].t();
+    for_each_task(d.K, d.N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+      Grads& g = parts[block];
+      auto& gw = g.w;
+      auto& gb = g.b;
+      Tensor &ghw = g.hw, &ghb = g.hb, &gcw = g.cw, &gcb = g.cb, &gow = g.ow, &gob = g.ob;
+      Tensor& gdirs = g.dirs;
+      auto rows = [&](const Tensor& t) { return t.narrow(0, n0, n); };
+      Tensor h_last = rows(hidden[d.nl - 1][k]), ck = rows(c[k]);
+      Tensor Ek = E[k].narrow(1, n0, n).t(), Sck = Sc[k].narrow(1, n0, n).t();
       // colour head
-      Tensor go = at::sigmoid_backward(grad_rgb[k], rgb[k]);  // [N, 3]
+      Tensor go = at::sigmoid_backward(rows(grad_rgb[k]), rows(rgb[k]));  // [n, 3]
       mm_into(gow[k], go.t(), ck);
       sum_rows_into(gob[k], go);
       Tensor gc = at::mm(go, net.ow[k]);  // [N, H]
       relu_backward<scalar_t>(gc.data_ptr<scalar_t>(), ck.data_ptr<scalar_t>(),
-                              gcb[k].data_ptr<scalar_t>(), d.N, d.H);
+                              gcb[k].data_ptr<scalar_t>(), n, d.H);
       Tensor cw = net.cw[k], gcwk = gcw[k];
       mm_into(gcwk.narrow(1, 0, d.H), gc.t(), h_last);
       Tensor gh = at::mm(gc, cw.narrow(1, 0, d.H));  // [N, H]
@@ -274,7 +308,7 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
         if (need_dirs) gSc = at::mm(cw.narrow(1, d.H, d.ce).t(), gc.t());  // [ce, N]
       }
       // occupancy head
-      Tensor gl = grad_logit[k];  // [N, 1]
+      Tensor gl = rows(grad_logit[k]);  // [n, 1]
       mm_into(ghw[k], gl.t(), h_last);
       sum_rows_into(ghb[k], gl);
       gh.addmm_(gl, net.hw[k]);
@@ -290,28 +324,28 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
       };
       for (int64_t i = d.nl - 1; i >= 0; --i) {
         Tensor gz = gh;  // made the pre-activation gradient in place
-        relu_backward<scalar_t>(gz.data_ptr<scalar_t>(), hidden[i][k].data_ptr<scalar_t>(),
-                                gb[i][k].data_ptr<scalar_t>(), d.N, d.H);
+        relu_backward<scalar_t>(gz.data_ptr<scalar_t>(), rows(hidden[i][k]).data_ptr<scalar_t>(),
+                                gb[i][k].data_ptr<scalar_t>(), n, d.H);
         Tensor w = net.w[i][k], gwk = gw[i][k];
         if (i == 0) {
           mm_into(gwk, gz.t(), Ek);
           if (need_dirs) add_gS(gz, w.narrow(1, 3, d.te - 3));
         } else if (net.skip[i]) {
-          mm_into(gwk.narrow(1, 0, d.H), gz.t(), hidden[i - 1][k]);
+          mm_into(gwk.narrow(1, 0, d.H), gz.t(), rows(hidden[i - 1][k]));
           mm_into(gwk.narrow(1, d.H, d.te), gz.t(), Ek);
           if (need_dirs) add_gS(gz, w.narrow(1, d.H + 3, d.te - 3));
           gh = at::mm(gz, w.narrow(1, 0, d.H));
         } else {
-          mm_into(gwk, gz.t(), hidden[i - 1][k]);
+          mm_into(gwk, gz.t(), rows(hidden[i - 1][k]));
           gh = at::mm(gz, w);
         }
       }
       if (!need_dirs) return;
       // encoding: dD = f0 (dL/dP0)^T x
-      Tensor xk = x[k];
+      Tensor xk = rows(x[k]);
       auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
-      Tensor gp0 = at::empty_like(s0);  // [nd, N]
-      sines_backward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), d.N, d.nd, d.F,
+      Tensor gp0 = at::empty_like(s0);  // [nd, n]
+      sines_backward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), n, d.nd, d.F,
                                d.TB, gS.data_ptr<scalar_t>(),
                                d.ce > 0 ? gSc.data_ptr<scalar_t>() : nullptr,
                                gp0.data_ptr<scalar_t>());
@@ -320,12 +354,22 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
       gd.mul_(freqs[0]);
     });
   });
-  std::vector<Tensor> grads{gdirs};
-  for (int64_t i = 0; i < d.nl; ++i) {
-    grads.push_back(gw[i]);
-    grads.push_back(gb[i]);
+  Grads& g = parts[0];
+  for (int64_t p = 1; p < blocks; ++p) {
+    for (int64_t i = 0; i < d.nl; ++i) {
+      g.w[i].add_(parts[p].w[i]);
+      g.b[i].add_(parts[p].b[i]);
+    }
+    g.hw.add_(parts[p].hw), g.hb.add_(parts[p].hb), g.cw.add_(parts[p].cw);
+    g.cb.add_(parts[p].cb), g.ow.add_(parts[p].ow), g.ob.add_(parts[p].ob);
+    if (need_dirs) g.dirs.add_(parts[p].dirs);
   }
-  for (const Tensor& t : {ghw, ghb, gcw, gcb, gow, gob}) grads.push_back(t);
+  std::vector<Tensor> grads{g.dirs};
+  for (int64_t i = 0; i < d.nl; ++i) {
+    grads.push_back(g.w[i]);
+    grads.push_back(g.b[i]);
+  }
+  for (const Tensor& t : {g.hw, g.hb, g.cw, g.cb, g.ow, g.ob}) grads.push_back(t);
   return grads;
 }
 
