@@ -58,6 +58,32 @@ def _disabled_by_env() -> bool:
     return os.environ.get("BATCHFIELD_FUSED", "1").strip().lower() in ("0", "false", "no", "off")
 
 
+_AVX512_FLAGS = [
+    "-mavx512f",
+    "-mavx512vl",
+    "-mavx512bw",
+    "-mavx512dq",
+    "-mfma",
+    "-mavx2",
+]
+
+
+def _build_variant() -> tuple[str, list[str]]:
+    """The extension's name and instruction-set flags for this CPU: with AVX-512 the float32
+    products run in the kernel's own micro-kernel; the name keeps the builds for different CPUs
+    apart in torch's extension cache (a shared cache on a mixed cluster stays safe)."""
+    if _cpu_capability() == "AVX512":
+        return "batchfield_object_field_avx512", _AVX512_FLAGS
+    return "batchfield_object_field", []
+
+
+def _cpu_capability() -> str:
+    try:
+        return str(torch.backends.cpu.get_cpu_capability())
+    except Exception:  # very old or unusual builds: take the portable variant
+        return "DEFAULT"
+
+
 def fused_kernel() -> Any | None:
     """The compiled C++ kernel, building it on first call; ``None`` when it is unavailable.
 
@@ -83,11 +109,12 @@ def fused_kernel() -> Any | None:
                 os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
             from torch.utils.cpp_extension import load
 
-            log.info("building batchfield's fused kernel (once; cached by torch)")
+            name, isa_flags = _build_variant()
+            log.info("building batchfield's fused kernel %s (once; cached by torch)", name)
             _kernel = load(
-                name="batchfield_object_field",
+                name=name,
                 sources=[str(_SOURCE)],
-                extra_cflags=["-O3", "-fopenmp"],
+                extra_cflags=["-O3", "-fopenmp", *isa_flags],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
             )
@@ -116,19 +143,17 @@ class _FusedField(torch.autograd.Function):
         skips: list[int],
         *params: Tensor,
     ) -> tuple[Tensor, Tensor]:
-        logit, rgb, trunk_in, colour_in, hidden, colour_hidden = kernel.forward(
+        logit, rgb, hidden, colour_hidden = kernel.forward(
             x, directions, freqs, trunk_bands, list(params), skips, True
         )
-        ctx.save_for_backward(
-            x, directions, trunk_in, colour_in, hidden, colour_hidden, rgb, *params
-        )
+        ctx.save_for_backward(x, directions, hidden, colour_hidden, rgb, *params)
         ctx.meta = (kernel, freqs, trunk_bands, skips)
         return logit, rgb
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad_logit: Tensor | None, grad_rgb: Tensor | None) -> tuple:
-        x, directions, trunk_in, colour_in, hidden, colour_hidden, rgb, *params = ctx.saved_tensors
+        x, directions, hidden, colour_hidden, rgb, *params = ctx.saved_tensors
         kernel, freqs, trunk_bands, skips = ctx.meta
         grad_logit = (
             torch.zeros_like(rgb[..., :1]) if grad_logit is None else grad_logit.contiguous()
@@ -144,8 +169,6 @@ class _FusedField(torch.autograd.Function):
             trunk_bands,
             list(params),
             skips,
-            trunk_in,
-            colour_in,
             hidden,
             colour_hidden,
             rgb,

@@ -1,9 +1,9 @@
 // Fused CPU forward and backward of batchfield's occupancy-colour field, one model per task.
 //
 // The network is IcosahedralEncoding followed by OccupancyColourMLP (vMAP's object model):
-//   P0 = x (f0 D)^T                      [N, nd]      (f0 = pi, D the model's 21 directions)
+//   P0 = f0 x D^T                        [N, nd]      (D the model's nd = 21 directions)
 //   S_l = sin(2^l P0), l = 0 .. F-1      trunk bands l < T, colour bands l >= T
-//   E = [x, S_0 .. S_{T-1}]              [N, 3 + nd T], the trunk input (kept feature-major)
+//   E = [x, S_0 .. S_{T-1}]              [N, 3 + nd T], the trunk input
 //   h_0 = relu(E W_0^T + b_0), h_i = relu(h_{i-1} W_i^T (+ E W_i'^T on skip layers) + b_i)
 //   logit = h W_head^T + b_head,  c = relu([h, S_T .. S_{F-1}] W_c^T + b_c),
 //   rgb = sigmoid(c W_o^T + b_o).
@@ -12,78 +12,346 @@
 // streams [K, N, width] tensors through memory and runs the per-model products through batched
 // GEMM. Here the K models are shared out over the threads instead: each model's whole forward
 // (or backward) runs on one thread on its own [N, width] matrices, which stay in that core's
-// cache, with no autograd graph and with bias, activation and encoding fused into single passes.
-// The higher bands come from the double-angle recursion (sin 2a = 2 sin a cos a,
-// cos 2a = (cos a - sin a)(cos a + sin a)), which also gives the backward its cosines.
+// cache, with no autograd graph:
+//  * every matrix is point-major ([N, width], rows contiguous), and every product is written so
+//    that its output and its right operand are contiguous along the output's columns; then one
+//    register-tiled micro-kernel (AVX-512, float32) serves all of them with no packing of the
+//    operands — at these sizes BLAS spends a third of its time packing;
+//  * bias and ReLU are applied in the micro-kernel's store; the occupancy head, the colour output
+//    and its sigmoid backward, and the ReLU backward are single passes over rows in cache;
+//  * the encoding's higher bands come from the double-angle recursion (sin 2a = 2 sin a cos a,
+//    cos 2a = (cos a - sin a)(cos a + sin a)), which also gives the backward its cosines; the
+//    backward recomputes the encoding instead of reading it back from memory.
+// Without AVX-512, and in float64, the same code runs its products through at::mm.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <atomic>
-#include <tuple>
+#include <cmath>
+#include <cstring>
+#include <type_traits>
 #include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#define BATCHFIELD_AVX512 1
+#else
+#define BATCHFIELD_AVX512 0
+#endif
 
 namespace {
 
 using at::Tensor;
 
-struct Net {
-  std::vector<Tensor> w, b;  // trunk layers: [K, H, in], [K, H]
-  std::vector<bool> skip;    // does layer i also read the trunk input E?
-  Tensor hw, hb;             // occupancy head [K, 1, H], [K, 1]
-  Tensor cw, cb;             // colour hidden [K, H, H + C], [K, H]
-  Tensor ow, ob;             // colour out [K, 3, H], [K, 3]
+std::atomic<bool> g_own_gemm{true};  // float32: the micro-kernel (AVX-512 builds) or at::mm
+
+// ----------------------------------------------------------------------------------------------
+// Scratch memory: a few per-thread buffers reused across models and calls (no allocation, no
+// page faults in the loop). Slot s of type T grows to the largest size asked for.
+template <typename T>
+T* scratch(int slot, int64_t count) {
+  thread_local std::vector<T> buffers[16];
+  auto& v = buffers[slot];
+  if (static_cast<int64_t>(v.size()) < count) v.resize(static_cast<size_t>(count));
+  return v.data();
+}
+
+// ----------------------------------------------------------------------------------------------
+// The product every layer is made of:
+//   C[m, w] = (accumulate ? C[m, w] : 0) + sum_k A[m * sam + k * sak] * B[k * ldb + w]
+// for m < M, w < W, then optionally + bias[w] and ReLU. C and B are contiguous along w; A is
+// read one element at a time (broadcast), so any strides do, which lets A be a transposed view.
+#if BATCHFIELD_AVX512
+// One tile: MR rows of C by NV vectors of 16 columns (the last one masked), kept in registers
+// over the whole k loop.
+template <int MR, int NV>
+inline void tile_f32(int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
+                     int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
+                     const float* bias, bool relu) {
+  __m512 acc[MR][NV];
+#pragma GCC unroll 16
+  for (int r = 0; r < MR; ++r) {
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) {
+      const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
+      acc[r][v] = accumulate ? _mm512_maskz_loadu_ps(m, C + r * ldc + 16 * v) : _mm512_setzero_ps();
+    }
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    __m512 b[NV];
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) {
+      const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
+      b[v] = _mm512_maskz_loadu_ps(m, B + k * ldb + 16 * v);
+    }
+    const float* a = A + k * sak;
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      const __m512 ar = _mm512_set1_ps(a[r * sam]);
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(ar, b[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 4
+  for (int v = 0; v < NV; ++v) {
+    const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
+    const __m512 bv = bias ? _mm512_maskz_loadu_ps(m, bias + 16 * v) : _mm512_setzero_ps();
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      __m512 o = bias ? _mm512_add_ps(acc[r][v], bv) : acc[r][v];
+      if (relu) o = _mm512_max_ps(o, _mm512_setzero_ps());
+      _mm512_mask_storeu_ps(C + r * ldc + 16 * v, m, o);
+    }
+  }
+}
+
+// All rows for one block of up to 16 * NV columns: tiles of MAXR rows, then one of the remainder.
+template <int NV>
+void rows_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
+              int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
+              const float* bias, bool relu) {
+  constexpr int MAXR = NV == 1 ? 24 : 12;  // accumulators + operands within 32 registers
+  int64_t m = 0;
+  for (; m + MAXR <= M; m += MAXR)
+    tile_f32<MAXR, NV>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc, accumulate, last, bias,
+                       relu);
+  const int64_t rest = M - m;
+  if (rest == 0) return;
+  A += m * sam;
+  C += m * ldc;
+  switch (rest) {
+#define BATCHFIELD_TILE(R)                                                                   \
+  case R:                                                                                    \
+    if constexpr (R < MAXR)                                                                  \
+      tile_f32<R, NV>(K, A, sam, sak, B, ldb, C, ldc, accumulate, last, bias, relu);         \
+    break;
+    BATCHFIELD_TILE(1) BATCHFIELD_TILE(2) BATCHFIELD_TILE(3) BATCHFIELD_TILE(4)
+    BATCHFIELD_TILE(5) BATCHFIELD_TILE(6) BATCHFIELD_TILE(7) BATCHFIELD_TILE(8)
+    BATCHFIELD_TILE(9) BATCHFIELD_TILE(10) BATCHFIELD_TILE(11) BATCHFIELD_TILE(12)
+    BATCHFIELD_TILE(13) BATCHFIELD_TILE(14) BATCHFIELD_TILE(15) BATCHFIELD_TILE(16)
+    BATCHFIELD_TILE(17) BATCHFIELD_TILE(18) BATCHFIELD_TILE(19) BATCHFIELD_TILE(20)
+    BATCHFIELD_TILE(21) BATCHFIELD_TILE(22) BATCHFIELD_TILE(23)
+#undef BATCHFIELD_TILE
+    default:
+      break;
+  }
+}
+
+void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
+              const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
+              const float* bias, bool relu) {
+  for (int64_t w0 = 0; w0 < W; w0 += 32) {
+    const int64_t width = std::min<int64_t>(32, W - w0);
+    const int64_t tail = width % 16;
+    const __mmask16 last = tail == 0 ? __mmask16(0xFFFF) : __mmask16((1u << tail) - 1u);
+    const float* bw = bias ? bias + w0 : nullptr;
+    if (width > 16) {
+      rows_f32<2>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
+    } else {
+      rows_f32<1>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
+    }
+  }
+}
+#endif
+
+template <typename T>
+void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak, const T* B,
+          int64_t ldb, T* C, int64_t ldc, bool accumulate, const T* bias = nullptr,
+          bool relu = false) {
+  if (M == 0 || W == 0) return;
+#if BATCHFIELD_AVX512
+  if constexpr (std::is_same_v<T, float>) {
+    if (g_own_gemm.load(std::memory_order_relaxed)) {
+      gemm_f32(M, W, K, A, sam, sak, B, ldb, C, ldc, accumulate, bias, relu);
+      return;
+    }
+  }
+#endif
+  const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value);
+  Tensor a = at::from_blob(const_cast<T*>(A), {M, K}, {sam, sak}, opts);
+  Tensor b = at::from_blob(const_cast<T*>(B), {K, W}, {ldb, 1}, opts);
+  Tensor c = at::from_blob(C, {M, W}, {ldc, 1}, opts);
+  if (accumulate) {
+    c.addmm_(a, b);
+  } else {
+    at::mm_out(c, a, b);
+  }
+  if (bias || relu) {
+    for (int64_t m = 0; m < M; ++m) {
+      T* row = C + m * ldc;
+      for (int64_t w = 0; w < W; ++w) {
+        T v = bias ? row[w] + bias[w] : row[w];
+        row[w] = relu && !(v > T(0)) ? T(0) : v;
+      }
+    }
+  }
+}
+
+// dst[c * rows + r] = src[r * ld + c] (+ scale): a weight matrix [rows, cols] transposed.
+template <typename T>
+void transpose(const T* src, int64_t rows, int64_t cols, int64_t ld, T* dst, T scale = T(1)) {
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t c = 0; c < cols; ++c) dst[c * rows + r] = scale * src[r * ld + c];
+}
+
+// ----------------------------------------------------------------------------------------------
+// sin and cos of n values. float32: Cody-Waite reduction by pi/2 and minimax polynomials on
+// [-pi/4, pi/4] (error ~1 ulp; the loop vectorises). float64: the library's.
+template <typename T>
+void sincos(T* s, T* c, int64_t n) {
+  const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value);
+  Tensor x = at::from_blob(s, {n}, opts), cx = at::from_blob(c, {n}, opts);
+  at::cos_out(cx, x);
+  at::sin_out(x, x);
+}
+
+template <>
+void sincos<float>(float* __restrict s, float* __restrict c, int64_t n) {
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) {
+    const float v = s[i];
+    const float q = std::nearbyint(v * 0.636619772367581343f);  // 2 / pi
+    float r = v - q * 1.5703125f;  // pi / 2 in three parts, the first two exact in q * part
+    r -= q * 4.837512969970703125e-4f;
+    r -= q * 7.549789954891882e-8f;
+    const int qi = static_cast<int>(q);
+    const float r2 = r * r;
+    const float sp = r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
+    const float cp = 1.0f - 0.5f * r2 +
+                     r2 * r2 * (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
+    float sv = (qi & 1) ? cp : sp;
+    float cv = (qi & 1) ? sp : cp;
+    sv = (qi & 2) ? -sv : sv;
+    cv = ((qi + 1) & 2) ? -cv : cv;
+    s[i] = sv;
+    c[i] = cv;
+  }
+}
+
+// ----------------------------------------------------------------------------------------------
+struct Dims {
+  int64_t K, N, nd, F, TB, H, nl, te, ce;
+  std::vector<int64_t> in;  // input width of each trunk layer
+  std::vector<bool> skip;   // does layer i also read the trunk input E?
 };
 
-Net unpack(const std::vector<Tensor>& p, const std::vector<int64_t>& skip_layers) {
+Dims dims(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
+          int64_t trunk_bands, const std::vector<Tensor>& p,
+          const std::vector<int64_t>& skip_layers) {
   const int64_t nl = (static_cast<int64_t>(p.size()) - 6) / 2;
   TORCH_CHECK(nl >= 1 && static_cast<int64_t>(p.size()) == 2 * nl + 6,
               "object_field: expected 2 * num_layers + 6 parameter tensors, got ", p.size());
-  Net net;
-  for (int64_t i = 0; i < nl; ++i) {
-    net.w.push_back(p[2 * i]);
-    net.b.push_back(p[2 * i + 1]);
-    net.skip.push_back(false);
-  }
+  Dims d;
+  d.K = x.size(0);
+  d.N = x.size(1);
+  d.nd = dirs.size(1);
+  d.F = static_cast<int64_t>(freqs.size());
+  d.TB = trunk_bands;
+  d.H = p[0].size(1);
+  d.nl = nl;
+  d.te = 3 + d.nd * d.TB;
+  d.ce = d.nd * (d.F - d.TB);
+  d.skip.assign(nl, false);
   for (auto i : skip_layers) {
     TORCH_CHECK(i >= 1 && i < nl, "object_field: skip layer ", i, " out of range");
-    net.skip[i] = true;
+    d.skip[i] = true;
   }
-  net.hw = p[2 * nl];
-  net.hb = p[2 * nl + 1];
-  net.cw = p[2 * nl + 2];
-  net.cb = p[2 * nl + 3];
-  net.ow = p[2 * nl + 4];
-  net.ob = p[2 * nl + 5];
-  return net;
+  for (int64_t i = 0; i < nl; ++i) d.in.push_back(p[2 * i].size(2));
+  return d;
 }
 
-// out= helpers taking the output by value (a row of a stacked result is a temporary view).
-void mm_into(Tensor out, const Tensor& a, const Tensor& b) { at::mm_out(out, a, b); }
-void addmm_into(Tensor out, const Tensor& bias, const Tensor& a, const Tensor& b) {
-  at::addmm_out(out, bias, a, b);
-}
-void sum_rows_into(Tensor out, const Tensor& g) { at::sum_out(out, g, {0}); }
-
-// z[n, o] = max(z[n, o] + b[o], 0) for a contiguous [N, H] block.
+// Pointers to model k's parameters (all stacked tensors are contiguous [K, ...]).
 template <typename T>
-void bias_relu(T* __restrict z, const T* __restrict b, int64_t N, int64_t H) {
-  for (int64_t n = 0; n < N; ++n) {
-    T* row = z + n * H;
-    for (int64_t o = 0; o < H; ++o) {
-      const T v = row[o] + b[o];
-      row[o] = v > T(0) ? v : T(0);
+struct Params {
+  std::vector<const T*> w, b;
+  const T *hw, *hb, *cw, *cb, *ow, *ob;
+};
+
+template <typename T>
+Params<T> params_of(const std::vector<Tensor>& p, const Dims& d, int64_t k) {
+  Params<T> q;
+  for (int64_t i = 0; i < d.nl; ++i) {
+    q.w.push_back(p[2 * i].data_ptr<T>() + k * d.H * d.in[i]);
+    q.b.push_back(p[2 * i + 1].data_ptr<T>() + k * d.H);
+  }
+  const int64_t o = 2 * d.nl;
+  q.hw = p[o].data_ptr<T>() + k * d.H;
+  q.hb = p[o + 1].data_ptr<T>() + k;
+  q.cw = p[o + 2].data_ptr<T>() + k * d.H * (d.H + d.ce);
+  q.cb = p[o + 3].data_ptr<T>() + k * d.H;
+  q.ow = p[o + 4].data_ptr<T>() + k * 3 * d.H;
+  q.ob = p[o + 5].data_ptr<T>() + k * 3;
+  return q;
+}
+
+// The encoding of n points xk [n, 3] of a model with directions D [nd, 3]: writes E [n, te]
+// and Sc [n, ce]; s, c [n, nd] end up holding sin / cos of 2^F P0 (consumed). When s0, c0 are
+// given they receive sin / cos of P0 (for the backward).
+template <typename T>
+void encode(const T* xk, const T* D, double f0, int64_t n, const Dims& d, T* s, T* c, T* E, T* Sc,
+            T* s0, T* c0) {
+  const int64_t nd = d.nd;
+  T* DT = scratch<T>(15, 3 * nd);
+  transpose(D, nd, 3, 3, DT, static_cast<T>(f0));  // [3, nd], scaled by f0
+  gemm<T>(n, nd, 3, xk, 3, 1, DT, nd, s, nd, false);  // P0 = f0 x D^T
+  sincos<T>(s, c, n * nd);
+  if (s0) {
+    std::memcpy(s0, s, sizeof(T) * n * nd);
+    std::memcpy(c0, c, sizeof(T) * n * nd);
+  }
+  for (int64_t r = 0; r < n; ++r) {
+    T* __restrict sr = s + r * nd;
+    T* __restrict cr = c + r * nd;
+    T* er = E + r * d.te;
+    er[0] = xk[3 * r], er[1] = xk[3 * r + 1], er[2] = xk[3 * r + 2];
+    for (int64_t l = 0; l < d.F; ++l) {
+      T* __restrict dst = l < d.TB ? er + 3 + l * nd : Sc + r * d.ce + (l - d.TB) * nd;
+#pragma omp simd
+      for (int64_t j = 0; j < nd; ++j) {
+        const T sv = sr[j], cv = cr[j];
+        dst[j] = sv;
+        sr[j] = T(2) * sv * cv;
+        cr[j] = (cv - sv) * (cv + sv);
+      }
+    }
+  }
+}
+
+// dL/dP0[r, j] = sum_l 2^l dL/dS_l[r, j] cos(2^l P0[r, j]), the cosines from the same recursion
+// started at s, c = sin / cos of P0 (consumed). gS: [n, nd*TB] (trunk sines), gSc: [n, ce].
+template <typename T>
+void encode_backward(T* s, T* c, int64_t n, const Dims& d, const T* gS, const T* gSc, T* gp0) {
+  const int64_t nd = d.nd, ls = nd * d.TB;
+  for (int64_t r = 0; r < n; ++r) {
+    T* __restrict sr = s + r * nd;
+    T* __restrict cr = c + r * nd;
+    T* __restrict acc = gp0 + r * nd;
+    for (int64_t j = 0; j < nd; ++j) acc[j] = T(0);
+    T scale = T(1);
+    for (int64_t l = 0; l < d.F; ++l) {
+      const T* __restrict g = l < d.TB ? gS + r * ls + l * nd : gSc + r * d.ce + (l - d.TB) * nd;
+#pragma omp simd
+      for (int64_t j = 0; j < nd; ++j) {
+        const T sv = sr[j], cv = cr[j];
+        acc[j] += scale * g[j] * cv;
+        sr[j] = T(2) * sv * cv;
+        cr[j] = (cv - sv) * (cv + sv);
+      }
+      scale *= T(2);
     }
   }
 }
 
 // g[n, o] = h[n, o] > 0 ? g[n, o] : 0, in place, and gb[o] = sum_n g[n, o].
 template <typename T>
-void relu_backward(T* __restrict g, const T* __restrict h, T* __restrict gb, int64_t N, int64_t H) {
+void relu_backward(T* __restrict g, const T* __restrict h, T* __restrict gb, int64_t n, int64_t H) {
   for (int64_t o = 0; o < H; ++o) gb[o] = T(0);
-  for (int64_t n = 0; n < N; ++n) {
-    T* row = g + n * H;
-    const T* hr = h + n * H;
+  for (int64_t r = 0; r < n; ++r) {
+    T* __restrict row = g + r * H;
+    const T* __restrict hr = h + r * H;
+#pragma omp simd
     for (int64_t o = 0; o < H; ++o) {
       const T v = hr[o] > T(0) ? row[o] : T(0);
       row[o] = v;
@@ -92,56 +360,43 @@ void relu_backward(T* __restrict g, const T* __restrict h, T* __restrict gb, int
   }
 }
 
-// Band 0 of the encoding for one model, feature-major: P0^T = (f0 D) x^T, [nd, N], with its sine
-// and cosine (fresh tensors the recursions below overwrite).
-std::tuple<Tensor, Tensor> base_band(const Tensor& xk, const Tensor& dk, double f0) {
-  Tensor p0 = at::mm(dk * f0, xk.t());
-  return {at::sin(p0), at::cos(p0)};
+template <typename T>
+T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
+  T z = T(0);
+#pragma omp simd reduction(+ : z)
+  for (int64_t i = 0; i < n; ++i) z += a[i] * b[i];
+  return z;
 }
 
-// All bands' sines by the double-angle recursion, feature-major (one row of N values per feature,
-// so every loop runs over N contiguous values). Band l < TB goes to row 3 + l*nd + j of trunk,
-// band l >= TB to row (l - TB)*nd + j of colour (rows ld apart). s, c ([nd, N]) are consumed.
+// One row of the colour output's backward: the colour layer's pre-activation gradient
+// g = relu'(c) * (go W_o) with its bias gradient, and W_o's gradient += go^T c.
 template <typename T>
-void sines_forward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, T* trunk,
-                   T* colour, int64_t ld) {
-  for (int64_t j = 0; j < nd; ++j) {
-    T* __restrict sj = s + j * N;
-    T* __restrict cj = c + j * N;
-    for (int64_t l = 0; l < F; ++l) {
-      T* __restrict dst =
-          l < TB ? trunk + (3 + l * nd + j) * ld : colour + ((l - TB) * nd + j) * ld;
-      for (int64_t n = 0; n < N; ++n) {
-        const T sv = sj[n], cv = cj[n];
-        dst[n] = sv;
-        sj[n] = T(2) * sv * cv;
-        cj[n] = (cv - sv) * (cv + sv);
-      }
-    }
+void colour_out_backward(const T* __restrict c, const T* go, const T* __restrict ow,
+                         T* __restrict g, T* __restrict gcb, T* __restrict gow, int64_t H) {
+  const T g0 = go[0], g1 = go[1], g2 = go[2];
+#pragma omp simd
+  for (int64_t u = 0; u < H; ++u) {
+    const T v = g0 * ow[u] + g1 * ow[H + u] + g2 * ow[2 * H + u];
+    const T m = c[u] > T(0) ? v : T(0);
+    g[u] = m;
+    gcb[u] += m;
+    gow[u] += g0 * c[u];
+    gow[H + u] += g1 * c[u];
+    gow[2 * H + u] += g2 * c[u];
   }
 }
 
-// dL/dP0^T[j, n] = sum_l 2^l dL/dS_l[j, n] cos(2^l P0[j, n]), cosines from the same recursion.
-// gtrunk: [nd*TB, N] (trunk sines only), gcolour: [nd*(F-TB), N]; s, c are consumed.
+// One row of the occupancy head's backward folded into the last trunk layer's ReLU backward:
+// dh += gl * w_head, then relu'(h); W_head's gradient += gl h, the layer's bias gradient += g.
 template <typename T>
-void sines_backward(T* s, T* c, int64_t N, int64_t nd, int64_t F, int64_t TB, const T* gtrunk,
-                    const T* gcolour, T* gp0) {
-  for (int64_t j = 0; j < nd; ++j) {
-    T* __restrict sj = s + j * N;
-    T* __restrict cj = c + j * N;
-    T* __restrict acc = gp0 + j * N;
-    for (int64_t n = 0; n < N; ++n) acc[n] = T(0);
-    T scale = T(1);
-    for (int64_t l = 0; l < F; ++l) {
-      const T* __restrict g = l < TB ? gtrunk + (l * nd + j) * N : gcolour + ((l - TB) * nd + j) * N;
-      for (int64_t n = 0; n < N; ++n) {
-        const T sv = sj[n], cv = cj[n];
-        acc[n] += scale * g[n] * cv;
-        sj[n] = T(2) * sv * cv;
-        cj[n] = (cv - sv) * (cv + sv);
-      }
-      scale *= T(2);
-    }
+void head_backward(const T* __restrict h, T gl, const T* __restrict hw, T* __restrict g,
+                   T* __restrict ghw, T* __restrict gb, int64_t H) {
+#pragma omp simd
+  for (int64_t u = 0; u < H; ++u) {
+    ghw[u] += gl * h[u];
+    const T v = h[u] > T(0) ? g[u] + gl * hw[u] : T(0);
+    g[u] = v;
+    gb[u] += v;
   }
 }
 
@@ -180,200 +435,224 @@ void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body) {
   });
 }
 
-struct Dims {
-  int64_t K, N, nd, F, TB, H, nl, te, ce;
-};
-
-Dims dims(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
-          int64_t trunk_bands, const Net& net) {
-  Dims d;
-  d.K = x.size(0);
-  d.N = x.size(1);
-  d.nd = dirs.size(1);
-  d.F = static_cast<int64_t>(freqs.size());
-  d.TB = trunk_bands;
-  d.H = net.w[0].size(1);
-  d.nl = static_cast<int64_t>(net.w.size());
-  d.te = 3 + d.nd * d.TB;
-  d.ce = d.nd * (d.F - d.TB);
-  return d;
-}
-
 }  // namespace
 
-// Returns {logit [K,N,1], rgb [K,N,3], E [K,te,N], Sc [K,ce,N], hidden [nl,K,N,H], c [K,N,H]}:
-// the outputs and what the backward reads (the encoded inputs E, Sc feature-major). With
-// save = false (inference) the last four are empty and each model's intermediates live only
-// while that model is evaluated, so memory grows with the threads, not with K.
+// Returns {logit [K,N,1], rgb [K,N,3], hidden [nl,K,N,H], c [K,N,H]}: the outputs and the
+// activations the backward reads. With save = false (inference) the last two are empty and
+// each model's intermediates live in per-thread scratch, so memory does not grow with K.
 std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vector<double>& freqs,
                             int64_t trunk_bands, const std::vector<Tensor>& params,
                             const std::vector<int64_t>& skip_layers, bool save) {
-  const Net net = unpack(params, skip_layers);
-  const Dims d = dims(x, dirs, freqs, trunk_bands, net);
+  const Dims d = dims(x, dirs, freqs, trunk_bands, params, skip_layers);
   auto opts = x.options();
   const int64_t S = save ? d.K : 0;
-  Tensor E = at::empty({S, d.te, d.N}, opts), Sc = at::empty({S, d.ce, d.N}, opts);
   Tensor hidden = at::empty({d.nl, S, d.N, d.H}, opts), c = at::empty({S, d.N, d.H}, opts);
   Tensor logit = at::empty({d.K, d.N, 1}, opts), rgb = at::empty({d.K, d.N, 3}, opts);
+  const int64_t H = d.H, N = d.N, K = d.K;
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_forward", [&] {
-    for_each_task(d.K, d.N, row_blocks(d.K, d.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
-      Tensor xk = x[k].narrow(0, n0, n);
-      Tensor EkT = save ? E[k].narrow(1, n0, n) : at::empty({d.te, n}, opts);
-      Tensor SckT = save ? Sc[k].narrow(1, n0, n) : at::empty({d.ce, n}, opts);
-      EkT.narrow(0, 0, 3).copy_(xk.t());
-      auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
-      sines_forward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), n, d.nd, d.F,
-                              d.TB, EkT.data_ptr<scalar_t>(),
-                              d.ce > 0 ? SckT.data_ptr<scalar_t>() : nullptr, EkT.stride(0));
-      Tensor Ek = EkT.t(), Sck = SckT.t();  // [n, te], [n, ce] views for the products
-      Tensor h;
+    using T = scalar_t;
+    for_each_task(K, N, row_blocks(K, N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+      const Params<T> p = params_of<T>(params, d, k);
+      const T* xk = x.data_ptr<T>() + (k * N + n0) * 3;
+      T* s = scratch<T>(0, n * d.nd);
+      T* cs = scratch<T>(1, n * d.nd);
+      T* E = scratch<T>(2, n * d.te);
+      T* Sc = scratch<T>(3, n * d.ce);
+      encode<T>(xk, dirs.data_ptr<T>() + k * d.nd * 3, freqs[0], n, d, s, cs, E, Sc, nullptr,
+                nullptr);
+      const int64_t max_in = *std::max_element(d.in.begin(), d.in.end());
+      T* WT = scratch<T>(4, std::max(max_in, H + d.ce) * H);
+      const T* h = nullptr;
       for (int64_t i = 0; i < d.nl; ++i) {
-        Tensor out = save ? hidden[i][k].narrow(0, n0, n) : at::empty({n, d.H}, opts);
-        Tensor w = net.w[i][k];
+        T* out = save ? hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H
+                      : scratch<T>(5 + (i & 1), n * H);
+        transpose(p.w[i], H, d.in[i], d.in[i], WT);  // [in, H]
         if (i == 0) {
-          mm_into(out, Ek, w.t());
-        } else if (net.skip[i]) {
-          mm_into(out, h, w.narrow(1, 0, d.H).t());
-          out.addmm_(Ek, w.narrow(1, d.H, d.te).t());
+          gemm<T>(n, H, d.te, E, d.te, 1, WT, H, out, H, false, p.b[i], true);
+        } else if (d.skip[i]) {
+          gemm<T>(n, H, H, h, H, 1, WT, H, out, H, false);
+          gemm<T>(n, H, d.te, E, d.te, 1, WT + H * H, H, out, H, true, p.b[i], true);
         } else {
-          mm_into(out, h, w.t());
+          gemm<T>(n, H, H, h, H, 1, WT, H, out, H, false, p.b[i], true);
         }
-        bias_relu<scalar_t>(out.data_ptr<scalar_t>(), net.b[i][k].data_ptr<scalar_t>(), n, d.H);
         h = out;
       }
-      addmm_into(logit[k].narrow(0, n0, n), net.hb[k], h, net.hw[k].t());
-      Tensor ck = save ? c[k].narrow(0, n0, n) : at::empty({n, d.H}, opts), cw = net.cw[k];
-      mm_into(ck, h, cw.narrow(1, 0, d.H).t());
-      if (d.ce > 0) ck.addmm_(Sck, cw.narrow(1, d.H, d.ce).t());
-      bias_relu<scalar_t>(ck.data_ptr<scalar_t>(), net.cb[k].data_ptr<scalar_t>(), n, d.H);
-      Tensor rk = rgb[k].narrow(0, n0, n);
-      addmm_into(rk, net.ob[k], ck, net.ow[k].t());
-      rk.sigmoid_();
+      T* lg = logit.data_ptr<T>() + k * N + n0;
+      for (int64_t r = 0; r < n; ++r) lg[r] = dot(h + r * H, p.hw, H) + p.hb[0];
+      T* ck = save ? c.data_ptr<T>() + (k * N + n0) * H : scratch<T>(7, n * H);
+      transpose(p.cw, H, H + d.ce, H + d.ce, WT);  // [H + ce, H]
+      if (d.ce > 0) {
+        gemm<T>(n, H, H, h, H, 1, WT, H, ck, H, false);
+        gemm<T>(n, H, d.ce, Sc, d.ce, 1, WT + H * H, H, ck, H, true, p.cb, true);
+      } else {
+        gemm<T>(n, H, H, h, H, 1, WT, H, ck, H, false, p.cb, true);
+      }
+      T* rk = rgb.data_ptr<T>() + (k * N + n0) * 3;
+      for (int64_t r = 0; r < n; ++r)
+        for (int64_t j = 0; j < 3; ++j) rk[3 * r + j] = dot(ck + r * H, p.ow + j * H, H) + p.ob[j];
+      at::from_blob(rk, {3 * n}, opts).sigmoid_();
     });
   });
-  return {logit, rgb, E, Sc, hidden, c};
+  return {logit, rgb, hidden, c};
 }
 
 // Gradients {d_dirs (undefined unless need_dirs), d_params...} in the order of `params`.
 std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, const Tensor& x,
                              const Tensor& dirs, const std::vector<double>& freqs,
                              int64_t trunk_bands, const std::vector<Tensor>& params,
-                             const std::vector<int64_t>& skip_layers, const Tensor& E,
-                             const Tensor& Sc, const Tensor& hidden, const Tensor& c,
-                             const Tensor& rgb, bool need_dirs) {
-  const Net net = unpack(params, skip_layers);
-  const Dims d = dims(x, dirs, freqs, trunk_bands, net);
+                             const std::vector<int64_t>& skip_layers, const Tensor& hidden,
+                             const Tensor& c, const Tensor& rgb, bool need_dirs) {
+  const Dims d = dims(x, dirs, freqs, trunk_bands, params, skip_layers);
+  const int64_t H = d.H, N = d.N, K = d.K, nd = d.nd, ls = d.nd * d.TB;
   // one set of gradients per row block (summed at the end when a model's rows are split)
-  const int64_t blocks = row_blocks(d.K, d.N);
-  struct Grads {
-    std::vector<Tensor> w, b;
-    Tensor hw, hb, cw, cb, ow, ob, dirs;
-  };
-  std::vector<Grads> parts(blocks);
-  for (int64_t p = 0; p < blocks; ++p) {
-    // every task writes its rows of its block's set; later sets start at zero all the same
-    auto like = [&](const Tensor& t) { return p == 0 ? at::empty_like(t) : at::zeros_like(t); };
-    Grads& g = parts[p];
-    for (int64_t i = 0; i < d.nl; ++i) {
-      g.w.push_back(like(net.w[i]));
-      g.b.push_back(like(net.b[i]));
-    }
-    g.hw = like(net.hw), g.hb = like(net.hb), g.cw = like(net.cw), g.cb = like(net.cb);
-    g.ow = like(net.ow), g.ob = like(net.ob);
-    g.dirs = need_dirs ? like(dirs) : Tensor();
+  const int64_t blocks = row_blocks(K, N);
+  std::vector<std::vector<Tensor>> parts(blocks);  // [dirs, w0, b0, ..., ob] like `grads`
+  for (int64_t q = 0; q < blocks; ++q) {
+    // every task writes its model's slice of its block's set; later sets start at zero all the
+    // same (a block of a model may be empty)
+    auto like = [&](const Tensor& t) { return q == 0 ? at::empty_like(t) : at::zeros_like(t); };
+    parts[q].push_back(need_dirs ? like(dirs) : Tensor());
+    for (const Tensor& t : params) parts[q].push_back(like(t));
   }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_backward", [&] {
-    for_each_task(d.K, d.N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
-      Grads& g = parts[block];
-      auto& gw = g.w;
-      auto& gb = g.b;
-      Tensor &ghw = g.hw, &ghb = g.hb, &gcw = g.cw, &gcb = g.cb, &gow = g.ow, &gob = g.ob;
-      Tensor& gdirs = g.dirs;
-      auto rows = [&](const Tensor& t) { return t.narrow(0, n0, n); };
-      Tensor h_last = rows(hidden[d.nl - 1][k]), ck = rows(c[k]);
-      Tensor Ek = E[k].narrow(1, n0, n).t(), Sck = Sc[k].narrow(1, n0, n).t();
-      // colour head
-      Tensor go = at::sigmoid_backward(rows(grad_rgb[k]), rows(rgb[k]));  // [n, 3]
-      mm_into(gow[k], go.t(), ck);
-      sum_rows_into(gob[k], go);
-      Tensor gc = at::mm(go, net.ow[k]);  // [N, H]
-      relu_backward<scalar_t>(gc.data_ptr<scalar_t>(), ck.data_ptr<scalar_t>(),
-                              gcb[k].data_ptr<scalar_t>(), n, d.H);
-      Tensor cw = net.cw[k], gcwk = gcw[k];
-      mm_into(gcwk.narrow(1, 0, d.H), gc.t(), h_last);
-      Tensor gh = at::mm(gc, cw.narrow(1, 0, d.H));  // [N, H]
-      Tensor gSc;
-      if (d.ce > 0) {
-        mm_into(gcwk.narrow(1, d.H, d.ce), gc.t(), Sck);
-        if (need_dirs) gSc = at::mm(cw.narrow(1, d.H, d.ce).t(), gc.t());  // [ce, N]
-      }
-      // occupancy head
-      Tensor gl = rows(grad_logit[k]);  // [n, 1]
-      mm_into(ghw[k], gl.t(), h_last);
-      sum_rows_into(ghb[k], gl);
-      gh.addmm_(gl, net.hw[k]);
-      // trunk, last layer first; gS ([nd*TB, N]) collects dL/d(trunk sines) from every layer
-      // that reads them
-      Tensor gS;
-      auto add_gS = [&](const Tensor& gz, const Tensor& w_sines) {
-        if (gS.defined()) {
-          gS.addmm_(w_sines.t(), gz.t());
-        } else {
-          gS = at::mm(w_sines.t(), gz.t());
-        }
+    using T = scalar_t;
+    for_each_task(K, N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+      const Params<T> p = params_of<T>(params, d, k);
+      auto& g = parts[block];
+      auto grad_of = [&](int64_t index, int64_t per_model) {  // parameter `index`'s slice
+        return g[1 + index].template data_ptr<T>() + k * per_model;
       };
-      for (int64_t i = d.nl - 1; i >= 0; --i) {
-        Tensor gz = gh;  // made the pre-activation gradient in place
-        relu_backward<scalar_t>(gz.data_ptr<scalar_t>(), rows(hidden[i][k]).data_ptr<scalar_t>(),
-                                gb[i][k].data_ptr<scalar_t>(), n, d.H);
-        Tensor w = net.w[i][k], gwk = gw[i][k];
-        if (i == 0) {
-          mm_into(gwk, gz.t(), Ek);
-          if (need_dirs) add_gS(gz, w.narrow(1, 3, d.te - 3));
-        } else if (net.skip[i]) {
-          mm_into(gwk.narrow(1, 0, d.H), gz.t(), rows(hidden[i - 1][k]));
-          mm_into(gwk.narrow(1, d.H, d.te), gz.t(), Ek);
-          if (need_dirs) add_gS(gz, w.narrow(1, d.H + 3, d.te - 3));
-          gh = at::mm(gz, w.narrow(1, 0, d.H));
-        } else {
-          mm_into(gwk, gz.t(), rows(hidden[i - 1][k]));
-          gh = at::mm(gz, w);
+      const T* xk = x.data_ptr<T>() + (k * N + n0) * 3;
+      // the encoding, recomputed in cache rather than read back from memory
+      T* s = scratch<T>(0, n * nd);
+      T* cs = scratch<T>(1, n * nd);
+      T* E = scratch<T>(2, n * d.te);
+      T* Sc = scratch<T>(3, n * d.ce);
+      T* s0 = need_dirs ? scratch<T>(8, n * nd) : nullptr;
+      T* c0 = need_dirs ? scratch<T>(9, n * nd) : nullptr;
+      encode<T>(xk, dirs.data_ptr<T>() + k * nd * 3, freqs[0], n, d, s, cs, E, Sc, s0, c0);
+      auto hidden_of = [&](int64_t i) {
+        return hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H;
+      };
+      const T* h_last = hidden_of(d.nl - 1);
+      const T* ck = c.data_ptr<T>() + (k * N + n0) * H;
+      const int64_t o = 2 * d.nl;  // index of the occupancy head's weight in params
+      // colour output (sigmoid backward) and the colour layer's ReLU backward, one pass
+      T* gc = scratch<T>(4, n * H);
+      T *gow = grad_of(o + 4, 3 * H), *gob = grad_of(o + 5, 3), *gcb = grad_of(o + 3, H);
+      std::fill(gow, gow + 3 * H, T(0));
+      std::fill(gob, gob + 3, T(0));
+      std::fill(gcb, gcb + H, T(0));
+      const T* rk = rgb.data_ptr<T>() + (k * N + n0) * 3;
+      const T* grk = grad_rgb.data_ptr<T>() + (k * N + n0) * 3;
+      for (int64_t r = 0; r < n; ++r) {
+        T go[3];
+        for (int j = 0; j < 3; ++j) {
+          const T y = rk[3 * r + j];
+          go[j] = grk[3 * r + j] * (T(1) - y) * y;
+          gob[j] += go[j];
         }
+        colour_out_backward(ck + r * H, go, p.ow, gc + r * H, gcb, gow, H);
+      }
+      // colour layer: weights, and the gradients of its inputs h and colour sines
+      T* gcw = grad_of(o + 2, H * (H + d.ce));
+      gemm<T>(H, H, n, gc, 1, H, h_last, H, gcw, H + d.ce, false);
+      if (d.ce > 0) gemm<T>(H, d.ce, n, gc, 1, H, Sc, d.ce, gcw + H, H + d.ce, false);
+      T* gh = scratch<T>(5, n * H);
+      T* gh2 = scratch<T>(6, n * H);
+      gemm<T>(n, H, H, gc, H, 1, p.cw, H + d.ce, gh, H, false);
+      T* gSc = need_dirs && d.ce > 0 ? scratch<T>(7, n * d.ce) : nullptr;
+      if (gSc) gemm<T>(n, d.ce, H, gc, H, 1, p.cw + H, H + d.ce, gSc, d.ce, false);
+      // occupancy head, folded into the last trunk layer's ReLU backward
+      {
+        const T* gl = grad_logit.data_ptr<T>() + k * N + n0;
+        T *ghw = grad_of(o, H), *ghb = grad_of(o + 1, 1), *gb = grad_of(2 * (d.nl - 1) + 1, H);
+        std::fill(ghw, ghw + H, T(0));
+        std::fill(gb, gb + H, T(0));
+        T sum = T(0);
+        for (int64_t r = 0; r < n; ++r) {
+          const T gr = gl[r];
+          sum += gr;
+          head_backward(h_last + r * H, gr, p.hw, gh + r * H, ghw, gb, H);
+        }
+        ghb[0] = sum;
+      }
+      // trunk, last layer first; gS [n, nd*TB] collects dL/d(trunk sines) from every layer
+      // that reads them
+      T* gS = need_dirs ? scratch<T>(10, n * ls) : nullptr;
+      bool gS_started = false;
+      for (int64_t i = d.nl - 1; i >= 0; --i) {
+        T* gz = gh;  // this layer's pre-activation gradient
+        if (i < d.nl - 1) relu_backward<T>(gz, hidden_of(i), grad_of(2 * i + 1, H), n, H);
+        const int64_t in = d.in[i];
+        T* gw = grad_of(2 * i, H * in);
+        const T* w = p.w[i];
+        if (i == 0) {
+          gemm<T>(H, d.te, n, gz, 1, H, E, d.te, gw, d.te, false);
+          if (need_dirs) gemm<T>(n, ls, H, gz, H, 1, w + 3, in, gS, ls, gS_started);
+          gS_started = true;
+          continue;
+        }
+        gemm<T>(H, H, n, gz, 1, H, hidden_of(i - 1), H, gw, in, false);
+        if (d.skip[i]) {
+          gemm<T>(H, d.te, n, gz, 1, H, E, d.te, gw + H, in, false);
+          if (need_dirs) gemm<T>(n, ls, H, gz, H, 1, w + H + 3, in, gS, ls, gS_started);
+          gS_started = true;
+        }
+        gemm<T>(n, H, H, gz, H, 1, w, in, gh2, H, false);  // dL/dh_{i-1}
+        std::swap(gh, gh2);
       }
       if (!need_dirs) return;
       // encoding: dD = f0 (dL/dP0)^T x
-      Tensor xk = rows(x[k]);
-      auto [s0, c0] = base_band(xk, dirs[k], freqs[0]);
-      Tensor gp0 = at::empty_like(s0);  // [nd, n]
-      sines_backward<scalar_t>(s0.data_ptr<scalar_t>(), c0.data_ptr<scalar_t>(), n, d.nd, d.F,
-                               d.TB, gS.data_ptr<scalar_t>(),
-                               d.ce > 0 ? gSc.data_ptr<scalar_t>() : nullptr,
-                               gp0.data_ptr<scalar_t>());
-      Tensor gd = gdirs[k];
-      mm_into(gd, gp0, xk);
-      gd.mul_(freqs[0]);
+      T* gp0 = scratch<T>(11, n * nd);
+      encode_backward<T>(s0, c0, n, d, gS, gSc, gp0);
+      T* gd = g[0].template data_ptr<T>() + k * nd * 3;
+      gemm<T>(nd, 3, n, gp0, 1, nd, xk, 3, gd, 3, false);
+      for (int64_t j = 0; j < nd * 3; ++j) gd[j] *= static_cast<T>(freqs[0]);
     });
   });
-  Grads& g = parts[0];
-  for (int64_t p = 1; p < blocks; ++p) {
-    for (int64_t i = 0; i < d.nl; ++i) {
-      g.w[i].add_(parts[p].w[i]);
-      g.b[i].add_(parts[p].b[i]);
-    }
-    g.hw.add_(parts[p].hw), g.hb.add_(parts[p].hb), g.cw.add_(parts[p].cw);
-    g.cb.add_(parts[p].cb), g.ow.add_(parts[p].ow), g.ob.add_(parts[p].ob);
-    if (need_dirs) g.dirs.add_(parts[p].dirs);
-  }
-  std::vector<Tensor> grads{g.dirs};
-  for (int64_t i = 0; i < d.nl; ++i) {
-    grads.push_back(g.w[i]);
-    grads.push_back(g.b[i]);
-  }
-  for (const Tensor& t : {g.hw, g.hb, g.cw, g.cb, g.ow, g.ob}) grads.push_back(t);
+  std::vector<Tensor>& grads = parts[0];
+  for (int64_t q = 1; q < blocks; ++q)
+    for (size_t i = 0; i < grads.size(); ++i)
+      if (grads[i].defined()) grads[i].add_(parts[q][i]);
   return grads;
 }
+
+// C = (accumulate ? C : 0) + A B (+ bias, ReLU) through the kernel's product, for tests and
+// benchmarks: C [M, W] and B [K, W] contiguous along their rows, A [M, K] with any strides.
+void gemm_op(Tensor C, const Tensor& A, const Tensor& B, bool accumulate,
+             const c10::optional<Tensor>& bias, bool relu) {
+  TORCH_CHECK(C.dim() == 2 && A.dim() == 2 && B.dim() == 2, "gemm: 2-d tensors expected");
+  TORCH_CHECK(A.size(0) == C.size(0) && A.size(1) == B.size(0) && B.size(1) == C.size(1),
+              "gemm: shapes do not match: C ", C.sizes(), ", A ", A.sizes(), ", B ", B.sizes());
+  TORCH_CHECK(C.stride(1) == 1 && B.stride(1) == 1, "gemm: C and B must be contiguous along rows");
+  TORCH_CHECK(A.scalar_type() == C.scalar_type() && B.scalar_type() == C.scalar_type(),
+              "gemm: dtypes differ");
+  TORCH_CHECK(!bias || (bias->is_contiguous() && bias->numel() == C.size(1)),
+              "gemm: bias must be contiguous with W elements");
+  AT_DISPATCH_FLOATING_TYPES(C.scalar_type(), "object_field_gemm", [&] {
+    at::AutoDispatchBelowADInplaceOrView guard;
+    gemm<scalar_t>(C.size(0), C.size(1), A.size(1), A.data_ptr<scalar_t>(), A.stride(0),
+                   A.stride(1), B.data_ptr<scalar_t>(), B.stride(0), C.data_ptr<scalar_t>(),
+                   C.stride(0), accumulate, bias ? bias->data_ptr<scalar_t>() : nullptr, relu);
+  });
+}
+
+bool own_gemm_available() { return BATCHFIELD_AVX512 != 0; }
+
+void set_own_gemm(bool on) { g_own_gemm.store(on); }
+
+bool own_gemm_used() { return own_gemm_available() && g_own_gemm.load(); }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "fused occupancy-colour field: forward for K stacked models");
   m.def("backward", &backward, "fused occupancy-colour field: backward for K stacked models");
+  m.def("gemm", &gemm_op, "the kernel's matrix product (tests, benchmarks)", py::arg("C"),
+        py::arg("A"), py::arg("B"), py::arg("accumulate") = false, py::arg("bias") = py::none(),
+        py::arg("relu") = false);
+  m.def("own_gemm_available", &own_gemm_available,
+        "whether this build has the AVX-512 float32 micro-kernel");
+  m.def("set_own_gemm", &set_own_gemm,
+        "float32 products: the micro-kernel (true, the default) or at::mm (false)");
+  m.def("own_gemm_used", &own_gemm_used, "whether float32 products run in the micro-kernel");
 }
