@@ -64,6 +64,11 @@ T* scratch(int slot, int64_t count) {
 // for m < M, w < W, then optionally + bias[w] and ReLU. C and B are contiguous along w; A is
 // read one element at a time (broadcast), so any strides do, which lets A be a transposed view.
 #if BATCHFIELD_AVX512
+// The first `count` of 16 lanes (all 16 when count >= 16).
+inline __mmask16 lanes(int64_t count) {
+  return count >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << count) - 1u);
+}
+
 // One tile: MR rows of C by NV vectors of 16 columns (the last one masked), kept in registers
 // over the whole k loop.
 template <int MR, int NV>
@@ -112,7 +117,7 @@ template <int NV>
 void rows_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
               int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
               const float* bias, bool relu) {
-  constexpr int MAXR = NV == 1 ? 24 : 12;  // accumulators + operands within 32 registers
+  constexpr int MAXR = NV == 1 ? 24 : NV == 2 ? 12 : 8;  // accumulators within 32 registers
   int64_t m = 0;
   for (; m + MAXR <= M; m += MAXR)
     tile_f32<MAXR, NV>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc, accumulate, last, bias,
@@ -142,16 +147,24 @@ void rows_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, co
 void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
               const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
               const float* bias, bool relu) {
-  for (int64_t w0 = 0; w0 < W; w0 += 32) {
-    const int64_t width = std::min<int64_t>(32, W - w0);
-    const int64_t tail = width % 16;
-    const __mmask16 last = tail == 0 ? __mmask16(0xFFFF) : __mmask16((1u << tail) - 1u);
+  // column blocks of 3 vectors (48 columns) or 2, the last one masked: W = 87 runs as 48 + 39,
+  // W = 42 as one block, so each block's pass over A does as much work as it can
+  int64_t w0 = 0;
+  int64_t vectors = (W + 15) / 16;
+  while (vectors > 0) {
+    const int64_t nv = vectors == 4 ? 2 : std::min<int64_t>(3, vectors);
+    const int64_t width = std::min<int64_t>(16 * nv, W - w0);
+    const __mmask16 last = lanes(width - 16 * (nv - 1));
     const float* bw = bias ? bias + w0 : nullptr;
-    if (width > 16) {
+    if (nv == 3) {
+      rows_f32<3>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
+    } else if (nv == 2) {
       rows_f32<2>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
     } else {
       rows_f32<1>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
     }
+    w0 += width;
+    vectors -= nv;
   }
 }
 #endif
@@ -187,6 +200,23 @@ void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak,
       }
     }
   }
+}
+
+// dst[0, count) = src[0, count), for results that are read again only much later (the saved
+// activations): with AVX-512 the stores stream past the cache, so they neither read the
+// destination lines from memory first nor evict the working set.
+template <typename T>
+void save_copy(T* dst, const T* src, int64_t count) {
+#if BATCHFIELD_AVX512
+  if constexpr (std::is_same_v<T, float>) {
+    int64_t i = 0;
+    for (; i < count && (reinterpret_cast<uintptr_t>(dst + i) & 63) != 0; ++i) dst[i] = src[i];
+    for (; i + 16 <= count; i += 16) _mm512_stream_ps(dst + i, _mm512_loadu_ps(src + i));
+    for (; i < count; ++i) dst[i] = src[i];
+    return;
+  }
+#endif
+  std::memcpy(dst, src, sizeof(T) * count);
 }
 
 // dst[c * rows + r] = src[r * ld + c] (+ scale): a weight matrix [rows, cols] transposed.
@@ -306,6 +336,23 @@ void encode(const T* xk, const T* D, double f0, int64_t n, const Dims& d, T* s, 
     T* __restrict cr = c + r * nd;
     T* er = E + r * d.te;
     er[0] = xk[3 * r], er[1] = xk[3 * r + 1], er[2] = xk[3 * r + 2];
+#if BATCHFIELD_AVX512
+    if constexpr (std::is_same_v<T, float>) {
+      // 16 directions at a time, their sine and cosine kept in registers through the bands
+      for (int64_t j0 = 0; j0 < nd; j0 += 16) {
+        const __mmask16 m = lanes(nd - j0);
+        __m512 sv = _mm512_maskz_loadu_ps(m, sr + j0), cv = _mm512_maskz_loadu_ps(m, cr + j0);
+        for (int64_t l = 0; l < d.F; ++l) {
+          T* dst = l < d.TB ? er + 3 + l * nd : Sc + r * d.ce + (l - d.TB) * nd;
+          _mm512_mask_storeu_ps(dst + j0, m, sv);
+          const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
+          cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
+          sv = next;
+        }
+      }
+      continue;
+    }
+#endif
     for (int64_t l = 0; l < d.F; ++l) {
       T* __restrict dst = l < d.TB ? er + 3 + l * nd : Sc + r * d.ce + (l - d.TB) * nd;
 #pragma omp simd
@@ -328,6 +375,26 @@ void encode_backward(T* s, T* c, int64_t n, const Dims& d, const T* gS, const T*
     T* __restrict sr = s + r * nd;
     T* __restrict cr = c + r * nd;
     T* __restrict acc = gp0 + r * nd;
+#if BATCHFIELD_AVX512
+    if constexpr (std::is_same_v<T, float>) {
+      for (int64_t j0 = 0; j0 < nd; j0 += 16) {
+        const __mmask16 m = lanes(nd - j0);
+        __m512 sv = _mm512_maskz_loadu_ps(m, sr + j0), cv = _mm512_maskz_loadu_ps(m, cr + j0);
+        __m512 a = _mm512_setzero_ps(), scale = _mm512_set1_ps(1.0f);
+        for (int64_t l = 0; l < d.F; ++l) {
+          const T* g = l < d.TB ? gS + r * ls + l * nd : gSc + r * d.ce + (l - d.TB) * nd;
+          const __m512 gv = _mm512_mul_ps(scale, _mm512_maskz_loadu_ps(m, g + j0));
+          a = _mm512_fmadd_ps(gv, cv, a);
+          const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
+          cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
+          sv = next;
+          scale = _mm512_add_ps(scale, scale);
+        }
+        _mm512_mask_storeu_ps(acc + j0, m, a);
+      }
+      continue;
+    }
+#endif
     for (int64_t j = 0; j < nd; ++j) acc[j] = T(0);
     T scale = T(1);
     for (int64_t l = 0; l < d.F; ++l) {
@@ -464,8 +531,7 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
       T* WT = scratch<T>(4, std::max(max_in, H + d.ce) * H);
       const T* h = nullptr;
       for (int64_t i = 0; i < d.nl; ++i) {
-        T* out = save ? hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H
-                      : scratch<T>(5 + (i & 1), n * H);
+        T* out = scratch<T>(5 + (i & 1), n * H);
         transpose(p.w[i], H, d.in[i], d.in[i], WT);  // [in, H]
         if (i == 0) {
           gemm<T>(n, H, d.te, E, d.te, 1, WT, H, out, H, false, p.b[i], true);
@@ -475,11 +541,12 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
         } else {
           gemm<T>(n, H, H, h, H, 1, WT, H, out, H, false, p.b[i], true);
         }
+        if (save) save_copy(hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H, out, n * H);
         h = out;
       }
       T* lg = logit.data_ptr<T>() + k * N + n0;
       for (int64_t r = 0; r < n; ++r) lg[r] = dot(h + r * H, p.hw, H) + p.hb[0];
-      T* ck = save ? c.data_ptr<T>() + (k * N + n0) * H : scratch<T>(7, n * H);
+      T* ck = scratch<T>(7, n * H);
       transpose(p.cw, H, H + d.ce, H + d.ce, WT);  // [H + ce, H]
       if (d.ce > 0) {
         gemm<T>(n, H, H, h, H, 1, WT, H, ck, H, false);
@@ -487,12 +554,15 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
       } else {
         gemm<T>(n, H, H, h, H, 1, WT, H, ck, H, false, p.cb, true);
       }
-      T* rk = rgb.data_ptr<T>() + (k * N + n0) * 3;
-      for (int64_t r = 0; r < n; ++r)
-        for (int64_t j = 0; j < 3; ++j) rk[3 * r + j] = dot(ck + r * H, p.ow + j * H, H) + p.ob[j];
-      at::from_blob(rk, {3 * n}, opts).sigmoid_();
+      if (save) save_copy(c.data_ptr<T>() + (k * N + n0) * H, ck, n * H);
+      transpose(p.ow, 3, H, H, WT);  // [H, 3]
+      gemm<T>(n, 3, H, ck, H, 1, WT, 3, rgb.data_ptr<T>() + (k * N + n0) * 3, 3, false, p.ob);
+#if BATCHFIELD_AVX512
+      _mm_sfence();  // the streamed stores are visible before the saved tensors are read
+#endif
     });
   });
+  rgb.sigmoid_();
   return {logit, rgb, hidden, c};
 }
 
@@ -606,9 +676,9 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
       // encoding: dD = f0 (dL/dP0)^T x
       T* gp0 = scratch<T>(11, n * nd);
       encode_backward<T>(s0, c0, n, d, gS, gSc, gp0);
-      T* gd = g[0].template data_ptr<T>() + k * nd * 3;
-      gemm<T>(nd, 3, n, gp0, 1, nd, xk, 3, gd, 3, false);
-      for (int64_t j = 0; j < nd * 3; ++j) gd[j] *= static_cast<T>(freqs[0]);
+      T* gdT = scratch<T>(12, 3 * nd);
+      gemm<T>(3, nd, n, xk, 1, 3, gp0, nd, gdT, nd, false);  // [3, nd]
+      transpose(gdT, 3, nd, nd, g[0].template data_ptr<T>() + k * nd * 3, static_cast<T>(freqs[0]));
     });
   });
   std::vector<Tensor>& grads = parts[0];
