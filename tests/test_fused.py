@@ -102,6 +102,125 @@ def test_fused_bank_equals_per_model_reference(arch, K, N, seed):
 
 
 @needs_kernel
+@settings(max_examples=60, deadline=None)
+@given(
+    M=st.integers(1, 40),
+    W=st.integers(1, 100),
+    K=st.integers(1, 50),
+    transposed=st.booleans(),
+    accumulate=st.booleans(),
+    bias=st.booleans(),
+    relu=st.booleans(),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**16),
+)
+def test_kernel_product_equals_mm(M, W, K, transposed, accumulate, bias, relu, dtype, seed):
+    """The kernel's product (the AVX-512 micro-kernel in float32 where built, at::mm otherwise)
+    against a float64 torch.mm: every tile shape, masked tail, operand stride and epilogue."""
+    g = torch.Generator().manual_seed(seed)
+
+    def rand(*shape):
+        return torch.randn(*shape, generator=g, dtype=torch.float64)
+
+    A = rand(K, M).T if transposed else rand(M, K)  # a transposed view: any strides for A
+    B, C0, b = rand(K, W), rand(M, W), rand(W)
+    expected = A @ B + (C0 if accumulate else 0) + (b if bias else 0)
+    if relu:
+        expected = expected.clamp_min(0)
+    C = C0.to(dtype)
+    Ad = A.to(dtype) if not transposed else A.T.contiguous().to(dtype).T
+    KERNEL.gemm(C, Ad, B.to(dtype), accumulate, b.to(dtype) if bias else None, relu)
+    scale = (A.abs() @ B.abs()).max() + C0.abs().max() + 1
+    tol = (1e-5 if dtype == torch.float32 else 1e-12) * scale
+    assert (C.double() - expected).abs().max() <= tol
+
+
+def masked_reference(model, x, masks, colour_mask):
+    """The per-model reference in float64 with the ReLU masks given (the kernel's own, from its
+    saved activations): near a ReLU's kink float32 and float64 may pick different sides, which
+    changes a gradient discontinuously; with the masks fixed both compute the same function."""
+    enc, dec = model.encoding, model.decoder
+    proj = x @ enc.directions.T
+    bands = [torch.sin(f * proj) for f in enc.freqs.tolist()]
+    trunk_in = torch.cat([x, *bands[: enc.trunk_frequencies]], -1)
+    colour_in = torch.cat([x[..., :0], *bands[enc.trunk_frequencies :]], -1)
+    h = trunk_in
+    for i, layer in enumerate(dec.trunk.layers):
+        inp = torch.cat([h, trunk_in], -1) if i in dec.trunk.skip_layers and i > 0 else h
+        h = (inp @ layer.weight.T + layer.bias) * masks[i]
+    logit = h @ dec.trunk.head.weight.T + dec.trunk.head.bias
+    z = torch.cat([h, colour_in], -1) @ dec.colour_hidden.weight.T + dec.colour_hidden.bias
+    rgb = torch.sigmoid((z * colour_mask) @ dec.colour_out.weight.T + dec.colour_out.bias)
+    return logit, rgb
+
+
+@needs_kernel
+@pytest.mark.parametrize("own_gemm", [True, False])
+@settings(max_examples=25, deadline=None)
+@given(
+    hidden=st.integers(1, 52),
+    layers=st.integers(1, 4),
+    K=st.integers(1, 4),
+    N=st.integers(1, 300),
+    seed=st.integers(0, 2**16),
+)
+def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N, seed):
+    """float32, the production path, through the kernel's forward and backward: widths across
+    the micro-kernel's 16/32/48-column tiles and point counts across its row tiles, against the
+    per-model reference in float64; with the micro-kernel and with at::mm for the products."""
+    skips = [layers - 1] if layers > 1 else []
+    bank = bf.ModelBank(
+        lambda: OccupancyColourField(hidden, layers, skip_layers=skips, fused=True),
+        capacity=K,
+        seed=seed,
+    )
+    bank.add(K)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in bank.leaves.values():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    x = torch.rand(K, N, 3, generator=g) * 2 - 1
+    g_logit, g_rgb = torch.randn(K, N, 1, generator=g), torch.randn(K, N, 3, generator=g)
+    names = list(bank.leaves)
+    dirs = bank.leaves[names[0]].detach().contiguous()
+    params = [bank.leaves[n].detach().contiguous() for n in names[1:]]
+    enc = bank.export(0).encoding
+    freqs, trunk = enc.freqs.tolist(), enc.trunk_frequencies
+    KERNEL.set_own_gemm(own_gemm)
+    try:
+        logit, rgb, hid, colour = KERNEL.forward(x, dirs, freqs, trunk, params, skips, True)
+        grads = KERNEL.backward(
+            g_logit, g_rgb, x, dirs, freqs, trunk, params, skips, hid, colour, rgb, True
+        )
+    finally:
+        KERNEL.set_own_gemm(True)
+
+    def close(a, ref, what):
+        err = (a.double() - ref).abs().max().item()
+        assert err <= 2e-5 * (ref.abs().max().item() + 1), (what, err)
+
+    for k in range(K):
+        model = bank.export(k).double()
+        masks = [(hid[i, k] > 0).double() for i in range(layers)]
+        ref_logit, ref_rgb = masked_reference(model, x[k].double(), masks, colour[k] > 0)
+        close(logit[k], ref_logit, "logit")
+        close(rgb[k], ref_rgb, "rgb")
+        (ref_logit * g_logit[k]).sum().add((ref_rgb * g_rgb[k]).sum()).backward()
+        for name, grad in zip(names, grads):
+            close(grad[k], model.get_parameter(name).grad, name)
+
+
+def test_kernel_variant_matches_the_cpu():
+    name, flags = fused._build_variant()
+    if fused._cpu_capability() == "AVX512":
+        assert name.endswith("_avx512") and "-mavx512f" in flags
+    else:
+        assert flags == []
+    if KERNEL is not None:
+        assert KERNEL.own_gemm_available() == name.endswith("_avx512")
+
+
+@needs_kernel
 def test_fused_matches_layer_path_at_vmap_sizes_float32():
     """vMAP's sizes in float32 (K = 6, 120 rays x 10 samples): outputs and gradients agree."""
     banks = []
