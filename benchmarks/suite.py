@@ -93,7 +93,46 @@ def roofline(K: int, hidden: int, seconds: float, device: str | torch.device = "
             total_time += flops / (r * 1e9)
     out["bmm_step_shapes"] = total_flops / total_time / 1e9  # the rate of all of them in sequence
     out["bmm_by_shape"] = shapes
+    if device.type == "cpu":
+        out.update(per_thread_rates(hidden, seconds))
     return out
+
+
+def per_thread_rates(hidden: int, seconds: float) -> dict:
+    """One thread's fp32 rate: the large ``mm``, and the fused kernel's own product (the
+    AVX-512 micro-kernel where built) at the step's per-model shapes — forward, weight gradient
+    and input gradient of every layer, as the kernel runs them (one model per thread). Times the
+    number of threads, the second is the ceiling the fused step can reach on this machine."""
+    from batchfield.fused import fused_kernel
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a = torch.randn(2048, 2048)
+        out = {"mm_2048_one_thread": _rate(lambda: a @ a, 2 * 2048**3, seconds / 2)}
+        kernel = fused_kernel()
+        if kernel is None:
+            return out
+        N = RAYS * SAMPLES
+        total_flops = total_time = 0.0
+        for i, o in layer_shapes(hidden):
+            x, w, g = torch.randn(N, i), torch.randn(i, o), torch.randn(N, o)
+            wt, gw, gx = torch.empty(N, o), torch.empty(o, i), torch.empty(N, i)
+            wo = w.T.contiguous()
+            flops = 2 * N * i * o
+            for fn in (
+                lambda x=x, w=w, wt=wt: kernel.gemm(wt, x, w),  # x W^T
+                lambda g=g, x=x, gw=gw: kernel.gemm(gw, g.T, x),  # g^T x
+                lambda g=g, wo=wo, gx=gx: kernel.gemm(gx, g, wo),  # g W
+            ):
+                total_flops += flops
+                total_time += flops / (_rate(fn, flops, seconds / 12) * 1e9)
+        out["kernel_product_one_thread"] = total_flops / total_time / 1e9
+        out["kernel_product_micro_kernel"] = bool(kernel.own_gemm_used())
+        out["kernel_product_ceiling"] = out["kernel_product_one_thread"] * threads
+        return out
+    finally:
+        torch.set_num_threads(threads)
 
 
 def peak_memory(impl: str, K: int) -> float:
@@ -238,6 +277,17 @@ def main(argv: list[str] | None = None) -> dict:
                     / (r[n] / 1e3)
                     / 1e9
                     / ceiling["mm_2048"],
+                    **(
+                        {
+                            "pct_of_kernel_product": 100
+                            * step_flops(r["K"], 32)
+                            / (r[n] / 1e3)
+                            / 1e9
+                            / ceiling["kernel_product_ceiling"]
+                        }
+                        if "kernel_product_ceiling" in ceiling
+                        else {}
+                    ),
                 }
                 for n in names
             },
@@ -274,12 +324,27 @@ def main(argv: list[str] | None = None) -> dict:
         f"\nroofline at K = {K}: one step = {flops / 1e9:.2f} GFLOP; machine fp32: mm {ceiling['mm_size']}² "
         f"{ceiling['mm_2048']:.0f} GFLOP/s, bmm at the step's shapes {ceiling['bmm_step_shapes']:.0f} GFLOP/s"
     )
-    print("| implementation | ms | GFLOP/s | % of mm ceiling | % of bmm-at-step-shapes |")
-    print("|---|---|---|---|---|")
+    own = ceiling.get("kernel_product_ceiling")
+    if own:
+        print(
+            f"one thread: mm 2048² {ceiling['mm_2048_one_thread']:.0f} GFLOP/s, the fused kernel's "
+            f"product at the step's shapes {ceiling['kernel_product_one_thread']:.0f} GFLOP/s "
+            f"(x {torch.get_num_threads()} threads = {own:.0f})"
+        )
+    print(
+        "| implementation | ms | GFLOP/s | % of mm ceiling | % of bmm-at-step-shapes "
+        "| % of the kernel's product x threads |"
+    )
+    print("|---|---|---|---|---|---|")
     for n in names:
         print(
             f"| {n} | {row_big[n]:.1f} | {achieved[n]:.1f} | {100 * achieved[n] / ceiling['mm_2048']:.1f} "
-            f"| {100 * achieved[n] / ceiling['bmm_step_shapes']:.1f} |"
+            f"| {100 * achieved[n] / ceiling['bmm_step_shapes']:.1f} "
+            f"| {100 * achieved[n] / own:.1f} |"
+            if own
+            else f"| {n} | {row_big[n]:.1f} | {achieved[n]:.1f} "
+            f"| {100 * achieved[n] / ceiling['mm_2048']:.1f} "
+            f"| {100 * achieved[n] / ceiling['bmm_step_shapes']:.1f} | — |"
         )
     print(f"\npeak memory of the step at K = {memory_k} [MB, fresh process]: {memory}")
     print(f"per model: {per_model}")
