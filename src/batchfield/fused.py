@@ -10,14 +10,16 @@ forward and backward run in a small C++ kernel instead of through autograd layer
   runs on one thread on its own ``[N, width]`` matrices, which stay in that core's cache — where
   the layer path streams ``[K, N, width]`` tensors through memory once per operation and runs the
   per-model products through batched GEMM, which is slow at these skinny shapes;
-* bias, ReLU and their backward are fused into single passes over each matrix, and the encoding's
-  higher bands come from the double-angle recursion (``sin 2a = 2 sin a cos a``), which also
-  hands the backward its cosines.
+* every product runs in one register-tiled micro-kernel (AVX-512, float32) with no packing of
+  its operands, bias and ReLU applied in its store; the heads and the ReLU backward are single
+  passes over rows in cache, and the encoding's higher bands come from the double-angle recursion
+  (``sin 2a = 2 sin a cos a``), which also hands the backward its cosines. Without AVX-512, and in
+  float64, the products run through ``at::mm``.
 
-Same arithmetic, so the results equal the layer path's to rounding (float64: ~1e-15; the
-property tests compare both with a per-model reference). The kernel is compiled on first use with
-:func:`torch.utils.cpp_extension.load` (a C++ compiler and ``ninja``, a dependency of batchfield,
-are needed; the build takes ~40 s once and is cached). When it cannot be built, the module warns
+Same arithmetic, summed in another order, so the results equal the layer path's to rounding
+(float64: ~1e-15; the property tests compare both with a per-model reference, in float32 too).
+The kernel is compiled on first use with :func:`torch.utils.cpp_extension.load` (a C++ compiler
+and ``ninja``, a dependency of batchfield, are needed; the build takes ~40 s once and is cached). When it cannot be built, the module warns
 once and uses the layer path; ``BATCHFIELD_FUSED=0`` in the environment turns the kernel off.
 
 On CUDA, inside :func:`torch.vmap`, for a single unstacked model, or when the points require a
@@ -88,7 +90,9 @@ def fused_kernel() -> Any | None:
     """The compiled C++ kernel, building it on first call; ``None`` when it is unavailable.
 
     Unavailable means: ``BATCHFIELD_FUSED=0`` is set, or the build failed (no C++ compiler, no
-    ``ninja``, ...). :func:`fused_kernel_error` then says why.
+    ``ninja``, ...). :func:`fused_kernel_error` then says why. On a CPU with AVX-512 the build
+    includes the float32 micro-kernel (``kernel.own_gemm_used()``); its product is exposed as
+    ``kernel.gemm(C, A, B, accumulate=False, bias=None, relu=False)`` for tests and benchmarks.
 
     Example:
         >>> kernel = fused_kernel()
