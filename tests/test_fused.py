@@ -55,6 +55,15 @@ architectures = st.tuples(
 @given(arch=architectures, K=st.integers(1, 5), N=st.integers(1, 9), seed=st.integers(0, 2**16))
 def test_fused_bank_equals_per_model_reference(arch, K, N, seed):
     hidden, layers, freqs, data = arch
+    chunk = data.draw(st.sampled_from([2048, 1, 4]))  # rows of a task at a time
+    previous = KERNEL.set_chunk_rows(chunk)
+    try:
+        check_bank_against_reference(hidden, layers, freqs, data, K, N, seed)
+    finally:
+        KERNEL.set_chunk_rows(previous)
+
+
+def check_bank_against_reference(hidden, layers, freqs, data, K, N, seed):
     trunk_freqs = data.draw(st.integers(1, freqs))
     skips = tuple(data.draw(st.sets(st.integers(1, layers - 1))) if layers > 1 else ())
     samples = data.draw(st.sampled_from([None, 1, 3]))
@@ -162,9 +171,10 @@ def masked_reference(model, x, masks, colour_mask):
     layers=st.integers(1, 4),
     K=st.integers(1, 4),
     N=st.integers(1, 300),
+    chunk=st.sampled_from([2048, 37, 100]),
     seed=st.integers(0, 2**16),
 )
-def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N, seed):
+def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N, chunk, seed):
     """float32, the production path, through the kernel's forward and backward: widths across
     the micro-kernel's 16/32/48-column tiles and point counts across its row tiles, against the
     per-model reference in float64; with the micro-kernel and with at::mm for the products."""
@@ -187,6 +197,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     enc = bank.export(0).encoding
     freqs, trunk = enc.freqs.tolist(), enc.trunk_frequencies
     KERNEL.set_own_gemm(own_gemm)
+    previous = KERNEL.set_chunk_rows(chunk)  # several chunks per task when N > chunk
     try:
         logit, rgb, hid, colour = KERNEL.forward(x, dirs, freqs, trunk, params, skips, True)
         grads = KERNEL.backward(
@@ -194,6 +205,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
         )
     finally:
         KERNEL.set_own_gemm(True)
+        KERNEL.set_chunk_rows(previous)
 
     def close(a, ref, what):
         err = (a.double() - ref).abs().max().item()

@@ -149,22 +149,35 @@ void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int6
               const float* bias, bool relu) {
   // column blocks of 3 vectors (48 columns) or 2, the last one masked: W = 87 runs as 48 + 39,
   // W = 42 as one block, so each block's pass over A does as much work as it can
-  int64_t w0 = 0;
-  int64_t vectors = (W + 15) / 16;
-  while (vectors > 0) {
+  int64_t starts[64], widths[64], nvs[64], blocks = 0;
+  for (int64_t w0 = 0, vectors = (W + 15) / 16; vectors > 0 && blocks < 64; ++blocks) {
     const int64_t nv = vectors == 4 ? 2 : std::min<int64_t>(3, vectors);
-    const int64_t width = std::min<int64_t>(16 * nv, W - w0);
-    const __mmask16 last = lanes(width - 16 * (nv - 1));
-    const float* bw = bias ? bias + w0 : nullptr;
-    if (nv == 3) {
-      rows_f32<3>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
-    } else if (nv == 2) {
-      rows_f32<2>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
-    } else {
-      rows_f32<1>(M, K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate, last, bw, relu);
-    }
-    w0 += width;
+    starts[blocks] = w0;
+    widths[blocks] = std::min<int64_t>(16 * nv, W - w0);
+    nvs[blocks] = nv;
+    w0 += widths[blocks];
     vectors -= nv;
+  }
+  TORCH_CHECK(starts[blocks - 1] + widths[blocks - 1] == W, "gemm: too wide (", W, " columns)");
+  // panels of 24 rows (a multiple of every tile height): a panel's rows of A stay in cache while
+  // every column block passes over them, and B, read once per panel, stays in L2
+  constexpr int64_t PANEL = 24;
+  for (int64_t m0 = 0; m0 < M; m0 += PANEL) {
+    const int64_t rows = std::min(PANEL, M - m0);
+    const float* Am = A + m0 * sam;
+    float* Cm = C + m0 * ldc;
+    for (int64_t q = 0; q < blocks; ++q) {
+      const int64_t w0 = starts[q];
+      const __mmask16 last = lanes(widths[q] - 16 * (nvs[q] - 1));
+      const float* bw = bias ? bias + w0 : nullptr;
+      if (nvs[q] == 3) {
+        rows_f32<3>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
+      } else if (nvs[q] == 2) {
+        rows_f32<2>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
+      } else {
+        rows_f32<1>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
+      }
+    }
   }
 }
 #endif
@@ -248,9 +261,12 @@ void sincos<float>(float* __restrict s, float* __restrict c, int64_t n) {
     r -= q * 7.549789954891882e-8f;
     const int qi = static_cast<int>(q);
     const float r2 = r * r;
-    const float sp = r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
-    const float cp = 1.0f - 0.5f * r2 +
-                     r2 * r2 * (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
+    const float sp =
+        r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
+    const float cp =
+        1.0f - 0.5f * r2 +
+        r2 * r2 *
+            (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
     float sv = (qi & 1) ? cp : sp;
     float cv = (qi & 1) ? sp : cp;
     sv = (qi & 2) ? -sv : sv;
@@ -411,10 +427,12 @@ void encode_backward(T* s, T* c, int64_t n, const Dims& d, const T* gS, const T*
   }
 }
 
-// g[n, o] = h[n, o] > 0 ? g[n, o] : 0, in place, and gb[o] = sum_n g[n, o].
+// g[n, o] = h[n, o] > 0 ? g[n, o] : 0, in place, and gb[o] (+)= sum_n g[n, o].
 template <typename T>
-void relu_backward(T* __restrict g, const T* __restrict h, T* __restrict gb, int64_t n, int64_t H) {
-  for (int64_t o = 0; o < H; ++o) gb[o] = T(0);
+void relu_backward(T* __restrict g, const T* __restrict h, T* __restrict gb, int64_t n, int64_t H,
+                   bool accumulate) {
+  if (!accumulate)
+    for (int64_t o = 0; o < H; ++o) gb[o] = T(0);
   for (int64_t r = 0; r < n; ++r) {
     T* __restrict row = g + r * H;
     const T* __restrict hr = h + r * H;
@@ -465,6 +483,20 @@ void head_backward(const T* __restrict h, T gl, const T* __restrict hw, T* __res
     g[u] = v;
     gb[u] += v;
   }
+}
+
+// A task's rows in chunks of at most g_chunk_rows, split evenly (an object's 1200 rows: two of
+// 600; a block of the background's 8400: nine of 934), so that each chunk's matrices stay in
+// cache and the per-thread scratch stays bounded whatever the number of points. One model on
+// 2 threads, 16,800 points, forward + backward + AdamW, unchunked -> 1024-row chunks: hidden 128
+// 65 -> 52 ms, hidden 256 239 -> 168 ms (the layer path: 85 and 237 ms); 200 objects unchanged.
+int64_t g_chunk_rows = 1024;
+
+template <typename F>
+void for_each_chunk(int64_t n, const F& body) {
+  const int64_t chunks = std::max<int64_t>(1, (n + g_chunk_rows - 1) / g_chunk_rows);
+  const int64_t rows = (n + chunks - 1) / chunks;
+  for (int64_t c0 = 0; c0 < n; c0 += rows) body(c0, std::min(rows, n - c0));
 }
 
 // How many row blocks each model's N points are cut into: one when there are at least as many
@@ -518,45 +550,56 @@ std::vector<Tensor> forward(const Tensor& x, const Tensor& dirs, const std::vect
   const int64_t H = d.H, N = d.N, K = d.K;
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_forward", [&] {
     using T = scalar_t;
-    for_each_task(K, N, row_blocks(K, N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+    for_each_task(K, N, row_blocks(K, N), [&](int64_t k, int64_t, int64_t task_n0, int64_t task_n) {
       const Params<T> p = params_of<T>(params, d, k);
-      const T* xk = x.data_ptr<T>() + (k * N + n0) * 3;
-      T* s = scratch<T>(0, n * d.nd);
-      T* cs = scratch<T>(1, n * d.nd);
-      T* E = scratch<T>(2, n * d.te);
-      T* Sc = scratch<T>(3, n * d.ce);
-      encode<T>(xk, dirs.data_ptr<T>() + k * d.nd * 3, freqs[0], n, d, s, cs, E, Sc, nullptr,
-                nullptr);
-      const int64_t max_in = *std::max_element(d.in.begin(), d.in.end());
-      T* WT = scratch<T>(4, std::max(max_in, H + d.ce) * H);
-      const T* h = nullptr;
-      for (int64_t i = 0; i < d.nl; ++i) {
-        T* out = scratch<T>(5 + (i & 1), n * H);
-        transpose(p.w[i], H, d.in[i], d.in[i], WT);  // [in, H]
-        if (i == 0) {
-          gemm<T>(n, H, d.te, E, d.te, 1, WT, H, out, H, false, p.b[i], true);
-        } else if (d.skip[i]) {
-          gemm<T>(n, H, H, h, H, 1, WT, H, out, H, false);
-          gemm<T>(n, H, d.te, E, d.te, 1, WT + H * H, H, out, H, true, p.b[i], true);
-        } else {
-          gemm<T>(n, H, H, h, H, 1, WT, H, out, H, false, p.b[i], true);
+      // every weight transposed once per task: [in, H] per layer, then [H + ce, H] and [H, 3]
+      std::vector<int64_t> off(d.nl + 2);
+      int64_t total = 0;
+      for (int64_t i = 0; i < d.nl; ++i) off[i] = total, total += d.in[i] * H;
+      off[d.nl] = total, total += (H + d.ce) * H;
+      off[d.nl + 1] = total, total += 3 * H;
+      T* WT = scratch<T>(4, total);
+      for (int64_t i = 0; i < d.nl; ++i) transpose(p.w[i], H, d.in[i], d.in[i], WT + off[i]);
+      transpose(p.cw, H, H + d.ce, H + d.ce, WT + off[d.nl]);
+      transpose(p.ow, 3, H, H, WT + off[d.nl + 1]);
+      for_each_chunk(task_n, [&](int64_t c0, int64_t n) {
+        const int64_t n0 = task_n0 + c0;
+        const T* xk = x.data_ptr<T>() + (k * N + n0) * 3;
+        T* s = scratch<T>(0, n * d.nd);
+        T* cs = scratch<T>(1, n * d.nd);
+        T* E = scratch<T>(2, n * d.te);
+        T* Sc = scratch<T>(3, n * d.ce);
+        encode<T>(xk, dirs.data_ptr<T>() + k * d.nd * 3, freqs[0], n, d, s, cs, E, Sc, nullptr,
+                  nullptr);
+        const T* h = nullptr;
+        for (int64_t i = 0; i < d.nl; ++i) {
+          T* out = scratch<T>(5 + (i & 1), n * H);
+          const T* Wi = WT + off[i];
+          if (i == 0) {
+            gemm<T>(n, H, d.te, E, d.te, 1, Wi, H, out, H, false, p.b[i], true);
+          } else if (d.skip[i]) {
+            gemm<T>(n, H, H, h, H, 1, Wi, H, out, H, false);
+            gemm<T>(n, H, d.te, E, d.te, 1, Wi + H * H, H, out, H, true, p.b[i], true);
+          } else {
+            gemm<T>(n, H, H, h, H, 1, Wi, H, out, H, false, p.b[i], true);
+          }
+          if (save) save_copy(hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H, out, n * H);
+          h = out;
         }
-        if (save) save_copy(hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H, out, n * H);
-        h = out;
-      }
-      T* lg = logit.data_ptr<T>() + k * N + n0;
-      for (int64_t r = 0; r < n; ++r) lg[r] = dot(h + r * H, p.hw, H) + p.hb[0];
-      T* ck = scratch<T>(7, n * H);
-      transpose(p.cw, H, H + d.ce, H + d.ce, WT);  // [H + ce, H]
-      if (d.ce > 0) {
-        gemm<T>(n, H, H, h, H, 1, WT, H, ck, H, false);
-        gemm<T>(n, H, d.ce, Sc, d.ce, 1, WT + H * H, H, ck, H, true, p.cb, true);
-      } else {
-        gemm<T>(n, H, H, h, H, 1, WT, H, ck, H, false, p.cb, true);
-      }
-      if (save) save_copy(c.data_ptr<T>() + (k * N + n0) * H, ck, n * H);
-      transpose(p.ow, 3, H, H, WT);  // [H, 3]
-      gemm<T>(n, 3, H, ck, H, 1, WT, 3, rgb.data_ptr<T>() + (k * N + n0) * 3, 3, false, p.ob);
+        T* lg = logit.data_ptr<T>() + k * N + n0;
+        for (int64_t r = 0; r < n; ++r) lg[r] = dot(h + r * H, p.hw, H) + p.hb[0];
+        T* ck = scratch<T>(7, n * H);
+        const T* Wc = WT + off[d.nl];
+        if (d.ce > 0) {
+          gemm<T>(n, H, H, h, H, 1, Wc, H, ck, H, false);
+          gemm<T>(n, H, d.ce, Sc, d.ce, 1, Wc + H * H, H, ck, H, true, p.cb, true);
+        } else {
+          gemm<T>(n, H, H, h, H, 1, Wc, H, ck, H, false, p.cb, true);
+        }
+        if (save) save_copy(c.data_ptr<T>() + (k * N + n0) * H, ck, n * H);
+        gemm<T>(n, 3, H, ck, H, 1, WT + off[d.nl + 1], 3, rgb.data_ptr<T>() + (k * N + n0) * 3, 3,
+                false, p.ob);
+      });
 #if BATCHFIELD_AVX512
       _mm_sfence();  // the streamed stores are visible before the saved tensors are read
 #endif
@@ -586,99 +629,110 @@ std::vector<Tensor> backward(const Tensor& grad_logit, const Tensor& grad_rgb, c
   }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "object_field_backward", [&] {
     using T = scalar_t;
-    for_each_task(K, N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+    for_each_task(K, N, blocks, [&](int64_t k, int64_t block, int64_t task_n0, int64_t task_n) {
       const Params<T> p = params_of<T>(params, d, k);
       auto& g = parts[block];
       auto grad_of = [&](int64_t index, int64_t per_model) {  // parameter `index`'s slice
         return g[1 + index].template data_ptr<T>() + k * per_model;
       };
-      const T* xk = x.data_ptr<T>() + (k * N + n0) * 3;
-      // the encoding, recomputed in cache rather than read back from memory
-      T* s = scratch<T>(0, n * nd);
-      T* cs = scratch<T>(1, n * nd);
-      T* E = scratch<T>(2, n * d.te);
-      T* Sc = scratch<T>(3, n * d.ce);
-      T* s0 = need_dirs ? scratch<T>(8, n * nd) : nullptr;
-      T* c0 = need_dirs ? scratch<T>(9, n * nd) : nullptr;
-      encode<T>(xk, dirs.data_ptr<T>() + k * nd * 3, freqs[0], n, d, s, cs, E, Sc, s0, c0);
-      auto hidden_of = [&](int64_t i) {
-        return hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H;
-      };
-      const T* h_last = hidden_of(d.nl - 1);
-      const T* ck = c.data_ptr<T>() + (k * N + n0) * H;
-      const int64_t o = 2 * d.nl;  // index of the occupancy head's weight in params
-      // colour output (sigmoid backward) and the colour layer's ReLU backward, one pass
-      T* gc = scratch<T>(4, n * H);
-      T *gow = grad_of(o + 4, 3 * H), *gob = grad_of(o + 5, 3), *gcb = grad_of(o + 3, H);
-      std::fill(gow, gow + 3 * H, T(0));
-      std::fill(gob, gob + 3, T(0));
-      std::fill(gcb, gcb + H, T(0));
-      const T* rk = rgb.data_ptr<T>() + (k * N + n0) * 3;
-      const T* grk = grad_rgb.data_ptr<T>() + (k * N + n0) * 3;
-      for (int64_t r = 0; r < n; ++r) {
-        T go[3];
-        for (int j = 0; j < 3; ++j) {
-          const T y = rk[3 * r + j];
-          go[j] = grk[3 * r + j] * (T(1) - y) * y;
-          gob[j] += go[j];
+      T* gdT = need_dirs ? scratch<T>(12, 3 * nd) : nullptr;  // [3, nd], summed over the chunks
+      // chunks of rows, their weight and bias gradients summed (the first chunk starts them)
+      for_each_chunk(task_n, [&](int64_t c0, int64_t n) {
+        const int64_t n0 = task_n0 + c0;
+        const bool acc = c0 > 0;
+        const T* xk = x.data_ptr<T>() + (k * N + n0) * 3;
+        // the encoding, recomputed in cache rather than read back from memory
+        T* s = scratch<T>(0, n * nd);
+        T* cs = scratch<T>(1, n * nd);
+        T* E = scratch<T>(2, n * d.te);
+        T* Sc = scratch<T>(3, n * d.ce);
+        T* s0 = need_dirs ? scratch<T>(8, n * nd) : nullptr;
+        T* cz = need_dirs ? scratch<T>(9, n * nd) : nullptr;
+        encode<T>(xk, dirs.data_ptr<T>() + k * nd * 3, freqs[0], n, d, s, cs, E, Sc, s0, cz);
+        auto hidden_of = [&](int64_t i) {
+          return hidden.data_ptr<T>() + ((i * K + k) * N + n0) * H;
+        };
+        const T* h_last = hidden_of(d.nl - 1);
+        const T* ck = c.data_ptr<T>() + (k * N + n0) * H;
+        const int64_t o = 2 * d.nl;  // index of the occupancy head's weight in params
+        // colour output (sigmoid backward) and the colour layer's ReLU backward, one pass
+        T* gc = scratch<T>(4, n * H);
+        T *gow = grad_of(o + 4, 3 * H), *gob = grad_of(o + 5, 3), *gcb = grad_of(o + 3, H);
+        if (!acc) {
+          std::fill(gow, gow + 3 * H, T(0));
+          std::fill(gob, gob + 3, T(0));
+          std::fill(gcb, gcb + H, T(0));
         }
-        colour_out_backward(ck + r * H, go, p.ow, gc + r * H, gcb, gow, H);
-      }
-      // colour layer: weights, and the gradients of its inputs h and colour sines
-      T* gcw = grad_of(o + 2, H * (H + d.ce));
-      gemm<T>(H, H, n, gc, 1, H, h_last, H, gcw, H + d.ce, false);
-      if (d.ce > 0) gemm<T>(H, d.ce, n, gc, 1, H, Sc, d.ce, gcw + H, H + d.ce, false);
-      T* gh = scratch<T>(5, n * H);
-      T* gh2 = scratch<T>(6, n * H);
-      gemm<T>(n, H, H, gc, H, 1, p.cw, H + d.ce, gh, H, false);
-      T* gSc = need_dirs && d.ce > 0 ? scratch<T>(7, n * d.ce) : nullptr;
-      if (gSc) gemm<T>(n, d.ce, H, gc, H, 1, p.cw + H, H + d.ce, gSc, d.ce, false);
-      // occupancy head, folded into the last trunk layer's ReLU backward
-      {
-        const T* gl = grad_logit.data_ptr<T>() + k * N + n0;
-        T *ghw = grad_of(o, H), *ghb = grad_of(o + 1, 1), *gb = grad_of(2 * (d.nl - 1) + 1, H);
-        std::fill(ghw, ghw + H, T(0));
-        std::fill(gb, gb + H, T(0));
-        T sum = T(0);
+        const T* rk = rgb.data_ptr<T>() + (k * N + n0) * 3;
+        const T* grk = grad_rgb.data_ptr<T>() + (k * N + n0) * 3;
         for (int64_t r = 0; r < n; ++r) {
-          const T gr = gl[r];
-          sum += gr;
-          head_backward(h_last + r * H, gr, p.hw, gh + r * H, ghw, gb, H);
+          T go[3];
+          for (int j = 0; j < 3; ++j) {
+            const T y = rk[3 * r + j];
+            go[j] = grk[3 * r + j] * (T(1) - y) * y;
+            gob[j] += go[j];
+          }
+          colour_out_backward(ck + r * H, go, p.ow, gc + r * H, gcb, gow, H);
         }
-        ghb[0] = sum;
-      }
-      // trunk, last layer first; gS [n, nd*TB] collects dL/d(trunk sines) from every layer
-      // that reads them
-      T* gS = need_dirs ? scratch<T>(10, n * ls) : nullptr;
-      bool gS_started = false;
-      for (int64_t i = d.nl - 1; i >= 0; --i) {
-        T* gz = gh;  // this layer's pre-activation gradient
-        if (i < d.nl - 1) relu_backward<T>(gz, hidden_of(i), grad_of(2 * i + 1, H), n, H);
-        const int64_t in = d.in[i];
-        T* gw = grad_of(2 * i, H * in);
-        const T* w = p.w[i];
-        if (i == 0) {
-          gemm<T>(H, d.te, n, gz, 1, H, E, d.te, gw, d.te, false);
-          if (need_dirs) gemm<T>(n, ls, H, gz, H, 1, w + 3, in, gS, ls, gS_started);
-          gS_started = true;
-          continue;
+        // colour layer: weights, and the gradients of its inputs h and colour sines
+        T* gcw = grad_of(o + 2, H * (H + d.ce));
+        gemm<T>(H, H, n, gc, 1, H, h_last, H, gcw, H + d.ce, acc);
+        if (d.ce > 0) gemm<T>(H, d.ce, n, gc, 1, H, Sc, d.ce, gcw + H, H + d.ce, acc);
+        T* gh = scratch<T>(5, n * H);
+        T* gh2 = scratch<T>(6, n * H);
+        gemm<T>(n, H, H, gc, H, 1, p.cw, H + d.ce, gh, H, false);
+        T* gSc = need_dirs && d.ce > 0 ? scratch<T>(7, n * d.ce) : nullptr;
+        if (gSc) gemm<T>(n, d.ce, H, gc, H, 1, p.cw + H, H + d.ce, gSc, d.ce, false);
+        // occupancy head, folded into the last trunk layer's ReLU backward
+        {
+          const T* gl = grad_logit.data_ptr<T>() + k * N + n0;
+          T *ghw = grad_of(o, H), *ghb = grad_of(o + 1, 1), *gb = grad_of(2 * (d.nl - 1) + 1, H);
+          if (!acc) {
+            std::fill(ghw, ghw + H, T(0));
+            std::fill(gb, gb + H, T(0));
+          }
+          T sum = acc ? ghb[0] : T(0);
+          for (int64_t r = 0; r < n; ++r) {
+            const T gr = gl[r];
+            sum += gr;
+            head_backward(h_last + r * H, gr, p.hw, gh + r * H, ghw, gb, H);
+          }
+          ghb[0] = sum;
         }
-        gemm<T>(H, H, n, gz, 1, H, hidden_of(i - 1), H, gw, in, false);
-        if (d.skip[i]) {
-          gemm<T>(H, d.te, n, gz, 1, H, E, d.te, gw + H, in, false);
-          if (need_dirs) gemm<T>(n, ls, H, gz, H, 1, w + H + 3, in, gS, ls, gS_started);
-          gS_started = true;
+        // trunk, last layer first; gS [n, nd*TB] collects dL/d(trunk sines) from every layer
+        // that reads them
+        T* gS = need_dirs ? scratch<T>(10, n * ls) : nullptr;
+        bool gS_started = false;
+        for (int64_t i = d.nl - 1; i >= 0; --i) {
+          T* gz = gh;  // this layer's pre-activation gradient
+          if (i < d.nl - 1) relu_backward<T>(gz, hidden_of(i), grad_of(2 * i + 1, H), n, H, acc);
+          const int64_t in = d.in[i];
+          T* gw = grad_of(2 * i, H * in);
+          const T* w = p.w[i];
+          if (i == 0) {
+            gemm<T>(H, d.te, n, gz, 1, H, E, d.te, gw, d.te, acc);
+            if (need_dirs) gemm<T>(n, ls, H, gz, H, 1, w + 3, in, gS, ls, gS_started);
+            gS_started = true;
+            continue;
+          }
+          gemm<T>(H, H, n, gz, 1, H, hidden_of(i - 1), H, gw, in, acc);
+          if (d.skip[i]) {
+            gemm<T>(H, d.te, n, gz, 1, H, E, d.te, gw + H, in, acc);
+            if (need_dirs) gemm<T>(n, ls, H, gz, H, 1, w + H + 3, in, gS, ls, gS_started);
+            gS_started = true;
+          }
+          gemm<T>(n, H, H, gz, H, 1, w, in, gh2, H, false);  // dL/dh_{i-1}
+          std::swap(gh, gh2);
         }
-        gemm<T>(n, H, H, gz, H, 1, w, in, gh2, H, false);  // dL/dh_{i-1}
-        std::swap(gh, gh2);
-      }
-      if (!need_dirs) return;
-      // encoding: dD = f0 (dL/dP0)^T x
-      T* gp0 = scratch<T>(11, n * nd);
-      encode_backward<T>(s0, c0, n, d, gS, gSc, gp0);
-      T* gdT = scratch<T>(12, 3 * nd);
-      gemm<T>(3, nd, n, xk, 1, 3, gp0, nd, gdT, nd, false);  // [3, nd]
-      transpose(gdT, 3, nd, nd, g[0].template data_ptr<T>() + k * nd * 3, static_cast<T>(freqs[0]));
+        if (!need_dirs) return;
+        // encoding: dD = f0 (dL/dP0)^T x
+        T* gp0 = scratch<T>(11, n * nd);
+        encode_backward<T>(s0, cz, n, d, gS, gSc, gp0);
+        gemm<T>(3, nd, n, xk, 1, 3, gp0, nd, gdT, nd, acc);
+      });
+      if (need_dirs)
+        transpose(gdT, 3, nd, nd, g[0].template data_ptr<T>() + k * nd * 3,
+                  static_cast<T>(freqs[0]));
     });
   });
   std::vector<Tensor>& grads = parts[0];
@@ -720,6 +774,14 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gemm", &gemm_op, "the kernel's matrix product (tests, benchmarks)", py::arg("C"),
         py::arg("A"), py::arg("B"), py::arg("accumulate") = false, py::arg("bias") = py::none(),
         py::arg("relu") = false);
+  m.def(
+      "set_chunk_rows",
+      [](int64_t rows) {
+        const int64_t previous = g_chunk_rows;
+        g_chunk_rows = std::max<int64_t>(1, rows);
+        return previous;
+      },
+      "at most this many rows of a task at a time (default 1024); returns the previous value");
   m.def("own_gemm_available", &own_gemm_available,
         "whether this build has the AVX-512 float32 micro-kernel");
   m.def("set_own_gemm", &set_own_gemm,
