@@ -19,8 +19,9 @@ forward and backward run in a small C++ kernel instead of through autograd layer
 Same arithmetic, summed in another order, so the results equal the layer path's to rounding
 (float64: ~1e-15; the property tests compare both with a per-model reference, in float32 too).
 The kernel is compiled on first use with :func:`torch.utils.cpp_extension.load` (a C++ compiler
-and ``ninja``, a dependency of batchfield, are needed; the build takes ~40 s once and is cached). When it cannot be built, the module warns
-once and uses the layer path; ``BATCHFIELD_FUSED=0`` in the environment turns the kernel off.
+and ``ninja``, a dependency of batchfield, are needed; the build takes ~40 s once and is cached).
+When it cannot be built, the module warns once and uses the layer path; ``BATCHFIELD_FUSED=0`` in
+the environment turns the kernel off.
 
 On CUDA, inside :func:`torch.vmap`, for a single unstacked model, or when the points require a
 gradient, the layer path runs. Benchmarks: ``docs/performance.md``.
