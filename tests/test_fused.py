@@ -23,8 +23,17 @@ needs_kernel = pytest.mark.skipif(
 )
 
 
-def reference(model: OccupancyColourField, x: torch.Tensor):
-    """The same network written out for one model: features by torch.sin per band, torch.cat."""
+def reference(model: OccupancyColourField, x: torch.Tensor, masks=None, colour_mask=None):
+    """The same network written out for one model: features by torch.sin per band, torch.cat.
+
+    With ``masks`` (one per trunk layer) and ``colour_mask`` given, the ReLUs take them instead of
+    the sign of their input — the kernel's own masks, from its saved activations: near a ReLU's
+    kink float32 and float64 may pick different sides, which changes a gradient discontinuously;
+    with the masks fixed both compute the same function."""
+
+    def relu(z, mask):
+        return torch.relu(z) if mask is None else z * mask
+
     enc, dec = model.encoding, model.decoder
     proj = x @ enc.directions.T
     bands = [torch.sin(f * proj) for f in enc.freqs.tolist()]
@@ -33,12 +42,10 @@ def reference(model: OccupancyColourField, x: torch.Tensor):
     h = trunk_in
     for i, layer in enumerate(dec.trunk.layers):
         inp = torch.cat([h, trunk_in], -1) if i in dec.trunk.skip_layers and i > 0 else h
-        h = torch.relu(inp @ layer.weight.T + layer.bias)
+        h = relu(inp @ layer.weight.T + layer.bias, None if masks is None else masks[i])
     logit = h @ dec.trunk.head.weight.T + dec.trunk.head.bias
-    c = torch.relu(
-        torch.cat([h, colour_in], -1) @ dec.colour_hidden.weight.T + dec.colour_hidden.bias
-    )
-    rgb = torch.sigmoid(c @ dec.colour_out.weight.T + dec.colour_out.bias)
+    z = torch.cat([h, colour_in], -1) @ dec.colour_hidden.weight.T + dec.colour_hidden.bias
+    rgb = torch.sigmoid(relu(z, colour_mask) @ dec.colour_out.weight.T + dec.colour_out.bias)
     return logit, rgb
 
 
@@ -144,25 +151,6 @@ def test_kernel_product_equals_mm(M, W, K, transposed, accumulate, bias, relu, d
     assert (C.double() - expected).abs().max() <= tol
 
 
-def masked_reference(model, x, masks, colour_mask):
-    """The per-model reference in float64 with the ReLU masks given (the kernel's own, from its
-    saved activations): near a ReLU's kink float32 and float64 may pick different sides, which
-    changes a gradient discontinuously; with the masks fixed both compute the same function."""
-    enc, dec = model.encoding, model.decoder
-    proj = x @ enc.directions.T
-    bands = [torch.sin(f * proj) for f in enc.freqs.tolist()]
-    trunk_in = torch.cat([x, *bands[: enc.trunk_frequencies]], -1)
-    colour_in = torch.cat([x[..., :0], *bands[enc.trunk_frequencies :]], -1)
-    h = trunk_in
-    for i, layer in enumerate(dec.trunk.layers):
-        inp = torch.cat([h, trunk_in], -1) if i in dec.trunk.skip_layers and i > 0 else h
-        h = (inp @ layer.weight.T + layer.bias) * masks[i]
-    logit = h @ dec.trunk.head.weight.T + dec.trunk.head.bias
-    z = torch.cat([h, colour_in], -1) @ dec.colour_hidden.weight.T + dec.colour_hidden.bias
-    rgb = torch.sigmoid((z * colour_mask) @ dec.colour_out.weight.T + dec.colour_out.bias)
-    return logit, rgb
-
-
 @needs_kernel
 @pytest.mark.parametrize("own_gemm", [True, False])
 @settings(max_examples=25, deadline=None)
@@ -214,7 +202,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     for k in range(K):
         model = bank.export(k).double()
         masks = [(hid[i, k] > 0).double() for i in range(layers)]
-        ref_logit, ref_rgb = masked_reference(model, x[k].double(), masks, colour[k] > 0)
+        ref_logit, ref_rgb = reference(model, x[k].double(), masks, colour[k] > 0)
         close(logit[k], ref_logit, "logit")
         close(rgb[k], ref_rgb, "rgb")
         (ref_logit * g_logit[k]).sum().add((ref_rgb * g_rgb[k]).sum()).backward()
