@@ -93,7 +93,10 @@ def fused_kernel() -> Any | None:
     Unavailable means: ``BATCHFIELD_FUSED=0`` is set, or the build failed (no C++ compiler, no
     ``ninja``, ...). :func:`fused_kernel_error` then says why. On a CPU with AVX-512 the build
     includes the float32 micro-kernel (``kernel.own_gemm_used()``); its product is exposed as
-    ``kernel.gemm(C, A, B, accumulate=False, bias=None, relu=False)`` for tests and benchmarks.
+    ``kernel.gemm(C, A, B, accumulate=False, bias=None, relu=False)`` for tests and benchmarks,
+    ``kernel.set_own_gemm(False)`` runs the float32 products through ``at::mm`` instead, and
+    ``kernel.set_chunk_rows(n)`` sets how many rows of a model the kernel takes at a time (1024;
+    it returns the previous value).
 
     Example:
         >>> kernel = fused_kernel()
