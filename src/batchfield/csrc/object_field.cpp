@@ -232,7 +232,7 @@ void save_copy(T* dst, const T* src, int64_t count) {
   std::memcpy(dst, src, sizeof(T) * count);
 }
 
-// dst[c * rows + r] = src[r * ld + c] (+ scale): a weight matrix [rows, cols] transposed.
+// dst[c * rows + r] = scale * src[r * ld + c]: a matrix [rows, cols] (row stride ld) transposed.
 template <typename T>
 void transpose(const T* src, int64_t rows, int64_t cols, int64_t ld, T* dst, T scale = T(1)) {
   for (int64_t r = 0; r < rows; ++r)
