@@ -184,12 +184,12 @@ def test_batched_sampling_equals_a_per_ray_reference(seed, n, whole):
     out = store.sample(owners, windows, n, torch.Generator().manual_seed(seed), whole_image=whole)
     for i, (owner, window) in enumerate(zip(owners, windows)):
         usable = [k for k in window if whole or owner in store.boxes[k]]
-        assert bool(out["kept"][i]) == bool(usable)
+        assert bool(out.kept[i]) == bool(usable)
         if not usable:
             continue
         per_frame = {k: 0 for k in usable}
         for j in range(n):
-            o, d = out["origins"][i, j].double(), out["dirs"][i, j].double()
+            o, d = out.origins[i, j].double(), out.dirs[i, j].double()
             # which frame: the one whose camera centre is the ray origin
             k = next(k for k in usable if np.allclose(store.frames[k].pose[:3, 3], o, atol=1e-5))
             per_frame[k] += 1
@@ -200,11 +200,11 @@ def test_batched_sampling_equals_a_per_ray_reference(seed, n, whole):
             v = round(float(d_cam[1]) * CAM.fy + CAM.cy)
             y0, y1, x0, x1 = (0, 24, 0, 32) if whole else store.boxes[k][owner]
             assert y0 <= v < y1 and x0 <= u < x1
-            assert float(out["depth"][i, j]) == float(f.depth[v, u])
-            assert torch.equal(out["rgb"][i, j], torch.from_numpy(f.rgb[v, u]).float() / 255)
+            assert float(out.depth[i, j]) == float(f.depth[v, u])
+            assert torch.equal(out.rgb[i, j], torch.from_numpy(f.rgb[v, u]).float() / 255)
             inst = int(f.instance[v, u])
             expected = THIS if inst == owner else (UNKNOWN if inst < 0 else OTHER)
-            assert int(out["state"][i, j]) == expected
+            assert int(out.state[i, j]) == expected
         counts = list(per_frame.values())
         assert max(counts) - min(counts) <= 1, "rays spread evenly over the usable frames"
     with pytest.raises(ValueError, match="owners but"):
@@ -223,4 +223,7 @@ def test_store_state_round_trip():
     assert again.count == store.count and set(again.frames) == set(store.frames)
     a = store.sample([1], [store.window(1, 3)], 16, torch.Generator().manual_seed(1))
     b = again.sample([1], [again.window(1, 3)], 16, torch.Generator().manual_seed(1))
-    assert all(torch.equal(a[key], b[key]) for key in a)
+    for name in ("origins", "dirs", "depth", "rgb", "state", "kept"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    window = store.window(1, 3)
+    assert a.far == b.far == max(float(store.frames[k].depth.max()) for k in window)

@@ -50,7 +50,7 @@ from .evaluate import (
     load_reconstruction,
     novel_view_metrics,
 )
-from .mapper import Mapper, Recompose
+from .mapper import FRAME_LOG_COLUMNS, Mapper, Recompose
 
 log = logging.getLogger("vmap_slam")
 
@@ -508,20 +508,7 @@ def run(args: Run) -> dict:
     )
     log_rows = mapper.frame_log
     if log_rows:
-        keys = [
-            "frame",
-            "objects",
-            "data_s",
-            "association_s",
-            "bounds_s",
-            "sampling_s",
-            "training_s",
-            "forward_s",
-            "backward_s",
-            "optimiser_s",
-            "total_s",
-            "loss",
-        ]
+        keys = [*FRAME_LOG_COLUMNS[:2], "data_s", *FRAME_LOG_COLUMNS[2:]]
         lines = [",".join(keys)] + [
             ",".join(f"{r.get(k, 0.0):.6g}" for k in keys) for r in log_rows
         ]

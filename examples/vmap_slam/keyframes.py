@@ -14,6 +14,8 @@ and one gather from the stacked images.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -23,6 +25,51 @@ from batchfield.losses import OTHER, THIS, UNKNOWN
 from .data.frames import Frame
 
 Box2D = tuple[int, int, int, int]  #: ``(y0, y1, x0, x1)``, end-exclusive
+
+
+@dataclass
+class RayBatch:
+    """The rays of ``K`` owners for one training step, drawn by :meth:`KeyframeStore.sample`.
+
+    Attributes:
+        origins: ``[K, n, 3]`` world camera centres.
+        dirs: ``[K, n, 3]`` world directions with unit z in the camera, so ray parameters are
+            z-depths.
+        depth: ``[K, n]`` observed depth (≤ ``min_depth`` is invalid).
+        rgb: ``[K, n, 3]`` observed colour in [0, 1].
+        state: ``[K, n]`` :data:`~batchfield.losses.THIS` where the pixel is the owner's,
+            ``UNKNOWN`` where its instance is unknown, ``OTHER`` elsewhere.
+        kept: ``bool [K]`` on the host (reading it never syncs): whether the owner had a 2-D box
+            in some frame of its window; rows of owners not kept are filled but must not be
+            trained on.
+        far: the far bound of the batch's rays: the largest depth seen in any frame of any
+            window (metres).
+    """
+
+    origins: Tensor
+    dirs: Tensor
+    depth: Tensor
+    rgb: Tensor
+    state: Tensor
+    kept: Tensor
+    far: float
+
+    def __len__(self) -> int:
+        return len(self.kept)
+
+    def select(self, rows: list[int]) -> RayBatch:
+        """The batch of the owners at ``rows`` (in that order)."""
+        index = torch.tensor(rows, dtype=torch.long, device=self.depth.device)
+        return RayBatch(
+            *(t.index_select(0, index) for t in (self.origins, self.dirs, self.depth, self.rgb)),
+            self.state.index_select(0, index),
+            self.kept[torch.tensor(rows, dtype=torch.long)],
+            self.far,
+        )
+
+    def points(self, t: Tensor) -> Tensor:
+        """World points ``[K, n, S, 3]`` at ray parameters (z-depths) ``t [K, n, S]``."""
+        return self.origins.unsqueeze(2) + t.unsqueeze(-1) * self.dirs.unsqueeze(2)
 
 
 def frame_boxes(instance: np.ndarray, scale: float = 0.2, min_pixels: int = 10) -> dict[int, Box2D]:
@@ -85,8 +132,8 @@ class KeyframeStore:
         >>> store.add_keyframe(1, k, every=25), store.add_keyframe(1, k, every=25)
         (True, False)
         >>> rays = store.sample([1], [[k]], 8, torch.Generator().manual_seed(0))
-        >>> rays["dirs"].shape, rays["state"].shape, bool(rays["kept"][0])
-        (torch.Size([1, 8, 3]), torch.Size([1, 8]), True)
+        >>> rays.dirs.shape, rays.state.shape, bool(rays.kept[0]), rays.far
+        (torch.Size([1, 8, 3]), torch.Size([1, 8]), True, 1.0)
     """
 
     def __init__(
@@ -108,6 +155,7 @@ class KeyframeStore:
         self.frames: dict[int, Frame] = {}  #: frame number → the frame (host copy, for outputs)
         self.rows: dict[int, int] = {}  #: frame number → row in the image tensors
         self.boxes: dict[int, dict[int, Box2D]] = {}  #: frame number → instance → 2-D box
+        self.max_depth: dict[int, float] = {}  #: frame number → its largest depth (the far bound)
         self._free: list[int] = []
         self._shape: tuple[int, int] | None = None
         self.rgb = self.depth = self.instance = self.pose = self.intrinsics = None
@@ -163,6 +211,7 @@ class KeyframeStore:
         self.intrinsics[row] = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], device=self.device)
         self.rows[k], self.frames[k] = row, frame
         self.boxes[k] = frame_boxes(frame.instance, self.box_scale, self.min_box_pixels)
+        self.max_depth[k] = float(frame.depth.max(initial=0.0))
         self.live = k
         return k
 
@@ -184,7 +233,7 @@ class KeyframeStore:
         gone = [k for k in self.rows if k not in referenced]
         for k in gone:
             self._free.append(self.rows.pop(k))
-            del self.frames[k], self.boxes[k]
+            del self.frames[k], self.boxes[k], self.max_depth[k]
         return gone
 
     def window(self, owner: int, size: int) -> list[int]:
@@ -201,7 +250,7 @@ class KeyframeStore:
         n: int,
         generator: torch.Generator,
         whole_image: bool = False,
-    ) -> dict[str, Tensor]:
+    ) -> RayBatch:
         """``n`` rays for each owner, spread evenly over the frames of its window, uniformly inside
         its enlarged 2-D box there (or the whole image when ``whole_image``).
 
@@ -209,10 +258,8 @@ class KeyframeStore:
         gets ``kept = False`` (its rows are filled but must not be trained on).
 
         Returns:
-            ``origins, dirs [K, n, 3]`` (world; ``dirs`` have unit z in the camera, so ray
-            parameters are z-depths), ``depth [K, n]``, ``rgb [K, n, 3]`` in [0, 1], ``state [K, n]``
-            (THIS where the pixel's instance is the owner, UNKNOWN where it is unknown, OTHER
-            elsewhere), and ``kept bool [K]`` (a CPU tensor, so checking it needs no device sync).
+            a :class:`RayBatch` (``[K, n]`` rays); its ``far`` is the largest depth of all the
+            windows' frames.
         """
         if len(owners) != len(windows):
             raise ValueError(f"{len(owners)} owners but {len(windows)} windows")
@@ -255,14 +302,15 @@ class KeyframeStore:
             THIS,
             torch.where(inst < 0, UNKNOWN, OTHER),
         )
-        return {
-            "origins": pose[..., :3, 3].contiguous(),
-            "dirs": dirs,
-            "depth": self.depth.view(-1)[flat],
-            "rgb": self.rgb.view(-1, 3)[flat].float() / 255,
-            "state": state,
-            "kept": torch.from_numpy(used > 0),  # on the host: reading it never syncs
-        }
+        return RayBatch(
+            origins=pose[..., :3, 3].contiguous(),
+            dirs=dirs,
+            depth=self.depth.view(-1)[flat],
+            rgb=self.rgb.view(-1, 3)[flat].float() / 255,
+            state=state,
+            kept=torch.from_numpy(used > 0),  # on the host: reading it never syncs
+            far=max((self.max_depth[k] for w in windows for k in w), default=0.0),
+        )
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:

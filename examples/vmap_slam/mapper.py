@@ -28,7 +28,7 @@ from .association import Track, associate, detections
 from .bounds import Box3D, ObjectBounds
 from .config import VMapConfig
 from .data.frames import Frame
-from .keyframes import KeyframeStore
+from .keyframes import KeyframeStore, RayBatch
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +61,98 @@ class Recompose:
     remove: set[int] = field(default_factory=set)
 
 
+@dataclass(frozen=True)
+class RaySampling:
+    """How a group's rays are drawn each step (see :class:`~vmap_slam.config.VMapConfig`)."""
+
+    rays: int  #: rays per member
+    stratified: int  #: camera→surface samples per ray (the other samples lie near the surface)
+    whole_image: bool  #: draw from the whole image (background) instead of the member's 2-D box
+
+
+@dataclass
+class FieldGroup:
+    """One bank and the map entries whose fields it holds (the objects, or the background), as a
+    training step or a query (meshing, rendering) sees them.
+
+    Attributes:
+        bank: the bank holding the members' fields.
+        members: the map entries, in the order of the batched call.
+        sampling: how training rays are drawn (``None`` for a query group).
+        boxes: where each member's field is queried (after edits; default: the members' boxes).
+        field_from_world: ``[4, 4]`` per member, mapping query points into the frame the field
+            was trained in (``None``: the identity, no edit).
+    """
+
+    bank: bf.ModelBank
+    members: list[MapObject]
+    sampling: RaySampling | None = None
+    boxes: list[Box3D] | None = None
+    field_from_world: list[np.ndarray] | None = None
+
+    def __post_init__(self) -> None:
+        if self.boxes is None:
+            self.boxes = [o.box for o in self.members]
+
+    @property
+    def ids(self) -> list[int]:
+        """The members' bank slots."""
+        return [o.slot for o in self.members]
+
+    @property
+    def owners(self) -> list[int]:
+        """The members' instance ids (the keyframe store's owners)."""
+        return [o.instance for o in self.members]
+
+    def subset(self, rows: list[int]) -> FieldGroup:
+        """The group of the members at ``rows``."""
+        pick = lambda xs: None if xs is None else [xs[r] for r in rows]  # noqa: E731
+        return FieldGroup(
+            self.bank,
+            pick(self.members),
+            self.sampling,
+            pick(self.boxes),
+            pick(self.field_from_world),
+        )
+
+
+class PhaseTimer:
+    """Seconds per phase of one frame, accumulated; on CUDA each boundary synchronises the device
+    (so the time of asynchronous kernels lands in the phase that launched them)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.start = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    def tick(self, phase: str, t0: float) -> float:
+        """Add the time since ``t0`` to ``phase``; returns now (the next phase's ``t0``)."""
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        now = time.perf_counter()
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + now - t0
+        return now
+
+    def get(self, phase: str) -> float:
+        return self.seconds.get(phase, 0.0)
+
+
+#: the columns of :attr:`Mapper.frame_log` (and of a run's ``timings.csv``, with ``data_s``)
+FRAME_LOG_COLUMNS = (
+    "frame",
+    "objects",
+    "association_s",
+    "bounds_s",
+    "sampling_s",
+    "training_s",
+    "forward_s",
+    "backward_s",
+    "optimiser_s",
+    "total_s",
+    "loss",
+)
+
+
 class Mapper:
     """Incremental object-level mapping of a stream of frames with ground-truth or tracked ids.
 
@@ -68,9 +160,10 @@ class Mapper:
         config: the settings (paper defaults).
         device: where the banks, the keyframe images and all sampling live.
 
-    Each :meth:`add_frame` appends one row to :attr:`frame_log`: objects, seconds per phase
-    (association, bounds + keyframes, sampling, training — split into forward, backward and
-    optimiser), and the last step's loss. On CUDA each phase boundary synchronises the device.
+    Each :meth:`add_frame` appends one row to :attr:`frame_log` (:data:`FRAME_LOG_COLUMNS`):
+    objects, seconds per phase (association, bounds + keyframes, sampling, training — split into
+    forward, backward and optimiser), and the last step's loss. On CUDA each phase boundary
+    synchronises the device.
     """
 
     def __init__(
@@ -98,6 +191,8 @@ class Mapper:
         self.background_bank.add()
         self.background = MapObject(BACKGROUND_ID, 0, self._bounds(background=True))
         self.objects: dict[int, MapObject] = {}
+        self.object_sampling = RaySampling(cfg.object_rays, cfg.object_stratified, False)
+        self.background_sampling = RaySampling(cfg.background_rays, cfg.background_stratified, True)
         #: CPU stream for keyframe pruning; device stream for pixels and samples
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
@@ -105,11 +200,9 @@ class Mapper:
             cfg.keyframe_buffer, self.device, cfg.bbox_scale, cfg.min_box_pixels, rng=self.rng
         )
         self._next_id = 1
-        self._max_depth: dict[int, float] = {}  # per stored frame, for the far bound
         #: one row per frame: objects, seconds per phase, last step's loss
         self.frame_log: list[dict[str, float]] = []
         self.steps = 0
-        self._clock: dict[str, float] = {}
 
     def _bounds(self, background: bool = False) -> ObjectBounds:
         cfg = self.cfg
@@ -138,29 +231,56 @@ class Mapper:
         """An object's (or the background's, id 0) keyframe numbers, oldest first."""
         return list(self.store.keyframes.get(instance, []))
 
-    def _tick(self, phase: str, t0: float) -> float:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        now = time.perf_counter()
-        self._clock[phase] = self._clock.get(phase, 0.0) + now - t0
-        return now
-
     # ------------------------------------------------------------------ per frame
     def add_frame(self, frame: Frame) -> dict[str, float]:
-        """Integrate a frame: associate, update objects' bounds and keyframes, then train
-        ``iters_per_frame`` steps. Returns the frame's :attr:`frame_log` row."""
-        cfg = self.cfg
-        self._clock = {}
-        start = t0 = time.perf_counter()
+        """Integrate a frame — observe (associate, store), update the objects' bounds and
+        keyframes, apply the freeze policy, then train ``iters_per_frame`` steps. Returns the
+        frame's :attr:`frame_log` row."""
+        timer = PhaseTimer(self.device)
+        frame, k, world, valid = self._observe(frame, timer)
+        t0 = time.perf_counter()
+        self._update_objects(frame, k, world, valid)
+        self._apply_freeze_policy(k)
+        t0 = timer.tick("bounds_s", t0)
+        loss = None
+        for _ in range(self.cfg.iters_per_frame):
+            loss = self.train_step(timer)
+        timer.tick("train_s", t0)
+        row = {
+            "frame": frame.index,
+            "objects": len(self.objects),
+            "association_s": timer.get("association_s"),
+            "bounds_s": timer.get("bounds_s"),
+            "sampling_s": timer.get("sampling_s"),
+            "training_s": timer.get("train_s") - timer.get("sampling_s"),
+            "forward_s": timer.get("forward_s"),
+            "backward_s": timer.get("backward_s"),
+            "optimiser_s": timer.get("optimiser_s"),
+            "total_s": time.perf_counter() - timer.start,
+            "loss": float(loss) if loss is not None else float("nan"),
+        }
+        self.frame_log.append(row)
+        return row
+
+    def _observe(
+        self, frame: Frame, timer: PhaseTimer
+    ) -> tuple[Frame, int, np.ndarray, np.ndarray]:
+        """Back-project the frame, give its instances map ids, and store it as the live frame.
+        Returns ``(frame with map ids, its number, world points [H, W, 3], valid [H, W])``."""
+        t0 = time.perf_counter()
         pts_cam, valid = _back_project(frame)
         world = pts_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3]
-        if cfg.mode == "imap":  # one model for everything: every pixel is the scene's
+        if self.cfg.mode == "imap":  # one model for everything: every pixel is the scene's
             frame = dataclasses.replace(frame, instance=np.zeros_like(frame.instance))
-        elif cfg.association == "predicted":
+        elif self.cfg.association == "predicted":
             frame = self._associate(frame, world, valid)
-        t0 = self._tick("association_s", t0)
-        k = self.store.insert(frame)
-        self._max_depth[k] = float(frame.depth.max(initial=0.0))
+        timer.tick("association_s", t0)
+        return frame, self.store.insert(frame), world, valid
+
+    def _update_objects(self, frame: Frame, k: int, world: np.ndarray, valid: np.ndarray) -> None:
+        """New objects get a slot; every object seen grows its bounds and keyframes; so does the
+        background; frames no list refers to any more leave the store."""
+        cfg = self.cfg
         for i in (int(i) for i in np.unique(frame.instance) if i > 0):
             mask = (frame.instance == i) & valid
             if mask.sum() < cfg.min_points:
@@ -176,39 +296,21 @@ class Mapper:
             obj.bounds.add(world[mask])
             obj.last_seen = k
             self.store.add_keyframe(i, k, cfg.object_keyframe_every)
-        if cfg.freeze_after is not None:  # stop training objects unseen for long; resume when seen
-            for obj in self.objects.values():
-                stale = k - obj.last_seen > cfg.freeze_after
-                if stale != self.objects_bank.is_frozen(obj.slot):
-                    (self.objects_bank.freeze if stale else self.objects_bank.unfreeze)([obj.slot])
         bg_mask = (frame.instance == 0) & valid
         if bg_mask.any():
             self.background.bounds.add(world[bg_mask][:: max(1, int(bg_mask.sum()) // 20000)])
             self.background.last_seen = k
         self.store.add_keyframe(BACKGROUND_ID, k, cfg.background_keyframe_every)
-        for gone in self.store.release():
-            self._max_depth.pop(gone, None)
-        t0 = self._tick("bounds_s", t0)
-        loss = None
-        for _ in range(cfg.iters_per_frame):
-            loss = self.train_step()
-        self._tick("train_s", t0)
-        clock = self._clock
-        row = {
-            "frame": frame.index,
-            "objects": len(self.objects),
-            "association_s": clock.get("association_s", 0.0),
-            "bounds_s": clock.get("bounds_s", 0.0),
-            "sampling_s": clock.get("sampling_s", 0.0),
-            "training_s": clock.get("train_s", 0.0) - clock.get("sampling_s", 0.0),
-            "forward_s": clock.get("forward_s", 0.0),
-            "backward_s": clock.get("backward_s", 0.0),
-            "optimiser_s": clock.get("optimiser_s", 0.0),
-            "total_s": time.perf_counter() - start,
-            "loss": float(loss) if loss is not None else float("nan"),
-        }
-        self.frame_log.append(row)
-        return row
+        self.store.release()
+
+    def _apply_freeze_policy(self, k: int) -> None:
+        """Freeze objects unseen for ``freeze_after`` frames; unfreeze them when seen again."""
+        if self.cfg.freeze_after is None:
+            return
+        for obj in self.objects.values():
+            stale = k - obj.last_seen > self.cfg.freeze_after
+            if stale != self.objects_bank.is_frozen(obj.slot):
+                (self.objects_bank.freeze if stale else self.objects_bank.unfreeze)([obj.slot])
 
     def _associate(self, frame: Frame, world: np.ndarray, valid: np.ndarray) -> Frame:
         """Rewrite the frame's per-frame instance ids as map object ids (new ids for new objects);
@@ -234,108 +336,97 @@ class Mapper:
             torch.tensor(half, dtype=torch.float32, device=self.device),
         )
 
-    def _batch(
-        self, objs: list[MapObject], n_rays: int, n_strat: int, whole_image: bool
-    ) -> tuple[list[MapObject], dict[str, Tensor]] | None:
-        """Rays for each object from its keyframes and the live frame. Objects without a 2-D box
-        in any of those frames sit this step out; ``None`` when no object has pixels."""
-        cfg = self.cfg
-        windows = [self.store.window(o.instance, cfg.window) for o in objs]
+    def training_groups(self) -> list[FieldGroup]:
+        """The groups one step trains: the objects with keyframes that are not frozen, and the
+        background once it has points (either may be missing)."""
+        objs = [
+            o
+            for o in self.objects.values()
+            if o.instance in self.store.keyframes and not self.objects_bank.is_frozen(o.slot)
+        ]
+        groups = []
+        if objs:
+            groups.append(FieldGroup(self.objects_bank, objs, self.object_sampling))
+        if len(self.background.bounds):
+            groups.append(
+                FieldGroup(self.background_bank, [self.background], self.background_sampling)
+            )
+        return groups
+
+    def _sample(self, group: FieldGroup) -> tuple[FieldGroup, RayBatch, Tensor] | None:
+        """Rays for each member from its keyframes and the live frame, and their depth-guided
+        samples ``t [K, n, S]``. Members without a 2-D box in any of those frames sit this step
+        out (the returned group holds the others); ``None`` when no member has pixels."""
+        cfg, sampling = self.cfg, group.sampling
+        windows = [self.store.window(owner, cfg.window) for owner in group.owners]
         batch = self.store.sample(
-            [o.instance for o in objs], windows, n_rays, self.gen, whole_image=whole_image
+            group.owners, windows, sampling.rays, self.gen, whole_image=sampling.whole_image
         )
-        kept_mask = batch.pop("kept").numpy()  # host-side: no device sync per step
-        if not kept_mask.any():
+        kept = batch.kept.numpy()  # host-side: no device sync per step
+        if not kept.any():
             return None
-        kept = [o for o, keep in zip(objs, kept_mask) if keep]
-        if not kept_mask.all():
-            index = torch.from_numpy(np.flatnonzero(kept_mask)).to(self.device)
-            batch = {k: v.index_select(0, index) for k, v in batch.items()}
-        far = max(self._max_depth[f] for w in windows for f in w)
+        if not kept.all():
+            rows = np.flatnonzero(kept).tolist()
+            group, batch = group.subset(rows), batch.select(rows)
         t = depth_guided_samples(
-            batch["depth"],
-            n_strat,
+            batch.depth,
+            sampling.stratified,
             cfg.surface_samples,
-            far=min(max(far, 1.0) * 1.1, cfg.max_depth),
+            far=min(max(batch.far, 1.0) * 1.1, cfg.max_depth),
             min_depth=cfg.min_depth,
             surface_std=cfg.surface_eps / 3,
             surface_clip=cfg.surface_eps,
             other_eps=cfg.other_eps,
-            other=batch["state"] == OTHER,
+            other=batch.state == OTHER,
             generator=self.gen,
         )
-        batch["t"] = t
-        batch["points"] = batch["origins"].unsqueeze(2) + t.unsqueeze(-1) * batch["dirs"].unsqueeze(
-            2
-        )
-        return kept, batch
+        return group, batch, t
 
-    def _loss(
-        self,
-        bank: bf.ModelBank,
-        ids: list[int],
-        batch: dict[str, Tensor],
-        centre: Tensor,
-        scale: Tensor,
-    ) -> Tensor:
-        x = (batch["points"] - centre.view(-1, 1, 1, 3)) / scale.view(-1, 1, 1, 1)
-        logit, rgb = bank(x, ids=ids)
+    def _loss(self, group: FieldGroup, batch: RayBatch, t: Tensor) -> Tensor:
+        centre, scale = self._norm(group.members)
+        logit, rgb = group.bank(batch.points(t), ids=group.ids, centre=centre, scale=scale)
         weights = termination_weights_from_logits(logit.squeeze(-1), self.cfg.occupancy_scale)
-        out = render_rays(weights, batch["t"], rgb)
+        out = render_rays(weights, t, rgb)
         return vmap_loss(
             out.depth,
             out.colour,
             out.opacity,
-            batch["depth"],
-            batch["rgb"],
-            batch["state"],
+            batch.depth,
+            batch.rgb,
+            batch.state,
             depth_variance=out.depth_variance,
             min_depth=self.cfg.min_depth,
             colour_weight=self.cfg.colour_weight,
             occupancy_weight=self.cfg.occupancy_weight,
         ).total
 
-    def train_step(self) -> Tensor | None:
+    def train_step(self, timer: PhaseTimer | None = None) -> Tensor | None:
         """One vectorised step: all objects in one batched call, the background in its own bank.
+
+        Args:
+            timer: where the step's sampling / forward / backward / optimiser seconds go
+                (default: nowhere).
 
         Returns the step's summed loss (a detached tensor on the device: reading it syncs), or
         ``None`` when nothing had pixels to train on.
         """
-        cfg = self.cfg
-        objs = [
-            o
-            for o in self.objects.values()
-            if o.instance in self.store.keyframes and not self.objects_bank.is_frozen(o.slot)
-        ]
-        background = [self.background] if len(self.background.bounds) else []
+        timer = timer or PhaseTimer(self.device)
         total = None
-        for bank, group, rays, strat, whole in (
-            (self.objects_bank, objs, cfg.object_rays, cfg.object_stratified, False),
-            (
-                self.background_bank,
-                background,
-                cfg.background_rays,
-                cfg.background_stratified,
-                True,
-            ),
-        ):
-            if not group:
-                continue
+        for group in self.training_groups():
             t0 = time.perf_counter()
-            sampled = self._batch(group, rays, strat, whole)
-            self._tick("sampling_s", t0)
+            sampled = self._sample(group)
+            timer.tick("sampling_s", t0)
             if sampled is None:
                 continue
-            kept, batch = sampled
+            trained, batch, t = sampled
             t0 = time.perf_counter()
-            centre, scale = self._norm(kept)
-            loss = self._loss(bank, [o.slot for o in kept], batch, centre, scale)
-            t0 = self._tick("forward_s", t0)
+            loss = self._loss(trained, batch, t)
+            t0 = timer.tick("forward_s", t0)
             loss.backward()
-            t0 = self._tick("backward_s", t0)
-            bank.step()
-            bank.zero_grad()
-            self._tick("optimiser_s", t0)
+            t0 = timer.tick("backward_s", t0)
+            trained.bank.step()
+            trained.bank.zero_grad()
+            timer.tick("optimiser_s", t0)
             total = loss.detach() if total is None else total + loss.detach()
         self.steps += 1
         return total
@@ -360,7 +451,6 @@ class Mapper:
             "objects": [obj_state(o) for o in self.objects.values()],
             "background": obj_state(self.background),
             "store": self.store.state_dict(),
-            "max_depth": {str(k): v for k, v in self._max_depth.items()},
             "rng": self.rng.get_state(),
             "gen": self.gen.get_state(),
             "next_id": self._next_id,
@@ -385,16 +475,16 @@ class Mapper:
         self.background_bank.load_state_dict(state["background_bank"])
         self.objects = {d["instance"]: obj(d) for d in state["objects"]}
         self.background = obj(state["background"])
-        self.store.load_state_dict(state["store"])
-        self._max_depth = {int(k): v for k, v in state["max_depth"].items()}
+        self.store.load_state_dict(state["store"])  # (the far bounds come back with the frames)
         self.rng.set_state(state["rng"])
         self.gen.set_state(state["gen"])
         self._next_id, self.steps = state["next_id"], state["steps"]
         self.frame_log = [dict(r) for r in state["frame_log"]]
 
     # ------------------------------------------------------------------ outputs
-    def _groups(self, edit: Recompose | None):
-        """(objects, bank, slots, boxes, field-from-world transforms) to query, after ``edit``."""
+    def query_groups(self, edit: Recompose | None = None) -> list[FieldGroup]:
+        """The groups to mesh or render after ``edit``: the objects not removed (with their
+        moved boxes and field-from-world transforms) and the background, when it has points."""
         edit = edit or Recompose()
         unknown = (set(edit.move) | edit.remove) - set(self.objects)
         if unknown:
@@ -410,38 +500,36 @@ class Mapper:
                     raise ValueError(
                         f"transform of object {o.instance} must be a rigid [4, 4] matrix"
                     )
-            boxes = [o.box.transformed(m) for o, m in zip(objs, moves)]
             groups.append(
-                (
-                    objs,
+                FieldGroup(
                     self.objects_bank,
-                    [o.slot for o in objs],
-                    boxes,
-                    [np.linalg.inv(m) for m in moves],
+                    objs,
+                    boxes=[o.box.transformed(m) for o, m in zip(objs, moves)],
+                    field_from_world=[np.linalg.inv(m) for m in moves] if edit.move else None,
                 )
             )
         if len(self.background.bounds):
-            groups.append(
-                ([self.background], self.background_bank, [0], [self.background.box], [np.eye(4)])
-            )
+            groups.append(FieldGroup(self.background_bank, [self.background]))
         return groups
 
-    def field_fn(self, objs: list[MapObject], bank: bf.ModelBank, ids: list[int], inverse=None):
-        """``points [K, N, 3] → (occupancy [K, N], rgb [K, N, 3])`` on the CPU, for the mesher;
-        ``inverse`` (``[K, 4, 4]``) maps query points into each field's own frame first."""
-        centre, scale = self._norm(objs)
-        inv = (
-            None
-            if inverse is None
-            else torch.tensor(np.stack(inverse), dtype=torch.float32, device=self.device)
+    def _field_from_world(self, group: FieldGroup) -> Tensor | None:
+        if group.field_from_world is None:
+            return None
+        return torch.tensor(
+            np.stack(group.field_from_world), dtype=torch.float32, device=self.device
         )
+
+    def field_fn(self, group: FieldGroup):
+        """``points [K, N, 3] → (occupancy [K, N], rgb [K, N, 3])`` on the CPU for the group's
+        fields, for the mesher; query points are mapped into each field's frame first."""
+        centre, scale = self._norm(group.members)
+        inv = self._field_from_world(group)
 
         def fn(points: Tensor) -> tuple[Tensor, Tensor]:
             p = points.to(self.device)
             if inv is not None:
                 p = p @ inv[:, :3, :3].transpose(1, 2) + inv[:, None, :3, 3]
-            x = (p - centre.view(-1, 1, 3)) / scale.view(-1, 1, 1)
-            logit, rgb = bank(x, ids=ids)
+            logit, rgb = group.bank(p, ids=group.ids, centre=centre, scale=scale)
             return torch.sigmoid(self.cfg.occupancy_scale * logit.squeeze(-1)).cpu(), rgb.cpu()
 
         return fn
@@ -470,50 +558,52 @@ class Mapper:
             ``rgb uint8 [H, W, 3]``, ``depth float32 [H, W]`` (0 where nothing is hit) and
             ``instance int32 [H, W]`` (the front object's id, 0 for the background or nothing).
         """
-        groups = self._groups(edit)
+        groups = self.query_groups(edit)
         prepared = []
-        for objs, bank, ids, boxes, inverse in groups:
-            centre, scale = self._norm(objs)
-            pose_k = torch.tensor(np.stack([b.matrix() for b in boxes]), dtype=torch.float32)
+        for group in groups:
+            centre, scale = self._norm(group.members)
+            box_pose = torch.tensor(
+                np.stack([b.matrix() for b in group.boxes]), dtype=torch.float32
+            ).to(self.device)
             # boxes hug the observed surfaces; pad them so the occupied side of every surface is
             # sampled too (the background's walls and floor lie on its box's faces)
             half = (
-                torch.tensor(np.stack([b.half for b in boxes]), dtype=torch.float32)
+                torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32)
                 + self.cfg.surface_eps
-            )
-            inv = torch.tensor(np.stack(inverse), dtype=torch.float32, device=self.device)
-            prepared.append(
-                (objs, bank, ids, centre, scale, pose_k.to(self.device), half.to(self.device), inv)
-            )
+            ).to(self.device)
+            prepared.append((group, centre, scale, box_pose, half, self._field_from_world(group)))
         dirs = bf.rays.camera_rays(camera).reshape(-1, 3).to(self.device)
         origins, dirs = bf.rays.transform_rays(torch.from_numpy(pose).float().to(self.device), dirs)
+        labels = torch.tensor(
+            [*(o.instance for g in groups for o in g.members), 0], device=self.device
+        )
         out_d, out_c, out_i = [], [], []
         for start in range(0, len(dirs), chunk):
             o, d = origins[start : start + chunk], dirs[start : start + chunk]
-            depth, opacity, colour, hits, labels = [], [], [], [], []
-            for objs, bank, ids, centre, scale, pose_k, half, inv in prepared:
-                near, far, hit = bf.rays.ray_obb_intersect(o, d, pose_k, half)
-                n = int(min(512, max(16, math.ceil(float((far - near).amax()) / spacing))))
-                t = bf.sampling.stratified_samples(near, far, n, jitter=False)
-                pts = o.unsqueeze(0).unsqueeze(2) + t.unsqueeze(-1) * d.unsqueeze(0).unsqueeze(2)
-                pts = (
-                    torch.einsum("kij,krnj->krni", inv[:, :3, :3], pts) + inv[:, None, None, :3, 3]
-                )
-                x = (pts - centre.view(-1, 1, 1, 3)) / scale.view(-1, 1, 1, 1)
-                logit, rgb = bank(x, ids=ids)
-                w = termination_weights_from_logits(logit.squeeze(-1), self.cfg.occupancy_scale)
-                r = render_rays(w * hit.unsqueeze(-1), t, rgb)
-                depth.append(r.depth)
-                opacity.append(r.opacity)
-                colour.append(r.colour)
-                hits.append(hit)
-                labels += [g.instance for g in objs]
             if not prepared:  # an empty map renders nothing
                 zeros = torch.zeros(len(o), device=self.device)
                 out_d.append(zeros)
                 out_c.append(torch.zeros(len(o), 3, device=self.device))
                 out_i.append(zeros.long())
                 continue
+            depth, opacity, colour, hits = [], [], [], []
+            for group, centre, scale, box_pose, half, inv in prepared:
+                near, far, hit = bf.rays.ray_obb_intersect(o, d, box_pose, half)
+                n = int(min(512, max(16, math.ceil(float((far - near).amax()) / spacing))))
+                t = bf.sampling.stratified_samples(near, far, n, jitter=False)
+                pts = o.unsqueeze(0).unsqueeze(2) + t.unsqueeze(-1) * d.unsqueeze(0).unsqueeze(2)
+                if inv is not None:
+                    pts = (
+                        torch.einsum("kij,krnj->krni", inv[:, :3, :3], pts)
+                        + inv[:, None, None, :3, 3]
+                    )
+                logit, rgb = group.bank(pts, ids=group.ids, centre=centre, scale=scale)
+                w = termination_weights_from_logits(logit.squeeze(-1), self.cfg.occupancy_scale)
+                r = render_rays(w * hit.unsqueeze(-1), t, rgb)
+                depth.append(r.depth)
+                opacity.append(r.opacity)
+                colour.append(r.colour)
+                hits.append(hit)
             scene = bf.render.composite_fields(
                 torch.cat(depth),
                 torch.cat(opacity),
@@ -521,10 +611,9 @@ class Mapper:
                 hit=torch.cat(hits),
                 mode="hard",
             )
-            lut = torch.tensor([*labels, 0], device=self.device)
             out_d.append(scene.depth)
             out_c.append(scene.colour)
-            out_i.append(lut[scene.front])  # front −1 (nothing) → index −1 → the appended 0
+            out_i.append(labels[scene.front])  # front −1 (nothing) → index −1 → the appended 0
         H, W = camera.height, camera.width
         return {
             "rgb": (torch.cat(out_c).clamp(0, 1) * 255)
@@ -542,28 +631,27 @@ class Mapper:
         bg = self.background
         if not len(bg.bounds):
             return bf.mesh.Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64))
+        group = FieldGroup(self.background_bank, [bg])
         pose = torch.tensor(bg.box.matrix(), dtype=torch.float32).unsqueeze(0)
         half = torch.tensor(bg.box.half, dtype=torch.float32).unsqueeze(0)
-        fn = self.field_fn([bg], self.background_bank, [0])
         (mesh,) = bf.mesh.mesh_fields(
-            fn, pose, half, voxel_size=self.cfg.mesh_voxel * 2, max_resolution=160
+            self.field_fn(group), pose, half, voxel_size=self.cfg.mesh_voxel * 2, max_resolution=160
         )
         return mesh
 
     def meshes(self, edit: Recompose | None = None) -> dict[int, bf.mesh.Mesh]:
         """One mesh per object (instance id → mesh), extracted inside its box enlarged by 5%;
         with ``edit``, moved objects' meshes are where the edit puts them, removed ones absent."""
-        groups = [g for g in self._groups(edit) if g[1] is self.objects_bank]
+        groups = [g for g in self.query_groups(edit) if g.bank is self.objects_bank]
         if not groups:
             return {}
-        objs, bank, ids, boxes, inverse = groups[0]
-        pose = torch.tensor(np.stack([b.matrix() for b in boxes]), dtype=torch.float32)
-        half = torch.tensor(np.stack([b.half for b in boxes]), dtype=torch.float32) * 1.05
-        fn = self.field_fn(objs, bank, ids, inverse if edit is not None and edit.move else None)
+        (group,) = groups
+        pose = torch.tensor(np.stack([b.matrix() for b in group.boxes]), dtype=torch.float32)
+        half = torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32) * 1.05
         meshes = bf.mesh.mesh_fields(
-            fn, pose, half, voxel_size=self.cfg.mesh_voxel, max_resolution=128
+            self.field_fn(group), pose, half, voxel_size=self.cfg.mesh_voxel, max_resolution=128
         )
-        return {o.instance: m for o, m in zip(objs, meshes)}
+        return {o.instance: m for o, m in zip(group.members, meshes)}
 
 
 def _back_project(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
@@ -574,4 +662,12 @@ def _back_project(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     return pts, frame.depth > 0
 
 
-__all__ = ["MapObject", "Mapper", "Recompose"]
+__all__ = [
+    "FRAME_LOG_COLUMNS",
+    "FieldGroup",
+    "MapObject",
+    "Mapper",
+    "PhaseTimer",
+    "RaySampling",
+    "Recompose",
+]
