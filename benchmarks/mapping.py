@@ -7,7 +7,10 @@ the parameters (in total and per object). The paper, on an RTX 3090 (Replica roo
 0.66 M parameters, 226 ms mapping time per frame (120 ms without the background model), iMAP 360 ms.
 
 Run: ``python benchmarks/mapping.py --preset default`` (the whole 200-frame sequence; ``--frames N``
-for the first N, ``--preset tiny`` for a quick run). Prints a table and writes
+for the first N, ``--preset tiny`` for a quick run). ``--variants NAME:key=value,...`` adds vMAP
+runs with other settings to the same process, so that a change's cost is measured against the
+settings before it on the same machine in one run, e.g.
+``--modes vmap --variants before:normalisation=box``. Prints a table and writes
 ``benchmarks/results/mapping.json``.
 """
 
@@ -32,11 +35,32 @@ from vmap_slam.mapper import Mapper
 PHASES = ("association_s", "bounds_s", "sampling_s", "training_s")
 
 
-def run(mode: str, reader: ReplicaReader, frames: int, iters: int) -> dict:
-    mapper = Mapper(VMapConfig(mode=mode, iters_per_frame=iters))
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``"name:key=value,key=value"`` → ``(name, {key: value})`` (values parsed as JSON where
+    they parse, e.g. numbers; otherwise kept as strings)."""
+    name, _, body = text.partition(":")
+    settings = {}
+    for item in filter(None, body.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not hasattr(VMapConfig, key.strip().replace("-", "_")):
+            raise SystemExit(
+                f"--variants {text!r}: {item!r} is not KEY=VALUE of a VMapConfig field"
+            )
+        try:
+            settings[key.strip().replace("-", "_")] = json.loads(value)
+        except ValueError:
+            settings[key.strip().replace("-", "_")] = value
+    return name, settings
+
+
+def run(
+    mode: str, reader: ReplicaReader, frames: int, iters: int, settings: dict | None = None
+) -> dict:
+    mapper = Mapper(VMapConfig(mode=mode, iters_per_frame=iters, **(settings or {})))
     t0 = time.perf_counter()
     for frame in PrefetchLoader(reader, range(frames)):
         mapper.add_frame(frame)
+    refine = mapper.refine(mapper.cfg.refine_steps) if mapper.cfg.refine_steps else None
     total = time.perf_counter() - t0
     rows = mapper.frame_log
     bank_params = mapper.background_bank.parameters_per_model()
@@ -45,6 +69,8 @@ def run(mode: str, reader: ReplicaReader, frames: int, iters: int) -> dict:
     steps = [(r["sampling_s"] + r["training_s"]) / max(iters, 1) for r in rows]
     return {
         "mode": mode,
+        "settings": settings or {},
+        "refine_s": refine["seconds"] if refine else 0.0,
         "frames": frames,
         "objects": objects,
         "total_s": total,
@@ -68,20 +94,30 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--modes", nargs="+", choices=["vmap", "imap"], default=["vmap", "imap"])
     parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=[],
+        help="vMAP runs with other settings, timed in the same process as the modes: "
+        "NAME:key=value,key=value (e.g. before:normalisation=box)",
+    )
+    parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "mapping.json"
     )
     args = parser.parse_args()
     reader = ReplicaReader(generate(args.preset, 0))
     frames = len(reader) if args.frames is None else min(args.frames, len(reader))
     rows = [run(mode, reader, frames, args.iters) for mode in args.modes]
+    for text in args.variants:
+        name, settings = parse_variant(text)
+        rows.append({**run("vmap", reader, frames, args.iters, settings), "mode": name})
     print(
         f"{args.preset} preset, {frames} frames, {args.iters} steps per frame, torch {torch.__version__}, {torch.get_num_threads()} threads"
     )
     print(
         "\n| mode | objects | total s | median ms / frame | ms / step | sampling ms / frame"
-        " | parameters | per object |"
+        " | refinement s | parameters | per object |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         per = (
             f"{r['params_per_object']} ({r['bytes_per_object'] / 1000:.1f} KB)"
@@ -91,7 +127,7 @@ def main() -> None:
         print(
             f"| {r['mode']} | {r['objects']} | {r['total_s']:.0f} | {r['median_ms_per_frame']:.0f}"
             f" | {r['median_ms_per_step']:.1f} | {r['ms_per_frame_by_phase']['sampling']:.1f}"
-            f" | {r['params_total'] / 1e6:.3f} M | {per} |"
+            f" | {r['refine_s']:.1f} | {r['params_total'] / 1e6:.3f} M | {per} |"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(

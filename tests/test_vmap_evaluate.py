@@ -16,6 +16,7 @@ from batchfield.mesh import Mesh
 from vmap_slam.bounds import Box3D
 from vmap_slam.evaluate import (
     GroundTruth,
+    add_common_means,
     evaluate,
     format_table,
     load_ground_truth,
@@ -102,11 +103,28 @@ def test_object_level_crops_to_the_enlarged_box_and_reports_unobserved():
         and alone["objects"][1]["completion_ratio_1cm"] == 1.0
     )
     assert r["scene"]["completion_ratio_5cm"] < 1.0  # object 2 is missing from the scene
-    # per-object meshes take precedence for their own ids
+    # per-object meshes are used alone: object 1 has none of its own, so it is unobserved even
+    # though the scene holds it (a map's background under an object is not the object)
     r2 = evaluate({2: obj_b}, scene, gt, scene_samples=1000, object_samples=2000)
-    assert r2["unobserved"] == [] and r2["objects"][2]["completion"] < 5e-3
+    assert r2["unobserved"] == [1] and r2["objects"][2]["completion"] < 5e-3
+    scene_only = evaluate(
+        {2: obj_b}, scene, gt, scene_samples=1000, object_samples=2000, per_object_meshes=False
+    )
+    assert scene_only["unobserved"] == [2] and set(scene_only["objects"]) == {1}
     table = format_table({"vmap": r2, "nothing": {"scene": None, "object_mean": None}})
     assert table.count("\n") == 3 and "| nothing | — |" in table
+    assert r["present"] == 2 and "| 1 of 2 |" in format_table({"r": r})
+    # means over the objects both reconstructed: r made only object 1, r2 only object 2
+    assert add_common_means({"r": r, "r2": r2}) == []
+    assert r["object_mean_common"] is None and r2["object_mean_common"] is None
+    shifted_b = Mesh(obj_b.vertices + np.float32([0.02, 0, 0]), obj_b.faces)  # 2 cm off
+    both = evaluate({1: obj_a, 2: shifted_b}, scene, gt, scene_samples=1000, object_samples=2000)
+    assert add_common_means({"r": r, "both": both}) == [1]
+    assert (
+        both["object_mean_common"] == {k: both["objects"][1][k] for k in both["object_mean_common"]}
+        and both["object_mean_common"] != both["object_mean"]
+    )
+    assert "| 1 of 2 |" in format_table({"r": r}, mean="object_mean_common")
 
 
 def write_ply_ascii(path, verts, faces, extra=True):

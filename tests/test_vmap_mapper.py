@@ -71,6 +71,9 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
         assert obj.box.contains(obj.bounds.points, 1e-9).all()
         kfs = mapper.keyframes(obj.instance)
         assert 1 <= len(kfs) <= 3 and kfs == sorted(kfs)
+        # the final refinement draws from every keyframe (and the live frame), not a window
+        (every,) = mapper._windows([obj.instance], every_keyframe=True)
+        assert every == list(dict.fromkeys([*kfs, mapper.live]))
     assert mapper.frames_seen == 10
     # one shared store, each frame once, holding only what a keyframe list or the live slot uses
     referenced = {mapper.live, *mapper.keyframes(0)}.union(
@@ -79,6 +82,36 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
     assert set(mapper.frames) == referenced
     assert len(mapper.store) == len(referenced) <= mapper.store.capacity
     assert mapper.steps == 20
+    done = mapper.refine(3)
+    assert done["steps"] == 3 and mapper.steps == 23 and mapper.refined
+
+
+@pytest.mark.parametrize("normalisation", ["anchored", "grow", "box"])
+def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
+    """Anchored frames never move once set; "grow" frames move only when the box leaves them;
+    "box" frames are the current box's; the batched call is given each object's own frame."""
+    reader = ReplicaReader(tiny)
+    mapper = Mapper(VMapConfig(iters_per_frame=1, normalisation=normalisation))
+    first: dict[int, tuple[np.ndarray, float]] = {}
+    for i in range(12):
+        mapper.add_frame(reader[i])
+        for o in mapper.objects.values():
+            first.setdefault(o.instance, (o.centre.copy(), o.scale))
+            c0, s0 = first[o.instance]
+            box = o.box
+            if normalisation == "anchored":
+                assert np.array_equal(o.centre, c0) and o.scale == mapper.cfg.object_scale
+            elif normalisation == "box":
+                assert np.array_equal(o.centre, box.centre)
+                assert o.scale == pytest.approx(box.half.max() * mapper.cfg.box_margin)
+            else:  # the box lies inside the frame, which is kept while it does
+                assert (np.abs(box.corners() - o.centre) <= o.scale + 1e-12).all()
+                if (np.abs(box.corners() - c0) <= s0).all():
+                    assert np.array_equal(o.centre, c0) and o.scale == s0
+    if normalisation == "anchored":
+        assert mapper.background.scale == mapper.cfg.background_scale
+    centre, scale = mapper._norm(list(mapper.objects.values()))
+    assert centre.shape == (len(mapper.objects), 3) and scale.shape == (len(mapper.objects), 1)
 
 
 def test_cli_run_writes_every_output(tiny_run):
@@ -348,9 +381,12 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
         "4",
         "--views",
         "1",
+        "--refine-steps",
+        "2",
         "--no-progress",
     ]
     full = main([*common, "--out", str(tmp_path / "full")])
+    assert full["refinement"]["steps"] == 2 and full["refinement"]["seconds"] > 0
     # an interrupted run: stop after 4 frames (its checkpoint is the 4-frame one), then resume
     part = tmp_path / "part"
     original = cli.Mapper.add_frame
@@ -365,7 +401,7 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
         main([*common, "--out", str(part)])
     monkeypatch.setattr(cli.Mapper, "add_frame", original)
     resumed = main(["run", "--resume", str(part), "--no-progress"])
-    assert resumed["steps"] == full["steps"] == 24
+    assert resumed["steps"] == full["steps"] == 24 + 2  # 8 frames × 3, then the refinement
     a = cli.bf.load_state(tmp_path / "full" / "checkpoint.pt")["mapper"]
     b = cli.bf.load_state(part / "checkpoint.pt")["mapper"]
     pa, pb = a["objects_bank"]["params"], b["objects_bank"]["params"]
@@ -374,6 +410,9 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
     assert all(torch.equal(qa[k], qb[k]) for k in qa)
     assert resumed["object_accuracy"] == full["object_accuracy"]
     assert [r["loss"] for r in a["frame_log"]] == [r["loss"] for r in b["frame_log"]]
+    # a finished (refined) run resumed again refines nothing more
+    again = main(["run", "--resume", str(tmp_path / "full"), "--no-progress"])
+    assert again["steps"] == 26 and "refinement" not in again
 
 
 def test_rendered_view_matches_the_scene(tiny_run):
@@ -490,6 +529,15 @@ def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatc
     assert list(result["methods"]) == methods and result["frames"] == 6
     table = (tmp_path / "compare.md").read_text()
     assert all(f"| {m} |" in table for m in methods) and "vMAP (paper, Replica)" in table
+    common = result["common_objects"]
+    assert f"over the {len(common)} objects every method reconstructed" in table
+    for m in methods:
+        r = result["methods"][m]
+        assert set(common) <= set(r["objects"]) and r["common_objects"] == common
+        seen = len(set(r["objects"]) & set(result["visible_objects"]))
+        made = f"{seen} of {len(result['visible_objects'])} seen"
+        assert f"| {made} ({len(r['objects'])} of {r['present']}) |" in table
+    assert set(result["visible_objects"]) <= set(range(1, 5))  # tiny: 4 objects
     for m in methods:
         assert result["methods"][m]["scene"]["completion_ratio_5cm"] > 0.02, m  # 6 frames: a corner
     assert result["novel_views"]["vmap"]["mean"]["psnr"] > 5

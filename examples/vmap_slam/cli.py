@@ -43,12 +43,15 @@ from .data import (
     generate,
 )
 from .evaluate import (
+    add_common_means,
     evaluate,
     format_table,
     format_view_table,
     load_ground_truth,
     load_reconstruction,
     novel_view_metrics,
+    relabel_to_exact_ids,
+    visible_objects,
 )
 from .mapper import FRAME_LOG_COLUMNS, Mapper, Recompose
 
@@ -181,6 +184,8 @@ class Compare:
     """TSDF-Fusion truncation (m)."""
     scene_samples: int = 200_000
     object_samples: int = 10_000
+    novel: bool = True
+    """also render the held-out views (the synthetic scene's novel/ folder) of vMAP and iMAP*."""
     device: str = "cpu"
     progress: bool = True
     log_level: LogLevel = "info"
@@ -370,6 +375,10 @@ def _euler_xyz(angles: np.ndarray) -> np.ndarray:
     return out
 
 
+#: the value a setting had in effect before it existed, for checkpoints written without it
+LEGACY_SETTINGS = {"normalisation": "box"}
+
+
 def load_run(folder: Path, device: torch.device) -> tuple[Mapper, dict]:
     """The mapper and run description saved in ``folder/checkpoint.pt``."""
     path = Path(folder) / "checkpoint.pt"
@@ -377,7 +386,13 @@ def load_run(folder: Path, device: torch.device) -> tuple[Mapper, dict]:
         raise FileNotFoundError(f"{path} does not exist: is {folder} a vmap-slam run folder?")
     saved = bf.load_state(path)
     try:
-        mapper = Mapper(VMapConfig(**saved["mapper"]["config"]), device)
+        # settings added since: a checkpoint without them ran with their old behaviour
+        config = dict(saved["mapper"]["config"])
+        for f in dataclasses.fields(VMapConfig):
+            if f.name not in config:
+                config[f.name] = LEGACY_SETTINGS.get(f.name, f.default)
+        saved["mapper"]["config"] = config
+        mapper = Mapper(VMapConfig(**config), device)
         mapper.load_state_dict(saved["mapper"])
         return mapper, saved["run"]
     except (KeyError, TypeError) as err:
@@ -461,6 +476,15 @@ def run(args: Run) -> dict:
         log.debug("frame %d: %s", frame.index, row)
     if bar is not None:
         bar.close()
+    refinement = None
+    if mapper.cfg.refine_steps > 0 and mapper.frames_seen == n and not mapper.refined:
+        refinement = mapper.refine(mapper.cfg.refine_steps)
+        log.info(
+            "refined every object for %d steps on all its keyframes in %.1f s",
+            refinement["steps"],
+            refinement["seconds"],
+        )
+        bf.save_state({"mapper": mapper.state_dict(), "run": saved_run}, out / "checkpoint.pt")
     seconds = time.perf_counter() - t_start
     if report is not None:
         # association was only scored on the frames mapped in this process; a resumed run keeps
@@ -532,6 +556,8 @@ def run(args: Run) -> dict:
         "params_per_object": params,
         "bytes_per_object": 4 * params,
     }
+    if refinement is not None:
+        summary["refinement"] = refinement
     if (out / "association.json").exists() and report is not None:
         summary["association"] = json.loads((out / "association.json").read_text())
     if synthetic:
@@ -735,7 +761,13 @@ def compare(args: Compare) -> dict:
 
             fusion = TSDFFusion(args.tsdf_voxel, args.tsdf_truncation, args.config.max_depth)
             bar = _progress(n, 0, args.progress)
+            exact_ids = Path(root) / "gt_instance"
             for frame in PrefetchLoader(reader, range(n)):
+                if exact_ids.is_dir():  # shuffled ids: give the baseline perfect association
+                    exact = _gt_instance(exact_ids, frame.index, frame.instance)
+                    frame = dataclasses.replace(
+                        frame, instance=relabel_to_exact_ids(frame.instance, exact)
+                    )
                 fusion.integrate(frame)
                 if bar is not None:
                     bar.update(1)
@@ -748,7 +780,7 @@ def compare(args: Compare) -> dict:
                 if not m.is_empty:
                     m.write_ply(folder / "meshes" / f"object_{i}.ply")
         views = None
-        if method in ("vmap", "imap") and (Path(root) / "novel").is_dir():
+        if args.novel and method in ("vmap", "imap") and (Path(root) / "novel").is_dir():
             views = _novel_views(folder, Path(root))
         timing[method] = time.perf_counter() - t0
         novel[method] = views
@@ -760,7 +792,20 @@ def compare(args: Compare) -> dict:
             object_samples=args.object_samples,
         )
         log.info("%s: mapped and evaluated in %.0f s", method, timing[method])
-    table = format_table({**rows, **PAPER_REPLICA})
+    visible = visible_objects(
+        _gt_instance(Path(root) / "gt_instance", f.index, f.instance)
+        for f in PrefetchLoader(reader, range(n))
+    )
+    for r in rows.values():
+        r["visible"] = visible
+    common = add_common_means(rows)
+    table = (
+        "Object means over each method's own objects:\n\n"
+        + format_table({**rows, **PAPER_REPLICA})
+        + f"\n\nObject means over the {len(common)} objects every method reconstructed "
+        f"({', '.join(map(str, common)) or 'none'}):\n\n"
+        + format_table(rows, mean="object_mean_common")
+    )
     if any(novel.values()):
         table += "\n\nHeld-out views (TSDF-Fusion has no renderer here):\n\n" + format_view_table(
             novel
@@ -768,6 +813,8 @@ def compare(args: Compare) -> dict:
     result = {
         "frames": n,
         "data": str(root),
+        "common_objects": common,
+        "visible_objects": visible,
         "seconds": timing,
         "methods": rows,
         "novel_views": novel,

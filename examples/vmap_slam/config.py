@@ -17,7 +17,16 @@ class VMapConfig:
     background_hidden: int = 128  # hidden width of the background MLP (paper: 128)
     num_layers: int = 4  # MLP depth (paper: 4)
     occupancy_scale: float = 10.0  # occupancy = sigmoid(scale · logit) (paper: 10)
-    box_margin: float = 1.1  # coordinates are divided by the box's largest half extent × this
+    normalisation: Literal["grow", "anchored", "box"] = "grow"
+    """Each field's coordinate frame x_field = (x - centre) / scale: "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "anchored" - fixed at the first box's centre with scale object_scale / background_scale metres (the released code's fixed obj_scale): the field never moves; "box" - the current box's centre and box_margin x largest half extent, re-fitted at every refit of the box (earlier versions)."""
+    frame_growth: float = 2.5  # "grow" frames: the frame's half size / the box's (room to grow)
+    object_scale: float = (
+        2.0  # "anchored" frames: object coordinates / this (released obj_scale: 2.0)
+    )
+    background_scale: float = (
+        5.0  # "anchored" frames: background coordinates / this (released bg_scale: 5.0)
+    )
+    box_margin: float = 1.1  # frames are this much larger than the box's largest half extent
     object_rays: int = 120  # rays per object per step (paper: 120)
     background_rays: int = 1200  # background rays per step (paper: 1200)
     object_stratified: int = 1  # camera→surface samples per object ray (released config: 1)
@@ -43,6 +52,9 @@ class VMapConfig:
     keyframe_buffer: int = 20  # keyframes kept per object, pruned at random but the latest two
     window: int = 5  # frames sampled per object step: its latest keyframes + the live frame
     iters_per_frame: int = 20  # vectorised training steps per incoming frame
+    refine_steps: int = (
+        0  # steps over all keyframes after the last frame (0: none; timed in the summary)
+    )
     freeze_after: int | None = None  # freeze objects unseen for this many frames (None: never)
     lr: float = 1e-3  # AdamW learning rate (released config: 1e-3)
     weight_decay: float = 0.013  # AdamW weight decay (released config: 0.013)
@@ -57,6 +69,7 @@ class VMapConfig:
             ("association", ("gt", "predicted")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
+            ("normalisation", ("grow", "anchored", "box")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")

@@ -332,17 +332,22 @@ def evaluate(
     """Scene- and object-level metrics of a reconstruction against ``gt``.
 
     Args:
-        objects: per-object meshes by ground-truth id (vMAP's own object meshes); used for the
-            object level when ``per_object_meshes`` and the id is present, else ``scene`` is.
+        objects: per-object meshes by ground-truth id (vMAP's or TSDF-Fusion's own object
+            meshes). With ``per_object_meshes`` and any object meshes given, the object level
+            uses them alone: an object without a mesh of its own is unobserved (cropping the whole
+            scene would score the floor under it as the object). Without object meshes (iMAP*,
+            NICE-SLAM, any scene mesh), every object is cropped from ``scene``.
         scene: the whole reconstruction.
         gt: the ground truth.
         box_scale: ground-truth boxes are enlarged by this for cropping (vMAP: 1 / 0.9).
 
     Returns:
         ``{"scene": metrics, "objects": {id: metrics + class}, "object_mean": metrics,
-        "unobserved": [ids]}`` (distances in metres, ratios as fractions).
+        "unobserved": [ids], "present": n}`` (distances in metres, ratios as fractions;
+        ``present`` is the number of ground-truth objects, so ``len(objects)`` of ``present``
+        were reconstructed).
     """
-    out: dict = {"scene": None, "objects": {}, "unobserved": []}
+    out: dict = {"scene": None, "objects": {}, "unobserved": [], "present": len(gt.objects)}
     gt_scene = gt.scene()
     if not scene.is_empty and not gt_scene.is_empty:
         out["scene"] = point_metrics(
@@ -351,22 +356,91 @@ def evaluate(
         )
     for i, gt_mesh in sorted(gt.objects.items()):
         box = gt.boxes[i]
-        source = objects.get(i) if per_object_meshes and i in objects else scene
-        crop = _crop(source, Box3D(box.rotation, box.centre, box.half * box_scale))
+        source = objects.get(i) if per_object_meshes and objects else scene
+        crop = None
+        if source is not None:
+            crop = _crop(source, Box3D(box.rotation, box.centre, box.half * box_scale))
         if crop is None:
             out["unobserved"].append(i)
             continue
         rec = sample_surface(crop, object_samples, seed + i)
         metrics = point_metrics(rec, sample_surface(gt_mesh, object_samples, seed + i))
         out["objects"][i] = {"class": gt.classes.get(i, ""), **metrics}
-    if out["objects"]:
-        keys = ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm")
-        out["object_mean"] = {
-            k: float(np.mean([m[k] for m in out["objects"].values()])) for k in keys
-        }
-    else:
-        out["object_mean"] = None
+    out["object_mean"] = object_mean(out["objects"])
     return out
+
+
+def visible_objects(instance_maps, min_pixels: int = 200) -> list[int]:
+    """The object ids (> 0) that cover at least ``min_pixels`` pixels over the given instance
+    maps (the frames a method saw): the objects a method could be expected to reconstruct.
+
+    Example:
+        >>> a = np.zeros((20, 20), np.int32); a[:15, :15] = 1; a[0, :5] = 2
+        >>> visible_objects([a, a], min_pixels=200)
+        [1]
+    """
+    counts: dict[int, int] = {}
+    for inst in instance_maps:
+        ids, n = np.unique(np.asarray(inst), return_counts=True)
+        for i, c in zip(ids.tolist(), n.tolist()):
+            if i > 0:
+                counts[i] = counts.get(i, 0) + c
+    return sorted(i for i, c in counts.items() if c >= min_pixels)
+
+
+def relabel_to_exact_ids(instance: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    """Per-frame instance ids (shuffled, as a 2-D segmenter gives them) renamed to the exact id
+    each one overlaps most, keeping the masks as they are (their noise included): perfect
+    association for a baseline that has none of its own. Unknown (< 0) and background (0) pixels
+    stay as they are; an instance over no exact object becomes unknown.
+
+    Example:
+        >>> noisy = np.array([[7, 7, 0], [7, 9, -1]]); exact = np.array([[2, 2, 0], [0, 0, 0]])
+        >>> relabel_to_exact_ids(noisy, exact).tolist()
+        [[2, 2, 0], [2, -1, -1]]
+    """
+    out = np.where(instance > 0, -1, instance).astype(np.int32)
+    for i in np.unique(instance[instance > 0]):
+        mask = instance == i
+        ids, counts = np.unique(exact[mask], return_counts=True)
+        keep = ids > 0
+        if keep.any():
+            out[mask] = int(ids[keep][counts[keep].argmax()])
+    return out
+
+
+OBJECT_METRICS = ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm")
+
+
+def object_mean(objects: dict, ids=None) -> dict[str, float] | None:
+    """The mean of each object metric over ``objects`` (``{id: metrics}``), or over the ``ids``
+    among them; ``None`` when that leaves no object."""
+    chosen = [m for i, m in objects.items() if ids is None or i in ids]
+    if not chosen:
+        return None
+    return {k: float(np.mean([m[k] for m in chosen])) for k in OBJECT_METRICS}
+
+
+def add_common_means(results: dict[str, dict]) -> list[int]:
+    """Give every result (one per method, from :func:`evaluate` on the same ground truth) an
+    ``object_mean_common``: its object means over the objects that *every* method reconstructed.
+
+    Means over each method's own objects can hide or invent a difference (a method that
+    reconstructs one more, hard object scores worse on average); over the common set they compare
+    like with like. Returns the common ids (also stored as ``common_objects``).
+
+    Example:
+        >>> a = {"objects": {1: dict.fromkeys(OBJECT_METRICS, 0.01), 2: dict.fromkeys(OBJECT_METRICS, 0.05)}}
+        >>> b = {"objects": {1: dict.fromkeys(OBJECT_METRICS, 0.02)}}
+        >>> add_common_means({"a": a, "b": b}), a["object_mean_common"]["accuracy"]
+        ([1], 0.01)
+    """
+    sets = [set(r.get("objects") or {}) for r in results.values()]
+    common = sorted(set.intersection(*sets)) if sets else []
+    for r in results.values():
+        r["common_objects"] = common
+        r["object_mean_common"] = object_mean(r.get("objects") or {}, set(common))
+    return common
 
 
 def _crop(mesh: Mesh, box: Box3D) -> Mesh | None:
@@ -384,15 +458,26 @@ def _crop(mesh: Mesh, box: Box3D) -> Mesh | None:
     return Mesh(mesh.vertices, faces)
 
 
-def format_table(rows: dict[str, dict]) -> str:
-    """A Markdown table in the shape of the paper's Table 2 (cm and %), one row per method."""
+def format_table(rows: dict[str, dict], mean: str = "object_mean") -> str:
+    """A Markdown table in the shape of the paper's Table 2 (cm and %), one row per method.
+
+    ``mean`` picks the object averages: ``"object_mean"`` (over each method's own objects) or
+    ``"object_mean_common"`` (over the objects every method made, see :func:`add_common_means`).
+    The last column is the number of objects made out of those present.
+    """
     lines = [
         "| method | scene Acc [cm] | scene Comp [cm] | scene C.R. <5cm [%] | object Acc [cm] "
-        "| object Comp [cm] | object C.R. <1cm [%] | object C.R. <5cm [%] | unobserved |",
+        "| object Comp [cm] | object C.R. <1cm [%] | object C.R. <5cm [%] | objects made |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
-        s, o = r.get("scene") or {}, r.get("object_mean") or {}
+        s, o = r.get("scene") or {}, r.get(mean) or {}
+        made = "—"
+        if "present" in r and r.get("objects") is not None:
+            made = f"{len(r['objects'])} of {r['present']}"
+            if "visible" in r:  # made of the visible ones, then of all present
+                seen = len(set(r["objects"]) & set(r["visible"]))
+                made = f"{seen} of {len(r['visible'])} seen ({made})"
 
         def cm(d, k):
             return f"{100 * d[k]:.2f}" if k in d else "—"
@@ -403,7 +488,7 @@ def format_table(rows: dict[str, dict]) -> str:
         lines.append(
             f"| {name} | {cm(s, 'accuracy')} | {cm(s, 'completion')} | {pc(s, 'completion_ratio_5cm')} "
             f"| {cm(o, 'accuracy')} | {cm(o, 'completion')} | {pc(o, 'completion_ratio_1cm')} "
-            f"| {pc(o, 'completion_ratio_5cm')} | {len(r.get('unobserved', []))} |"
+            f"| {pc(o, 'completion_ratio_5cm')} | {made} |"
         )
     return "\n".join(lines)
 

@@ -44,6 +44,9 @@ class MapObject:
     bounds: ObjectBounds
     class_id: int = 0
     last_seen: int = -1
+    #: the field's coordinate frame, x_field = (x − centre) / scale (see ``VMapConfig.normalisation``)
+    centre: np.ndarray | None = None
+    scale: float | None = None
 
     @property
     def box(self) -> Box3D:
@@ -203,6 +206,7 @@ class Mapper:
         #: one row per frame: objects, seconds per phase, last step's loss
         self.frame_log: list[dict[str, float]] = []
         self.steps = 0
+        self.refined = False  #: whether :meth:`refine` ran (so a resumed run does not repeat it)
 
     def _bounds(self, background: bool = False) -> ObjectBounds:
         cfg = self.cfg
@@ -294,14 +298,35 @@ class Mapper:
                 )
                 log.debug("frame %d: new object %d (class %d)", frame.index, i, obj.class_id)
             obj.bounds.add(world[mask])
+            self._update_frame(obj, cfg.object_scale)
             obj.last_seen = k
             self.store.add_keyframe(i, k, cfg.object_keyframe_every)
         bg_mask = (frame.instance == 0) & valid
         if bg_mask.any():
             self.background.bounds.add(world[bg_mask][:: max(1, int(bg_mask.sum()) // 20000)])
+            self._update_frame(self.background, cfg.background_scale)
             self.background.last_seen = k
         self.store.add_keyframe(BACKGROUND_ID, k, cfg.background_keyframe_every)
         self.store.release()
+
+    def _update_frame(self, obj: MapObject, anchored_scale: float) -> None:
+        """Set the field's coordinate frame: once, at the first box ("anchored"), or from the
+        current box after every refit ("box")."""
+        if obj.bounds.box is None:
+            return
+        box = obj.bounds.box
+        if self.cfg.normalisation == "box":
+            obj.centre = box.centre.copy()
+            obj.scale = float(box.half.max()) * self.cfg.box_margin
+        elif self.cfg.normalisation == "grow":
+            inside = obj.centre is not None and bool(
+                (np.abs(box.corners() - obj.centre) <= obj.scale).all()
+            )
+            if not inside:  # (re)fit: room for the box to grow before the field has to move
+                obj.centre = box.centre.copy()
+                obj.scale = float(box.half.max()) * self.cfg.box_margin * self.cfg.frame_growth
+        elif obj.centre is None:
+            obj.centre, obj.scale = obj.bounds.box.centre.copy(), float(anchored_scale)
 
     def _apply_freeze_policy(self, k: int) -> None:
         """Freeze objects unseen for ``freeze_after`` frames; unfreeze them when seen again."""
@@ -329,11 +354,13 @@ class Mapper:
     # ------------------------------------------------------------------ training
     def _norm(self, objs: list[MapObject]) -> tuple[Tensor, Tensor]:
         """Per object ``centre [K, 3]`` and ``scale [K, 1]``: x_model = (x − centre) / scale."""
-        centre = np.stack([o.box.centre for o in objs])
-        half = np.stack([o.box.half.max(keepdims=True) for o in objs]) * self.cfg.box_margin
+        if any(o.centre is None for o in objs):
+            raise RuntimeError("an object without points has no coordinate frame yet")
         return (
-            torch.tensor(centre, dtype=torch.float32, device=self.device),
-            torch.tensor(half, dtype=torch.float32, device=self.device),
+            torch.tensor(
+                np.stack([o.centre for o in objs]), dtype=torch.float32, device=self.device
+            ),
+            torch.tensor([[o.scale] for o in objs], dtype=torch.float32, device=self.device),
         )
 
     def training_groups(self) -> list[FieldGroup]:
@@ -353,12 +380,22 @@ class Mapper:
             )
         return groups
 
-    def _sample(self, group: FieldGroup) -> tuple[FieldGroup, RayBatch, Tensor] | None:
+    def _windows(self, owners: list[int], every_keyframe: bool) -> list[list[int]]:
+        """Each owner's frames to draw rays from: its latest keyframes and the live frame, or
+        (``every_keyframe``, for the final refinement) all its keyframes and the live frame."""
+        if not every_keyframe:
+            return [self.store.window(owner, self.cfg.window) for owner in owners]
+        size = self.cfg.keyframe_buffer + 1
+        return [self.store.window(owner, size) for owner in owners]
+
+    def _sample(
+        self, group: FieldGroup, every_keyframe: bool = False
+    ) -> tuple[FieldGroup, RayBatch, Tensor] | None:
         """Rays for each member from its keyframes and the live frame, and their depth-guided
         samples ``t [K, n, S]``. Members without a 2-D box in any of those frames sit this step
         out (the returned group holds the others); ``None`` when no member has pixels."""
         cfg, sampling = self.cfg, group.sampling
-        windows = [self.store.window(owner, cfg.window) for owner in group.owners]
+        windows = self._windows(group.owners, every_keyframe)
         batch = self.store.sample(
             group.owners, windows, sampling.rays, self.gen, whole_image=sampling.whole_image
         )
@@ -400,12 +437,34 @@ class Mapper:
             occupancy_weight=self.cfg.occupancy_weight,
         ).total
 
-    def train_step(self, timer: PhaseTimer | None = None) -> Tensor | None:
+    def refine(self, steps: int) -> dict[str, float]:
+        """Train every object (and the background) ``steps`` more steps on rays drawn from *all*
+        its keyframes, not only the latest window: a short pass at the end of a sequence that
+        revisits what was seen early (``VMapConfig.refine_steps``). Frozen objects stay frozen.
+
+        Returns ``{"steps": steps, "seconds": …, "loss": last step's loss}``.
+        """
+        timer = PhaseTimer(self.device)
+        loss = None
+        for _ in range(steps):
+            loss = self.train_step(timer, every_keyframe=True)
+        self.refined = True
+        return {
+            "steps": steps,
+            "seconds": time.perf_counter() - timer.start,
+            "loss": float(loss) if loss is not None else float("nan"),
+        }
+
+    def train_step(
+        self, timer: PhaseTimer | None = None, every_keyframe: bool = False
+    ) -> Tensor | None:
         """One vectorised step: all objects in one batched call, the background in its own bank.
 
         Args:
             timer: where the step's sampling / forward / backward / optimiser seconds go
                 (default: nowhere).
+            every_keyframe: draw each member's rays from all its keyframes (see :meth:`refine`)
+                instead of its latest window.
 
         Returns the step's summed loss (a detached tensor on the device: reading it syncs), or
         ``None`` when nothing had pixels to train on.
@@ -414,7 +473,7 @@ class Mapper:
         total = None
         for group in self.training_groups():
             t0 = time.perf_counter()
-            sampled = self._sample(group)
+            sampled = self._sample(group, every_keyframe)
             timer.tick("sampling_s", t0)
             if sampled is None:
                 continue
@@ -442,6 +501,8 @@ class Mapper:
                 "class_id": o.class_id,
                 "last_seen": o.last_seen,
                 "bounds": o.bounds.state_dict(),
+                "centre": None if o.centre is None else torch.from_numpy(o.centre.copy()),
+                "scale": o.scale,
             }
 
         return {
@@ -455,6 +516,7 @@ class Mapper:
             "gen": self.gen.get_state(),
             "next_id": self._next_id,
             "steps": self.steps,
+            "refined": self.refined,
             "frame_log": [dict(r) for r in self.frame_log],
         }
 
@@ -469,7 +531,19 @@ class Mapper:
         def obj(d: dict) -> MapObject:
             bounds = self._bounds(background=d["instance"] == BACKGROUND_ID)
             bounds.load_state_dict(d["bounds"])
-            return MapObject(d["instance"], d["slot"], bounds, d["class_id"], d["last_seen"])
+            centre = d.get("centre")  # (absent in checkpoints from before anchored frames)
+            o = MapObject(
+                d["instance"],
+                d["slot"],
+                bounds,
+                d["class_id"],
+                d["last_seen"],
+                None if centre is None else centre.numpy().copy(),
+                d.get("scale"),
+            )
+            if o.centre is None and self.cfg.normalisation == "box":
+                self._update_frame(o, 0.0)
+            return o
 
         self.objects_bank.load_state_dict(state["objects_bank"])
         self.background_bank.load_state_dict(state["background_bank"])
@@ -479,6 +553,7 @@ class Mapper:
         self.rng.set_state(state["rng"])
         self.gen.set_state(state["gen"])
         self._next_id, self.steps = state["next_id"], state["steps"]
+        self.refined = bool(state.get("refined", False))
         self.frame_log = [dict(r) for r in state["frame_log"]]
 
     # ------------------------------------------------------------------ outputs
