@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 import batchfield as bf
@@ -137,3 +138,43 @@ def test_mapping_step_benchmark_quick(tmp_path):
     )
     assert result["rows"] and all(r["step_ms"] > 0 and r["forward_ms"] > 0 for r in result["rows"])
     assert json.loads((tmp_path / "m.json").read_text())["preset"] == "tiny"
+
+
+def test_quality_table_compares_runs_on_their_common_objects(tmp_path):
+    import quality_table
+
+    def metrics(v):
+        return dict.fromkeys(
+            ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm"), v
+        )
+
+    def write(name, frames, methods):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "compare.json").write_text(
+            json.dumps(
+                {
+                    "data": "scene",
+                    "frames": frames,
+                    "visible_objects": [1, 2, 3],
+                    "methods": methods,
+                }
+            )
+        )
+        return folder
+
+    a = write("a", 20, {"vmap": {"objects": {"1": metrics(0.01), "2": metrics(0.05)}}})
+    b = write(
+        "b", 20, {"vmap": {"objects": {"1": metrics(0.02)}}, "tsdf": {"objects": {"3": metrics(0)}}}
+    )
+    text = quality_table.main([f"new={a}", f"old={b}", "--json", str(tmp_path / "t.json")])
+    assert "| new | 2 of 3 | 3.00 | 3.00 | 3.0 | 3.0 | — | — | — | — |" in text
+    assert "| old:vmap | 1 of 3 |" in text and "| old:tsdf | 1 of 3 |" in text
+    saved = json.loads((tmp_path / "t.json").read_text())
+    assert saved["common_objects"] == []
+    assert saved["rows"]["new"]["object_mean"]["accuracy"] == pytest.approx(0.03)
+    two = quality_table.main([f"new={a}", f"again={a}"])
+    assert "| new | 2 of 3 | 3.00 | 3.00 | 3.0 | 3.0 | 3.00 | 3.00 | 3.0 | 3.0 |" in two
+    c = write("c", 200, {"vmap": {"objects": {}}})
+    with pytest.raises(SystemExit, match="differs"):
+        quality_table.main([f"new={a}", f"other={c}"])
