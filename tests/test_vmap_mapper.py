@@ -254,7 +254,7 @@ def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
             "--association",
             "predicted",
             "--iters-per-frame",
-            "0",
+            "3",
             "--views",
             "0",
             "--out",
@@ -266,6 +266,11 @@ def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
     assert summary["association"]["pixel_accuracy"] == report["pixel_accuracy"] > 0.95
     assert report["splits"] <= 1 and report["merges"] == 0
     assert summary["objects"] <= report["gt_objects"] + 1
+    # meshes are scored under the ground-truth id their map object stands for, not the map's id
+    stands_for = AssociationReport.from_counts(report["counts"]).stands_for()
+    assert summary["per_object"] and {int(i) for i in summary["per_object"]} <= set(
+        stands_for.values()
+    )
 
 
 def test_association_report_counts_splits_and_merges():

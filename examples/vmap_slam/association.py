@@ -127,11 +127,29 @@ class AssociationReport:
         for (g, m), n in zip(pairs.T.tolist(), counts.tolist()):
             self.pairs[(g, m)] = self.pairs.get((g, m), 0) + n
 
+    def stands_for(self) -> dict[int, int]:
+        """Map object id → the ground-truth object it covers most (how its mesh is scored)."""
+        per_map: dict[int, dict[int, int]] = {}
+        for (g, m), n in self.pairs.items():
+            per_map.setdefault(m, {})[g] = n
+        return {m: max(c, key=c.get) for m, c in per_map.items()}
+
+    @classmethod
+    def from_counts(cls, counts: dict) -> AssociationReport:
+        """The report whose ``counts`` (as written in ``association.json``) are given."""
+        report = cls()
+        for key, n in counts.get("pairs", {}).items():
+            g, m = map(int, key.split(","))
+            report.pairs[(g, m)] = n
+        report.gt_pixels = counts.get("gt_pixels", 0)
+        report.unassigned_pixels = counts.get("unassigned_pixels", 0)
+        return report
+
     def summary(self) -> dict:
         per_map: dict[int, dict[int, int]] = {}
         for (g, m), n in self.pairs.items():
             per_map.setdefault(m, {})[g] = n
-        stands_for = {m: max(c, key=c.get) for m, c in per_map.items()}
+        stands_for = self.stands_for()
         assigned = sum(self.pairs.values())
         correct = sum(c[stands_for[m]] for m, c in per_map.items())
         merges = sum(

@@ -49,6 +49,7 @@ from .evaluate import (
     format_view_table,
     load_ground_truth,
     load_reconstruction,
+    meshes_by_ground_truth_id,
     novel_view_metrics,
     relabel_to_exact_ids,
     visible_objects,
@@ -265,6 +266,21 @@ def object_metrics(meshes: dict, root: Path) -> dict:
         {i: m for i, m in meshes.items() if not m.is_empty}, BfMesh(), gt, scene_samples=0
     )
     return result
+
+
+def ground_truth_ids(meshes: dict, folder: Path) -> dict:
+    """A run's object meshes keyed by ground-truth id: as they are with ground-truth ids; with
+    predicted association (the run's ``association.json``), by the object each map object covers
+    most (:func:`~vmap_slam.evaluate.meshes_by_ground_truth_id`)."""
+    path, config = Path(folder) / "association.json", Path(folder) / "config.json"
+    predicted = (
+        config.exists()
+        and json.loads(config.read_text()).get("config", {}).get("association") == "predicted"
+    )
+    if not (predicted and path.exists()):
+        return meshes
+    report = AssociationReport.from_counts(json.loads(path.read_text()).get("counts", {}))
+    return meshes_by_ground_truth_id(meshes, report.stands_for())
 
 
 def _palette(n: int) -> np.ndarray:
@@ -561,7 +577,7 @@ def run(args: Run) -> dict:
     if (out / "association.json").exists() and report is not None:
         summary["association"] = json.loads((out / "association.json").read_text())
     if synthetic:
-        result = object_metrics(meshes, root)
+        result = object_metrics(ground_truth_ids(meshes, out), root)
         summary["per_object"] = result["objects"]
         summary["unobserved_objects"] = result["unobserved"]
         for key, value in (result["object_mean"] or {}).items():
@@ -691,6 +707,7 @@ def evaluate_command(args: Eval) -> dict:
             raise ValueError(f"{folder} ran on recorded data: give its ground truth with --gt")
         gt_root = Path(run_info["root"])
     objects, scene = load_reconstruction(folder)
+    objects = ground_truth_ids(objects, folder)
     result = evaluate(
         objects,
         scene,
@@ -754,6 +771,7 @@ def compare(args: Compare) -> dict:
                 )
             )
             objects, scene = load_reconstruction(folder)
+            objects = ground_truth_ids(objects, folder)  # predicted association: map ids
             if method == "imap":
                 objects = {}  # one scene model: objects are cropped from its mesh
         else:

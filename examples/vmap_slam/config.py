@@ -17,15 +17,13 @@ class VMapConfig:
     background_hidden: int = 128  # hidden width of the background MLP (paper: 128)
     num_layers: int = 4  # MLP depth (paper: 4)
     occupancy_scale: float = 10.0  # occupancy = sigmoid(scale · logit) (paper: 10)
-    normalisation: Literal["grow", "anchored", "box"] = "grow"
-    """Each field's coordinate frame x_field = (x - centre) / scale: "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "anchored" - fixed at the first box's centre with scale object_scale / background_scale metres (the released code's fixed obj_scale): the field never moves; "box" - the current box's centre and box_margin x largest half extent, re-fitted at every refit of the box (earlier versions)."""
-    frame_growth: float = 2.5  # "grow" frames: the frame's half size / the box's (room to grow)
-    object_scale: float = (
-        2.0  # "anchored" frames: object coordinates / this (released obj_scale: 2.0)
-    )
+    normalisation: Literal["anchored", "grow", "box"] = "anchored"
+    """Each field's coordinate frame x_field = (x - centre) / scale: "anchored" - fixed at the object's first box centre with scale object_scale / background_scale metres, so the field never moves in the world (as the released code's fixed obj_scale); "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "box" - the current box's centre and box_margin x largest half extent, re-fitted whenever the box grows (earlier versions). docs/results.md has the ablation."""
+    object_scale: float = 1.0  # "anchored" frames: object coordinates / this (released obj_scale: 2.0; 1.0 measured better)
     background_scale: float = (
         5.0  # "anchored" frames: background coordinates / this (released bg_scale: 5.0)
     )
+    frame_growth: float = 2.5  # "grow" frames: the frame's half size / the box's (room to grow)
     box_margin: float = 1.1  # frames are this much larger than the box's largest half extent
     object_rays: int = 120  # rays per object per step (paper: 120)
     background_rays: int = 1200  # background rays per step (paper: 1200)
@@ -69,7 +67,7 @@ class VMapConfig:
             ("association", ("gt", "predicted")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
-            ("normalisation", ("grow", "anchored", "box")),
+            ("normalisation", ("anchored", "grow", "box")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")

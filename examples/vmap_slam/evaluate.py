@@ -370,22 +370,43 @@ def evaluate(
     return out
 
 
-def visible_objects(instance_maps, min_pixels: int = 200) -> list[int]:
-    """The object ids (> 0) that cover at least ``min_pixels`` pixels over the given instance
-    maps (the frames a method saw): the objects a method could be expected to reconstruct.
+def visible_objects(instance_maps, min_pixels: int = 100) -> list[int]:
+    """The object ids (> 0) that cover at least ``min_pixels`` pixels in at least one of the given
+    instance maps (the frames a method saw): the objects a method could be expected to
+    reconstruct. (vMAP skips objects whose 2-D box is 10 pixels or less; an object never bigger
+    than a few dozen pixels — a ring across the room — is not counted as seen.)
 
     Example:
-        >>> a = np.zeros((20, 20), np.int32); a[:15, :15] = 1; a[0, :5] = 2
-        >>> visible_objects([a, a], min_pixels=200)
+        >>> a = np.zeros((20, 20), np.int32); a[:12, :12] = 1; a[0, :50] = 2
+        >>> visible_objects([a, a], min_pixels=100)
         [1]
     """
-    counts: dict[int, int] = {}
+    best: dict[int, int] = {}
     for inst in instance_maps:
         ids, n = np.unique(np.asarray(inst), return_counts=True)
         for i, c in zip(ids.tolist(), n.tolist()):
             if i > 0:
-                counts[i] = counts.get(i, 0) + c
-    return sorted(i for i, c in counts.items() if c >= min_pixels)
+                best[i] = max(best.get(i, 0), c)
+    return sorted(i for i, c in best.items() if c >= min_pixels)
+
+
+def meshes_by_ground_truth_id(meshes: dict[int, Mesh], stands_for: dict[int, int]) -> dict:
+    """A map's object meshes keyed by the ground-truth object each map object stands for (see
+    :meth:`~vmap_slam.association.AssociationReport.stands_for`): with predicted association the
+    map's ids are its own. Map objects that stand for the same object (a split) are merged into
+    one mesh; map objects that stand for none are dropped.
+
+    Example:
+        >>> m = Mesh(np.zeros((3, 3), np.float32), np.array([[0, 1, 2]]))
+        >>> out = meshes_by_ground_truth_id({1: m, 2: m, 3: m}, {1: 7, 2: 7, 3: 9})
+        >>> sorted(out), len(out[7].faces)
+        ([7, 9], 2)
+    """
+    grouped: dict[int, list[Mesh]] = {}
+    for i, mesh in meshes.items():
+        if i in stands_for and not mesh.is_empty:
+            grouped.setdefault(stands_for[i], []).append(mesh)
+    return {g: parts[0] if len(parts) == 1 else merge(parts) for g, parts in grouped.items()}
 
 
 def relabel_to_exact_ids(instance: np.ndarray, exact: np.ndarray) -> np.ndarray:

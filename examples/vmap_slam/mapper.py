@@ -310,7 +310,8 @@ class Mapper:
         self.store.release()
 
     def _update_frame(self, obj: MapObject, anchored_scale: float) -> None:
-        """Set the field's coordinate frame: once, at the first box ("anchored"), or from the
+        """Set the field's coordinate frame (``VMapConfig.normalisation``): once, at the first
+        box ("anchored"); from the box whenever the box leaves the frame ("grow"); or from the
         current box after every refit ("box")."""
         if obj.bounds.box is None:
             return
@@ -326,7 +327,7 @@ class Mapper:
                 obj.centre = box.centre.copy()
                 obj.scale = float(box.half.max()) * self.cfg.box_margin * self.cfg.frame_growth
         elif obj.centre is None:
-            obj.centre, obj.scale = obj.bounds.box.centre.copy(), float(anchored_scale)
+            obj.centre, obj.scale = box.centre.copy(), float(anchored_scale)
 
     def _apply_freeze_policy(self, k: int) -> None:
         """Freeze objects unseen for ``freeze_after`` frames; unfreeze them when seen again."""
