@@ -91,7 +91,11 @@ def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
     """Anchored frames never move once set; "grow" frames move only when the box leaves them;
     "box" frames are the current box's; the batched call is given each object's own frame."""
     reader = ReplicaReader(tiny)
-    mapper = Mapper(VMapConfig(iters_per_frame=1, normalisation=normalisation))
+    mapper = Mapper(
+        VMapConfig(
+            iters_per_frame=1, normalisation=normalisation, background_normalisation=normalisation
+        )
+    )
     first: dict[int, tuple[np.ndarray, float]] = {}
     for i in range(12):
         mapper.add_frame(reader[i])
@@ -108,8 +112,19 @@ def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
                 assert (np.abs(box.corners() - o.centre) <= o.scale + 1e-12).all()
                 if (np.abs(box.corners() - c0) <= s0).all():
                     assert np.array_equal(o.centre, c0) and o.scale == s0
+    bg = mapper.background
     if normalisation == "anchored":
-        assert mapper.background.scale == mapper.cfg.background_scale
+        assert bg.scale == mapper.cfg.background_scale
+    elif normalisation == "box":
+        assert bg.scale == pytest.approx(bg.box.half.max() * mapper.cfg.box_margin)
+    # the default: objects anchored, the background's frame its box's
+    default = Mapper(VMapConfig(iters_per_frame=0))
+    for i in range(3):
+        default.add_frame(reader[i])
+    assert all(o.scale == default.cfg.object_scale for o in default.objects.values())
+    assert default.background.scale == pytest.approx(
+        default.background.box.half.max() * default.cfg.box_margin
+    )
     centre, scale = mapper._norm(list(mapper.objects.values()))
     assert centre.shape == (len(mapper.objects), 3) and scale.shape == (len(mapper.objects), 1)
 

@@ -392,7 +392,7 @@ def _euler_xyz(angles: np.ndarray) -> np.ndarray:
 
 
 #: the value a setting had in effect before it existed, for checkpoints written without it
-LEGACY_SETTINGS = {"normalisation": "box"}
+LEGACY_SETTINGS = {"normalisation": "box", "background_normalisation": "box"}
 
 
 def load_run(folder: Path, device: torch.device) -> tuple[Mapper, dict]:

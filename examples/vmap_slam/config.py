@@ -19,6 +19,8 @@ class VMapConfig:
     occupancy_scale: float = 10.0  # occupancy = sigmoid(scale · logit) (paper: 10)
     normalisation: Literal["anchored", "grow", "box"] = "anchored"
     """Each field's coordinate frame x_field = (x - centre) / scale: "anchored" - fixed at the object's first box centre with scale object_scale / background_scale metres, so the field never moves in the world (as the released code's fixed obj_scale); "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "box" - the current box's centre and box_margin x largest half extent, re-fitted whenever the box grows (earlier versions). docs/results.md has the ablation."""
+    background_normalisation: Literal["box", "grow", "anchored"] = "box"
+    """The background's (iMAP mode: the scene model's) frame, with the same choices; "box" keeps the scene-level results and held-out views of earlier versions (anchored at 5 m they were worse: scene completion 21.4 against 15.7 cm on default)."""
     object_scale: float = 1.0  # "anchored" frames: object coordinates / this (released obj_scale: 2.0; 1.0 measured better)
     background_scale: float = (
         5.0  # "anchored" frames: background coordinates / this (released bg_scale: 5.0)
@@ -68,6 +70,7 @@ class VMapConfig:
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
             ("normalisation", ("anchored", "grow", "box")),
+            ("background_normalisation", ("anchored", "grow", "box")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")

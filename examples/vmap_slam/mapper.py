@@ -316,10 +316,15 @@ class Mapper:
         if obj.bounds.box is None:
             return
         box = obj.bounds.box
-        if self.cfg.normalisation == "box":
+        policy = (
+            self.cfg.background_normalisation
+            if obj.instance == BACKGROUND_ID
+            else self.cfg.normalisation
+        )
+        if policy == "box":
             obj.centre = box.centre.copy()
             obj.scale = float(box.half.max()) * self.cfg.box_margin
-        elif self.cfg.normalisation == "grow":
+        elif policy == "grow":
             inside = obj.centre is not None and bool(
                 (np.abs(box.corners() - obj.centre) <= obj.scale).all()
             )
@@ -542,7 +547,7 @@ class Mapper:
                 None if centre is None else centre.numpy().copy(),
                 d.get("scale"),
             )
-            if o.centre is None and self.cfg.normalisation == "box":
+            if o.centre is None:  # an old checkpoint: its frames were the boxes'
                 self._update_frame(o, 0.0)
             return o
 
