@@ -4,8 +4,8 @@
 
 Each FOLDER is a ``vmap-slam compare --out`` folder (its ``compare.json``); each method in it
 becomes a row ``NAME:method`` (or ``NAME`` when the folder holds one method). All rows must come
-from the same frames of the same scene. Prints, per row, how many of the objects seen in those
-frames it made, and the object means (Acc / Comp in cm, completion ratios < 1 / < 5 cm in %) over
+from the same frames of the same scene. Prints, per row, how many objects it made (and how many of
+those seen in the frames — 100 pixels in some frame), and the object means (Acc / Comp in cm, completion ratios < 1 / < 5 cm in %) over
 its own objects and over the objects *every* row made — compare rows on the latter. ``--json``
 writes the table's numbers (and the common ids) for the docs.
 """
@@ -47,7 +47,7 @@ def table(rows: dict[str, dict], visible: list | None) -> tuple[str, list[str]]:
     common = sorted(set.intersection(*(set(r["objects"]) for r in rows.values())), key=int)
     seen = {str(i) for i in visible} if visible is not None else None
     lines = [
-        "| run | made (of seen) | Acc | Comp | CR<1 | CR<5 | common Acc | common Comp "
+        "| run | made | Acc | Comp | CR<1 | CR<5 | common Acc | common Comp "
         "| common CR<1 | common CR<5 |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -63,7 +63,7 @@ def table(rows: dict[str, dict], visible: list | None) -> tuple[str, list[str]]:
     for name, r in rows.items():
         made = str(len(r["objects"]))
         if seen is not None:
-            made = f"{len(set(r['objects']) & seen)} of {len(seen)}"
+            made += f" ({len(set(r['objects']) & seen)} of {len(seen)} seen)"
         own = object_mean(r["objects"])
         shared = object_mean(r["objects"], set(common))
         lines.append(f"| {name} | {made} | {cells(own)} | {cells(shared)} |")

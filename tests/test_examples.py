@@ -168,13 +168,13 @@ def test_quality_table_compares_runs_on_their_common_objects(tmp_path):
         "b", 20, {"vmap": {"objects": {"1": metrics(0.02)}}, "tsdf": {"objects": {"3": metrics(0)}}}
     )
     text = quality_table.main([f"new={a}", f"old={b}", "--json", str(tmp_path / "t.json")])
-    assert "| new | 2 of 3 | 3.00 | 3.00 | 3.0 | 3.0 | — | — | — | — |" in text
-    assert "| old:vmap | 1 of 3 |" in text and "| old:tsdf | 1 of 3 |" in text
+    assert "| new | 2 (2 of 3 seen) | 3.00 | 3.00 | 3.0 | 3.0 | — | — | — | — |" in text
+    assert "| old:vmap | 1 (1 of 3 seen) |" in text and "| old:tsdf | 1 (1 of 3 seen) |" in text
     saved = json.loads((tmp_path / "t.json").read_text())
     assert saved["common_objects"] == []
     assert saved["rows"]["new"]["object_mean"]["accuracy"] == pytest.approx(0.03)
     two = quality_table.main([f"new={a}", f"again={a}"])
-    assert "| new | 2 of 3 | 3.00 | 3.00 | 3.0 | 3.0 | 3.00 | 3.00 | 3.0 | 3.0 |" in two
+    assert "| new | 2 (2 of 3 seen) | 3.00 | 3.00 | 3.0 | 3.0 | 3.00 | 3.00 | 3.0 | 3.0 |" in two
     c = write("c", 200, {"vmap": {"objects": {}}})
     with pytest.raises(SystemExit, match="differs"):
         quality_table.main([f"new={a}", f"other={c}"])
