@@ -595,6 +595,29 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
     assert module.returncode == 0 and "--transforms" in module.stdout
 
 
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"normalisation": "fixed"},
+        {"background_normalisation": "cube"},
+        {"object_scale": 0.0},
+        {"background_scale": -5.0},
+        {"frame_growth": 0.5},
+        {"refine_steps": -1},
+    ],
+)
+def test_frame_and_refinement_settings_are_checked(bad):
+    (name,) = bad
+    with pytest.raises(ValueError, match=name):
+        VMapConfig(**bad)
+
+
+def test_bad_frame_setting_is_one_line_exit_2(tmp_path):
+    with pytest.raises(SystemExit) as err:
+        main(["run", "--data.preset", "tiny", "--frame-growth", "0.5", "--out", str(tmp_path)])
+    assert err.value.code == 2 and not (tmp_path / "checkpoint.pt").exists()
+
+
 def test_docs_list_every_config_field():
     text = (Path(__file__).resolve().parents[1] / "docs" / "vmap_system.md").read_text()
     for f in dataclasses.fields(VMapConfig):

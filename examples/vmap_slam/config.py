@@ -79,3 +79,13 @@ class VMapConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.keyframe_buffer < 2:
             raise ValueError(f"keyframe_buffer must be >= 2, got {self.keyframe_buffer}")
+        for name in ("object_scale", "background_scale", "box_margin"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0 (metres), got {getattr(self, name)}")
+        if not self.frame_growth >= 1:
+            raise ValueError(
+                f"frame_growth must be >= 1 (a frame at least as large as the box), "
+                f"got {self.frame_growth}"
+            )
+        if self.refine_steps < 0:
+            raise ValueError(f"refine_steps must be >= 0, got {self.refine_steps}")

@@ -298,41 +298,40 @@ class Mapper:
                 )
                 log.debug("frame %d: new object %d (class %d)", frame.index, i, obj.class_id)
             obj.bounds.add(world[mask])
-            self._update_frame(obj, cfg.object_scale)
+            self._update_frame(obj)
             obj.last_seen = k
             self.store.add_keyframe(i, k, cfg.object_keyframe_every)
         bg_mask = (frame.instance == 0) & valid
         if bg_mask.any():
             self.background.bounds.add(world[bg_mask][:: max(1, int(bg_mask.sum()) // 20000)])
-            self._update_frame(self.background, cfg.background_scale)
+            self._update_frame(self.background)
             self.background.last_seen = k
         self.store.add_keyframe(BACKGROUND_ID, k, cfg.background_keyframe_every)
         self.store.release()
 
-    def _update_frame(self, obj: MapObject, anchored_scale: float) -> None:
-        """Set the field's coordinate frame (``VMapConfig.normalisation``): once, at the first
-        box ("anchored"); from the box whenever the box leaves the frame ("grow"); or from the
-        current box after every refit ("box")."""
+    def _update_frame(self, obj: MapObject) -> None:
+        """Set the field's coordinate frame (``VMapConfig.normalisation``, and
+        ``background_normalisation`` for the background): once, at the first box ("anchored");
+        from the box whenever the box leaves the frame ("grow"); or from the current box after
+        every refit ("box")."""
         if obj.bounds.box is None:
             return
-        box = obj.bounds.box
-        policy = (
-            self.cfg.background_normalisation
-            if obj.instance == BACKGROUND_ID
-            else self.cfg.normalisation
-        )
+        box, cfg = obj.bounds.box, self.cfg
+        background = obj.instance == BACKGROUND_ID
+        policy = cfg.background_normalisation if background else cfg.normalisation
         if policy == "box":
             obj.centre = box.centre.copy()
-            obj.scale = float(box.half.max()) * self.cfg.box_margin
+            obj.scale = float(box.half.max()) * cfg.box_margin
         elif policy == "grow":
             inside = obj.centre is not None and bool(
                 (np.abs(box.corners() - obj.centre) <= obj.scale).all()
             )
             if not inside:  # (re)fit: room for the box to grow before the field has to move
                 obj.centre = box.centre.copy()
-                obj.scale = float(box.half.max()) * self.cfg.box_margin * self.cfg.frame_growth
+                obj.scale = float(box.half.max()) * cfg.box_margin * cfg.frame_growth
         elif obj.centre is None:
-            obj.centre, obj.scale = box.centre.copy(), float(anchored_scale)
+            scale = cfg.background_scale if background else cfg.object_scale
+            obj.centre, obj.scale = box.centre.copy(), float(scale)
 
     def _apply_freeze_policy(self, k: int) -> None:
         """Freeze objects unseen for ``freeze_after`` frames; unfreeze them when seen again."""
@@ -389,9 +388,7 @@ class Mapper:
     def _windows(self, owners: list[int], every_keyframe: bool) -> list[list[int]]:
         """Each owner's frames to draw rays from: its latest keyframes and the live frame, or
         (``every_keyframe``, for the final refinement) all its keyframes and the live frame."""
-        if not every_keyframe:
-            return [self.store.window(owner, self.cfg.window) for owner in owners]
-        size = self.cfg.keyframe_buffer + 1
+        size = self.cfg.keyframe_buffer + 1 if every_keyframe else self.cfg.window
         return [self.store.window(owner, size) for owner in owners]
 
     def _sample(
@@ -548,7 +545,7 @@ class Mapper:
                 d.get("scale"),
             )
             if o.centre is None:  # an old checkpoint: its frames were the boxes'
-                self._update_frame(o, 0.0)
+                self._update_frame(o)
             return o
 
         self.objects_bank.load_state_dict(state["objects_bank"])
