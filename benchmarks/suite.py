@@ -9,6 +9,8 @@
 4. Memory: parameters + optimiser state per model; peak resident memory of the step at the
    largest K (each implementation in a fresh process); the cost of adding a model (``bank_step``).
 5. Plots (PNG) of 1 and 2 in the style of the paper's figure.
+6. The cost of the per-slot NaN / inf check in ``ModelBank.step`` (``--fault-check-only`` runs just
+   this): the bank's step against the bare optimiser update on the same gradients, interleaved.
 
 Run: ``python benchmarks/suite.py`` (``--quick`` for a smoke run). Prints tables, writes
 ``benchmarks/results/suite.json`` and ``docs/images/perf/*.png``.
@@ -215,6 +217,57 @@ def plot(rows_k: list[dict], rows_h: list[dict], names, out_dir: Path) -> list[P
     return paths
 
 
+def fault_check_cost(ks: list[int], rounds: int = 30) -> list[dict]:
+    """Seconds of ``bank.step()`` (finite check + AdamW) vs ``bank.optimizer.step(ids)`` (AdamW
+    alone) on the same gradients of a 4-layer hidden-32 MLP (vMAP's object size), interleaved,
+    median over ``rounds``."""
+    import statistics
+
+    import batchfield as bf
+
+    rows = []
+    for K in ks:
+        bank = bf.ModelBank(lambda: bf.StackedMLP(3, 32, 4, 4), capacity=K, seed=0)
+        ids = bank.add(K)
+        x = torch.randn(K, RAYS * SAMPLES, 3)
+        times: dict[str, list[float]] = {
+            "forward + backward": [],
+            "bank.step (checked)": [],
+            "optimizer.step": [],
+        }
+        for _ in range(rounds):
+            bank.zero_grad()
+            t0 = time.perf_counter()
+            bank(x).square().mean().backward()
+            times["forward + backward"].append(time.perf_counter() - t0)
+            for name, fn in (
+                ("bank.step (checked)", bank.step),
+                ("optimizer.step", lambda: bank.optimizer.step(ids)),
+            ):
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+        med = {n: statistics.median(v) for n, v in times.items()}
+        rows.append(
+            {
+                "K": K,
+                **{f"{n} [ms]": 1000 * v for n, v in med.items()},
+                "ratio": med["bank.step (checked)"] / med["optimizer.step"],
+                "check_share_of_training_step": (
+                    med["bank.step (checked)"] - med["optimizer.step"]
+                )
+                / (med["forward + backward"] + med["optimizer.step"]),
+            }
+        )
+        print(
+            f"K={K:4d}  forward+backward {1000 * med['forward + backward']:.2f} ms   "
+            f"bank.step (checked) {1000 * med['bank.step (checked)']:.3f} ms   "
+            f"optimizer.step {1000 * med['optimizer.step']:.3f} ms   "
+            f"check / whole step {100 * rows[-1]['check_share_of_training_step']:.1f}%"
+        )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 10, 25, 50, 100, 150, 200, 400])
@@ -231,6 +284,11 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="re-measure only the peak memory and update it in an existing --out JSON",
     )
+    parser.add_argument(
+        "--fault-check-only",
+        action="store_true",
+        help="measure only the cost of the NaN / inf check in bank.step and store it in --out",
+    )
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "suite.json")
     parser.add_argument("--plots", type=Path, default=HERE.parent / "docs" / "images" / "perf")
@@ -243,6 +301,11 @@ def main(argv: list[str] | None = None) -> dict:
         result["peak_memory_mb"] = {"K": args.memory_k, **memory}
         args.out.write_text(json.dumps(result, indent=1))
         print(f"peak memory of the step at K = {args.memory_k} [MB, fresh process]: {memory}")
+        return result
+    if args.fault_check_only:
+        result = json.loads(args.out.read_text()) if args.out.exists() else {}
+        result["fault_check"] = fault_check_cost([10, 200] if not args.quick else [2])
+        args.out.write_text(json.dumps(result, indent=1))
         return result
     cuda = str(args.device).startswith("cuda")
     if not cuda:
@@ -371,6 +434,7 @@ def main(argv: list[str] | None = None) -> dict:
         "peak_memory_mb": {"K": memory_k, **memory},
         "bytes_per_model": per_model,
         "add_model": adds,
+        "fault_check": fault_check_cost([1, 3] if args.quick else [10, 200], 3 if args.quick else 30),
         "plots": [str(p) for p in plots],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -335,3 +335,133 @@ def test_clear_errors_at_the_public_boundary():
         bank.freeze(torch.tensor([0.0]))
     with pytest.raises(ValueError, match="2 values for 1 slots"):
         bank.add(1, lr=[0.1, 0.2])
+
+
+# ---------------------------------------------------------------------------- step semantics
+def _state_of(bank, i):
+    opt = bank.optimizer
+    return (
+        [bank.leaves[k][i].clone() for k in opt.names]
+        + [opt.exp_avg[k][i].clone() for k in opt.names]
+        + [opt.exp_avg_sq[k][i].clone() for k in opt.names]
+        + [opt.steps[:, i].clone()]
+    )
+
+
+def _same(a, b):
+    return all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_step_updates_only_slots_with_gradients(path):
+    factory = mlp_factory() if path == "stacked" else (lambda: PlainNet())
+    bank = ModelBank(factory, capacity=4, seed=0, weight_decay=0.1, backend=path)
+    bank.add(3)
+    x = torch.randn(2, 5, 3)
+    untouched = _state_of(bank, 2)
+    assert bank.step() == [] and bank.step([0, 1, 2]) == []  # nothing evaluated yet
+    bank(x, ids=[0, 1]).square().mean().backward()
+    # slot 2 is named but was not evaluated: no zero-gradient AdamW step (no weight decay, no count)
+    assert bank.step(ids=[1, 2]) == [1]
+    assert _same(untouched, _state_of(bank, 2))
+    bank.zero_grad()
+    bank(x, ids=[0, 1])  # a forward alone gives no gradient
+    assert bank.step() == []
+    out = bank(x[:1], ids=[2])
+    bank(x, ids=[0, 1]).square().mean().backward()  # this backward does not go through slot 2
+    assert bank.step() == [0, 1]
+    del out
+    assert _same(untouched, _state_of(bank, 2))
+
+
+@pytest.mark.parametrize("path", PATHS)
+@given(
+    k=st.integers(2, 5),
+    faults=st.lists(
+        st.tuples(st.integers(0, 5), st.integers(0, 4), st.sampled_from(["nan", "inf", "-inf"])),
+        max_size=4,
+    ),
+)
+def test_a_nonfinite_gradient_changes_neither_its_slot_nor_any_other(path, k, faults):
+    """Two banks see the same data; one gets NaN/inf losses in random slots at random steps. The
+    faulty slot keeps its weights and optimiser state bit for bit at each faulty step, and every
+    other slot ends bit-identical to the clean bank's."""
+    factory = mlp_factory() if path == "stacked" else (lambda: PlainNet())
+    banks = [
+        ModelBank(factory, capacity=k, seed=3, weight_decay=0.01, backend=path, dtype=torch.float64)
+        for _ in range(2)
+    ]
+    for b in banks:
+        b.add(k)
+    gen = torch.Generator().manual_seed(0)
+    ever_faulty = set()
+    for t in range(6):
+        x = torch.randn(k, 4, 3, generator=gen, dtype=torch.float64)
+        y = torch.randn(k, 4, 2, generator=gen, dtype=torch.float64)
+        bad = {slot % k: float(v) for step, slot, v in faults if step == t}
+        y_bad = y.clone()
+        for slot, v in bad.items():
+            y_bad[slot, 0, 0] = v
+        before = {i: _state_of(banks[1], i) for i in bad}
+        for b, target in zip(banks, (y, y_bad)):
+            ((b(x) - target) ** 2).mean(dim=(1, 2)).sum().backward()
+        assert banks[0].step() == list(range(k))
+        with (
+            pytest.warns(RuntimeWarning, match="non-finite")
+            if set(bad) - ever_faulty
+            else _no_warning()
+        ):
+            stepped = banks[1].step()
+        assert stepped == [i for i in range(k) if i not in bad]
+        assert banks[1].last_skipped == sorted(bad)
+        for i in bad:
+            assert _same(before[i], _state_of(banks[1], i))
+        ever_faulty |= set(bad)
+        for b in banks:
+            b.zero_grad()
+    for i in range(k):
+        if i not in ever_faulty:
+            assert _same(_state_of(banks[0], i), _state_of(banks[1], i))
+    counts = {}
+    for step, slot, _ in faults:
+        counts.setdefault(slot % k, set()).add(step)
+    assert banks[1].skipped == {i: len(s) for i, s in counts.items()}
+
+
+class _no_warning:
+    def __enter__(self):
+        import warnings
+
+        self._ctx = warnings.catch_warnings()
+        self._ctx.__enter__()
+        warnings.simplefilter("error", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        return self._ctx.__exit__(*exc)
+
+
+def test_nonfinite_raise_mode_changes_nothing_and_names_the_slots():
+    bank = ModelBank(mlp_factory(), capacity=3, seed=0, on_nonfinite="raise")
+    bank.add(3)
+    before = [_state_of(bank, i) for i in range(3)]
+    x = torch.randn(3, 4, 3)
+    x[1, 0, 0] = float("nan")
+    bank(x).square().mean().backward()
+    with pytest.raises(FloatingPointError, match=r"slots \[1\]"):
+        bank.step()
+    assert all(_same(b, _state_of(bank, i)) for i, b in enumerate(before))
+    with pytest.raises(ValueError, match="on_nonfinite"):
+        ModelBank(mlp_factory(), on_nonfinite="ignore")
+
+
+def test_skip_counts_are_forgotten_with_the_model():
+    bank = ModelBank(mlp_factory(), capacity=2, seed=0)
+    bank.add(2)
+    x = torch.randn(2, 4, 3)
+    x[0] = float("inf")
+    with pytest.warns(RuntimeWarning, match="slot 0"):
+        bank(x).square().mean().backward()
+        assert bank.step() == [1]
+    assert bank.skipped == {0: 1}
+    bank.remove([0])
+    assert bank.skipped == {}

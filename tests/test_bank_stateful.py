@@ -1,8 +1,12 @@
 """Stateful property test: any sequence of bank operations keeps every live slot equal to an
-independent nn.Module with its own torch.optim.AdamW (only the models that took part in a step
-are stepped in the reference)."""
+independent nn.Module with its own torch.optim.AdamW.
+
+Evaluations accumulate gradients until ``zero_grad``; ``step`` (all, or any subset of live slots,
+evaluated or not, frozen or not) must update exactly the models a torch optimiser would (those with
+a gradient), except frozen ones and those whose gradient is not finite, which stay bit for bit."""
 
 import tempfile
+import warnings
 from pathlib import Path
 
 import torch
@@ -29,6 +33,8 @@ class BankMachine(RuleBasedStateMachine):
         self.tmp = Path(tempfile.mkdtemp())
         self.ref: dict[int, tuple[torch.nn.Module, torch.optim.AdamW]] = {}
         self.frozen: set[int] = set()
+        self.has_grad: set[int] = set()  # models with a gradient since their last zero_grad
+        self.faulty: set[int] = set()  # ... and a non-finite one
         self.rng = torch.Generator().manual_seed(0)
 
     @initialize(capacity=st.integers(1, 3), seed=st.integers(0, 1000))
@@ -62,6 +68,8 @@ class BankMachine(RuleBasedStateMachine):
         for i in ids:
             del self.ref[i]
             self.frozen.discard(i)
+            self.has_grad.discard(i)
+            self.faulty.discard(i)
 
     @precondition(lambda self: self.ref)
     @rule(data=st.data(), freeze=st.booleans())
@@ -75,23 +83,68 @@ class BankMachine(RuleBasedStateMachine):
             self.frozen.difference_update(ids)
 
     @precondition(lambda self: self.ref)
-    @rule(data=st.data(), n_points=st.integers(1, 6))
-    def step(self, data, n_points):
+    @rule(data=st.data(), n_points=st.integers(1, 6), backward=st.booleans())
+    def evaluate(self, data, n_points, backward):
+        """Evaluate some slots (frozen ones included) and, usually, backpropagate a per-model loss;
+        gradients accumulate until zero_grad. Some models get a NaN or inf target."""
         ids = data.draw(st.lists(st.sampled_from(self.live()), min_size=1, unique=True))
         x = torch.randn(len(ids), n_points, IN, generator=self.rng, dtype=torch.float64)
         target = torch.randn(len(ids), n_points, OUT, generator=self.rng, dtype=torch.float64)
+        poison = data.draw(st.lists(st.sampled_from(range(len(ids))), unique=True, max_size=2))
+        for j in poison:
+            target[j, 0, 0] = data.draw(st.sampled_from([float("nan"), float("inf")]))
         out = self.bank(x, ids=ids)
+        if not backward:  # a forward alone gives no gradient
+            return
         ((out - target) ** 2).mean(dim=(1, 2)).sum().backward()
-        stepped = self.bank.step()
-        self.bank.zero_grad()
-        assert stepped == sorted(i for i in ids if i not in self.frozen)
         for j, i in enumerate(ids):
-            if i in self.frozen:
-                continue
-            module, opt = self.ref[i]
-            opt.zero_grad()
+            module, _ = self.ref[i]
             ((module(x[j]) - target[j]) ** 2).mean().backward()
-            opt.step()
+            self.has_grad.add(i)
+            if j in poison:
+                self.faulty.add(i)
+
+    @precondition(lambda self: self.ref)
+    @rule(data=st.data())
+    def step(self, data):
+        """step() or step(ids) with any live slots: evaluated or not, frozen or not."""
+        ids = data.draw(
+            st.none() | st.lists(st.sampled_from(self.live()), unique=True), label="ids"
+        )
+        named = self.live() if ids is None else ids
+        before = {i: self._snapshot(i) for i in self.faulty}
+        with warnings.catch_warnings(record=True):
+            warnings.simplefilter("always")
+            stepped = self.bank.step(ids)
+        expected = sorted(
+            i for i in named if i in self.has_grad and i not in self.frozen | self.faulty
+        )
+        assert stepped == expected
+        assert self.bank.last_skipped == sorted(
+            i for i in named if i in self.faulty and i not in self.frozen
+        )
+        for i in expected:  # a torch optimiser steps exactly the models with gradients
+            self.ref[i][1].step()
+        for i, snap in before.items():  # a faulty slot is never changed, bit for bit
+            now = self._snapshot(i)
+            assert all(torch.equal(a, b) for a, b in zip(snap, now))
+
+    def _snapshot(self, i):
+        opt = self.bank.optimizer
+        return (
+            [self.bank.leaves[k][i].clone() for k in opt.names]
+            + [opt.exp_avg[k][i].clone() for k in opt.names]
+            + [opt.exp_avg_sq[k][i].clone() for k in opt.names]
+            + [opt.steps[:, i].clone()]
+        )
+
+    @rule()
+    def zero_grad(self):
+        self.bank.zero_grad()
+        for _, opt in self.ref.values():
+            opt.zero_grad()
+        self.has_grad.clear()
+        self.faulty.clear()
 
     @precondition(lambda self: self.ref)
     @rule(data=st.data(), lr=LRS, wd=WDS)
@@ -109,7 +162,10 @@ class BankMachine(RuleBasedStateMachine):
     @rule()
     def save_and_load(self):
         path = save_bank(self.bank, self.tmp / "bank.pt")
+        skipped = dict(self.bank.skipped)
         self.bank = load_bank(path, factory, backend=self.path)
+        assert self.bank.skipped == skipped
+        self.zero_grad()  # a loaded bank starts without gradients, like a freshly built module
 
     @precondition(lambda self: self.ref)
     @rule(data=st.data())

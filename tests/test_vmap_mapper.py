@@ -622,3 +622,34 @@ def test_docs_list_every_config_field():
     text = (Path(__file__).resolve().parents[1] / "docs" / "vmap_system.md").read_text()
     for f in dataclasses.fields(VMapConfig):
         assert f"| `--{f.name.replace('_', '-')}` | `{f.default}` |" in text, f.name
+
+
+def test_an_object_with_a_nan_field_is_skipped_and_reported(tiny):
+    """A field that turns NaN is not updated (and does not poison the others); the frame log and
+    skipped_objects() say which object and how often."""
+    reader = ReplicaReader(tiny)
+    mapper = Mapper(VMapConfig(iters_per_frame=2))
+    mapper.add_frame(reader[0])
+    pixels = lambda o: int((reader[1].instance == o.instance).sum())  # noqa: E731
+    victim = max(mapper.objects.values(), key=pixels)  # (trained in frame 1)
+    others = [o for o in mapper.objects.values() if o is not victim]
+    bank = mapper.objects_bank
+    forward = bank.forward
+
+    def poisoned(*inputs, ids=None, **kwargs):  # the victim's outputs (and so its loss) are NaN
+        out = forward(*inputs, ids=ids, **kwargs)
+        rows = bank.live_ids if ids is None else list(ids)
+        scale = torch.ones(len(rows))
+        if victim.slot in rows:
+            scale[rows.index(victim.slot)] = float("nan")
+        return tuple(o * scale.view(-1, *[1] * (o.dim() - 1)) for o in out)
+
+    bank.forward = poisoned
+    frozen = {k: v[victim.slot].clone() for k, v in bank.leaves.items()}
+    with pytest.warns(RuntimeWarning, match=f"slot {victim.slot}"):
+        row = mapper.add_frame(reader[1])
+    assert row["skipped"] == 2
+    assert mapper.skipped_objects() == {victim.instance: 2}
+    for k, v in bank.leaves.items():
+        assert torch.equal(v[victim.slot], frozen[k])
+        assert torch.isfinite(v[[o.slot for o in others]]).all()

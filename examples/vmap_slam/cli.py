@@ -574,6 +574,8 @@ def run(args: Run) -> dict:
     }
     if refinement is not None:
         summary["refinement"] = refinement
+    # fields whose steps were skipped for a NaN / inf gradient (weights kept): {object id: steps}
+    summary["skipped_objects"] = {str(i): n for i, n in mapper.skipped_objects().items()}
     if (out / "association.json").exists() and report is not None:
         summary["association"] = json.loads((out / "association.json").read_text())
     if synthetic:

@@ -153,6 +153,7 @@ FRAME_LOG_COLUMNS = (
     "optimiser_s",
     "total_s",
     "loss",
+    "skipped",
 )
 
 
@@ -165,8 +166,9 @@ class Mapper:
 
     Each :meth:`add_frame` appends one row to :attr:`frame_log` (:data:`FRAME_LOG_COLUMNS`):
     objects, seconds per phase (association, bounds + keyframes, sampling, training — split into
-    forward, backward and optimiser), and the last step's loss. On CUDA each phase boundary
-    synchronises the device.
+    forward, backward and optimiser), the last step's loss, and how many object (or background)
+    steps were skipped because that field's gradient was not finite (its weights are kept as they
+    were; :meth:`skipped_objects` says which). On CUDA each phase boundary synchronises the device.
     """
 
     def __init__(
@@ -246,7 +248,7 @@ class Mapper:
         self._update_objects(frame, k, world, valid)
         self._apply_freeze_policy(k)
         t0 = timer.tick("bounds_s", t0)
-        loss = None
+        loss, skips_before = None, self._skips
         for _ in range(self.cfg.iters_per_frame):
             loss = self.train_step(timer)
         timer.tick("train_s", t0)
@@ -262,9 +264,23 @@ class Mapper:
             "optimiser_s": timer.get("optimiser_s"),
             "total_s": time.perf_counter() - timer.start,
             "loss": float(loss) if loss is not None else float("nan"),
+            "skipped": self._skips - skips_before,
         }
         self.frame_log.append(row)
         return row
+
+    @property
+    def _skips(self) -> int:
+        return sum(self.objects_bank.skipped.values()) + sum(self.background_bank.skipped.values())
+
+    def skipped_objects(self) -> dict[int, int]:
+        """``{object id: steps skipped}`` for every field (the background is id 0) that had at
+        least one training step skipped for a NaN or infinite gradient."""
+        by_slot = {o.slot: o.instance for o in self.objects.values()}
+        out = {by_slot[i]: n for i, n in self.objects_bank.skipped.items() if i in by_slot}
+        if self.background_bank.skipped:
+            out[BACKGROUND_ID] = sum(self.background_bank.skipped.values())
+        return dict(sorted(out.items()))
 
     def _observe(
         self, frame: Frame, timer: PhaseTimer

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Literal
 
@@ -54,6 +55,11 @@ class ModelBank:
         device, dtype: where and in which floating dtype the stacked parameters live.
         seed: seed of the bank's random stream used for initialisation (``None``: drawn from
             the global generator).
+        on_nonfinite: what :meth:`step` does with a slot whose gradient holds a NaN or an
+            infinity: ``"skip"`` (default) leaves that slot's weights and optimiser state exactly
+            as they were, updates the others, counts the skip in :attr:`skipped` and warns once per
+            model; ``"raise"`` raises :class:`FloatingPointError` naming the slots, before any
+            slot is updated.
 
     Shapes:
         ``bank(*inputs, ids=ids)``: every input is ``[len(ids), *]`` (slot dimension first, in the
@@ -71,6 +77,8 @@ class ModelBank:
         >>> loss.backward()
         >>> bank.step()  # AdamW on the slots that were evaluated; returns them
         [0, 1, 2]
+        >>> bank.last_skipped  # none had a NaN / inf gradient
+        []
         >>> bank.zero_grad()
         >>> bank.remove([1])
         >>> bank(x[[0, 2]], ids=[0, 2]).shape
@@ -94,6 +102,7 @@ class ModelBank:
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
+        on_nonfinite: Literal["skip", "raise"] = "skip",
     ) -> None:
         if isinstance(factory, nn.Module) or not callable(factory):
             raise ValueError(
@@ -105,6 +114,9 @@ class ModelBank:
             raise ValueError(f"dtype must be a floating dtype, got {dtype}")
         if optimizer not in ("adamw", "adam"):
             raise ValueError(f"optimizer must be 'adamw' or 'adam', got {optimizer!r}")
+        if on_nonfinite not in ("skip", "raise"):
+            raise ValueError(f"on_nonfinite must be 'skip' or 'raise', got {on_nonfinite!r}")
+        self.on_nonfinite = on_nonfinite
         self.factory = factory
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
@@ -152,6 +164,10 @@ class ModelBank:
             decoupled_weight_decay=optimizer == "adamw",
         )
         self._touched: set[int] = set()
+        #: live slot -> how many of its steps were skipped for a non-finite gradient.
+        self.skipped: dict[int, int] = {}
+        #: the slots the last :meth:`step` skipped for a non-finite gradient.
+        self.last_skipped: list[int] = []
 
     # ------------------------------------------------------------------ structure
     def _index_parameters(self) -> None:
@@ -304,6 +320,7 @@ class ModelBank:
         weights = self._weights_for_new(n, init)
         ids = self.slots.allocate(n)
         self._write_slots(ids, weights)
+        self._forget(ids)
         self.optimizer.reset(ids)
         self.optimizer.set_hparams(ids, lr=lrs, weight_decay=wds)
         return ids
@@ -368,7 +385,13 @@ class ModelBank:
         """Remove models; their slots are freed (and reused by later adds). Others are untouched."""
         ids = self.slots.check_live(ids)
         self.slots.release(ids)
+        self._forget(ids)
+
+    def _forget(self, ids: list[int]) -> None:
+        """A slot whose model was replaced or removed has no gradient and no fault history."""
         self._touched.difference_update(ids)
+        for i in ids:
+            self.skipped.pop(i, None)
 
     def freeze(self, ids: SlotIds) -> None:
         """Freeze models: they are still evaluated but :meth:`step` never updates them."""
@@ -430,8 +453,9 @@ class ModelBank:
         """Evaluate the selected live models; every input is ``[len(ids), *]``.
 
         Keyword arguments other than ``ids`` are passed to the model's forward unchanged (not
-        batched). When gradients are enabled, the selected slots are recorded as taking part in
-        the next :meth:`step`.
+        batched). When gradients are enabled and a backward pass later reaches this call's
+        parameters, the selected slots have a gradient and take part in the next :meth:`step`
+        (a forward alone, or a backward that does not go through this call, does not count).
         """
         ids = self._resolve(ids)
         if not ids:
@@ -452,7 +476,7 @@ class ModelBank:
                 raise ValueError(f"input {j} has dtype {x.dtype} but the bank holds {self.dtype}")
         params = self._select(ids)
         if torch.is_grad_enabled():
-            self._touched.update(ids)
+            self._record_gradients(params, ids)
         if self.backend == "stacked":
             with self._swapped(params):
                 return self._template(*inputs, **kwargs)
@@ -461,6 +485,18 @@ class ModelBank:
             return torch.func.functional_call(self._template, p, xs, kwargs)
 
         return torch.vmap(one)(params, *inputs)
+
+    def _record_gradients(self, params: Mapping[str, Tensor], ids: list[int]) -> None:
+        """Mark ``ids`` as having a gradient when a backward pass reaches these parameters (as a
+        plain module has ``.grad`` only after a backward through it, not after a forward)."""
+        touched = self._touched
+
+        def reached(grad: Tensor) -> None:
+            touched.update(ids)
+
+        for p in params.values():
+            if p.requires_grad:
+                p.register_hook(reached)
 
     @contextlib.contextmanager
     def _swapped(self, params: Mapping[str, Tensor]) -> Iterator[None]:
@@ -481,19 +517,53 @@ class ModelBank:
 
     # ------------------------------------------------------------------ training
     def step(self, ids: SlotIds | None = None) -> list[int]:
-        """One optimiser step; returns the slots that were updated.
+        """One optimiser step; returns exactly the slots it updated, in ascending order.
 
-        By default the slots evaluated (with gradients enabled) since the last :meth:`zero_grad`
-        take part, like ``torch.optim`` stepping the parameters that have gradients. Frozen slots
-        never take part. ``ids`` restricts the step to the given live slots.
+        A slot is updated only if it has a gradient: it was evaluated with gradients enabled since
+        the last :meth:`zero_grad` (and a backward pass produced ``.grad``), as ``torch.optim``
+        updates only parameters whose ``.grad`` is set. Frozen slots are never updated. ``ids``
+        (live slots) restricts the step to those of them that have a gradient; naming a slot that
+        was not evaluated leaves it untouched.
+
+        A slot whose gradient holds a NaN or an infinity is not updated either: its weights,
+        moments and step counts stay bit for bit as they were (``on_nonfinite="skip"``; it is
+        listed in :attr:`last_skipped`, counted in :attr:`skipped`, and the first skip of each model
+        warns), or the whole step raises :class:`FloatingPointError` before anything changes
+        (``on_nonfinite="raise"``). The check is one reduction per parameter on the device and one
+        read of the per-slot flags.
+
+        Raises:
+            ValueError: if ``ids`` names a slot that is not live.
+            FloatingPointError: ``on_nonfinite="raise"`` and some slot's gradient is not finite.
         """
-        if ids is None:
-            chosen = sorted(self._touched)
-        else:
-            chosen = self.slots.check_live(ids)
-        chosen = sorted(i for i in chosen if not self.slots.is_frozen(i))
-        self.optimizer.step(chosen)
-        return chosen
+        chosen = set(self._touched)
+        if ids is not None:
+            chosen &= set(self.slots.check_live(ids))
+        candidates = sorted(
+            i for i in chosen if self.slots.is_live(i) and not self.slots.is_frozen(i)
+        )
+        self.last_skipped = []
+        if not candidates:
+            return []
+        bad = self.optimizer.nonfinite(candidates)
+        if bad:
+            if self.on_nonfinite == "raise":
+                raise FloatingPointError(
+                    f"non-finite (NaN or inf) gradient in slots {bad}; no slot was updated"
+                )
+            for i in bad:
+                if i not in self.skipped:
+                    warnings.warn(
+                        f"slot {i}: non-finite (NaN or inf) gradient, its update was skipped "
+                        "(weights and optimiser state kept); later skips of this model are only "
+                        "counted in ModelBank.skipped",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                self.skipped[i] = self.skipped.get(i, 0) + 1
+            self.last_skipped = bad
+            candidates = [i for i in candidates if i not in set(bad)]
+        return self.optimizer.step(candidates)
 
     def zero_grad(self) -> None:
         """Drop all gradients (``set_to_none`` semantics) and forget which slots were evaluated."""
@@ -524,6 +594,9 @@ class ModelBank:
             module: a model of the bank's architecture, or ``TensorDict.from_module(model)``.
             reset_optimizer: forget slot ``i``'s moments and step counts (default), as a fresh
                 optimiser for the imported model would start.
+
+        Slot ``i``'s gradient is dropped: it takes no part in a :meth:`step` until it is evaluated
+        again.
         """
         (i,) = self.slots.check_live([i], name="i")
         if isinstance(module, TensorDict):
@@ -536,6 +609,7 @@ class ModelBank:
         else:
             weights = self._stack_modules([module], "module")
         self._write_slots([i], weights)
+        self._forget([i])
         if reset_optimizer:
             self.optimizer.reset([i])
 
@@ -575,6 +649,7 @@ class ModelBank:
             "optimizer": self.optimizer.state_dict(),
             "slots": self.slots.state_dict(),
             "rng": self._generator.get_state(),
+            "skipped": dict(self.skipped),
         }
 
     def load_state_dict(self, state: Mapping) -> None:
@@ -623,6 +698,9 @@ class ModelBank:
         self._params = new_params
         self.optimizer = optimizer
         self._touched.clear()
+        skipped = state.get("skipped", {})  # (absent in files written before it was kept)
+        self.skipped = {int(i): int(n) for i, n in skipped.items() if slots.is_live(int(i))}
+        self.last_skipped = []
 
     def __repr__(self) -> str:
         return (

@@ -206,19 +206,42 @@ class BatchedAdamW:
         return self._bc[steps]
 
     @torch.no_grad()
-    def step(self, ids: SlotIds) -> None:
-        """Update the slots ``ids`` from the gradients in ``param.grad``.
+    def nonfinite(self, ids: SlotIds) -> list[int]:
+        """The slots among ``ids`` whose gradient holds a NaN or an infinity (in any parameter).
+
+        One sum per slot and parameter tensor (accumulated in float64, so finite gradients never
+        overflow it) on the device, and a single read of the ``[len(ids)]`` flags on the host.
+        """
+        ids = self._ids(ids)
+        grads = [p.grad for p in self.params.values() if p.grad is not None]
+        if not ids or not grads:
+            return []
+        window = contiguous_window(ids)
+        index = None if window is not None else torch.tensor(ids, device=grads[0].device)
+        # a NaN or inf anywhere makes the slot's sum non-finite: one pass over each gradient
+        total = torch.zeros(len(ids), dtype=torch.float64, device=grads[0].device)
+        for g in grads:
+            rows = g[window] if window is not None else g.index_select(0, index)
+            total += rows.reshape(len(ids), -1).sum(dim=1, dtype=torch.float64)
+        return [i for i, good in zip(ids, torch.isfinite(total).tolist()) if not good]
+
+    @torch.no_grad()
+    def step(self, ids: SlotIds) -> list[int]:
+        """Update the slots ``ids`` from the gradients in ``param.grad``; returns the slots
+        updated (``ids``, or ``[]`` when no parameter has a gradient).
 
         Parameter tensors whose ``.grad`` is ``None`` are skipped (their step counts do not
         advance), exactly as ``torch.optim`` skips parameters without gradients. Every slot not in
-        ``ids`` keeps its parameters, moments and step counts unchanged.
+        ``ids`` keeps its parameters, moments and step counts unchanged. Which slots *should* be
+        updated (those with a gradient, finite) is the caller's choice: :meth:`ModelBank.step
+        <batchfield.ModelBank.step>` makes it.
         """
         ids = self._ids(ids)
         if not ids:
-            return
+            return []
         rows = [r for r, p in enumerate(self.params.values()) if p.grad is not None]
         if not rows:
-            return
+            return []
         names = [self.names[r] for r in rows]
         for name in names:
             p = self.params[name]
@@ -251,6 +274,7 @@ class BatchedAdamW:
             self._update(
                 [names[j] for j in members], steps[members[0]], lr, wd, window, dev_index, device
             )
+        return ids
 
     def _update(
         self,
