@@ -242,7 +242,7 @@ def fault_check_cost(ks: list[int], rounds: int = 30) -> list[dict]:
             times["forward + backward"].append(time.perf_counter() - t0)
             for name, fn in (
                 ("bank.step (checked)", bank.step),
-                ("optimizer.step", lambda: bank.optimizer.step(ids)),
+                ("optimizer.step", lambda b=bank, i=ids: b.optimizer.step(i)),
             ):
                 t0 = time.perf_counter()
                 fn()
@@ -253,9 +253,7 @@ def fault_check_cost(ks: list[int], rounds: int = 30) -> list[dict]:
                 "K": K,
                 **{f"{n} [ms]": 1000 * v for n, v in med.items()},
                 "ratio": med["bank.step (checked)"] / med["optimizer.step"],
-                "check_share_of_training_step": (
-                    med["bank.step (checked)"] - med["optimizer.step"]
-                )
+                "check_share_of_training_step": (med["bank.step (checked)"] - med["optimizer.step"])
                 / (med["forward + backward"] + med["optimizer.step"]),
             }
         )
@@ -434,7 +432,9 @@ def main(argv: list[str] | None = None) -> dict:
         "peak_memory_mb": {"K": memory_k, **memory},
         "bytes_per_model": per_model,
         "add_model": adds,
-        "fault_check": fault_check_cost([1, 3] if args.quick else [10, 200], 3 if args.quick else 30),
+        "fault_check": fault_check_cost(
+            [1, 3] if args.quick else [10, 200], 3 if args.quick else 30
+        ),
         "plots": [str(p) for p in plots],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
