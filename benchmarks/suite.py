@@ -235,15 +235,16 @@ def fault_check_cost(ks: list[int], rounds: int = 30) -> list[dict]:
             "bank.step (checked)": [],
             "optimizer.step": [],
         }
-        for _ in range(rounds):
+        for r in range(rounds):
             bank.zero_grad()
             t0 = time.perf_counter()
             bank(x).square().mean().backward()
             times["forward + backward"].append(time.perf_counter() - t0)
-            for name, fn in (
+            pair = [
                 ("bank.step (checked)", bank.step),
                 ("optimizer.step", lambda b=bank, i=ids: b.optimizer.step(i)),
-            ):
+            ]
+            for name, fn in pair if r % 2 else pair[::-1]:  # alternate who runs first
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)

@@ -465,3 +465,16 @@ def test_skip_counts_are_forgotten_with_the_model():
     assert bank.skipped == {0: 1}
     bank.remove([0])
     assert bank.skipped == {}
+
+
+def test_huge_finite_gradients_are_not_faults():
+    """A per-slot sum can overflow float32 for finite gradients: such a slot is still stepped."""
+    bank = ModelBank(mlp_factory(), capacity=2, seed=0)
+    bank.add(2)
+    bank(torch.randn(2, 4, 3)).square().mean().backward()
+    for p in bank.leaves.values():
+        p.grad[0] = 3e38
+    bank.leaves[bank.optimizer.names[0]].grad[1, 0] = float("nan")
+    with pytest.warns(RuntimeWarning, match="slot 1"):
+        assert bank.step() == [0]
+    assert bank.last_skipped == [1]

@@ -209,8 +209,9 @@ class BatchedAdamW:
     def nonfinite(self, ids: SlotIds) -> list[int]:
         """The slots among ``ids`` whose gradient holds a NaN or an infinity (in any parameter).
 
-        One sum per slot and parameter tensor (accumulated in float64, so finite gradients never
-        overflow it) on the device, and a single read of the ``[len(ids)]`` flags on the host.
+        One sum per slot and parameter tensor on the device and a single read of the
+        ``[len(ids)]`` flags on the host; only slots whose sum is not finite (a NaN or inf, or
+        rarely an overflow of large finite values) are then checked element by element.
         """
         ids = self._ids(ids)
         grads = [p.grad for p in self.params.values() if p.grad is not None]
@@ -218,12 +219,18 @@ class BatchedAdamW:
             return []
         window = contiguous_window(ids)
         index = None if window is not None else torch.tensor(ids, device=grads[0].device)
-        # a NaN or inf anywhere makes the slot's sum non-finite: one pass over each gradient
-        total = torch.zeros(len(ids), dtype=torch.float64, device=grads[0].device)
-        for g in grads:
-            rows = g[window] if window is not None else g.index_select(0, index)
-            total += rows.reshape(len(ids), -1).sum(dim=1, dtype=torch.float64)
-        return [i for i, good in zip(ids, torch.isfinite(total).tolist()) if not good]
+        rows = [g[window] if window is not None else g.index_select(0, index) for g in grads]
+        # a NaN or inf anywhere makes the slot's sum non-finite: one pass over each gradient ...
+        total = torch.stack([r.reshape(len(ids), -1).sum(dim=1) for r in rows]).sum(dim=0)
+        suspects = [j for j, good in enumerate(torch.isfinite(total).tolist()) if not good]
+        if not suspects:
+            return []
+        # ... and (rarely) a sum of large finite values overflows: check those slots exactly
+        pick = torch.tensor(suspects, device=grads[0].device)
+        exact = torch.stack(
+            [torch.isfinite(r.index_select(0, pick)).reshape(len(pick), -1).all(1) for r in rows]
+        ).all(dim=0)
+        return [ids[j] for j, good in zip(suspects, exact.tolist()) if not good]
 
     @torch.no_grad()
     def step(self, ids: SlotIds) -> list[int]:
