@@ -4,6 +4,8 @@ import os
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from batchfield import ModelBank, StackedMLP, load_bank, load_state, save_bank, save_state
 from batchfield.io import save_state as _save_state
@@ -121,3 +123,85 @@ def test_bad_bank_state_leaves_bank_unchanged():
     assert (bank.params == before).all()
     with pytest.raises(ValueError, match="missing entries"):
         bank.load_state_dict({"version": 1})
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, torch.Tensor):
+        return (
+            isinstance(b, torch.Tensor)
+            and a.dtype == b.dtype
+            and a.shape == b.shape
+            and torch.equal(
+                a.view(torch.uint8) if a.dim() else a, b.view(torch.uint8) if b.dim() else b
+            )
+        )
+    if isinstance(a, dict):
+        return isinstance(b, dict) and list(a) == list(b) and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(map(_equal, a, b))
+    return type(a) is type(b) and (a == b or (a != a and b != b))
+
+
+def test_flipping_64_bytes_in_the_middle_is_named(tmp_path):
+    """The issue's repro: 64 bytes flipped in the middle of a save_bank file."""
+    bank = ModelBank(factory, seed=0)
+    bank.add(3)
+    train(bank, 3, 0)
+    path = save_bank(bank, tmp_path / "bank.pt")
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(b ^ 0xFF for b in data[mid : mid + 64])
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"bank\.pt is (truncated or )?corrupt"):
+        load_bank(path, factory)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    flips=st.lists(
+        st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)), min_size=1, max_size=4
+    ),
+    which=st.sampled_from(["bank", "mapper-like"]),
+)
+def test_corrupted_checkpoints_fail_loudly_or_load_unchanged(tmp_path_factory, flips, which):
+    """Random bytes at random offsets of real checkpoints: every load either raises the clear
+    ValueError naming the file or returns a state equal to the original (bit for bit)."""
+    folder = tmp_path_factory.mktemp("fuzz")
+    original_path = folder / "orig.pt"
+    if which == "bank":
+        bank = ModelBank(factory, seed=1)
+        bank.add(3)
+        train(bank, 2, 1)
+        save_bank(bank, original_path, extra={"note": "x", "ids": [1, 2]})
+    else:
+        g = torch.Generator().manual_seed(0)
+        save_state(
+            {
+                "frames": [
+                    {
+                        "rgb": torch.randint(0, 255, (4, 5, 3), generator=g, dtype=torch.uint8),
+                        "depth": torch.rand(4, 5, generator=g),
+                        "index": i,
+                    }
+                    for i in range(3)
+                ],
+                "steps": 12,
+                "lr": 1e-3,
+                "name": "run",
+                "flag": True,
+                "none": None,
+            },
+            original_path,
+        )
+    original = load_state(original_path)
+    data = bytearray(original_path.read_bytes())
+    for where, value in flips:
+        data[int(where * len(data))] ^= value
+    bad = folder / "bad.pt"
+    bad.write_bytes(bytes(data))
+    try:
+        loaded = load_state(bad)
+    except ValueError as err:
+        assert "bad.pt" in str(err)
+        return
+    assert _equal(original, loaded), "a corrupted checkpoint loaded as a different state"

@@ -1,13 +1,20 @@
-"""Checkpoints: atomic, tensors-only files that restore training bit-for-bit.
+"""Checkpoints: atomic, tensors-only, self-verifying files that restore training bit-for-bit.
 
 Files are written with :func:`torch.save` to a temporary file in the target folder, flushed to
 disk and renamed over the target (:func:`os.replace`), so a crash mid-write never leaves a
 half-written checkpoint under the real name. They are read with ``torch.load(weights_only=True)``:
 only tensors and plain Python containers/numbers/strings are accepted, no code is ever executed.
+
+Every file carries a SHA-256 of each tensor (its dtype, shape and bytes, hashed in place for
+contiguous CPU tensors) and one of everything else (keys, numbers, strings, nesting). Loading
+recomputes them and names the file and the first entry that differs, so a flipped byte on disk
+is an error, never a silently different state. (Files of format version 1, written before the
+checksums, are still read, unverified.)
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 import zipfile
@@ -23,7 +30,8 @@ from .bank import ModelBank
 __all__ = ["load_bank", "load_state", "save_bank", "save_state"]
 
 _FORMAT = "batchfield-checkpoint"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
+_READS = (1, 2)
 _PLAIN = (str, int, float, bool, type(None))
 
 
@@ -44,6 +52,66 @@ def _check_plain(obj: Any, where: str) -> None:
         f"{where} is a {type(obj).__name__}: checkpoints hold only tensors, numbers, strings, "
         "lists and dicts (so that loading never runs code)"
     )
+
+
+def _tensor_digest(t: torch.Tensor) -> str:
+    t = t.detach()
+    if t.layout != torch.strided:
+        raise ValueError(f"checkpoints hold dense tensors only, got layout {t.layout}")
+    flat = t.to("cpu").contiguous().reshape(-1)  # (no copy for contiguous CPU tensors)
+    h = hashlib.sha256(f"{t.dtype}{tuple(t.shape)}".encode())
+    h.update(memoryview(flat.view(torch.uint8).numpy()))
+    return h.hexdigest()
+
+
+def _checksums(state: Any) -> dict[str, Any]:
+    """``{"tensors": {entry: sha256}, "structure": sha256}`` of a tensors-only nested state; an
+    entry is the path of keys and indices, e.g. ``state/'bank'/'params'/'head.weight'``."""
+    tensors: dict[str, str] = {}
+    structure = hashlib.sha256()
+
+    def walk(obj: Any, where: str) -> None:
+        if isinstance(obj, torch.Tensor):
+            tensors[where] = _tensor_digest(obj)
+            structure.update(f"{where}=tensor;".encode())
+        elif isinstance(obj, Mapping):
+            structure.update(f"{where}=dict{len(obj)};".encode())
+            for k, v in obj.items():
+                walk(v, f"{where}/{k!r}")
+        elif isinstance(obj, (list, tuple)):
+            structure.update(f"{where}=seq{len(obj)};".encode())
+            for i, v in enumerate(obj):
+                walk(v, f"{where}/{i}")
+        else:
+            structure.update(f"{where}={type(obj).__name__}:{obj!r};".encode())
+
+    walk(state, "state")
+    return {"tensors": tensors, "structure": structure.hexdigest()}
+
+
+def _verify(path: Path, payload: Mapping[str, Any]) -> None:
+    saved = payload.get("checksums")
+    if (
+        not isinstance(saved, Mapping)
+        or not isinstance(saved.get("tensors"), Mapping)
+        or not isinstance(saved.get("structure"), str)
+    ):
+        raise ValueError(f"checkpoint {path} is corrupt: its checksums are missing or damaged")
+    state = payload.get("state")
+    now = _checksums(state)
+    for where, digest in now["tensors"].items():
+        if saved["tensors"].get(where) != digest:
+            raise ValueError(
+                f"checkpoint {path} is corrupt: entry {where} does not match its checksum"
+            )
+    missing = sorted(set(saved["tensors"]) - set(now["tensors"]))
+    if missing:
+        raise ValueError(f"checkpoint {path} is corrupt: entry {missing[0]} is missing")
+    if now["structure"] != saved["structure"]:
+        raise ValueError(
+            f"checkpoint {path} is corrupt: its keys, numbers or strings do not match their "
+            "checksum"
+        )
 
 
 def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
@@ -69,7 +137,13 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     _check_plain(state, "state")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "state": dict(state)}
+    state = dict(state)
+    payload = {
+        "format": _FORMAT,
+        "format_version": _FORMAT_VERSION,
+        "state": state,
+        "checksums": _checksums(state),
+    }
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -99,10 +173,13 @@ def load_state(
 ) -> dict[str, Any]:
     """Read a file written by :func:`save_state` without executing any code.
 
+    Every tensor and the rest of the state are checked against the checksums stored in the file.
+
     Raises:
         FileNotFoundError: if ``path`` does not exist.
-        ValueError: if the file is truncated, corrupt, not a batchfield checkpoint, or holds
-            anything but tensors and plain values; the message names the file.
+        ValueError: if the file is truncated, corrupt (a checksum differs: the entry is named),
+            not a batchfield checkpoint, or holds anything but tensors and plain values; the
+            message names the file.
     """
     path = Path(path)
     if not path.is_file():
@@ -111,17 +188,22 @@ def load_state(
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
         raise ValueError(f"checkpoint {path} is truncated or corrupt: {err}") from None
-    except Exception as err:  # unpickling errors of weights_only mode
+    except Exception as err:  # unpickling errors of weights_only mode, damaged pickles
         raise ValueError(
-            f"checkpoint {path} holds objects other than tensors and plain values: {err}"
+            f"checkpoint {path} is corrupt or holds objects other than tensors and plain "
+            f"values: {type(err).__name__}: {err}"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
         raise ValueError(f"{path} is not a batchfield checkpoint")
-    if payload.get("format_version") != _FORMAT_VERSION:
+    version = payload.get("format_version")
+    if type(version) is not int or version not in _READS:
         raise ValueError(
-            f"checkpoint {path} has format version {payload.get('format_version')}, "
-            f"this batchfield reads {_FORMAT_VERSION}"
+            f"checkpoint {path} has format version {version!r}, this batchfield reads {_READS}"
         )
+    if not isinstance(payload.get("state"), dict):
+        raise ValueError(f"checkpoint {path} is corrupt: it holds no state")
+    if version != 1 or "checksums" in payload:  # (version 1 files carry none)
+        _verify(path, payload)
     return payload["state"]
 
 
