@@ -207,9 +207,7 @@ def test_ground_truth_readers(tmp_path):
 
 
 def test_tsdf_fusion_reconstructs_the_observed_surfaces(tmp_path):
-    pytest.importorskip(
-        "open3d", reason="TSDF-Fusion is an optional baseline (pip install open3d-cpu)"
-    )
+    skip_without_open3d()
     from vmap_slam.baselines import tsdf_fusion
     from vmap_slam.data import ReplicaReader, generate
 
@@ -225,3 +223,36 @@ def test_tsdf_fusion_reconstructs_the_observed_surfaces(tmp_path):
         from vmap_slam.baselines import TSDFFusion
 
         TSDFFusion(voxel_size=0)
+
+
+def skip_without_open3d() -> None:
+    """Skip (with the reason) when Open3D cannot load for *any* reason: missing, or installed
+    without its system library (pytest.importorskip only skips a missing module)."""
+    from vmap_slam.baselines import open3d_unavailable
+
+    reason = open3d_unavailable()
+    if reason is not None:
+        pytest.skip(reason)
+
+
+def test_the_tsdf_test_skips_when_open3d_cannot_load(monkeypatch):
+    """The README's test command passes on a machine without libusb: an Open3D that raises
+    ImportError (or OSError) on import makes the TSDF tests skip with the reason."""
+    import builtins
+
+    from vmap_slam.baselines import TSDFFusion, open3d_unavailable
+
+    real_import = builtins.__import__
+
+    def broken(name, *args, **kwargs):
+        if name == "open3d" or name.startswith("open3d."):
+            raise ImportError("libusb-1.0.so.0: cannot open shared object file")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", broken)
+    monkeypatch.delitem(sys.modules, "open3d", raising=False)
+    assert "libusb-1.0.so.0" in open3d_unavailable()
+    with pytest.raises(pytest.skip.Exception, match="libusb"):
+        skip_without_open3d()
+    with pytest.raises(ImportError, match="pip install open3d-cpu"):
+        TSDFFusion()

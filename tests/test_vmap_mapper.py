@@ -520,12 +520,10 @@ def test_eval_subcommand_scores_the_run(tiny_run, tmp_path):
 
 def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
-    try:
-        import open3d  # noqa: F401
+    from vmap_slam.baselines import open3d_unavailable
 
-        methods = ["vmap", "imap", "tsdf"]
-    except ImportError:
-        methods = ["vmap", "imap"]  # TSDF-Fusion needs the optional Open3D
+    # TSDF-Fusion needs the optional Open3D (and its system library)
+    methods = ["vmap", "imap"] + ([] if open3d_unavailable() else ["tsdf"])
     result = main(
         [
             "compare",

@@ -19,14 +19,28 @@ from batchfield.mesh import Mesh
 from .data.frames import Frame
 
 
-def _open3d():
+def open3d_unavailable() -> str | None:
+    """Why Open3D cannot be used here (one line), or ``None`` when it loads.
+
+    Any failure counts, not only a missing package: a wheel whose system library is missing
+    (Open3D needs ``libusb-1.0`` on Linux) raises ``ImportError`` or ``OSError`` on import.
+    """
     try:
-        import open3d as o3d
-    except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError(
+        import open3d  # noqa: F401
+    except Exception as err:  # noqa: BLE001 - the reason is reported, whatever it is
+        return (
             "TSDF-Fusion needs Open3D: pip install open3d-cpu (or open3d); on Debian/Ubuntu "
-            f"it also needs the system library libusb-1.0-0 ({err})"
-        ) from err
+            f"it also needs the system library libusb-1.0-0 ({type(err).__name__}: {err})"
+        )
+    return None
+
+
+def _open3d():
+    reason = open3d_unavailable()
+    if reason is not None:
+        raise ImportError(reason)
+    import open3d as o3d
+
     return o3d
 
 
