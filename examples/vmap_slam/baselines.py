@@ -27,7 +27,7 @@ def open3d_unavailable() -> str | None:
     """
     try:
         import open3d  # noqa: F401
-    except Exception as err:  # noqa: BLE001 - the reason is reported, whatever it is
+    except Exception as err:  # (any failure: the reason is reported, whatever it is)
         return (
             "TSDF-Fusion needs Open3D: pip install open3d-cpu (or open3d); on Debian/Ubuntu "
             f"it also needs the system library libusb-1.0-0 ({type(err).__name__}: {err})"
