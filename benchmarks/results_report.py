@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
 from vmap_slam.bounds import Box3D  # noqa: E402
-from vmap_slam.cli import PAPER_REPLICA, load_run  # noqa: E402
+from vmap_slam.comparison import PAPER_REPLICA  # noqa: E402
+from vmap_slam.runner import load_run  # noqa: E402
 from vmap_slam.data import ReplicaReader  # noqa: E402
 from vmap_slam.evaluate import (  # noqa: E402
     _crop,

@@ -17,12 +17,13 @@ pytest.importorskip("tyro")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
-import vmap_slam.cli as cli
+import vmap_slam.runner as runner
 from vmap_slam.association import AssociationReport
 from vmap_slam.cli import main
 from vmap_slam.config import VMapConfig
 from vmap_slam.data import Realism, ReplicaReader, generate
 from vmap_slam.mapper import Mapper, Recompose
+from vmap_slam.recompose import load_edit
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +36,7 @@ def tiny_run(tiny, tmp_path_factory):
     """One CLI run on the tiny scene (20 frames, 8 steps each), shared by the output tests."""
     out = tmp_path_factory.mktemp("run")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
+        mp.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
         summary = main(
             [
                 "run",
@@ -166,8 +167,11 @@ def test_cli_run_writes_every_output(tiny_run):
         "optimiser_s",
         "total_s",
         "loss",
+        "skipped",
     ]
     assert len(rows) == 21
+    assert summary["skipped_objects"] == {}
+    assert not (out / ".vmap-partial").exists()  # the staged outputs were all moved into place
     boxes = json.loads((out / "boxes.json").read_text())
     assert len(boxes) == summary["objects"]
     for box in boxes.values():
@@ -218,7 +222,7 @@ def test_mesh_and_render_subcommands(tiny_run, tmp_path):
 
 def test_recomposition_removes_and_moves_objects(tiny_run):
     out, _ = tiny_run
-    mapper, run = cli.load_run(out, torch.device("cpu"))
+    mapper, run = runner.load_run(out, torch.device("cpu"))
     reader = ReplicaReader(run["root"])
     camera = reader.camera.scaled(2.0)
     frame = reader[6]
@@ -250,7 +254,7 @@ def test_recomposition_removes_and_moves_objects(tiny_run):
     path.write_text(
         json.dumps({str(target): {"rotation_deg": [0, 0, 90], "translation": [0.1, 0, 0]}})
     )
-    edit = cli.load_edit(path, mapper)
+    edit = load_edit(path, mapper)
     m = edit.move[target]
     c = mapper.objects[target].box.centre
     assert np.allclose(m[:3, :3] @ c + m[:3, 3], c + np.array([0.1, 0, 0]))
@@ -259,7 +263,7 @@ def test_recomposition_removes_and_moves_objects(tiny_run):
 
 def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
     root = generate("tiny", seed=0, out=tmp_path / "shuffled", realism=Realism(shuffle_ids=True))
-    monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: root)
+    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: root)
     summary = main(
         [
             "run",
@@ -342,7 +346,7 @@ def test_imap_mode_and_freezing(tiny):
         assert mapper.objects_bank.is_frozen(obj.slot) == (
             i in first and i not in visible and obj.last_seen < 1
         )
-    with pytest.raises(ValueError, match="mode must be"):
+    with pytest.raises(ValueError, match=r"--mode \(mode\) must be"):
         Mapper(VMapConfig(mode="nerf"))
 
 
@@ -388,7 +392,7 @@ def test_edge_cases_no_depth_no_objects_only_unknown(tiny):
 
 
 def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
-    monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
     common = [
         "run",
         "--data.preset",
@@ -409,21 +413,21 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
     assert full["refinement"]["steps"] == 2 and full["refinement"]["seconds"] > 0
     # an interrupted run: stop after 4 frames (its checkpoint is the 4-frame one), then resume
     part = tmp_path / "part"
-    original = cli.Mapper.add_frame
+    original = Mapper.add_frame
 
     def crash_after_four(self, frame):
         if self.frames_seen == 4:
             raise KeyboardInterrupt
         return original(self, frame)
 
-    monkeypatch.setattr(cli.Mapper, "add_frame", crash_after_four)
+    monkeypatch.setattr(Mapper, "add_frame", crash_after_four)
     with pytest.raises(KeyboardInterrupt):
         main([*common, "--out", str(part)])
-    monkeypatch.setattr(cli.Mapper, "add_frame", original)
+    monkeypatch.setattr(Mapper, "add_frame", original)
     resumed = main(["run", "--resume", str(part), "--no-progress"])
     assert resumed["steps"] == full["steps"] == 24 + 2  # 8 frames × 3, then the refinement
-    a = cli.bf.load_state(tmp_path / "full" / "checkpoint.pt")["mapper"]
-    b = cli.bf.load_state(part / "checkpoint.pt")["mapper"]
+    a = bf.load_state(tmp_path / "full" / "checkpoint.pt")["mapper"]
+    b = bf.load_state(part / "checkpoint.pt")["mapper"]
     pa, pb = a["objects_bank"]["params"], b["objects_bank"]["params"]
     assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
     qa, qb = a["background_bank"]["params"], b["background_bank"]["params"]
@@ -437,7 +441,7 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
 
 def test_rendered_view_matches_the_scene(tiny_run):
     out, _ = tiny_run
-    mapper, run = cli.load_run(out, torch.device("cpu"))
+    mapper, run = runner.load_run(out, torch.device("cpu"))
     frame = ReplicaReader(run["root"])[6]
     view = mapper.render_view(frame.pose, frame.camera)
     assert view["rgb"].shape == frame.rgb.shape and view["instance"].shape == frame.instance.shape
@@ -519,7 +523,7 @@ def test_eval_subcommand_scores_the_run(tiny_run, tmp_path):
 
 
 def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatch):
-    monkeypatch.setattr(cli, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
     from vmap_slam.baselines import open3d_unavailable
 
     # TSDF-Fusion needs the optional Open3D (and its system library)

@@ -19,7 +19,7 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "examples"))
 
-from vmap_slam.cli import _data_from, _palette, load_run, open_reader  # noqa: E402
+from vmap_slam.runner import data_from, load_run, open_reader, palette  # noqa: E402
 
 
 def main() -> None:
@@ -29,13 +29,13 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "docs/images/default_reconstruction.png")
     args = parser.parse_args()
     mapper, saved = load_run(args.run, torch.device("cpu"))
-    reader, _ = open_reader(_data_from(saved))
+    reader, _ = open_reader(data_from(saved))
     frame = reader[args.frame]
     view = mapper.render_view(frame.pose, frame.camera)
     depth = view["depth"]
     grey = (255 * (1 - np.clip(depth / max(float(depth.max()), 1e-6), 0, 1))).astype(np.uint8)
-    palette = _palette(max(mapper.objects, default=0))
-    ids = palette[np.clip(view["instance"], 0, len(palette) - 1)]
+    colours = palette(max(mapper.objects, default=0))
+    ids = colours[np.clip(view["instance"], 0, len(colours) - 1)]
     gap = np.full((frame.rgb.shape[0], 4, 3), 255, np.uint8)
     panel = np.concatenate(
         [frame.rgb, gap, view["rgb"], gap, np.stack([grey] * 3, -1), gap, ids], axis=1

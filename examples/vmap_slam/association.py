@@ -145,6 +145,15 @@ class AssociationReport:
         report.unassigned_pixels = counts.get("unassigned_pixels", 0)
         return report
 
+    def counts(self) -> dict:
+        """The raw counts, as :meth:`from_counts` reads them (plain values, for JSON and
+        checkpoints)."""
+        return {
+            "pairs": {f"{g},{m}": n for (g, m), n in self.pairs.items()},
+            "gt_pixels": self.gt_pixels,
+            "unassigned_pixels": self.unassigned_pixels,
+        }
+
     def summary(self) -> dict:
         per_map: dict[int, dict[int, int]] = {}
         for (g, m), n in self.pairs.items():

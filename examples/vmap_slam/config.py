@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 from typing import Literal
 
 
@@ -64,6 +65,13 @@ class VMapConfig:
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
+        """Reject values that make no sense, naming the setting and its ``vmap-slam`` flag."""
+
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(
+                f"--{name.replace('_', '-')} ({name}) {why}, got {getattr(self, name)!r}"
+            )
+
         for name, allowed in (
             ("mode", ("vmap", "imap")),
             ("association", ("gt", "predicted")),
@@ -73,19 +81,67 @@ class VMapConfig:
             ("background_normalisation", ("anchored", "grow", "box")),
         ):
             if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("object_rays", "background_rays", "window", "keyframe_buffer", "num_layers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.keyframe_buffer < 2:
-            raise ValueError(f"keyframe_buffer must be >= 2, got {self.keyframe_buffer}")
-        for name in ("object_scale", "background_scale", "box_margin"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0 (metres), got {getattr(self, name)}")
-        if not self.frame_growth >= 1:
-            raise ValueError(
-                f"frame_growth must be >= 1 (a frame at least as large as the box), "
-                f"got {self.frame_growth}"
+                raise bad(name, f"must be one of {allowed}")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or value is None or isinstance(value, str):
+                continue
+            if isinstance(value, float) and not math.isfinite(value):
+                raise bad(f.name, "must be a finite number")
+        at_least = {
+            "imap_hidden": 1,
+            "object_hidden": 1,
+            "background_hidden": 1,
+            "num_layers": 1,
+            "object_rays": 1,
+            "background_rays": 1,
+            "object_stratified": 0,
+            "background_stratified": 0,
+            "surface_samples": 0,
+            "min_box_pixels": 0,
+            "min_points": 1,
+            "object_keyframe_every": 1,
+            "background_keyframe_every": 1,
+            "keyframe_buffer": 2,
+            "window": 1,
+            "iters_per_frame": 0,  # (0: observe only, no training)
+            "refine_steps": 0,
+            "freeze_after": 0,
+        }
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if value is not None and value < low:
+                raise bad(name, f"must be >= {low}")
+        if self.object_stratified + self.surface_samples < 1:
+            raise bad("surface_samples", "plus --object-stratified must give at least one sample")
+        if self.background_stratified + self.surface_samples < 1:
+            raise bad(
+                "surface_samples", "plus --background-stratified must give at least one sample"
             )
-        if self.refine_steps < 0:
-            raise ValueError(f"refine_steps must be >= 0, got {self.refine_steps}")
+        for name in (
+            "occupancy_scale",
+            "object_scale",
+            "background_scale",
+            "box_margin",
+            "surface_eps",
+            "max_depth",
+            "voxel_size",
+            "min_extent",
+            "lr",
+            "mesh_voxel",
+        ):
+            if not getattr(self, name) > 0:
+                raise bad(name, "must be > 0")
+        for name in ("other_eps", "bbox_scale", "min_depth", "box_hysteresis", "weight_decay"):
+            if not getattr(self, name) >= 0:
+                raise bad(name, "must be >= 0")
+        if not 0 < self.association_threshold <= 1:
+            raise bad("association_threshold", "must be in (0, 1]")
+        if not self.min_depth < self.max_depth:
+            raise bad("min_depth", f"must be below --max-depth ({self.max_depth})")
+        if not self.frame_growth >= 1:
+            raise bad("frame_growth", "must be >= 1 (a frame at least as large as the box)")
+        if self.colour_weight < 0 or self.occupancy_weight < 0:
+            raise bad(
+                "colour_weight" if self.colour_weight < 0 else "occupancy_weight", "must be >= 0"
+            )

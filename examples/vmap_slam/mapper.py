@@ -140,10 +140,11 @@ class PhaseTimer:
         return self.seconds.get(phase, 0.0)
 
 
-#: the columns of :attr:`Mapper.frame_log` (and of a run's ``timings.csv``, with ``data_s``)
+#: the columns of :attr:`Mapper.frame_log` and of a run's ``timings.csv``
 FRAME_LOG_COLUMNS = (
     "frame",
     "objects",
+    "data_s",
     "association_s",
     "bounds_s",
     "sampling_s",
@@ -255,6 +256,7 @@ class Mapper:
         row = {
             "frame": frame.index,
             "objects": len(self.objects),
+            "data_s": 0.0,  # (waiting for the frame: filled in by whoever reads the frames)
             "association_s": timer.get("association_s"),
             "bounds_s": timer.get("bounds_s"),
             "sampling_s": timer.get("sampling_s"),

@@ -647,6 +647,22 @@ class Realism:
     spurious_rate: float = 0.0
     pose_noise: float = 0.0
 
+    def __post_init__(self) -> None:
+        for name in ("depth_dropout", "mask_noise", "miss_rate", "spurious_rate"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 <= value <= 1):
+                raise ValueError(
+                    f"--data.realism.{name.replace('_', '-')} is a probability in [0, 1], "
+                    f"got {value!r}"
+                )
+        for name in ("depth_noise", "pose_noise"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(
+                    f"--data.realism.{name.replace('_', '-')} must be a finite number >= 0, "
+                    f"got {value!r}"
+                )
+
     @property
     def active(self) -> bool:
         return self != Realism()

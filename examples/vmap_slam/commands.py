@@ -1,0 +1,150 @@
+"""``vmap-slam mesh``, ``render`` and ``eval``: what can be done with a finished run folder."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from .data import ReplicaReader
+from .evaluate import (
+    evaluate,
+    format_table,
+    format_view_table,
+    load_ground_truth,
+    load_reconstruction,
+    novel_view_metrics,
+)
+from .recompose import load_edit
+from .runner import (
+    data_from,
+    ground_truth_ids,
+    load_run,
+    open_reader,
+    palette,
+    parse_device,
+    replace_folder,
+    save_view,
+    write_meshes,
+)
+
+if TYPE_CHECKING:
+    from .cli import EvalArgs, MeshArgs, RenderArgs
+
+log = logging.getLogger("vmap_slam")
+
+
+def mesh(args: MeshArgs) -> dict:
+    """Write meshes of a run's map (optionally recomposed); returns ``{object id: vertices}``.
+
+    The default folder (``RUN/meshes``) is replaced only once every mesh is written."""
+    mapper, _ = load_run(args.run, parse_device(args.device))
+    if args.voxel is not None:
+        mapper.cfg = dataclasses.replace(mapper.cfg, mesh_voxel=args.voxel)
+    edit = load_edit(args.transforms, mapper)
+    if args.out is None:
+        out = Path(args.run) / "meshes"
+        meshes = replace_folder(out, lambda tmp: write_meshes(mapper, tmp, edit))
+    else:
+        out = Path(args.out)
+        meshes = write_meshes(mapper, out, edit)
+    log.info("wrote %d object meshes to %s", sum(not m.is_empty for m in meshes.values()), out)
+    return {i: len(m.vertices) for i, m in meshes.items()}
+
+
+def render(args: RenderArgs) -> list[Path]:
+    """Render a run's map at sequence poses or a given pose; returns the written PNGs."""
+    mapper, saved_run = load_run(args.run, parse_device(args.device))
+    edit = load_edit(args.transforms, mapper)
+    reader, _ = open_reader(data_from(saved_run))
+    camera = reader.camera.scaled(args.scale) if args.scale != 1.0 else reader.camera
+    out = Path(args.out) if args.out is not None else Path(args.run) / "renders_custom"
+    if args.pose is not None:
+        poses = [("pose", read_pose(args.pose))]
+    else:
+        n = saved_run["frames"]
+        picks = args.frames or np.linspace(0, n - 1, 3).round().astype(int).tolist()
+        for i in picks:
+            if not 0 <= i < len(reader):
+                raise ValueError(
+                    f"--frames: frame {i} is outside the sequence (0..{len(reader) - 1})"
+                )
+        poses = [(f"frame_{i:05d}", reader[i].pose) for i in picks]
+    colours = palette(max(mapper.objects, default=0))
+
+    def fill(folder: Path) -> list[Path]:
+        written = []
+        for name, pose in poses:
+            save_view(mapper.render_view(pose, camera, edit=edit), folder / name, colours)
+            written.append(out / f"{name}.png")
+        return written
+
+    written = replace_folder(out, fill) if args.out is None else fill(out)
+    log.info("wrote %d views to %s", len(written), out)
+    return written
+
+
+def read_pose(path: Path) -> np.ndarray:
+    """A 4×4 world-from-camera matrix from a text file (``ValueError`` naming the file)."""
+    from .data.frames import check_pose
+
+    try:
+        pose = np.loadtxt(path, dtype=np.float64)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"--pose {path}: expected 16 numbers (a 4x4 matrix): {err}") from None
+    if pose.size != 16:
+        raise ValueError(f"--pose {path}: expected 16 numbers (a 4x4 matrix), got {pose.size}")
+    pose = pose.reshape(4, 4)
+    check_pose(pose, f"--pose {path}")
+    return pose
+
+
+def _novel_views(run_folder: Path, gt_root: Path) -> dict:
+    mapper, _ = load_run(run_folder, torch.device("cpu"))
+    return novel_view_metrics(mapper.render_view, ReplicaReader(gt_root / "novel"))
+
+
+def evaluate_command(args: EvalArgs) -> dict:
+    """Evaluate meshes against ground truth; writes ``eval.json`` and ``eval.md``."""
+    folder = Path(args.meshes)
+    if not folder.exists():
+        raise FileNotFoundError(f"{folder} does not exist")
+    gt_root = args.gt
+    if gt_root is None:
+        config = folder / "config.json"
+        if not config.exists():
+            raise ValueError(f"{folder} is not a run folder: give the ground truth with --gt")
+        run_info = json.loads(config.read_text())["run"]
+        if run_info["data"]["format"] != "synthetic":
+            raise ValueError(f"{folder} ran on recorded data: give its ground truth with --gt")
+        gt_root = Path(run_info["root"])
+    objects, scene = load_reconstruction(folder)
+    objects = ground_truth_ids(objects, folder)
+    result = evaluate(
+        objects,
+        scene,
+        load_ground_truth(gt_root),
+        scene_samples=args.scene_samples,
+        object_samples=args.object_samples,
+        seed=args.seed,
+    )
+    out = args.out or (folder if folder.is_dir() else folder.parent)
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table({folder.name: result})
+    if args.novel and (folder / "checkpoint.pt").exists() and (Path(gt_root) / "novel").is_dir():
+        result["novel_views"] = _novel_views(folder, Path(gt_root))
+        table += "\n\nHeld-out views:\n\n" + format_view_table({folder.name: result["novel_views"]})
+    (out / "eval.json").write_text(json.dumps(result, indent=1))
+    (out / "eval.md").write_text(table + "\n")
+    log.info("evaluation against %s:\n%s", gt_root, table)
+    if result["unobserved"]:
+        log.info("objects never reconstructed: %s", result["unobserved"])
+    return result
+
+
+__all__ = ["evaluate_command", "mesh", "read_pose", "render"]

@@ -1,0 +1,167 @@
+"""``vmap-slam compare``: vMAP, iMAP* and TSDF-Fusion on the same frames, scored alike (the paper's
+Table 2), over each method's own objects and over the objects every method reconstructed."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from .commands import _novel_views
+from .data import PrefetchLoader
+from .evaluate import (
+    add_common_means,
+    evaluate,
+    format_table,
+    format_view_table,
+    load_ground_truth,
+    load_reconstruction,
+    relabel_to_exact_ids,
+    visible_objects,
+)
+from .runner import (
+    RunFolder,
+    ground_truth_ids,
+    gt_instance,
+    open_reader,
+    progress_bar,
+    run,
+)
+
+if TYPE_CHECKING:
+    from .cli import CompareArgs
+
+log = logging.getLogger("vmap_slam")
+
+#: the paper's Table 2 (Replica, object level averaged over objects) for reference
+PAPER_REPLICA = {
+    "vMAP (paper, Replica)": {
+        "scene": {"completion": 0.0239, "completion_ratio_5cm": 0.9299},
+        "object_mean": {
+            "accuracy": 0.0223,
+            "completion": 0.0144,
+            "completion_ratio_1cm": 0.6923,
+            "completion_ratio_5cm": 0.9455,
+        },
+    }
+}
+
+
+def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
+    from .baselines import TSDFFusion
+
+    fusion = TSDFFusion(args.tsdf_voxel, args.tsdf_truncation, args.config.max_depth)
+    bar = progress_bar(n, 0, args.progress)
+    exact_ids = Path(root) / "gt_instance"
+    for frame in PrefetchLoader(reader, range(n)):
+        if exact_ids.is_dir():  # shuffled ids: give the baseline perfect association
+            exact = gt_instance(exact_ids, frame.index, frame.instance)
+            frame = dataclasses.replace(frame, instance=relabel_to_exact_ids(frame.instance, exact))
+        fusion.integrate(frame)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    scene, objects = fusion.meshes()
+    (folder / "meshes").mkdir(parents=True, exist_ok=True)
+    scene.write_ply(folder / "meshes" / "scene.ply")
+    for i, m in objects.items():
+        if not m.is_empty:
+            m.write_ply(folder / "meshes" / f"object_{i}.ply")
+    return objects, scene
+
+
+def compare(args: CompareArgs) -> dict:
+    """Map with each method, evaluate all against the same ground truth, write the table."""
+    from .baselines import open3d_unavailable
+    from .cli import RunArgs
+
+    if args.gt is None and args.data.format != "synthetic":
+        raise ValueError("compare on recorded data needs its ground truth: --gt FOLDER")
+    if "tsdf" in args.methods and (reason := open3d_unavailable()):
+        raise ImportError(f"--methods tsdf: {reason}")
+    out = Path(args.out)
+    # every method's folder is checked before any of them runs
+    for method in args.methods:
+        RunFolder(out / method, overwrite=args.overwrite)
+    reader, root = open_reader(args.data)
+    gt = load_ground_truth(args.gt or root)
+    n = len(reader) if args.data.frames is None else min(args.data.frames, len(reader))
+    out.mkdir(parents=True, exist_ok=True)
+    rows, timing, novel = {}, {}, {}
+    for method in args.methods:
+        t0 = time.perf_counter()
+        folder = out / method
+        if method in ("vmap", "imap"):
+            run(
+                RunArgs(
+                    data=args.data,
+                    config=dataclasses.replace(args.config, mode=method),
+                    out=folder,
+                    overwrite=args.overwrite,
+                    device=args.device,
+                    views=0,
+                    progress=args.progress,
+                    log_level=args.log_level,
+                )
+            )
+            objects, scene = load_reconstruction(folder)
+            objects = ground_truth_ids(objects, folder)  # predicted association: map ids
+            if method == "imap":
+                objects = {}  # one scene model: objects are cropped from its mesh
+        else:
+            objects, scene = _tsdf(args, reader, root, n, folder)
+        views = None
+        if args.novel and method in ("vmap", "imap") and (Path(root) / "novel").is_dir():
+            views = _novel_views(folder, Path(root))
+        timing[method] = time.perf_counter() - t0
+        novel[method] = views
+        rows[method] = evaluate(
+            objects,
+            scene,
+            gt,
+            scene_samples=args.scene_samples,
+            object_samples=args.object_samples,
+        )
+        log.info("%s: mapped and evaluated in %.0f s", method, timing[method])
+    visible = visible_objects(
+        gt_instance(Path(root) / "gt_instance", f.index, f.instance)
+        for f in PrefetchLoader(reader, range(n))
+    )
+    for r in rows.values():
+        r["visible"] = visible
+    common = add_common_means(rows)
+    table = (
+        "Object means over each method's own objects:\n\n"
+        + format_table({**rows, **PAPER_REPLICA})
+        + f"\n\nObject means over the {len(common)} objects every method reconstructed "
+        f"({', '.join(map(str, common)) or 'none'}):\n\n"
+        + format_table(rows, mean="object_mean_common")
+    )
+    if any(novel.values()):
+        table += "\n\nHeld-out views (TSDF-Fusion has no renderer here):\n\n" + format_view_table(
+            novel
+        )
+    result = {
+        "frames": n,
+        "data": str(root),
+        "common_objects": common,
+        "visible_objects": visible,
+        "seconds": timing,
+        "methods": rows,
+        "novel_views": novel,
+    }
+    (out / "compare.json").write_text(json.dumps(result, indent=1))
+    (out / "compare.md").write_text(
+        f"{n} frames of {root}; the last row is the paper's Replica result (different data).\n\n"
+        + table
+        + "\n"
+    )
+    log.info("comparison on %d frames of %s:\n%s", n, root, table)
+    return result
+
+
+__all__ = ["PAPER_REPLICA", "compare"]
