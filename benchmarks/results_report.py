@@ -24,7 +24,6 @@ sys.path.insert(0, str(ROOT / "examples"))
 
 from vmap_slam.bounds import Box3D  # noqa: E402
 from vmap_slam.comparison import PAPER_REPLICA  # noqa: E402
-from vmap_slam.runner import load_run  # noqa: E402
 from vmap_slam.data import ReplicaReader  # noqa: E402
 from vmap_slam.evaluate import (  # noqa: E402
     _crop,
@@ -35,6 +34,7 @@ from vmap_slam.evaluate import (  # noqa: E402
     read_any_ply,
     sample_surface,
 )
+from vmap_slam.runner import load_run  # noqa: E402
 
 LABELS = {"vmap": "vMAP", "imap": "iMAP*", "tsdf": "TSDF-Fusion"}
 

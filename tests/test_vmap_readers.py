@@ -74,7 +74,8 @@ def test_scannet_layout(frames, tmp_path):
         Image.fromarray(f.instance.astype(np.uint8)).save(
             tmp_path / "instance-filt" / f"{f.index}.png"
         )
-    reader = ScanNetReader(tmp_path)
+    with pytest.warns(UserWarning, match="1 of 20 frames dropped: invalid pose"):
+        reader = ScanNetReader(tmp_path)
     assert len(reader) == len(frames) - 1 and reader.skipped == 1
     g = reader[5]  # frame 6: the invalid pose of frame 5 is skipped
     assert g.index == 6
@@ -129,7 +130,8 @@ def test_external_poses_and_masks(frames, tmp_path):
     moved[:, :3, 3] += 0.5  # an external trajectory, e.g. from ORB-SLAM3
     keep = [i for i in range(len(frames)) if i != 3]  # frame 3 has no pose
     write_tum_trajectory(tmp_path / "orb.txt", np.array(keep, float), moved[keep])
-    ext = ExternalPoses(reader, tmp_path / "orb.txt")
+    with pytest.warns(UserWarning, match=r"orb\.txt: 1 of 20 frames dropped"):
+        ext = ExternalPoses(reader, tmp_path / "orb.txt")
     assert len(ext) == len(frames) - 1 and ext.dropped == 1
     np.testing.assert_allclose(ext[3].pose, moved[4], atol=1e-6)
     times, poses = read_tum_trajectory(tmp_path / "orb.txt")

@@ -227,6 +227,7 @@ def _setup_logging(level: str) -> None:
         level=getattr(logging, level.upper()), format="%(asctime)s %(levelname)s %(message)s"
     )
     logging.getLogger("vmap_slam").setLevel(getattr(logging, level.upper()))
+    logging.captureWarnings(True)  # the readers' and the bank's warnings become log lines
 
 
 def dispatch(args: RunArgs | MeshArgs | RenderArgs | EvalArgs | CompareArgs):

@@ -28,6 +28,7 @@ from .runner import (
     gt_instance,
     open_reader,
     progress_bar,
+    replace_folder,
     run,
 )
 
@@ -66,11 +67,15 @@ def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
     if bar is not None:
         bar.close()
     scene, objects = fusion.meshes()
-    (folder / "meshes").mkdir(parents=True, exist_ok=True)
-    scene.write_ply(folder / "meshes" / "scene.ply")
-    for i, m in objects.items():
-        if not m.is_empty:
-            m.write_ply(folder / "meshes" / f"object_{i}.ply")
+
+    def fill(meshes: Path) -> None:
+        meshes.mkdir(parents=True)
+        scene.write_ply(meshes / "scene.ply")
+        for i, m in objects.items():
+            if not m.is_empty:
+                m.write_ply(meshes / f"object_{i}.ply")
+
+    replace_folder(folder / "meshes", fill)
     return objects, scene
 
 

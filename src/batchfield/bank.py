@@ -673,8 +673,15 @@ class ModelBank:
             )
         shapes = {k: tuple(v) for k, v in state["shapes"].items()}
         if shapes != self._shapes:
-            diff = sorted(set(shapes.items()) ^ set(self._shapes.items()))
-            raise ValueError(f"the saved architecture differs from this bank's: {diff[:6]}")
+            names = sorted(
+                k for k in set(shapes) | set(self._shapes) if shapes.get(k) != self._shapes.get(k)
+            )
+            both = "; ".join(
+                f"{k}: saved {shapes.get(k, 'absent')}, this bank {self._shapes.get(k, 'absent')}"
+                for k in names[:4]
+            )
+            more = f" (and {len(names) - 4} more)" if len(names) > 4 else ""
+            raise ValueError(f"the saved architecture differs from this bank's: {both}{more}")
         slots = SlotTable(1)
         slots.load_state_dict(state["slots"])
         cap = slots.capacity

@@ -51,6 +51,7 @@ class BatchedAdamW:
         >>> opt.set_hparams([2], lr=0.5)
         >>> w.sum().backward()
         >>> opt.step([0, 2])  # slot 1 does not take part: unchanged, moments stay zero
+        [0, 2]
         >>> w.detach()
         tensor([[-0.1000, -0.1000],
                 [ 0.0000,  0.0000],

@@ -1,14 +1,22 @@
 """Frames, the synthetic scene generator and dataset readers."""
 
 from .frames import BACKGROUND, UNKNOWN, Frame, PrefetchLoader
-from .readers import ExternalMasks, ExternalPoses, ImapReplicaReader, ScanNetReader, TumReader
-from .replica import ReplicaReader
+from .readers import (
+    DroppedFramesWarning,
+    ExternalMasks,
+    ExternalPoses,
+    ImapReplicaReader,
+    ScanNetReader,
+    TumReader,
+)
+from .replica import ReplicaReader, read_camera_json
 from .synthetic import PRESETS, Realism, generate
 
 __all__ = [
     "BACKGROUND",
     "PRESETS",
     "UNKNOWN",
+    "DroppedFramesWarning",
     "ExternalMasks",
     "ExternalPoses",
     "Frame",
@@ -19,4 +27,5 @@ __all__ = [
     "ScanNetReader",
     "TumReader",
     "generate",
+    "read_camera_json",
 ]

@@ -3,14 +3,17 @@ poses from an external trajectory (TUM format, as ORB-SLAM3 writes it) or masks 
 2-D instance segmenter.
 
 Every reader is a sequence of :class:`~frames.Frame` (``len()``, random access). Problems in the
-data give one clear error naming the file; where a real dataset needs it (ScanNet's invalid poses)
-frames are skipped and the skips are logged with a count.
+data give one clear, one-line error (``ValueError``, or ``FileNotFoundError`` for a missing file)
+naming the file and, where it helps, the line or JSON key. Where a real dataset needs it frames are
+dropped — ScanNet's invalid poses, TUM frames without depth or pose within ``max_dt``, frames without
+an external pose — and each reader then warns once (:class:`DroppedFramesWarning`) with the count
+and the reason; a sequence with no frame left is an error.
 """
 
 from __future__ import annotations
 
-import json
-import logging
+import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,9 +23,19 @@ from PIL import Image
 from batchfield.rays import PinholeCamera
 
 from .frames import UNKNOWN, Frame, check_pose
-from .replica import REPLICA_CAMERA, UNKNOWN_U16, _read_png
-
-log = logging.getLogger(__name__)
+from .replica import (
+    REPLICA_CAMERA,
+    UNKNOWN_U16,
+    _as_int,
+    _image_error,
+    _is_number,
+    _read_json,
+    _read_number_rows,
+    _read_png,
+    _read_pose_lines,
+    _read_text,
+    _show,
+)
 
 #: TUM RGB-D cameras (640×480)
 TUM_CAMERAS = {
@@ -35,9 +48,28 @@ TUM_CAMERAS = {
 SCANNET_BACKGROUND_CLASSES = (1, 2, 9, 13, 16, 20, 22)
 
 
+class DroppedFramesWarning(UserWarning):
+    """A reader dropped frames (the message gives the count and the reason)."""
+
+
+def _warn_dropped(where: object, dropped: int, total: int, reason: str) -> None:
+    warnings.warn(
+        f"{where}: {dropped} of {total} frames dropped: {reason}",
+        DroppedFramesWarning,
+        stacklevel=3,
+    )
+
+
 def _require(path: Path, what: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"missing {what}: {path}")
+    return path
+
+
+def _require_folder(path: Path, what: str) -> Path:
+    _require(path, what)
+    if not path.is_dir():
+        raise ValueError(f"{path}: expected a folder (the {what}), found a file")
     return path
 
 
@@ -45,12 +77,13 @@ def _read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
     _require(path, "colour image")
     try:
         with Image.open(path) as im:
+            im.load()
             im = im.convert("RGB")
             if size is not None and im.size != size:
                 im = im.resize(size, Image.BILINEAR)
             return np.asarray(im, dtype=np.uint8).copy()
-    except OSError as err:
-        raise ValueError(f"cannot read image {path}: {err}") from None
+    except Exception as err:
+        raise _image_error(path, err) from None
 
 
 def _check_size(path: Path, arr: np.ndarray, camera: PinholeCamera) -> None:
@@ -80,9 +113,9 @@ def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         ValueError: naming the file and line for malformed or non-finite entries.
     """
-    path = _require(Path(path), "trajectory")
+    path = Path(path)
     times, poses = [], []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(_read_text(path, "trajectory").splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -90,10 +123,13 @@ def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             vals = np.array([float(v) for v in line.split()])
         except ValueError:
             raise ValueError(f"{path} line {n}: not numbers: {line[:60]!r}") from None
-        if vals.shape != (8,) or not np.isfinite(vals).all() or np.linalg.norm(vals[4:]) < 1e-9:
+        if vals.shape != (8,) or not np.isfinite(vals).all():
             raise ValueError(
-                f"{path} line {n}: expected 'timestamp tx ty tz qx qy qz qw' with finite values"
+                f"{path} line {n}: expected 8 finite numbers 'timestamp tx ty tz qx qy qz qw', "
+                f"got {vals.size} {'numbers' if np.isfinite(vals).all() else 'with inf/NaN'}"
             )
+        if np.linalg.norm(vals[4:]) < 1e-9:
+            raise ValueError(f"{path} line {n}: the quaternion qx qy qz qw is zero")
         pose = np.eye(4)
         pose[:3, :3] = quaternion_to_matrix(vals[4:])
         pose[:3, 3] = vals[1:4]
@@ -143,20 +179,21 @@ def _blank_labels(camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
 class ImapReplicaReader(Sequence[Frame]):
     """Replica in the iMAP / NICE-SLAM layout: ``results/frame{i:06d}.jpg``,
     ``results/depth{i:06d}.png`` (16-bit, metres × 6553.5), ``traj.txt`` (row-major 4×4
-    camera-to-world per line). There are no instance masks (iMAP mode, or :class:`ExternalMasks`)."""
+    camera-to-world per line). There are no instance masks (iMAP mode, or :class:`ExternalMasks`).
+
+    Raises:
+        FileNotFoundError / ValueError: naming the missing folder or file, a ``traj.txt`` line that
+            is not 16 finite numbers forming a rigid transform, a count mismatch between images and
+            poses, or (reading a frame) an image that cannot be decoded or has the wrong size.
+    """
 
     DEPTH_SCALE = 6553.5
 
     def __init__(self, root: str | Path, camera: PinholeCamera = REPLICA_CAMERA) -> None:
-        self.root = Path(root)
-        results = _require(self.root / "results", "folder")
+        self.root = _require_folder(Path(root), "iMAP Replica sequence folder")
+        results = _require_folder(self.root / "results", "results folder")
         traj = _require(self.root / "traj.txt", "trajectory")
-        rows = np.loadtxt(traj, ndmin=2)
-        if rows.shape[1] != 16:
-            raise ValueError(f"{traj}: each line must hold 16 numbers, got {rows.shape[1]}")
-        self.poses = rows.reshape(-1, 4, 4)
-        for i, pose in enumerate(self.poses):
-            check_pose(pose, f"{traj} line {i + 1}")
+        self.poses = _read_pose_lines(traj)
         n = len(list(results.glob("frame*.jpg")))
         if n != len(self.poses):
             raise ValueError(f"{results}: {n} colour images but {len(self.poses)} poses in {traj}")
@@ -179,44 +216,91 @@ class ImapReplicaReader(Sequence[Frame]):
         return Frame(rgb, depth, inst, sem, self.poses[i].copy(), self.camera, i, float(i))
 
 
+def _read_scannet_intrinsics(path: Path) -> np.ndarray:
+    """``intrinsic_depth.txt``: a 3×3 or 4×4 matrix with finite entries and positive focal lengths."""
+    rows = _read_number_rows(_require(path, "intrinsics"), "intrinsics")
+    if len(rows) not in (3, 4):
+        raise ValueError(f"{path}: expected a 3x3 or 4x4 matrix, got {len(rows)} lines of numbers")
+    for n, values in rows:
+        if values.size != len(rows):
+            raise ValueError(
+                f"{path} line {n}: expected {len(rows)} numbers (a {len(rows)}x{len(rows)} "
+                f"matrix), got {values.size}"
+            )
+        if not np.isfinite(values).all():
+            raise ValueError(f"{path} line {n}: intrinsics must be finite (inf or NaN found)")
+    K = np.stack([values for _, values in rows])
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(
+            f"{path}: focal lengths must be positive, got fx={K[0, 0]:g} (line {rows[0][0]}), "
+            f"fy={K[1, 1]:g} (line {rows[1][0]})"
+        )
+    return K
+
+
 class ScanNetReader(Sequence[Frame]):
     """ScanNet exported from ``.sens``: ``color/{i}.jpg`` (resized to the depth resolution),
     ``depth/{i}.png`` (16-bit mm), ``pose/{i}.txt``, ``intrinsic/intrinsic_depth.txt``,
     ``instance-filt/{i}.png`` and ``label-filt/{i}.png``; background classes merged.
 
-    Frames whose pose is not finite (ScanNet marks lost tracking with ``-inf``) are skipped; the
-    number skipped is logged and kept in :attr:`skipped`.
+    Frames whose pose is not finite (ScanNet marks lost tracking with ``-inf``) are dropped, with one
+    :class:`DroppedFramesWarning` giving the count; the count is kept in :attr:`skipped`.
+
+    Raises:
+        FileNotFoundError / ValueError: naming the missing folder or file, a depth image whose name
+            is not a frame number, an intrinsics or pose file that does not parse (file and line),
+            a finite pose that is not rigid, no frame left after dropping invalid poses, or
+            (reading a frame) an image that cannot be decoded or has the wrong size, or an
+            instance image without its label image (or the other way round).
     """
 
     def __init__(
         self, root: str | Path, background_classes: Sequence[int] = SCANNET_BACKGROUND_CLASSES
     ) -> None:
-        self.root = Path(root)
+        self.root = _require_folder(Path(root), "ScanNet sequence folder")
         for sub in ("color", "depth", "pose", "intrinsic"):
-            _require(self.root / sub, "folder")
-        k_path = _require(self.root / "intrinsic" / "intrinsic_depth.txt", "intrinsics")
-        K = np.loadtxt(k_path)
-        if K.shape not in ((4, 4), (3, 3)):
-            raise ValueError(f"{k_path}: expected a 3x3 or 4x4 matrix, got {K.shape}")
-        ids = sorted(int(p.stem) for p in (self.root / "depth").glob("*.png"))
+            _require_folder(self.root / sub, f"{sub}/ folder")
+        K = _read_scannet_intrinsics(self.root / "intrinsic" / "intrinsic_depth.txt")
+        ids = []
+        for p in (self.root / "depth").glob("*.png"):
+            if not p.stem.isdigit():
+                raise ValueError(f"{p}: ScanNet depth images are named by frame number ({{i}}.png)")
+            ids.append(int(p.stem))
+        ids.sort()
         if not ids:
             raise ValueError(f"{self.root / 'depth'}: no depth images")
-        with Image.open(self.root / "depth" / f"{ids[0]}.png") as im:
-            W, H = im.size
+        H, W = _read_png(self.root / "depth" / f"{ids[0]}.png", 16, 1).shape
         self.camera = PinholeCamera(
             float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), W, H
         )
         self.ids, self.poses, self.skipped = [], [], 0
         for i in ids:
-            pose = np.loadtxt(_require(self.root / "pose" / f"{i}.txt", "pose"))
-            if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            path = _require(self.root / "pose" / f"{i}.txt", "pose")
+            rows = _read_number_rows(path, "pose")
+            if len(rows) != 4 or any(values.size != 4 for _, values in rows):
+                raise ValueError(
+                    f"{path}: expected a 4x4 camera-to-world matrix (4 lines of 4 numbers), "
+                    f"got {len(rows)} lines with {[values.size for _, values in rows]} numbers"
+                )
+            pose = np.stack([values for _, values in rows])
+            if not np.isfinite(pose).all():  # ScanNet's mark for lost tracking
                 self.skipped += 1
                 continue
-            check_pose(pose, str(self.root / "pose" / f"{i}.txt"), tol=1e-3)
+            check_pose(pose, str(path), tol=1e-3)
             self.ids.append(i)
             self.poses.append(pose)
+        if not self.ids:
+            raise ValueError(
+                f"{self.root}: no frame left after dropping invalid poses "
+                f"(all {len(ids)} files in pose/ hold inf or NaN)"
+            )
         if self.skipped:
-            log.warning("%s: skipped %d frames with invalid poses", self.root, self.skipped)
+            _warn_dropped(
+                self.root,
+                self.skipped,
+                len(ids),
+                "invalid pose (inf or NaN in pose/*.txt, ScanNet's mark for lost tracking)",
+            )
         self.timestamps = np.array(self.ids, dtype=np.float64)
         self.background_classes = np.asarray(list(background_classes))
 
@@ -236,46 +320,68 @@ class ScanNetReader(Sequence[Frame]):
             self.root / "instance-filt" / f"{i}.png",
             self.root / "label-filt" / f"{i}.png",
         )
-        if inst_path.exists() and label_path.exists():
+        if inst_path.exists() != label_path.exists():
+            have, lack = (inst_path, label_path) if inst_path.exists() else (label_path, inst_path)
+            raise FileNotFoundError(f"missing label image: {lack} (its pair {have} exists)")
+        if inst_path.exists():
             inst = self._label(inst_path).astype(np.int32)
             sem = self._label(label_path).astype(np.int32)
             inst = np.where(np.isin(sem, self.background_classes), 0, inst).astype(np.int32)
         return Frame(rgb, depth, inst, sem, np.asarray(self.poses[k], np.float64), cam, i, float(i))
 
     def _label(self, path: Path) -> np.ndarray:
-        with Image.open(path) as im:
-            arr = np.asarray(im)
-        if arr.ndim != 2:
-            raise ValueError(f"{path} must be a single-channel label image, got shape {arr.shape}")
-        if arr.shape != (self.camera.height, self.camera.width):  # labels come at colour resolution
+        size = (self.camera.width, self.camera.height)
+        try:
             with Image.open(path) as im:
-                arr = np.asarray(im.resize((self.camera.width, self.camera.height), Image.NEAREST))
+                im.load()
+                if im.size != size:  # labels come at colour resolution
+                    im = im.resize(size, Image.NEAREST)
+                arr = np.asarray(im)
+        except Exception as err:
+            raise _image_error(path, err) from None
+        if arr.ndim != 2 or arr.dtype.kind not in "ui":
+            raise ValueError(
+                f"{path} must be a single-channel integer label image, got {arr.dtype} {arr.shape}"
+            )
         return arr
 
 
 def _read_list(path: Path) -> tuple[np.ndarray, list[str]]:
     times, names = [], []
-    for n, line in enumerate(_require(path, "file list").read_text().splitlines(), start=1):
+    for n, line in enumerate(_read_text(path, "file list").splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.split()
         try:
-            times.append(float(parts[0]))
-            names.append(parts[1])
+            t = float(parts[0])
+            name = parts[1]
         except (IndexError, ValueError):
             raise ValueError(f"{path} line {n}: expected 'timestamp filename'") from None
+        if not math.isfinite(t):
+            raise ValueError(f"{path} line {n}: the timestamp must be finite, got {parts[0]}")
+        times.append(t)
+        names.append(name)
+    if not names:
+        raise ValueError(f"{path}: no entries (expected 'timestamp filename' lines)")
     return np.array(times), names
 
 
 class TumReader(Sequence[Frame]):
     """TUM RGB-D: ``rgb.txt``, ``depth.txt``, ``groundtruth.txt``; colour, depth and poses are
-    associated by timestamp within ``max_dt`` (20 ms); depth is 16-bit metres × 5000.
+    associated by timestamp within ``max_dt`` (20 ms); depth is 16-bit metres × 5000. Colour frames
+    without a depth image or a pose within ``max_dt`` are dropped, with one
+    :class:`DroppedFramesWarning` giving the counts (kept in :attr:`dropped`).
 
     Args:
         root: the sequence folder.
         camera: intrinsics or a preset name (``"fr1"``, ``"fr2"``, ``"fr3"``; default: guessed from
             the folder name, else fr1).
+
+    Raises:
+        FileNotFoundError / ValueError: naming the missing folder or file, a list or trajectory
+            line that does not parse (file and line), an empty list, no frame left after the
+            association, or (reading a frame) an image that cannot be decoded or has the wrong size.
     """
 
     DEPTH_SCALE = 5000.0
@@ -283,9 +389,13 @@ class TumReader(Sequence[Frame]):
     def __init__(
         self, root: str | Path, camera: PinholeCamera | str | None = None, max_dt: float = 0.02
     ) -> None:
-        self.root = Path(root)
+        self.root = _require_folder(Path(root), "TUM sequence folder")
         if camera is None:
             camera = next((k for k in TUM_CAMERAS if k in self.root.name), "fr1")
+        if isinstance(camera, str) and camera not in TUM_CAMERAS:
+            raise ValueError(
+                f"unknown TUM camera {camera!r}: expected one of {sorted(TUM_CAMERAS)}"
+            )
         self.camera = TUM_CAMERAS[camera] if isinstance(camera, str) else camera
         rgb_t, self.rgb_files = _read_list(self.root / "rgb.txt")
         depth_t, depth_files = _read_list(self.root / "depth.txt")
@@ -293,10 +403,21 @@ class TumReader(Sequence[Frame]):
         d_idx = associate(rgb_t, depth_t, max_dt)
         p_idx = associate(rgb_t, pose_t, max_dt)
         keep = np.nonzero((d_idx >= 0) & (p_idx >= 0))[0]
+        ms = f"{max_dt * 1000:.0f} ms"
+        no_depth, no_pose = int((d_idx < 0).sum()), int((p_idx < 0).sum())
+        counts = ", ".join(
+            [f"{no_depth} without a depth image"] * bool(no_depth)
+            + [f"{no_pose} without a ground-truth pose"] * bool(no_pose)
+        )
+        counts = f"{counts} within {ms}"
         if len(keep) == 0:
             raise ValueError(
-                f"{self.root}: no colour image has depth and a pose within {max_dt * 1000:.0f} ms"
+                f"{self.root}: no frame left: no colour image has a depth image and a pose within "
+                f"{ms} ({len(rgb_t)} in rgb.txt: {counts})"
             )
+        self.dropped = len(rgb_t) - len(keep)
+        if self.dropped:
+            _warn_dropped(self.root, self.dropped, len(rgb_t), counts)
         self.times = self.timestamps = rgb_t[keep]
         self.rgb_files = [self.rgb_files[k] for k in keep]
         self.depth_files = [depth_files[d_idx[k]] for k in keep]
@@ -321,7 +442,13 @@ class TumReader(Sequence[Frame]):
 
 class ExternalPoses(Sequence[Frame]):
     """Frames of ``reader`` with poses from a TUM-format trajectory (e.g. ORB-SLAM3's), associated
-    by timestamp within ``max_dt``; frames without a pose are dropped (count in :attr:`dropped`)."""
+    by timestamp within ``max_dt``; frames without a pose are dropped, with one
+    :class:`DroppedFramesWarning` giving the count (kept in :attr:`dropped`).
+
+    Raises:
+        FileNotFoundError / ValueError: naming the trajectory: missing, a line that does not parse,
+            or no pose within ``max_dt`` of any frame.
+    """
 
     def __init__(
         self, reader: Sequence[Frame], trajectory: str | Path, max_dt: float = 0.02
@@ -337,10 +464,19 @@ class ExternalPoses(Sequence[Frame]):
         self.frames = np.nonzero(idx >= 0)[0]
         self.pose_index = idx[self.frames]
         self.dropped = len(reader) - len(self.frames)
-        if self.dropped:
-            log.warning(
-                "%s: %d frames have no pose within %.0f ms", trajectory, self.dropped, max_dt * 1000
+        ms = f"{max_dt * 1000:.0f} ms"
+        if len(self.frames) == 0:
+            span = (
+                f"frame times {frame_times.min():.3f}..{frame_times.max():.3f}"
+                if len(frame_times)
+                else "no frames"
             )
+            raise ValueError(
+                f"{trajectory}: no pose within {ms} of any frame ({len(reader)} frames, "
+                f"{len(times)} poses; {span}, pose times {times.min():.3f}..{times.max():.3f})"
+            )
+        if self.dropped:
+            _warn_dropped(trajectory, self.dropped, len(reader), f"no pose within {ms}")
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -351,6 +487,44 @@ class ExternalPoses(Sequence[Frame]):
         return f
 
 
+def _mask_labels(path: Path) -> dict[int, tuple[int, float]]:
+    """``{"instances": [{"id", "class_id", "score"?, ...}]}`` → ``{id: (class_id, score)}``; any
+    problem names the file and the entry."""
+    meta = _read_json(path, "mask labels")
+    if not isinstance(meta, dict) or "instances" not in meta:
+        got = "no key 'instances'" if isinstance(meta, dict) else type(meta).__name__
+        raise ValueError(f'{path}: expected an object {{"instances": [...]}}, got {got}')
+    if not isinstance(meta["instances"], list):
+        raise ValueError(f"{path}: 'instances' must be a list, got {_show(meta['instances'])}")
+    labels: dict[int, tuple[int, float]] = {}
+    for j, e in enumerate(meta["instances"]):
+        where = f"{path}: instances[{j}]"
+        if not isinstance(e, dict):
+            raise ValueError(f"{where} must be an object, got {_show(e)}")
+        for key in ("id", "class_id"):
+            if key not in e:
+                raise ValueError(
+                    f"{where}: missing key {key!r} (entries need 'id' and 'class_id'; "
+                    "'score' and 'class_name' are optional)"
+                )
+        i, c = _as_int(e["id"]), _as_int(e["class_id"])
+        if i is None or not 1 <= i < UNKNOWN_U16:
+            raise ValueError(
+                f"{where}: key 'id' must be an integer in 1..{UNKNOWN_U16 - 1}, got {_show(e['id'])}"
+            )
+        if c is None or c < 0:
+            raise ValueError(
+                f"{where}: key 'class_id' must be a non-negative integer, got {_show(e['class_id'])}"
+            )
+        score = e.get("score", 1.0)
+        if not _is_number(score) or not math.isfinite(score):
+            raise ValueError(f"{where}: key 'score' must be a finite number, got {_show(score)}")
+        if i in labels:
+            raise ValueError(f"{where}: id {i} appears twice")
+        labels[i] = (c, float(score))
+    return labels
+
+
 class ExternalMasks(Sequence[Frame]):
     """Frames of ``reader`` with instance masks from an offline 2-D instance segmenter.
 
@@ -358,13 +532,19 @@ class ExternalMasks(Sequence[Frame]):
     65535 unknown) — and ``{i:06d}.json`` — ``{"instances": [{"id": 3, "class_id": 56,
     "class_name": "chair", "score": 0.91}, …]}``. Instances below ``min_score`` become background;
     the semantic image takes each instance's ``class_id``.
+
+    Raises:
+        FileNotFoundError / ValueError: naming the missing folder or file, a mask image that cannot
+            be decoded, is not 16-bit or has the wrong size, a JSON syntax error (line and column),
+            an entry without ``id`` or ``class_id`` or with a non-integer one, a non-numeric
+            ``score``, a repeated id, or an id in the image without an entry.
     """
 
     def __init__(self, reader: Sequence[Frame], folder: str | Path, min_score: float = 0.0) -> None:
         self.camera = getattr(reader, "camera", None)
         self.reader, self.folder, self.min_score = (
             reader,
-            _require(Path(folder), "mask folder"),
+            _require_folder(Path(folder), "mask folder"),
             min_score,
         )
 
@@ -376,11 +556,7 @@ class ExternalMasks(Sequence[Frame]):
         png, meta_path = self.folder / f"{f.index:06d}.png", self.folder / f"{f.index:06d}.json"
         ids = _read_png(png, 16, 1).astype(np.int64)
         _check_size(png, ids, f.camera)
-        try:
-            meta = json.loads(_require(meta_path, "mask labels").read_text())
-            entries = {int(e["id"]): e for e in meta["instances"]}
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{meta_path}: malformed labels ({err})") from None
+        entries = _mask_labels(_require(meta_path, "mask labels"))
         inst = np.where(ids == UNKNOWN_U16, UNKNOWN, ids)
         sem = np.zeros_like(inst)
         for i in np.unique(inst):
@@ -389,9 +565,10 @@ class ExternalMasks(Sequence[Frame]):
             e = entries.get(int(i))
             if e is None:
                 raise ValueError(f"{png}: instance {i} has no entry in {meta_path}")
-            if float(e.get("score", 1.0)) < self.min_score:
+            class_id, score = e
+            if score < self.min_score:
                 inst = np.where(inst == i, 0, inst)
             else:
-                sem = np.where(inst == i, int(e["class_id"]), sem)
+                sem = np.where(inst == i, class_id, sem)
         f.instance, f.semantic = inst.astype(np.int32), sem.astype(np.int32)
         return f

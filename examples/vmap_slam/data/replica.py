@@ -16,6 +16,7 @@ Instances whose class is one of Replica's background classes are merged into the
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -60,22 +61,193 @@ def write_replica_meta(root: Path, poses: np.ndarray, camera: PinholeCamera) -> 
     )
 
 
-def _read_png(path: Path, bits: int, channels: int) -> np.ndarray:
+#: the keys of ``camera.json`` (all required)
+CAMERA_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
+
+
+def _one_line(err: object) -> str:
+    """``str(err)`` on one line (library messages sometimes span several)."""
+    return " ".join(str(err).split())
+
+
+def _image_error(path: Path, err: Exception) -> ValueError:
+    """``cannot read image PATH: REASON`` (the path PIL puts in its messages left out)."""
+    reason = _one_line(err).replace(repr(str(path)), "").replace(str(path), "").strip(" :")
+    return ValueError(f"cannot read image {path}: {reason or type(err).__name__}")
+
+
+def _show(value: object) -> str:
+    """A short JSON rendering of ``value`` for error messages."""
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _as_int(value: object) -> int | None:
+    """``value`` as an int if it is a JSON integer (``7`` or ``7.0``), else None (bools excluded)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and math.isfinite(value) and value == int(value):
+        return int(value)
+    return None
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _read_text(path: Path, what: str) -> str:
+    """The text of ``path``; FileNotFoundError if missing, ValueError (naming it) if unreadable."""
+    if not path.exists():
+        raise FileNotFoundError(f"missing {what}: {path}")
     if not path.is_file():
+        raise ValueError(f"{path}: expected a file (the {what}), found a folder")
+    try:
+        return path.read_text()
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: the {what} is not a text file ({err.reason})") from None
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the {what} ({_one_line(err.strerror)})") from None
+
+
+def _no_duplicates(pairs: list[tuple[str, object]]) -> dict:
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"key {key!r} appears twice")
+        out[key] = value
+    return out
+
+
+def _read_json(path: Path, what: str) -> object:
+    """Parse ``path`` as JSON; syntax errors and duplicate keys name the file (and line/column)."""
+    text = _read_text(path, what)
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicates)
+    except json.JSONDecodeError as err:
+        raise ValueError(
+            f"{path}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}"
+        ) from None
+    except (ValueError, RecursionError) as err:
+        raise ValueError(f"{path}: invalid {what}: {_one_line(err)}") from None
+
+
+def _read_number_rows(path: Path, what: str) -> list[tuple[int, np.ndarray]]:
+    """The lines of a whitespace-separated text file of numbers as ``(line number, float64 values)``;
+    blank lines and ``#`` comments are skipped, anything else that is not a number names the line."""
+    rows = []
+    for n, line in enumerate(_read_text(path, what).splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        try:
+            values = np.array([float(v) for v in line.split()], dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{path} line {n}: not numbers: {line[:60]!r}") from None
+        rows.append((n, values))
+    return rows
+
+
+def _read_pose_lines(path: Path, what: str = "trajectory", tol: float = 1e-4) -> np.ndarray:
+    """Poses ``[N, 4, 4]`` from a file with one row-major 4×4 camera-to-world per line; a line that
+    is not 16 finite numbers forming a rigid transform raises a ValueError naming file and line."""
+    poses = []
+    for n, values in _read_number_rows(path, what):
+        if values.shape != (16,):
+            raise ValueError(
+                f"{path} line {n}: expected 16 numbers (a row-major 4x4 camera-to-world), "
+                f"got {len(values)}"
+            )
+        if not np.isfinite(values).all():
+            raise ValueError(f"{path} line {n}: pose has non-finite values (inf or NaN)")
+        pose = values.reshape(4, 4)
+        check_pose(pose, f"{path} line {n}", tol)
+        poses.append(pose)
+    if not poses:
+        raise ValueError(f"{path}: no poses in the {what}")
+    return np.stack(poses)
+
+
+def read_camera_json(path: str | Path) -> PinholeCamera:
+    """Intrinsics from ``camera.json``: an object with exactly the keys ``fx fy cx cy width height``.
+
+    Raises:
+        FileNotFoundError: the file is missing.
+        ValueError: naming the file and the problem: a JSON syntax error (line and column), unknown
+            or missing keys (with the allowed ones), a value that is not a finite number, a focal
+            length that is not positive, a width or height that is not a positive integer.
+    """
+    path = Path(path)
+    data = _read_json(path, "camera intrinsics")
+    allowed = ", ".join(CAMERA_KEYS)
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"{path}: expected a JSON object with the keys {allowed}, got {type(data).__name__}"
+        )
+    unknown = sorted(set(data) - set(CAMERA_KEYS))
+    missing = [k for k in CAMERA_KEYS if k not in data]
+    if unknown or missing:
+        problems = []
+        if unknown:
+            problems.append("unknown key(s) " + ", ".join(map(repr, unknown)))
+        if missing:
+            problems.append("missing key(s) " + ", ".join(map(repr, missing)))
+        raise ValueError(f"{path}: {'; '.join(problems)} (allowed keys: {allowed})")
+    for key in CAMERA_KEYS:
+        value = data[key]
+        if not _is_number(value):
+            raise ValueError(f"{path}: key {key!r} must be a number, got {_show(value)}")
+        if not math.isfinite(value):
+            raise ValueError(f"{path}: key {key!r} must be finite, got {value}")
+    for key in ("fx", "fy"):
+        if not data[key] > 0:
+            raise ValueError(
+                f"{path}: key {key!r} (a focal length) must be positive, got {data[key]}"
+            )
+    size = {}
+    for key in ("width", "height"):
+        size[key] = _as_int(data[key])
+        if size[key] is None or size[key] < 1:
+            raise ValueError(f"{path}: key {key!r} must be a positive integer, got {data[key]}")
+    return PinholeCamera(
+        fx=float(data["fx"]),
+        fy=float(data["fy"]),
+        cx=float(data["cx"]),
+        cy=float(data["cy"]),
+        width=size["width"],
+        height=size["height"],
+    )
+
+
+def _read_png(path: Path, bits: int, channels: int) -> np.ndarray:
+    """An 8-bit RGB (``channels=3``) or 16-bit single-channel image; any problem names the file."""
+    if not path.exists():
         raise FileNotFoundError(f"missing image {path}")
+    if not path.is_file():
+        raise ValueError(f"cannot read image {path}: not a file")
     try:
         with Image.open(path) as im:
+            im.load()
+            mode = im.mode
             arr = np.asarray(im)
     except Exception as err:
-        raise ValueError(f"cannot read image {path}: {err}") from None
+        raise _image_error(path, err) from None
+    if arr.dtype.kind == "u" and arr.dtype.itemsize == 2:
+        arr = arr.astype(np.uint16, copy=False)  # big-endian 16-bit modes → native
     if bits == 8 and arr.dtype != np.uint8:
         raise ValueError(f"{path} must be an 8-bit image, got {arr.dtype}")
-    if bits == 16 and arr.dtype not in (np.uint16, np.int32, np.uint8):
-        raise ValueError(f"{path} must be a 16-bit image, got {arr.dtype}")
     if bits == 16 and arr.dtype == np.uint8:
         raise ValueError(f"{path} must be a 16-bit image, got 8-bit")
-    if channels == 3 and (arr.ndim != 3 or arr.shape[2] < 3):
-        raise ValueError(f"{path} must be an RGB image, got shape {arr.shape}")
+    if bits == 16 and arr.dtype not in (np.uint16, np.int32):
+        raise ValueError(f"{path} must be a 16-bit image, got {arr.dtype}")
+    if bits == 16 and arr.dtype == np.int32 and arr.size and (arr.min() < 0 or arr.max() > 65535):
+        raise ValueError(f"{path} must be a 16-bit image, got 32-bit values outside 0..65535")
+    if channels == 3 and (arr.ndim != 3 or arr.shape[2] < 3 or mode not in ("RGB", "RGBA", "RGBX")):
+        raise ValueError(f"{path} must be an RGB image, got mode {mode} shape {arr.shape}")
     if channels == 1 and arr.ndim != 2:
         raise ValueError(f"{path} must be a single-channel image, got shape {arr.shape}")
     return arr[..., :3] if channels == 3 else arr
@@ -91,7 +263,8 @@ class ReplicaReader(Sequence[Frame]):
 
     Raises:
         FileNotFoundError / ValueError: naming the missing folder or file, a count mismatch between
-            images and poses, a bad pose (non-finite or not rigid), or an image of the wrong kind.
+            images and poses, a bad trajectory line (not 16 finite numbers, or not rigid), a bad
+            ``camera.json`` (:func:`read_camera_json`), or an image of the wrong kind or size.
     """
 
     def __init__(
@@ -109,17 +282,7 @@ class ReplicaReader(Sequence[Frame]):
         traj = self.root / "traj_w_c.txt"
         if not traj.is_file():
             raise FileNotFoundError(f"{self.root}: missing trajectory traj_w_c.txt")
-        try:
-            rows = np.loadtxt(traj, ndmin=2)
-        except ValueError as err:
-            raise ValueError(f"{traj}: unreadable trajectory: {err}") from None
-        if rows.shape[1] != 16:
-            raise ValueError(
-                f"{traj}: each line must hold 16 numbers (a row-major 4x4), got {rows.shape[1]}"
-            )
-        self.poses = rows.reshape(-1, 4, 4)
-        for i, pose in enumerate(self.poses):
-            check_pose(pose, f"{traj} line {i + 1}")
+        self.poses = _read_pose_lines(traj)
         n_rgb = len(list((self.root / "rgb").glob("rgb_*.png")))
         if n_rgb != len(self.poses):
             raise ValueError(
@@ -127,11 +290,7 @@ class ReplicaReader(Sequence[Frame]):
             )
         if camera is None:
             cam_file = self.root / "camera.json"
-            camera = (
-                PinholeCamera(**json.loads(cam_file.read_text()))
-                if cam_file.is_file()
-                else REPLICA_CAMERA
-            )
+            camera = read_camera_json(cam_file) if cam_file.exists() else REPLICA_CAMERA
         self.camera = camera
         self.background_classes = np.asarray(list(background_classes), dtype=np.int64)
         #: frame timestamps (the format has none: the frame index)
@@ -160,7 +319,8 @@ class ReplicaReader(Sequence[Frame]):
         ):
             if arr.shape[:2] != (H, W):
                 raise ValueError(
-                    f"{r / name}: frame {i} is {arr.shape[1]}x{arr.shape[0]}, the camera is {W}x{H}"
+                    f"{r / name / f'{name}_{i}.png'}: frame {i} is {arr.shape[1]}x{arr.shape[0]}, "
+                    f"the camera is {W}x{H}"
                 )
         unknown = inst == UNKNOWN_U16
         inst = np.where(np.isin(cls, self.background_classes), BACKGROUND, inst)
