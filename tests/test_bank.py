@@ -478,3 +478,60 @@ def test_huge_finite_gradients_are_not_faults():
     with pytest.warns(RuntimeWarning, match="slot 1"):
         assert bank.step() == [0]
     assert bank.last_skipped == [1]
+
+
+def test_seed_contract_and_growth_rule_as_documented():
+    """Slot 0 of ModelBank(seed=s) is the second factory() call after torch.manual_seed(s) (the
+    first builds the template); add(n) grows the capacity to max(2 × capacity, live + n)."""
+    factory = mlp_factory()
+    bank = ModelBank(factory, capacity=8, seed=5)
+    ids = bank.add(2)
+    torch.manual_seed(5)
+    factory()  # the template
+    first, second = factory(), factory()
+    for name, p in first.named_parameters():
+        assert torch.equal(bank.leaves[name][ids[0]], p.detach())
+        assert torch.equal(
+            bank.leaves[name][ids[1]], dict(second.named_parameters())[name].detach()
+        )
+    assert ModelBank(factory, capacity=8, seed=0).add(48) and True
+    big = ModelBank(factory, capacity=8, seed=0)
+    big.add(48)
+    assert big.capacity == 48
+    big.add(1)
+    assert big.capacity == 96
+
+
+def test_weight_decay_default_matches_torch():
+    assert ModelBank(mlp_factory(), seed=0).optimizer.default_weight_decay == 0.01
+    assert torch.optim.AdamW([torch.zeros(1)]).defaults["weight_decay"] == 0.01
+    adam = ModelBank(mlp_factory(), seed=0, optimizer="adam")
+    assert (
+        adam.optimizer.default_weight_decay
+        == torch.optim.Adam([torch.zeros(1)]).defaults["weight_decay"]
+    )
+
+
+def test_optimizer_state_reads_a_slots_moments_like_torch():
+    bank = ModelBank(mlp_factory(), capacity=2, seed=0, dtype=torch.float64)
+    i, j = bank.add(2)
+    plain = bank.export(i)
+    opt = torch.optim.AdamW(plain.parameters(), lr=bank.optimizer.default_lr, weight_decay=0.01)
+    x = torch.randn(1, 5, 3, dtype=torch.float64)
+    for _ in range(2):
+        bank(x, ids=[i]).square().mean().backward()
+        bank.step()
+        bank.zero_grad()
+        opt.zero_grad()
+        plain(x[0]).square().mean().backward()
+        opt.step()
+    state = bank.optimizer_state(i)
+    for name, p in plain.named_parameters():
+        assert state[name]["step"] == int(opt.state[p]["step"]) == 2
+        torch.testing.assert_close(state[name]["exp_avg"], opt.state[p]["exp_avg"])
+        torch.testing.assert_close(state[name]["exp_avg_sq"], opt.state[p]["exp_avg_sq"])
+    assert all(s["step"] == 0 for s in bank.optimizer_state(j).values())
+    state[name]["exp_avg"].fill_(7)  # a copy
+    assert not torch.equal(bank.optimizer_state(i)[name]["exp_avg"], state[name]["exp_avg"])
+    with pytest.raises(ValueError):
+        bank.optimizer_state(5)

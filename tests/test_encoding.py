@@ -56,7 +56,8 @@ def test_frequency_encoding_matches_formula(shape, D, L, min_exp, base, include_
 def test_integrated_with_zero_covariance_is_frequency_encoding(shape, L, full, seed):
     mu = torch.randn(*shape, 3, generator=torch.Generator().manual_seed(seed))
     cov = torch.zeros(*shape, 3, 3) if full else torch.zeros(*shape, 3)
-    assert torch.equal(integrated_encoding(mu, cov, L), frequency_encoding(mu, L))
+    kind = "full" if full else "diagonal"
+    assert torch.equal(integrated_encoding(mu, cov, L, kind=kind), frequency_encoding(mu, L))
 
 
 @given(seed=seeds, L=st.integers(1, 5))
@@ -90,12 +91,15 @@ def test_per_model_normalisation_equals_per_model_loop(K, N, per_axis, seed):
     cov = torch.rand(K, N, 3, generator=g, dtype=torch.float64) * 0.1
     enc, ienc = FrequencyEncoding(4), IntegratedEncoding(4)
     batched = enc(x, centre, scale)
-    ibatched = ienc(x, cov, centre, scale)
+    ibatched = ienc(x, cov, centre, scale, kind="diagonal")
     for k in range(K):
         xk = (x[k] - centre[k]) / scale[k]
         torch.testing.assert_close(batched[k], frequency_encoding(xk, 4), rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(
-            ibatched[k], integrated_encoding(xk, cov[k] / scale[k] ** 2, 4), rtol=1e-12, atol=1e-12
+            ibatched[k],
+            integrated_encoding(xk, cov[k] / scale[k] ** 2, 4, kind="diagonal"),
+            rtol=1e-12,
+            atol=1e-12,
         )
 
 
@@ -201,3 +205,27 @@ def test_bad_inputs():
         torch.func.functional_call(
             IcosahedralEncoding(), {"directions": torch.rand(2, 21, 3)}, (torch.rand(3, 4, 3),)
         )
+
+
+def test_covariance_kind_is_explicit_when_the_shape_is_ambiguous():
+    """3 points in 3-D with a [3, 3] covariance: variances per point, or one shared covariance?"""
+    mu = torch.rand(3, 3, dtype=torch.float64)
+    shared = torch.diag(torch.tensor([0.3, 1e-4, 0.7], dtype=torch.float64))
+    with pytest.raises(ValueError, match="ambiguous"):
+        integrated_encoding(mu, shared, 3)
+    full = integrated_encoding(mu, shared, 3, kind="full")
+    per_point = integrated_encoding(mu, torch.diagonal(shared).expand(3, 3), 3, kind="diagonal")
+    torch.testing.assert_close(full, per_point)  # one shared covariance = its diagonal everywhere
+    assert not torch.allclose(full, integrated_encoding(mu, shared, 3, kind="diagonal"))
+    with pytest.raises(ValueError, match="full covariances"):
+        integrated_encoding(mu, torch.rand(3, 3, 2), 3, kind="full")
+    enc = IntegratedEncoding(3)
+    torch.testing.assert_close(enc(mu, shared, kind="full"), full)
+    with pytest.raises(ValueError, match="ambiguous"):
+        enc(mu, shared)
+
+
+def test_every_encoding_documents_its_forward():
+    for cls in (FrequencyEncoding, IntegratedEncoding, IcosahedralEncoding):
+        doc = cls.forward.__doc__ or ""
+        assert "Returns" in doc and "centre" in doc, cls.__name__

@@ -205,3 +205,14 @@ def test_corrupted_checkpoints_fail_loudly_or_load_unchanged(tmp_path_factory, f
         assert "bad.pt" in str(err)
         return
     assert _equal(original, loaded), "a corrupted checkpoint loaded as a different state"
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX file modes")
+def test_checkpoints_get_the_mode_of_an_ordinary_file(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = save_state({"a": 1}, tmp_path / "state.pt")
+        (tmp_path / "plain").write_bytes(b"")
+        assert path.stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)

@@ -42,11 +42,18 @@ class ModelBank:
 
     Args:
         factory: zero-argument callable returning one freshly initialised model (an
-            :class:`torch.nn.Module`). It is called once per added model, inside the bank's own
-            random stream, so a slot starts exactly as ``factory()`` would under the same seed.
-        capacity: initial number of slots (grows automatically, doubling, when full).
+            :class:`torch.nn.Module`). It is called once to build the bank's template and then
+            once per added model, inside the bank's own random stream (the global one is left
+            alone): with ``seed=s``, the ``n``-th model added starts exactly as the ``(n+1)``-th
+            ``factory()`` call after ``torch.manual_seed(s)`` (the first call built the template)
+            — e.g. slot 0 of a fresh bank equals ``torch.manual_seed(s); factory(); factory()``.
+        capacity: initial number of slots. When an :meth:`add` needs more, the capacity grows to
+            ``max(2 × capacity, live + n)``: doubling, or exactly enough for a large add.
         lr: default learning rate of new slots.
-        weight_decay: default weight decay of new slots.
+        weight_decay: default weight decay of new slots; ``None`` (default) takes the torch
+            optimiser's default: 0.01 for ``"adamw"`` (as :class:`torch.optim.AdamW` and
+            :class:`~batchfield.optim.BatchedAdamW`), 0 for ``"adam"`` (as
+            :class:`torch.optim.Adam`).
         betas, eps: shared Adam coefficients.
         optimizer: ``"adamw"`` (decoupled weight decay, like :class:`torch.optim.AdamW`) or
             ``"adam"`` (L2 weight decay, like :class:`torch.optim.Adam`).
@@ -94,7 +101,7 @@ class ModelBank:
         capacity: int = 8,
         *,
         lr: float = 1e-3,
-        weight_decay: float = 0.0,
+        weight_decay: float | None = None,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
         optimizer: Literal["adamw", "adam"] = "adamw",
@@ -117,6 +124,8 @@ class ModelBank:
         if on_nonfinite not in ("skip", "raise"):
             raise ValueError(f"on_nonfinite must be 'skip' or 'raise', got {on_nonfinite!r}")
         self.on_nonfinite = on_nonfinite
+        if weight_decay is None:
+            weight_decay = 0.01 if optimizer == "adamw" else 0.0
         self.factory = factory
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
@@ -284,7 +293,8 @@ class ModelBank:
 
         Each new slot is freshly initialised (``factory()`` in the bank's random stream) or copied
         from ``init``, and gets fresh optimiser state; other slots are not touched. Freed slots are
-        reused first (lowest id first); when none is free the capacity doubles.
+        reused first (lowest id first); when too few are free the capacity grows to
+        ``max(2 × capacity, live + n)``.
 
         Args:
             n: number of models to add.
@@ -431,6 +441,33 @@ class ModelBank:
             return self.live_ids
         return self.slots.check_live(ids)
 
+    def optimizer_state(self, i: int) -> dict[str, dict[str, Tensor | int]]:
+        """Slot ``i``'s AdamW state per parameter, as ``torch.optim`` keeps it per tensor:
+        ``{name: {"step": int, "exp_avg": Tensor, "exp_avg_sq": Tensor}}`` (copies; the moments
+        have the parameter's shape without the slot dimension). A parameter that never took part
+        in a step has ``step == 0`` and zero moments (``torch.optim`` would have no entry yet).
+
+        Example:
+            >>> from batchfield.nn import StackedMLP
+            >>> bank = ModelBank(lambda: StackedMLP(3, 4, 1, 1), seed=0)
+            >>> i, = bank.add()
+            >>> bank(torch.rand(1, 5, 3)).sum().backward(); bank.step()
+            [0]
+            >>> state = bank.optimizer_state(i)
+            >>> state["head.weight"]["step"], tuple(state["head.weight"]["exp_avg"].shape)
+            (1, (1, 4))
+        """
+        (i,) = self.slots.check_live([i], name="i")
+        opt = self.optimizer
+        return {
+            name: {
+                "step": int(opt.steps[row, i]),
+                "exp_avg": opt.exp_avg[name][i].detach().clone(),
+                "exp_avg_sq": opt.exp_avg_sq[name][i].detach().clone(),
+            }
+            for row, name in enumerate(opt.names)
+        }
+
     def select(self, ids: SlotIds | None = None) -> dict[str, Tensor]:
         """Stacked parameters of the given live slots, ``{name: [len(ids), *shape]}``, differentiable.
 
@@ -573,10 +610,13 @@ class ModelBank:
 
     # ------------------------------------------------------------------ export / import
     def export(self, i: int) -> nn.Module:
-        """Model ``i`` as an independent plain :class:`torch.nn.Module` with identical outputs.
+        """Model ``i`` as an independent plain :class:`torch.nn.Module` with the same outputs.
 
         The module is a fresh copy of the architecture (same class as ``factory()`` returns) whose
-        parameters are copies of slot ``i``: training it does not affect the bank.
+        parameters are copies of slot ``i``: training it does not affect the bank. Its outputs
+        equal the bank's for slot ``i`` to floating-point rounding, not bit for bit: the bank
+        computes all slots in one batched product (``baddbmm``, or the fused kernel), the plain
+        module with ``addmm``, which may sum in another order (float32: ~1e-6 relative).
         """
         (i,) = self.slots.check_live([i], name="i")
         module = copy.deepcopy(self._template)

@@ -17,6 +17,7 @@ Every encoding takes an optional per-model ``centre`` and ``scale`` mapping each
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -148,6 +149,7 @@ def integrated_encoding(
     min_exponent: int = 0,
     base: float = math.pi,
     include_input: bool = True,
+    kind: Literal["auto", "diagonal", "full"] = "auto",
 ) -> Tensor:
     """mip-NeRF's integrated positional encoding of Gaussians ``N(mean, covariance)``.
 
@@ -157,24 +159,31 @@ def integrated_encoding(
 
     Args:
         mean: ``[*, D]``.
-        covariance: diagonal variances ``[*, D]`` or full covariances ``[*, D, D]``.
+        covariance: diagonal variances ``[*, D]`` or full covariances ``[*, D, D]``; either may
+            broadcast against the points (e.g. one shared ``[D, D]`` covariance with
+            ``kind="full"``).
         num_frequencies, min_exponent, base, include_input: as for :func:`frequency_encoding`
             (``include_input`` prepends the mean).
+        kind: what ``covariance`` holds. ``"auto"`` reads ``[*, D]`` (the mean's shape) as
+            variances and ``[*, D, D]`` (one more dimension) as full covariances, and refuses the
+            one ambiguous case — a ``[.., D, D]`` covariance for ``[.., D, D]``-shaped means (e.g.
+            3 points in 3-D: per-point variances, or one shared covariance?) — asking for
+            ``"diagonal"`` or ``"full"``.
 
     Example:
         >>> mu = torch.rand(5, 3)
         >>> torch.equal(integrated_encoding(mu, torch.zeros(5, 3), 4), frequency_encoding(mu, 4))
         True
     """
-    if covariance.shape == mean.shape + mean.shape[-1:]:
-        variance = torch.diagonal(covariance, dim1=-2, dim2=-1)
-    elif covariance.shape == mean.shape:
-        variance = covariance
-    else:
+    kind = covariance_kind(mean, covariance, kind)
+    variance = torch.diagonal(covariance, dim1=-2, dim2=-1) if kind == "full" else covariance
+    try:
+        variance = variance.expand_as(mean)
+    except RuntimeError:
         raise ValueError(
-            f"covariance has shape {tuple(covariance.shape)}; expected {tuple(mean.shape)} (diagonal) "
-            f"or {tuple(mean.shape + mean.shape[-1:])} (full) for a mean of shape {tuple(mean.shape)}"
-        )
+            f"{kind} covariance of shape {tuple(covariance.shape)} does not broadcast against "
+            f"a mean of shape {tuple(mean.shape)}"
+        ) from None
     if (variance < 0).any():
         raise ValueError("covariance has negative variances")
     freqs = _bands(num_frequencies, min_exponent, base, mean)
@@ -184,6 +193,41 @@ def integrated_encoding(
         -2
     )
     return torch.cat([mean, feats], dim=-1) if include_input else feats
+
+
+def covariance_kind(
+    mean: Tensor, covariance: Tensor, kind: str = "auto"
+) -> Literal["diagonal", "full"]:
+    """Resolve :func:`integrated_encoding`'s ``kind`` (see there); ``ValueError`` when ``"auto"``
+    cannot tell, or when the shape does not fit the kind asked for."""
+    D = mean.shape[-1]
+    if kind not in ("auto", "diagonal", "full"):
+        raise ValueError(f"kind must be 'auto', 'diagonal' or 'full', got {kind!r}")
+    if kind == "full":
+        if covariance.dim() < 2 or covariance.shape[-2:] != (D, D):
+            raise ValueError(
+                f"full covariances must be [..., {D}, {D}], got {tuple(covariance.shape)}"
+            )
+        return "full"
+    if kind == "diagonal":
+        if covariance.dim() < 1 or covariance.shape[-1] != D:
+            raise ValueError(f"variances must be [..., {D}], got {tuple(covariance.shape)}")
+        return "diagonal"
+    if covariance.shape == (*mean.shape, D):
+        return "full"
+    if covariance.shape == mean.shape:
+        if mean.dim() >= 2 and mean.shape[-2] == D:
+            raise ValueError(
+                f"a covariance of shape {tuple(covariance.shape)} for means of shape "
+                f"{tuple(mean.shape)} is ambiguous (per-point variances, or one shared {D}x{D} "
+                "covariance?): pass kind='diagonal' or kind='full'"
+            )
+        return "diagonal"
+    raise ValueError(
+        f"covariance has shape {tuple(covariance.shape)}; expected {tuple(mean.shape)} (diagonal) "
+        f"or {tuple((*mean.shape, D))} (full) for a mean of shape {tuple(mean.shape)}, or give "
+        "kind= for one that broadcasts"
+    )
 
 
 class FrequencyEncoding(nn.Module):
@@ -216,6 +260,16 @@ class FrequencyEncoding(nn.Module):
     def forward(
         self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
     ) -> Tensor:
+        """Encode points ``x: [*, in_features]`` (in a bank ``[S, N, in_features]``).
+
+        Args:
+            x: the points.
+            centre, scale: optional per-model normalisation ``(x - centre) / scale`` before the
+                encoding (``[S, D]`` / ``[S, 1]`` in a bank, or broadcastable tensors / floats).
+
+        Returns:
+            ``[*, out_features]``: ``[x, sin(f_0 x), cos(f_0 x), …]`` as :func:`frequency_encoding`.
+        """
         if centre is not None or scale is not None:
             x = normalize(x, centre, scale)
         return frequency_encoding(
@@ -244,12 +298,26 @@ class IntegratedEncoding(FrequencyEncoding):
         covariance: Tensor,
         centre: Tensor | None = None,
         scale: Tensor | float | None = None,
+        kind: Literal["auto", "diagonal", "full"] = "auto",
     ) -> Tensor:
+        """Encode Gaussians ``N(mean, covariance)`` (see :func:`integrated_encoding`).
+
+        Args:
+            mean: ``[*, D]`` (in a bank ``[S, N, D]``).
+            covariance: variances ``[*, D]`` or covariances ``[*, D, D]`` (``kind``).
+            centre, scale: optional per-model normalisation ``(x - centre) / scale``
+                (``[S, D]`` / ``[S, 1]`` or scalars); covariances are divided by ``scale²``.
+            kind: ``"auto"``, ``"diagonal"`` or ``"full"`` (see :func:`integrated_encoding`).
+
+        Returns:
+            ``[*, out_features]``.
+        """
+        kind = covariance_kind(mean, covariance, kind)
         if centre is not None or scale is not None:
             mean_n = normalize(mean, centre, scale)
             if scale is not None:
                 s = _per_model(scale, mean, "scale")
-                if covariance.shape == mean.shape:
+                if kind == "diagonal":
                     covariance = covariance / s**2
                 else:
                     s = s.expand_as(mean) if s.dim() else s
@@ -264,6 +332,7 @@ class IntegratedEncoding(FrequencyEncoding):
             min_exponent=self.min_exponent,
             base=self.base,
             include_input=self.include_input,
+            kind=kind,
         )
 
 
@@ -373,6 +442,19 @@ class IcosahedralEncoding(StackedModule):
     def forward(
         self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
     ) -> tuple[tuple[Tensor, Tensor], Tensor]:
+        """Encode points ``x: [*, 3]`` (in a bank ``[S, N, 3]``), optionally normalised first.
+
+        Args:
+            x: the points.
+            centre, scale: per-model normalisation ``(x - centre) / scale`` (see
+                :func:`normalize`).
+
+        Returns:
+            ``((x, trunk), colour)``: the normalised points ``[*, 3]``, the trunk bands
+            ``[*, 21·trunk_frequencies]`` and the colour bands
+            ``[*, 21·(num_frequencies - trunk_frequencies)]`` — the pieces
+            :class:`~batchfield.nn.OccupancyColourMLP` takes without concatenating them.
+        """
         x = normalize(x, centre, scale)
         if self.directions.dim() == 3 and (x.dim() < 2 or x.shape[0] != self.directions.shape[0]):
             raise ValueError(

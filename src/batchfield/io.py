@@ -114,6 +114,12 @@ def _verify(path: Path, payload: Mapping[str, Any]) -> None:
         )
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     """Atomically write a tensors-only nested dict to ``path``.
 
@@ -146,6 +152,8 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     }
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; give it the mode open() would (0666 less the umask)
+        os.chmod(tmp, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             torch.save(payload, fh)
             fh.flush()
