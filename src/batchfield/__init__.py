@@ -5,7 +5,10 @@ The core objects:
 * :class:`ModelBank` — many same-architecture models in stacked slots, added/removed/frozen on the
   fly, each with its own AdamW state and hyper-parameters;
 * :mod:`batchfield.nn` — stacked layers (:class:`~batchfield.nn.StackedLinear`,
-  :class:`~batchfield.nn.StackedMLP`, :class:`~batchfield.nn.OccupancyColourMLP`);
+  :class:`~batchfield.nn.StackedMLP`, :class:`~batchfield.nn.OccupancyColourMLP`) and
+  :class:`~batchfield.nn.Chain` to compose them;
+* :mod:`batchfield.engine` — the fused CPU engine that runs any stacked MLP program (forward and
+  backward) for many models at once;
 * :mod:`batchfield.fused` — :class:`~batchfield.fused.OccupancyColourField`, vMAP's object model
   (encoding + decoder) as one module whose stacked CPU forward and backward run in a fused C++
   kernel;
@@ -21,11 +24,11 @@ The core objects:
 * :mod:`batchfield.io` — atomic, tensors-only checkpoints.
 """
 
-from . import encoding, fused, io, losses, mesh, nn, optim, rays, render, sampling, slots
+from . import encoding, engine, fused, io, losses, mesh, nn, optim, rays, render, sampling, slots
 from .bank import ModelBank
 from .fused import OccupancyColourField
 from .io import load_bank, load_state, save_bank, save_state
-from .nn import OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
+from .nn import Chain, OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
 from .optim import BatchedAdam, BatchedAdamW
 from .slots import SlotTable
 
@@ -34,6 +37,7 @@ __version__ = "0.1.0.dev0"
 __all__ = [
     "BatchedAdam",
     "BatchedAdamW",
+    "Chain",
     "ModelBank",
     "OccupancyColourField",
     "OccupancyColourMLP",
@@ -43,6 +47,7 @@ __all__ = [
     "StackedModule",
     "__version__",
     "encoding",
+    "engine",
     "fused",
     "io",
     "load_bank",

@@ -37,6 +37,22 @@ __all__ = ["ModelBank"]
 _STATE_VERSION = 1
 
 
+def _could_be_stacked(template: nn.Module) -> str | None:
+    """Why a model that is not a StackedModule, but is made of them, falls back to vmap."""
+    if isinstance(template, StackedModule):
+        return None
+    children = list(template.children())
+    if not children or not all(
+        isinstance(c, StackedModule) or not any(True for _ in c.parameters()) for c in children
+    ):
+        return None
+    return (
+        f"the factory returns a {type(template).__name__} of batchfield stacked modules, which "
+        "is not itself a StackedModule: the bank falls back to torch.vmap (slower). Build it as "
+        "batchfield.nn.Chain(...) (or a StackedModule subclass) to take the stacked path"
+    )
+
+
 class ModelBank:
     """Many models of one architecture in stacked slots, with per-slot AdamW state.
 
@@ -142,6 +158,9 @@ class ModelBank:
             raise ValueError(f"the factory's {type(template).__name__} has no parameters")
         if backend == "auto":
             backend = "stacked" if isinstance(template, StackedModule) else "vmap"
+            reason = _could_be_stacked(template)
+            if reason is not None:
+                warnings.warn(reason, stacklevel=2)
         if backend == "stacked" and not isinstance(template, StackedModule):
             raise ValueError(
                 f"backend='stacked' needs a batchfield.nn.StackedModule, got {type(template).__name__}; "

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 __all__ = [
     "ACTIVATIONS",
     "INITS",
+    "Chain",
     "OccupancyColourMLP",
     "StackedLinear",
     "StackedMLP",
@@ -246,6 +247,22 @@ def _unflatten(x: Tensor, lead: torch.Size | None) -> Tensor:
     return x if lead is None else x.reshape(*lead, x.shape[-1])
 
 
+def _run_fused(
+    module: nn.Module, inputs: Sequence[Tensor], layers: list, outputs: list[int]
+) -> tuple[Tensor, ...] | None:
+    """The program's outputs from the fused engine, or ``None`` (the layer path runs) when the
+    parameters are not stacked or the engine does not apply (the reason is logged once)."""
+    if layers[0].weight.dim() != 3:
+        return None
+    from .engine import engine_unavailable, run_program, say_once
+
+    reason = engine_unavailable(inputs, layers)
+    if reason is not None:
+        say_once(type(module).__name__, reason)
+        return None
+    return run_program(inputs, layers, outputs)
+
+
 def _activate(activation: nn.Module, z: Tensor) -> Tensor:
     """Apply ``activation``; ReLU runs in place on a fresh (non-view) layer output, which saves one
     ``[S, N, hidden]`` tensor per layer (autograd keeps only the result)."""
@@ -341,6 +358,12 @@ class StackedMLP(StackedModule):
         if not inputs:
             raise ValueError("StackedMLP needs an input")
         inputs, lead = _flatten_stacked(inputs, self.layers[0].weight)
+        fast = _run_fused(
+            self, inputs, *self.program(range(len(inputs)), return_hidden=return_hidden)
+        )
+        if fast is not None:
+            out, *rest = (_unflatten(t, lead) for t in fast)
+            return (out, rest[0] if rest else out) if return_hidden else out
         h: Tensor | None = None
         for i, layer in enumerate(self.layers):
             if h is None:
@@ -354,6 +377,48 @@ class StackedMLP(StackedModule):
         out = h if self.head is None else self.output_activation(self.head(h))
         out, h = _unflatten(out, lead), _unflatten(h, lead)
         return (out, h) if return_hidden else out
+
+    def program(
+        self, inputs: Sequence[int] = (0,), base: int | None = None, return_hidden: bool = False
+    ) -> tuple[list, list[int]]:
+        """This MLP as a program of the fused engine (:mod:`batchfield.engine`), read from its
+        modules: ``(layers, outputs)``.
+
+        Args:
+            inputs: the program sources that are this MLP's input pieces (default: piece 0).
+            base: the source number of this MLP's first layer output (default: one past the last
+                input); layer ``i`` is then source ``base + i``.
+            return_hidden: also output the last hidden layer.
+
+        Layer ``i`` reads the previous one and, on skip layers, the input pieces; ``outputs`` (layer
+        indices within this program) are the head (or, without a head, the last hidden layer)
+        and, with ``return_hidden``, the last hidden layer. An activation the engine does not run
+        gets the code ``-1`` (the layer path runs).
+        """
+        from .engine import Layer, activation_code
+
+        inputs = tuple(inputs)
+        base = max(inputs) + 1 if base is None else base
+        act = activation_code(self.activation)
+        layers = []
+        for i, layer in enumerate(self.layers):
+            if i == 0:
+                sources = inputs
+            elif i in self.skip_layers:
+                sources = (base + i - 1, *inputs)
+            else:
+                sources = (base + i - 1,)
+            layers.append(Layer(layer.weight, layer.bias, sources, -1 if act is None else act))
+        last = len(self.layers) - 1
+        if self.head is None:
+            return layers, [last] + ([last] if return_hidden else [])
+        out_act = activation_code(self.output_activation)
+        layers.append(
+            Layer(
+                self.head.weight, self.head.bias, (base + last,), -1 if out_act is None else out_act
+            )
+        )
+        return layers, [last + 1] + ([last] if return_hidden else [])
 
 
 class OccupancyColourMLP(StackedModule):
@@ -443,7 +508,89 @@ class OccupancyColourMLP(StackedModule):
         weight = self.colour_hidden.weight
         trunk, lead = _flatten_stacked(trunk, weight)
         colour, _ = _flatten_stacked(colour, weight)
+        fast = _run_fused(self, (*trunk, *colour), *self.program(len(trunk), len(colour)))
+        if fast is not None:
+            return _unflatten(fast[0], lead), _unflatten(fast[1], lead)
         logit, h = self.trunk(*trunk, return_hidden=True)
         c = _activate(self.activation, self.colour_hidden(h, *colour))
         rgb = torch.sigmoid(self.colour_out(c))
         return _unflatten(logit, lead), _unflatten(rgb, lead)
+
+    def program(self, trunk_pieces: int = 1, colour_pieces: int = 1) -> tuple[list, list[int]]:
+        """This decoder as a program of the fused engine: the trunk (inputs ``0 …
+        trunk_pieces-1``) with its occupancy head, then ``colour_hidden`` reading the trunk's last
+        hidden layer and the colour pieces, then ``colour_out`` with a sigmoid. Returns
+        ``(layers, [occupancy head, colour output])``."""
+        from .engine import Layer, activation_code
+
+        P = trunk_pieces + colour_pieces
+        layers, (head, _) = self.trunk.program(range(trunk_pieces), base=P, return_hidden=True)
+        last_hidden = P + len(self.trunk.layers) - 1
+        act = activation_code(self.activation)
+        colour = tuple(range(trunk_pieces, P))
+        layers.append(
+            Layer(
+                self.colour_hidden.weight,
+                self.colour_hidden.bias,
+                (last_hidden, *colour),
+                -1 if act is None else act,
+            )
+        )
+        layers.append(
+            Layer(self.colour_out.weight, self.colour_out.bias, (P + len(layers) - 1,), 2)
+        )
+        return layers, [head, len(layers) - 1]
+
+
+class Chain(StackedModule):
+    """Stacked modules applied one after the other — ``Chain(encoding, mlp)`` — itself stackable.
+
+    ``Chain(a, b, c)(x, **kwargs)`` is ``c(b(a(x, **kwargs)))``: keyword arguments (e.g. an
+    encoding's per-model ``centre=`` / ``scale=``) go to the first module only, and a module that
+    returns a tuple hands its elements to the next one as positional arguments (an
+    :class:`~batchfield.encoding.IcosahedralEncoding`'s ``((x, trunk), colour)`` feeds an
+    :class:`OccupancyColourMLP`). It is what makes ``ModelBank(lambda: Chain(encoding, mlp))`` take
+    the stacked path (and the fused engine) without subclassing; an ``nn.Sequential`` of the same
+    modules is not a :class:`StackedModule` and would fall back to ``torch.vmap``.
+
+    Every member must be a :class:`StackedModule` or have no parameters (then it must broadcast
+    over a leading slot dimension, as batchfield's encodings do). Parameter names are
+    ``"0.…"``, ``"1.…"``, as in ``nn.Sequential``, so weights move between the two.
+
+    Example:
+        >>> from batchfield.encoding import FrequencyEncoding
+        >>> field = lambda: Chain(FrequencyEncoding(6), StackedMLP(39, 64, 4, 1, skip_layers=(2,)))
+        >>> from batchfield import ModelBank
+        >>> bank = ModelBank(field, seed=0)
+        >>> ids = bank.add(16)
+        >>> bank(torch.rand(16, 512, 3)).shape, bank.backend
+        (torch.Size([16, 512, 1]), 'stacked')
+    """
+
+    def __init__(self, *modules: nn.Module) -> None:
+        super().__init__()
+        if not modules:
+            raise ValueError("Chain needs at least one module")
+        for i, m in enumerate(modules):
+            if not isinstance(m, nn.Module):
+                raise ValueError(f"Chain member {i} is a {type(m).__name__}, not an nn.Module")
+            if not isinstance(m, StackedModule) and any(True for _ in m.parameters()):
+                raise ValueError(
+                    f"Chain member {i} ({type(m).__name__}) has parameters but is not a "
+                    "batchfield StackedModule: build it from batchfield.nn layers"
+                )
+            self.add_module(str(i), m)
+
+    def __len__(self) -> int:
+        return len(self._modules)
+
+    def __getitem__(self, i: int) -> nn.Module:
+        return list(self._modules.values())[i]
+
+    def forward(self, *inputs: Tensor, **kwargs: object) -> object:
+        """Apply the members in order (see the class docstring)."""
+        members = list(self._modules.values())
+        out: object = members[0](*inputs, **kwargs)
+        for m in members[1:]:
+            out = m(*out) if isinstance(out, tuple) else m(out)
+        return out

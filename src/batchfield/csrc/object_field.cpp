@@ -768,9 +768,215 @@ void set_own_gemm(bool on) { g_own_gemm.store(on); }
 
 bool own_gemm_used() { return own_gemm_available() && g_own_gemm.load(); }
 
+
+// ----------------------------------------------------------------------------------------------
+// The generic engine: any program of dense layers over stacked models.
+//
+// A program is a list of layers; layer l reads the concatenation of its sources (input pieces
+// 0 .. P-1, or the outputs P + j of earlier layers j), multiplies by its weight [K, out, in]
+// (nn.Linear's layout), adds its bias [K, out] and applies its activation (0 identity, 1 ReLU,
+// 2 sigmoid). StackedMLP (a chain with skips and a head) and OccupancyColourMLP (a trunk, an
+// occupancy head and a colour branch that reads the trunk and colour features) are programs.
+// Each model (and, in the forward, each block of its rows) runs on one thread, with the same
+// product as the object field's kernel; the backward reads the saved layer outputs.
+
+struct Program {
+  int64_t K = 0, N = 0, P = 0, L = 0;
+  std::vector<int64_t> in_width;   // per input piece
+  std::vector<int64_t> out_width;  // per layer
+  std::vector<int64_t> in_total;   // per layer: sum of its sources' widths
+};
+
+int64_t source_width(const Program& p, int64_t s) {
+  return s < p.P ? p.in_width[s] : p.out_width[s - p.P];
+}
+
+Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
+                      const std::vector<c10::optional<Tensor>>& biases,
+                      const std::vector<std::vector<int64_t>>& sources,
+                      const std::vector<int64_t>& acts) {
+  Program p;
+  TORCH_CHECK(!inputs.empty(), "chain: no input");
+  TORCH_CHECK(!weights.empty(), "chain: no layer");
+  p.P = static_cast<int64_t>(inputs.size());
+  p.L = static_cast<int64_t>(weights.size());
+  TORCH_CHECK(static_cast<int64_t>(biases.size()) == p.L &&
+                  static_cast<int64_t>(sources.size()) == p.L &&
+                  static_cast<int64_t>(acts.size()) == p.L,
+              "chain: one bias, source list and activation per layer");
+  const auto dtype = inputs[0].scalar_type();
+  for (int64_t i = 0; i < p.P; ++i) {
+    const Tensor& x = inputs[i];
+    TORCH_CHECK(x.dim() == 3 && x.is_contiguous() && x.scalar_type() == dtype && x.is_cpu(),
+                "chain: input ", i, " must be a contiguous CPU tensor [K, N, width]");
+    if (i == 0) p.K = x.size(0), p.N = x.size(1);
+    TORCH_CHECK(x.size(0) == p.K && x.size(1) == p.N, "chain: input ", i, " is not [K, N, *]");
+    p.in_width.push_back(x.size(2));
+  }
+  for (int64_t l = 0; l < p.L; ++l) {
+    const Tensor& w = weights[l];
+    TORCH_CHECK(w.dim() == 3 && w.is_contiguous() && w.scalar_type() == dtype && w.size(0) == p.K,
+                "chain: weight ", l, " must be a contiguous [K, out, in] tensor of the inputs' dtype");
+    TORCH_CHECK(!sources[l].empty(), "chain: layer ", l, " reads nothing");
+    int64_t total = 0;
+    for (int64_t s : sources[l]) {
+      TORCH_CHECK(s >= 0 && s < p.P + l, "chain: layer ", l, " reads source ", s,
+                  " (inputs 0..", p.P - 1, ", then earlier layers)");
+      total += source_width(p, s);
+    }
+    TORCH_CHECK(w.size(2) == total, "chain: weight ", l, " has ", w.size(2),
+                " inputs, its sources give ", total);
+    if (biases[l].has_value()) {
+      const Tensor& b = *biases[l];
+      TORCH_CHECK(b.dim() == 2 && b.is_contiguous() && b.size(0) == p.K && b.size(1) == w.size(1) &&
+                      b.scalar_type() == dtype,
+                  "chain: bias ", l, " must be a contiguous [K, out] tensor");
+    }
+    TORCH_CHECK(acts[l] >= 0 && acts[l] <= 2, "chain: activation codes are 0, 1, 2");
+    p.out_width.push_back(w.size(1));
+    p.in_total.push_back(total);
+  }
+  return p;
+}
+
+template <typename T>
+void apply_sigmoid(T* y, int64_t count) {
+  for (int64_t i = 0; i < count; ++i) y[i] = T(1) / (T(1) + std::exp(-y[i]));
+}
+
+// Every layer's output [K, N, out_l] (the program's results and the backward's saved state).
+std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
+                                  const std::vector<c10::optional<Tensor>>& biases,
+                                  const std::vector<std::vector<int64_t>>& sources,
+                                  const std::vector<int64_t>& acts) {
+  const Program p = check_program(inputs, weights, biases, sources, acts);
+  std::vector<Tensor> outs;
+  for (int64_t l = 0; l < p.L; ++l) outs.push_back(at::empty({p.K, p.N, p.out_width[l]}, inputs[0].options()));
+  AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "chain_forward", [&] {
+    using T = scalar_t;
+    for_each_task(p.K, p.N, row_blocks(p.K, p.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+      // the weights transposed once per task: [in_l, out_l], contiguous along the outputs
+      int64_t total = 0;
+      std::vector<int64_t> off(p.L);
+      for (int64_t l = 0; l < p.L; ++l) off[l] = total, total += p.in_total[l] * p.out_width[l];
+      T* wt = scratch<T>(13, total);
+      for (int64_t l = 0; l < p.L; ++l) {
+        const T* w = weights[l].data_ptr<T>() + k * p.out_width[l] * p.in_total[l];
+        transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
+      }
+      for (int64_t l = 0; l < p.L; ++l) {
+        const int64_t o = p.out_width[l];
+        T* y = outs[l].data_ptr<T>() + (k * p.N + n0) * o;
+        const T* b = biases[l].has_value() ? biases[l]->data_ptr<T>() + k * o : nullptr;
+        int64_t col = 0;
+        const int64_t last = static_cast<int64_t>(sources[l].size()) - 1;
+        for (int64_t i = 0; i <= last; ++i) {
+          const int64_t s = sources[l][i], d = source_width(p, s);
+          const T* x = s < p.P ? inputs[s].data_ptr<T>() + (k * p.N + n0) * d
+                               : outs[s - p.P].data_ptr<T>() + (k * p.N + n0) * d;
+          gemm(n, o, d, x, d, int64_t(1), wt + off[l] + col * o, o, y, o, i > 0,
+               i == last ? b : nullptr, i == last && acts[l] == 1);
+          col += d;
+        }
+        if (acts[l] == 2) apply_sigmoid(y, n * o);
+      }
+    });
+  });
+  return outs;
+}
+
+// Gradients of every input piece (empty where not needed), every weight and every bias (empty
+// where the layer has none), given the gradients of some layer outputs (None: zero) and the
+// saved outputs of chain_forward.
+std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& grad_outs,
+                                   const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
+                                   const std::vector<c10::optional<Tensor>>& biases,
+                                   const std::vector<std::vector<int64_t>>& sources,
+                                   const std::vector<int64_t>& acts, const std::vector<Tensor>& outs,
+                                   const std::vector<bool>& input_grad) {
+  const Program p = check_program(inputs, weights, biases, sources, acts);
+  TORCH_CHECK(static_cast<int64_t>(grad_outs.size()) == p.L && static_cast<int64_t>(outs.size()) == p.L &&
+                  static_cast<int64_t>(input_grad.size()) == p.P,
+              "chain_backward: one gradient and one saved output per layer, one flag per input");
+  for (int64_t l = 0; l < p.L; ++l) {
+    TORCH_CHECK(outs[l].is_contiguous() && outs[l].sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]}),
+                "chain_backward: saved output ", l, " has the wrong shape");
+    if (grad_outs[l].has_value())
+      TORCH_CHECK(grad_outs[l]->is_contiguous() && grad_outs[l]->sizes() == outs[l].sizes(),
+                  "chain_backward: gradient ", l, " has the wrong shape");
+  }
+  const auto opts = inputs[0].options();
+  std::vector<Tensor> result;
+  for (int64_t i = 0; i < p.P; ++i)
+    result.push_back(input_grad[i] ? at::zeros({p.K, p.N, p.in_width[i]}, opts) : at::empty({0}, opts));
+  // row blocks of one model run on different threads: each writes its own weight-gradient rows
+  const int64_t blocks = row_blocks(p.K, p.N);
+  std::vector<Tensor> dw, db;
+  for (int64_t l = 0; l < p.L; ++l) {
+    dw.push_back(at::empty({blocks, p.K, p.out_width[l], p.in_total[l]}, opts));
+    db.push_back(at::empty({blocks, p.K, p.out_width[l]}, opts));
+  }
+  AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "chain_backward", [&] {
+    using T = scalar_t;
+    for_each_task(p.K, p.N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+      std::vector<int64_t> goff(p.L);
+      int64_t total = 0;
+      for (int64_t l = 0; l < p.L; ++l) goff[l] = total, total += n * p.out_width[l];
+      T* g = scratch<T>(14, total);
+      for (int64_t l = 0; l < p.L; ++l) {
+        const int64_t count = n * p.out_width[l];
+        if (grad_outs[l].has_value())
+          std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (k * p.N + n0) * p.out_width[l],
+                      sizeof(T) * count);
+        else
+          std::fill(g + goff[l], g + goff[l] + count, T(0));
+      }
+      for (int64_t l = p.L - 1; l >= 0; --l) {
+        const int64_t o = p.out_width[l], in = p.in_total[l];
+        T* gl = g + goff[l];
+        const T* y = outs[l].data_ptr<T>() + (k * p.N + n0) * o;
+        if (acts[l] == 1) {
+          for (int64_t i = 0; i < n * o; ++i) gl[i] = y[i] > T(0) ? gl[i] : T(0);
+        } else if (acts[l] == 2) {
+          for (int64_t i = 0; i < n * o; ++i) gl[i] *= y[i] * (T(1) - y[i]);
+        }
+        T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
+        std::fill(dbl, dbl + o, T(0));
+        for (int64_t r = 0; r < n; ++r)
+          for (int64_t c = 0; c < o; ++c) dbl[c] += gl[r * o + c];
+        T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
+        const T* w = weights[l].data_ptr<T>() + k * o * in;
+        int64_t col = 0;
+        for (int64_t s : sources[l]) {
+          const int64_t d = source_width(p, s);
+          const T* x = s < p.P ? inputs[s].data_ptr<T>() + (k * p.N + n0) * d
+                               : outs[s - p.P].data_ptr<T>() + (k * p.N + n0) * d;
+          // dW[:, col:col+d] = g^T x   ([o, n] x [n, d])
+          gemm(o, d, n, gl, int64_t(1), o, x, d, dwl + col, in, false);
+          // d source += g W[:, col:col+d]   ([n, o] x [o, d])
+          T* gx = nullptr;
+          if (s >= p.P) {
+            gx = g + goff[s - p.P];
+          } else if (input_grad[s]) {
+            gx = result[s].data_ptr<T>() + (k * p.N + n0) * d;
+          }
+          if (gx != nullptr) gemm(n, d, o, gl, o, int64_t(1), w + col, in, gx, d, true);
+          col += d;
+        }
+      }
+    });
+  });
+  for (int64_t l = 0; l < p.L; ++l) result.push_back(blocks == 1 ? dw[l][0] : dw[l].sum(0));
+  for (int64_t l = 0; l < p.L; ++l)
+    result.push_back(biases[l].has_value() ? (blocks == 1 ? db[l][0] : db[l].sum(0)) : at::empty({0}, opts));
+  return result;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "fused occupancy-colour field: forward for K stacked models");
   m.def("backward", &backward, "fused occupancy-colour field: backward for K stacked models");
+  m.def("chain_forward", &chain_forward, "generic engine: every layer output of a program");
+  m.def("chain_backward", &chain_backward, "generic engine: input, weight and bias gradients");
   m.def("gemm", &gemm_op, "the kernel's matrix product (tests, benchmarks)", py::arg("C"),
         py::arg("A"), py::arg("B"), py::arg("accumulate") = false, py::arg("bias") = py::none(),
         py::arg("relu") = false);
