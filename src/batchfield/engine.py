@@ -86,10 +86,32 @@ def engine_unavailable(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> str
         return "a single model (a plain module is as fast)"
     if any(layer.activation not in (0, 1, 2) for layer in layers):
         return "an activation other than ReLU, identity or sigmoid"
+    if not _fits(inputs, layers):
+        return "the inputs do not fit the layers (the layer path names the mismatch)"
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "chain_forward"):
         return f"the fused kernel is unavailable ({fused_kernel_error() or 'not built'})"
     return None
+
+
+def _fits(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> bool:
+    """Whether every input is ``[K, N, *]`` for the layers' ``K`` and every layer's sources add up
+    to its weight's input width."""
+    K = layers[0].weight.shape[0]
+    lead = inputs[0].shape[:2]
+    if any(x.dim() != 3 or x.shape[:2] != lead for x in inputs) or lead[0] != K:
+        return False
+    widths = [x.shape[-1] for x in inputs]
+    for layer in layers:
+        w = layer.weight
+        if w.dim() != 3 or w.shape[0] != K or any(s >= len(widths) for s in layer.sources):
+            return False
+        if sum(widths[s] for s in layer.sources) != w.shape[2]:
+            return False
+        if layer.bias is not None and tuple(layer.bias.shape) != (K, w.shape[1]):
+            return False
+        widths.append(w.shape[1])
+    return True
 
 
 def say_once(owner: str, reason: str) -> None:
@@ -112,6 +134,7 @@ class _Program(torch.autograd.Function):
         outs = kernel.chain_forward(inputs, weights, biases, sources, acts)
         ctx.save_for_backward(*inputs, *weights, *[b for b in biases if b is not None], *outs)
         ctx.meta = meta
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None (see backward)
         return tuple(outs[j] for j in outputs)
 
     @staticmethod
@@ -134,10 +157,26 @@ class _Program(torch.autograd.Function):
             grad_outs, inputs, weights, biases, sources, acts, outs, list(needs[:P])
         )
         g_in, g_w, g_b = result[:P], result[P : P + L], result[P + L :]
-        out: list[Tensor | None] = [g if need else None for g, need in zip(g_in, needs[:P])]
-        out += [g if need else None for g, need in zip(g_w, needs[P : P + L])]
+        # layers that feed no output with a gradient get none (as autograd leaves .grad unset,
+        # so torch.optim and ModelBank.step skip those parameters)
+        live = {j for j, g in enumerate(grad_outs) if g is not None}
+        for j in range(L - 1, -1, -1):
+            if j in live:
+                live.update(s - P for s in sources[j] if s >= P)
+        reached = {s for j in live for s in sources[j] if s < P}
+        out: list[Tensor | None] = [
+            g if need and i in reached else None for i, (g, need) in enumerate(zip(g_in, needs[:P]))
+        ]
+        out += [
+            g if need and j in live else None
+            for j, (g, need) in enumerate(zip(g_w, needs[P : P + L]))
+        ]
         flags = iter(needs[P + L :])
-        out += [g if next(flags) else None for g, b in zip(g_b, has_bias) if b]
+        out += [
+            g if next(flags) and j in live else None
+            for j, (g, b) in enumerate(zip(g_b, has_bias))
+            if b
+        ]
         return (None, *out)
 
 

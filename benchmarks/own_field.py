@@ -1,0 +1,209 @@
+"""Benchmark "your own field": a field built from batchfield's parts, trained as K models.
+
+The fields (``FIELDS``) are what a user of the library writes — an encoding into a ``StackedMLP``,
+composed with :class:`batchfield.nn.Chain` — trained with MSE on ``POINTS`` points per model and
+AdamW, three ways, interleaved in one run:
+
+* **bank** — a :class:`batchfield.ModelBank` of the chain (the fused engine on the CPU);
+* **torch.func** — the same field in plain ``torch.nn`` (``nn.Sequential`` of ``nn.Linear``),
+  ``torch.func.stack_module_state`` + ``vmap(functional_call)``, one ``torch.optim.AdamW`` over
+  the stacked parameters;
+* **loop** — K plain modules, each with its own ``torch.optim.AdamW``, one after the other;
+* **plain** (K = 1 only) — one plain module and its optimiser.
+
+Every timed step is forward + MSE + backward + AdamW step. Run: ``python benchmarks/own_field.py``
+(``--quick`` for a smoke run); prints a table and writes ``benchmarks/results/own_field.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+import batchfield as bf
+from batchfield.encoding import FrequencyEncoding, IntegratedEncoding
+
+HERE = Path(__file__).resolve().parent
+POINTS = 512
+LR, WD = 1e-3, 0.01
+
+
+class PlainMLP(nn.Module):
+    """The same MLP in plain torch.nn (skip layers re-read the input by concatenation)."""
+
+    def __init__(self, encoding: nn.Module, enc_out: int, hidden: int, layers: int, skips) -> None:
+        super().__init__()
+        self.encoding, self.skips = encoding, set(skips)
+        widths = [enc_out] + [
+            hidden + (enc_out if i in self.skips else 0) for i in range(1, layers)
+        ]
+        self.layers = nn.ModuleList(nn.Linear(w, hidden) for w in widths)
+        self.head = nn.Linear(hidden, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        e = self.encoding(x)
+        h = e
+        for i, layer in enumerate(self.layers):
+            h = torch.relu(layer(torch.cat([h, e], -1) if i in self.skips else h))
+        return self.head(h)
+
+
+class PlainIntegrated(nn.Module):
+    """IntegratedEncoding with a fixed small isotropic variance, as one-argument module."""
+
+    def __init__(self, bands: int) -> None:
+        super().__init__()
+        self.enc = IntegratedEncoding(bands)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.enc(x, torch.full_like(x, 1e-4), kind="diagonal")
+
+
+class StackedIntegrated(bf.nn.StackedModule):
+    def __init__(self, bands: int) -> None:
+        super().__init__()
+        self.enc = IntegratedEncoding(bands)
+        self.out_features = self.enc.out_features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.enc(x, torch.full_like(x, 1e-4), kind="diagonal")
+
+
+#: name → (stacked factory, plain factory)
+FIELDS: dict[str, tuple[Callable[[], nn.Module], Callable[[], nn.Module]]] = {
+    "frequency 6 → 4x64, skip 2": (
+        lambda: bf.Chain(FrequencyEncoding(6), bf.StackedMLP(39, 64, 4, 1, skip_layers=(2,))),
+        lambda: PlainMLP(FrequencyEncoding(6), 39, 64, 4, (2,)),
+    ),
+    "integrated 4 → 4x128": (
+        lambda: bf.Chain(StackedIntegrated(4), bf.StackedMLP(27, 128, 4, 1)),
+        lambda: PlainMLP(PlainIntegrated(4), 27, 128, 4, ()),
+    ),
+    "none → 8x32, skip 4": (
+        lambda: bf.StackedMLP(3, 32, 8, 1, skip_layers=(4,)),
+        lambda: PlainMLP(nn.Identity(), 3, 32, 8, (4,)),
+    ),
+}
+
+
+def _bank_step(factory, K: int):
+    bank = bf.ModelBank(factory, capacity=K, seed=0, lr=LR, weight_decay=WD)
+    bank.add(K)
+
+    def step(x: torch.Tensor, y: torch.Tensor) -> None:
+        ((bank(x) - y) ** 2).mean(dim=(1, 2)).sum().backward()
+        bank.step()
+        bank.zero_grad()
+
+    return step
+
+
+def _func_step(plain_factory, K: int):
+    models = [plain_factory() for _ in range(K)]
+    params, buffers = torch.func.stack_module_state(models)
+    base = plain_factory().to("meta")
+    opt = torch.optim.AdamW(list(params.values()), lr=LR, weight_decay=WD)
+
+    def one(p, b, x):
+        return torch.func.functional_call(base, (p, b), (x,))
+
+    batched = torch.vmap(one)
+
+    def step(x: torch.Tensor, y: torch.Tensor) -> None:
+        ((batched(params, buffers, x) - y) ** 2).mean(dim=(1, 2)).sum().backward()
+        opt.step()
+        opt.zero_grad()
+
+    return step
+
+
+def _loop_step(plain_factory, K: int):
+    models = [plain_factory() for _ in range(K)]
+    opts = [torch.optim.AdamW(m.parameters(), lr=LR, weight_decay=WD) for m in models]
+
+    def step(x: torch.Tensor, y: torch.Tensor) -> None:
+        for m, opt, xk, yk in zip(models, opts, x, y):
+            ((m(xk) - yk) ** 2).mean().backward()
+            opt.step()
+            opt.zero_grad()
+
+    return step
+
+
+def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[dict]:
+    rows = []
+    for name in fields:
+        stacked, plain = FIELDS[name]
+        for K in ks:
+            x, y = torch.rand(K, POINTS, 3), torch.rand(K, POINTS, 1)
+            impls = {"bank": _bank_step(stacked, K), "torch.func": _func_step(plain, K)}
+            impls["plain" if K == 1 else "loop"] = _loop_step(plain, K)
+            times: dict[str, list[float]] = {n: [] for n in impls}
+            for fn in impls.values():  # warm-up (the kernel build, allocator)
+                fn(x, y)
+            for _ in range(rounds):  # interleaved: each round times every implementation
+                for n, fn in impls.items():
+                    reps, t0 = 0, time.perf_counter()
+                    while True:
+                        fn(x, y)
+                        reps += 1
+                        if time.perf_counter() - t0 >= budget / rounds / len(impls):
+                            break
+                    times[n].append((time.perf_counter() - t0) / reps)
+            med = {n: 1000 * statistics.median(v) for n, v in times.items()}
+            row = {"field": name, "K": K, **{f"{n} [ms]": v for n, v in med.items()}}
+            row["vs torch.func"] = med["torch.func"] / med["bank"]
+            other = "plain" if K == 1 else "loop"
+            row[f"vs {other}"] = med[other] / med["bank"]
+            rows.append(row)
+            print(
+                f"| {name} | {K} | {med['bank']:.2f} | {med['torch.func']:.2f} | "
+                f"{med[other]:.2f} ({other}) | {row['vs torch.func']:.2f}x | "
+                f"{row[f'vs {other}']:.2f}x |",
+                flush=True,
+            )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ks", type=int, nargs="+", default=[1, 16, 64, 256])
+    parser.add_argument("--fields", nargs="+", default=list(FIELDS), choices=list(FIELDS))
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--budget", type=float, default=6.0, help="seconds per point, all impls")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", type=Path, default=HERE / "results" / "own_field.json")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.ks, args.fields, args.rounds, args.budget = [1, 4], args.fields[:1], 1, 0.3
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
+    print(
+        "| field | K | bank ms | torch.func ms | loop / plain ms | bank vs torch.func | vs loop / plain |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    rows = bench(args.fields, args.ks, args.rounds, args.budget)
+    result = {
+        "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},
+        "command": "python benchmarks/own_field.py " + " ".join(argv or sys.argv[1:]),
+        "points_per_model": POINTS,
+        "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""The fused engine (batchfield.engine) equals per-model torch.nn references over random
+architectures: depth, widths, skip layers, heads, activations, input pieces, row blocks (fewer
+models than threads), float32 and float64 — forward and backward."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+import batchfield as bf
+from batchfield.encoding import FrequencyEncoding
+from batchfield.engine import Layer, engine_unavailable, run_program
+from batchfield.fused import fused_kernel, fused_kernel_error
+
+KERNEL = fused_kernel()
+if KERNEL is None and os.environ.get("CI"):  # CI must build the kernel: never skip there
+    raise RuntimeError(f"the fused kernel did not build in CI: {fused_kernel_error()}")
+needs_kernel = pytest.mark.skipif(
+    KERNEL is None, reason=f"fused kernel unavailable: {fused_kernel_error()}"
+)
+
+
+def plain_mlp(mlp: bf.StackedMLP, x_pieces, relu=True):
+    """A StackedMLP written out with torch ops for one model (its own parameters)."""
+    x = torch.cat(x_pieces, -1)
+    h = x
+    act = torch.relu if relu else (lambda z: z)
+    for i, layer in enumerate(mlp.layers):
+        inp = torch.cat([h, x], -1) if i in mlp.skip_layers else h
+        h = act(inp @ layer.weight.T + (layer.bias if layer.bias is not None else 0))
+    if mlp.head is None:
+        return h
+    out = h @ mlp.head.weight.T + (mlp.head.bias if mlp.head.bias is not None else 0)
+    return torch.sigmoid(out) if isinstance(mlp.output_activation, nn.Sigmoid) else out
+
+
+@st.composite
+def mlp_case(draw):
+    layers = draw(st.integers(1, 5))
+    skips = draw(st.lists(st.integers(1, max(layers - 1, 1)), unique=True, max_size=2))
+    return {
+        "pieces": draw(st.lists(st.integers(1, 9), min_size=1, max_size=3)),
+        "hidden": draw(st.sampled_from([1, 3, 8, 17, 32, 64, 100])),
+        "layers": layers,
+        "skips": tuple(s for s in skips if s < layers),
+        "out": draw(st.sampled_from([None, 1, 3, 4])),
+        "relu": draw(st.booleans()),
+        "sigmoid": draw(st.booleans()),
+        "bias": draw(st.booleans()),
+        "K": draw(st.integers(2, 7)),
+        "N": draw(st.sampled_from([1, 5, 64, 300, 700])),
+        "dtype": draw(st.sampled_from([torch.float32, torch.float64])),
+        "seed": draw(st.integers(0, 2**20)),
+    }
+
+
+@needs_kernel
+@settings(max_examples=60, deadline=None)
+@given(case=mlp_case())
+def test_engine_mlp_equals_per_model_reference_forward_and_backward(case):
+    torch.manual_seed(case["seed"])
+    dtype = case["dtype"]
+
+    def factory():
+        return bf.StackedMLP(
+            sum(case["pieces"]),
+            case["hidden"],
+            case["layers"],
+            case["out"],
+            skip_layers=case["skips"],
+            activation="relu" if case["relu"] else "identity",
+            output_activation="sigmoid" if case["sigmoid"] else None,
+            bias=case["bias"],
+        )
+
+    K, N = case["K"], case["N"]
+    bank = bf.ModelBank(factory, capacity=K, seed=case["seed"], dtype=dtype)
+    bank.add(K)
+    pieces = [torch.randn(K, N, w, dtype=dtype) for w in case["pieces"]]
+    out = bank(*pieces)
+    assert type(out.grad_fn).__name__ == "_ProgramBackward"  # the engine ran
+    weights = torch.randn_like(out)
+    (out * weights).sum().backward()
+    tol = {"rtol": 2e-4, "atol": 2e-5} if dtype == torch.float32 else {"rtol": 1e-9, "atol": 1e-11}
+    for k in range(K):
+        model = bank.export(k)
+        ref = plain_mlp(model, [p[k] for p in pieces], relu=case["relu"])
+        torch.testing.assert_close(out[k], ref, **tol)
+        (ref * weights[k]).sum().backward()
+        for name, p in model.named_parameters():
+            torch.testing.assert_close(bank.leaves[name].grad[k], p.grad, **tol, msg=name)
+
+
+@needs_kernel
+@settings(max_examples=25, deadline=None)
+@given(
+    trunk=st.integers(1, 9),
+    colour=st.integers(0, 6),
+    hidden=st.sampled_from([4, 16, 32]),
+    layers=st.integers(1, 4),
+    K=st.integers(2, 5),
+    N=st.sampled_from([3, 129, 600]),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**20),
+)
+def test_engine_runs_the_occupancy_colour_decoder(trunk, colour, hidden, layers, K, N, dtype, seed):
+    skips = (2,) if layers > 2 else ()
+    bank = bf.ModelBank(
+        lambda: bf.OccupancyColourMLP(trunk, colour, hidden, layers, skip_layers=skips),
+        capacity=K,
+        seed=seed,
+        dtype=dtype,
+    )
+    bank.add(K)
+    g = torch.Generator().manual_seed(seed)
+    t = torch.randn(K, N, trunk, dtype=dtype, generator=g)
+    c = torch.randn(K, N, colour, dtype=dtype, generator=g) if colour else None
+    logit, rgb = bank(t) if c is None else bank(t, c)
+    assert type(logit.grad_fn).__name__ == "_ProgramBackward"
+    (logit.square().sum() + (rgb * 0.3).sum()).backward()
+    tol = {"rtol": 2e-4, "atol": 2e-5} if dtype == torch.float32 else {"rtol": 1e-9, "atol": 1e-11}
+    for k in range(K):
+        model = bank.export(k)  # a single model: the layer path
+        ref_logit, ref_rgb = model(t[k], None if c is None else c[k])
+        torch.testing.assert_close(logit[k], ref_logit, **tol)
+        torch.testing.assert_close(rgb[k], ref_rgb, **tol)
+        (ref_logit.square().sum() + (ref_rgb * 0.3).sum()).backward()
+        for name, p in model.named_parameters():
+            torch.testing.assert_close(bank.leaves[name].grad[k], p.grad, **tol, msg=name)
+
+
+@needs_kernel
+def test_chain_of_an_encoding_and_an_mlp_takes_the_engine():
+    bank = bf.ModelBank(
+        lambda: bf.Chain(FrequencyEncoding(6), bf.StackedMLP(39, 64, 4, 1, skip_layers=(2,))),
+        seed=0,
+    )
+    ids = bank.add(16)
+    x = torch.rand(16, 512, 3)
+    y = bank(x)
+    assert bank.backend == "stacked" and type(y.grad_fn).__name__ == "_ProgramBackward"
+    y.square().mean().backward()
+    assert bank.step() == ids
+    plain = bank.export(3)
+    torch.testing.assert_close(bank(x[3:4], ids=[3])[0], plain(x[3]), rtol=1e-4, atol=1e-5)
+
+
+def test_sequential_of_stacked_modules_warns_and_falls_back_to_vmap():
+    with pytest.warns(UserWarning, match=r"Sequential of batchfield stacked modules.*Chain"):
+        bank = bf.ModelBank(lambda: nn.Sequential(FrequencyEncoding(2), bf.StackedMLP(15, 8, 2, 1)))
+    assert bank.backend == "vmap"
+
+
+def test_chain_rejects_modules_with_plain_parameters():
+    with pytest.raises(ValueError, match=r"member 1 \(Linear\) has parameters"):
+        bf.Chain(FrequencyEncoding(2), nn.Linear(15, 1))
+    with pytest.raises(ValueError, match="at least one"):
+        bf.Chain()
+
+
+@needs_kernel
+def test_where_the_engine_does_not_apply_the_layer_path_runs_and_says_why(caplog, monkeypatch):
+    caplog.set_level(logging.INFO, logger="batchfield.engine")
+    monkeypatch.setattr(bf.engine, "_said", set())  # (said once per process otherwise)
+    cases = {
+        "single model": (1, "relu", False),
+        "activation": (3, "tanh", False),
+        "inputs require a gradient": (3, "relu", True),
+    }
+    for what, (K, act, grad) in cases.items():
+        bank = bf.ModelBank(lambda a=act: bf.StackedMLP(3, 8, 2, 1, activation=a), seed=0)
+        bank.add(K)
+        x = torch.randn(K, 10, 3, requires_grad=grad)
+        y = bank(x)
+        assert type(y.grad_fn).__name__ != "_ProgramBackward", what
+        if grad:  # double backward works on the layer path (an eikonal term, say)
+            (g,) = torch.autograd.grad(y.sum(), x, create_graph=True)
+            g.square().sum().backward()
+    text = caplog.text
+    assert "a single model" in text and "activation other than" in text
+    assert "require a gradient" in text
+
+
+@needs_kernel
+def test_run_program_checks_its_program():
+    x = torch.randn(2, 4, 3)
+    w = torch.randn(2, 5, 3)
+    with pytest.raises(RuntimeError, match="reads source 3"):
+        run_program([x], [Layer(w, None, (3,), 0)], [0])
+    with pytest.raises(RuntimeError, match="has 3 inputs, its sources give 6"):
+        run_program([x], [Layer(w, None, (0, 0), 0)], [0])
+    assert engine_unavailable([x.double()], [Layer(w, None, (0,), 0)]) is None
+    assert "CPU-only" in (engine_unavailable([x.to("meta")], [Layer(w, None, (0,), 0)]) or "")
