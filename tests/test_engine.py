@@ -197,3 +197,43 @@ def test_run_program_checks_its_program():
         run_program([x], [Layer(w, None, (0, 0), 0)], [0])
     assert engine_unavailable([x.double()], [Layer(w, None, (0,), 0)]) is None
     assert "CPU-only" in (engine_unavailable([x.to("meta")], [Layer(w, None, (0,), 0)]) or "")
+
+
+@needs_kernel
+def test_output_buffers_are_reused_only_when_nothing_refers_to_them():
+    """The engine keeps its layer-output buffers for the next call (no fresh pages per step), but
+    never hands out one that a live tensor, view or autograd graph still uses."""
+    bank = bf.ModelBank(lambda: bf.StackedMLP(3, 16, 3, 2), seed=0)
+    bank.add(4)
+    x1, x2 = torch.randn(4, 50, 3), torch.randn(4, 50, 3)
+    with torch.no_grad():
+        y1 = bank(x1)
+        first = y1.data_ptr()
+        copy = y1.clone()
+        view = y1[1:]
+        y2 = bank(x2)  # y1 is alive: other buffers
+        assert torch.equal(y1, copy) and y1.data_ptr() != y2.data_ptr()
+        del y1
+        y3 = bank(x1)
+        assert torch.equal(view, copy[1:])  # a view keeps its buffer
+        ptr = y3.data_ptr()
+        del y3, view
+        y4 = bank(x1)
+        assert y4.data_ptr() in (first, ptr) and torch.equal(y4, copy)  # free: reused
+        assert y4.data_ptr() != y2.data_ptr()
+    y = bank(x1)  # with a graph: the saved outputs are not reused before the backward
+    (y * bank(x2)).sum().backward()
+    assert torch.isfinite(bank.leaves["head.weight"].grad).all()
+
+
+@needs_kernel
+def test_engine_outputs_can_be_modified_in_place():
+    bank = bf.ModelBank(lambda: bf.StackedMLP(3, 16, 3, 2), seed=0)
+    bank.add(4)
+    x = torch.randn(4, 50, 3)
+    y = bank(x)
+    assert y._base is None
+    y.mul_(2)
+    y.sum().backward()
+    g = bank.leaves["head.bias"].grad[:4]
+    torch.testing.assert_close(g, torch.full_like(g, 100.0))  # d(2 Σ y)/d bias = 2 · 50 points

@@ -16,6 +16,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import fit_many_fields  # noqa: E402
 import render_fields  # noqa: E402
+import your_own_field  # noqa: E402
 
 
 def test_fit_many_fields_learns_and_writes_outputs(tmp_path):
@@ -178,3 +179,20 @@ def test_quality_table_compares_runs_on_their_common_objects(tmp_path):
     c = write("c", 200, {"vmap": {"objects": {}}})
     with pytest.raises(SystemExit, match="differs"):
         quality_table.main([f"new={a}", f"other={c}"])
+
+
+def test_own_field_tutorial_trains_replaces_and_checkpoints(tmp_path):
+
+    metrics = your_own_field.main(
+        ["--fields", "6", "--steps", "120", "--points", "256", "--out", str(tmp_path)]
+    )
+    assert metrics["fields"] == 6 and metrics["backend"] == "stacked"
+    first = sum(metrics["first_half_loss"].values()) / 6
+    assert first < 0.05, metrics["first_half_loss"]  # the SDFs are learnt (start: ~0.1-0.3)
+    assert metrics["adam_steps_of_a_new_slot"] == 60  # a new slot's optimiser started fresh
+    bank = bf.load_bank(tmp_path / "bank.pt", your_own_field.field)
+    assert bank.live_ids == sorted(int(i) for i in metrics["final_loss"])
+    saved = next(tmp_path.glob("field_*.pt"))
+    plain = your_own_field.field()
+    plain.load_state_dict(torch.load(saved, weights_only=True))
+    assert isinstance(plain, bf.nn.Chain)

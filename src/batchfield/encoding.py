@@ -184,7 +184,8 @@ def integrated_encoding(
             f"{kind} covariance of shape {tuple(covariance.shape)} does not broadcast against "
             f"a mean of shape {tuple(mean.shape)}"
         ) from None
-    if (variance < 0).any():
+    if not torch._C._functorch.is_batchedtensor(variance) and (variance < 0).any():
+        # (under torch.vmap the check would be data-dependent control flow: skipped there)
         raise ValueError("covariance has negative variances")
     freqs = _bands(num_frequencies, min_exponent, base, mean)
     scaled = mean.unsqueeze(-2) * freqs.unsqueeze(-1)  # [*, L, D]

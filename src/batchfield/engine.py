@@ -132,7 +132,11 @@ class _Program(torch.autograd.Function):
         it = iter(tensors[P + L :])
         biases = [next(it).contiguous() if b else None for b in has_bias]
         outs = kernel.chain_forward(inputs, weights, biases, sources, acts)
-        ctx.save_for_backward(*inputs, *weights, *[b for b in biases if b is not None], *outs)
+        # the backward reads a layer's output only through its activation or as another layer's
+        # source: the rest (an identity head) is not saved, so it may be modified in place
+        read = {s - P for srcs in sources for s in srcs if s >= P}
+        kept = [o if (j in read or acts[j] != 0) else o.new_empty(0) for j, o in enumerate(outs)]
+        ctx.save_for_backward(*inputs, *weights, *[b for b in biases if b is not None], *kept)
         ctx.meta = meta
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None (see backward)
         return tuple(outs[j] for j in outputs)

@@ -31,6 +31,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstring>
+#include <mutex>
 #include <type_traits>
 #include <vector>
 
@@ -839,6 +840,37 @@ Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tenso
   return p;
 }
 
+// Output buffers reused across calls: a forward's layer outputs live until the backward is done
+// with them, so each call would otherwise allocate tens of MB of fresh pages — and page-fault on
+// every one of them (glibc hands large blocks back to the kernel). A buffer is reused only when
+// nothing but this pool holds it any more (no tensor, view or autograd node refers to it).
+std::mutex g_pool_mutex;
+std::vector<Tensor> g_pool;
+constexpr size_t kPoolMax = 512;
+
+Tensor pooled_empty(at::IntArrayRef shape, const at::TensorOptions& opts) {
+  std::lock_guard<std::mutex> lock(g_pool_mutex);
+  int64_t numel = 1;
+  for (int64_t d : shape) numel *= d;
+  // the pool's own tensors are never handed out (a Python object would keep them alive), only
+  // new tensors on their storage — not views, so autograd treats them as ordinary outputs (they
+  // may be modified in place) — and "free" is "no other tensor on its storage left"
+  auto on = [&](const Tensor& t) {
+    Tensor out = at::empty({0}, opts);
+    out.set_(t.storage(), 0, shape);
+    return out;
+  };
+  for (Tensor& t : g_pool) {
+    if (t.storage().use_count() == 1 && t.numel() == numel &&
+        t.scalar_type() == opts.dtype().toScalarType()) {
+      return on(t);
+    }
+  }
+  Tensor t = at::empty({numel}, opts);
+  if (g_pool.size() < kPoolMax) g_pool.push_back(t);
+  return on(t);
+}
+
 template <typename T>
 void apply_sigmoid(T* y, int64_t count) {
   for (int64_t i = 0; i < count; ++i) y[i] = T(1) / (T(1) + std::exp(-y[i]));
@@ -851,7 +883,8 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
                                   const std::vector<int64_t>& acts) {
   const Program p = check_program(inputs, weights, biases, sources, acts);
   std::vector<Tensor> outs;
-  for (int64_t l = 0; l < p.L; ++l) outs.push_back(at::empty({p.K, p.N, p.out_width[l]}, inputs[0].options()));
+  for (int64_t l = 0; l < p.L; ++l)
+    outs.push_back(pooled_empty({p.K, p.N, p.out_width[l]}, inputs[0].options()));
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "chain_forward", [&] {
     using T = scalar_t;
     for_each_task(p.K, p.N, row_blocks(p.K, p.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
@@ -898,11 +931,20 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
   TORCH_CHECK(static_cast<int64_t>(grad_outs.size()) == p.L && static_cast<int64_t>(outs.size()) == p.L &&
                   static_cast<int64_t>(input_grad.size()) == p.P,
               "chain_backward: one gradient and one saved output per layer, one flag per input");
+  std::vector<bool> read(p.L, false);  // outputs the backward reads: sources of later layers
+  for (int64_t l = 0; l < p.L; ++l)
+    for (int64_t s : sources[l])
+      if (s >= p.P) read[s - p.P] = true;
   for (int64_t l = 0; l < p.L; ++l) {
-    TORCH_CHECK(outs[l].is_contiguous() && outs[l].sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]}),
+    // an identity layer that no layer reads needs no saved output (an empty tensor may stand in)
+    const bool needed = read[l] || acts[l] != 0;
+    TORCH_CHECK((!needed && outs[l].numel() == 0) ||
+                    (outs[l].is_contiguous() &&
+                     outs[l].sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]})),
                 "chain_backward: saved output ", l, " has the wrong shape");
     if (grad_outs[l].has_value())
-      TORCH_CHECK(grad_outs[l]->is_contiguous() && grad_outs[l]->sizes() == outs[l].sizes(),
+      TORCH_CHECK(grad_outs[l]->is_contiguous() &&
+                      grad_outs[l]->sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]}),
                   "chain_backward: gradient ", l, " has the wrong shape");
   }
   const auto opts = inputs[0].options();
@@ -934,7 +976,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
       for (int64_t l = p.L - 1; l >= 0; --l) {
         const int64_t o = p.out_width[l], in = p.in_total[l];
         T* gl = g + goff[l];
-        const T* y = outs[l].data_ptr<T>() + (k * p.N + n0) * o;
+        const T* y = outs[l].numel() ? outs[l].data_ptr<T>() + (k * p.N + n0) * o : nullptr;
         if (acts[l] == 1) {
           for (int64_t i = 0; i < n * o; ++i) gl[i] = y[i] > T(0) ? gl[i] : T(0);
         } else if (acts[l] == 2) {
