@@ -11,6 +11,8 @@
 5. Plots (PNG) of 1 and 2 in the style of the paper's figure.
 6. The cost of the per-slot NaN / inf check in ``ModelBank.step`` (``--fault-check-only`` runs just
    this): the bank's step against the bare optimiser update on the same gradients, interleaved.
+7. "Your own field" (``own_field.py``; ``--own-field-only`` runs just this): fields built from
+   batchfield's parts, as a bank (the fused engine) against ``torch.func`` + ``vmap`` and a loop.
 
 Run: ``python benchmarks/suite.py`` (``--quick`` for a smoke run). Prints tables, writes
 ``benchmarks/results/suite.json`` and ``docs/images/perf/*.png``.
@@ -267,6 +269,15 @@ def fault_check_cost(ks: list[int], rounds: int = 30) -> list[dict]:
     return rows
 
 
+def own_field_section(quick: bool = False) -> list[dict]:
+    """The "your own field" table (benchmarks/own_field.py) with the suite's settings."""
+    import own_field
+
+    if quick:
+        return own_field.bench(list(own_field.FIELDS)[:1], [1, 4], rounds=1, budget=0.3)
+    return own_field.bench(list(own_field.FIELDS), [1, 16, 64, 256], rounds=3, budget=6.0)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 10, 25, 50, 100, 150, 200, 400])
@@ -288,6 +299,11 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="measure only the cost of the NaN / inf check in bank.step and store it in --out",
     )
+    parser.add_argument(
+        "--own-field-only",
+        action="store_true",
+        help='run only the "your own field" section (own_field.py) and store it in --out',
+    )
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "suite.json")
     parser.add_argument("--plots", type=Path, default=HERE.parent / "docs" / "images" / "perf")
@@ -304,6 +320,11 @@ def main(argv: list[str] | None = None) -> dict:
     if args.fault_check_only:
         result = json.loads(args.out.read_text()) if args.out.exists() else {}
         result["fault_check"] = fault_check_cost([10, 200] if not args.quick else [2])
+        args.out.write_text(json.dumps(result, indent=1))
+        return result
+    if args.own_field_only:
+        result = json.loads(args.out.read_text()) if args.out.exists() else {}
+        result["own_field"] = own_field_section(args.quick)
         args.out.write_text(json.dumps(result, indent=1))
         return result
     cuda = str(args.device).startswith("cuda")
@@ -433,6 +454,7 @@ def main(argv: list[str] | None = None) -> dict:
         "peak_memory_mb": {"K": memory_k, **memory},
         "bytes_per_model": per_model,
         "add_model": adds,
+        "own_field": own_field_section(args.quick),
         "fault_check": fault_check_cost(
             [1, 3] if args.quick else [10, 200], 3 if args.quick else 30
         ),

@@ -53,7 +53,7 @@ def mlp_case(draw):
         "relu": draw(st.booleans()),
         "sigmoid": draw(st.booleans()),
         "bias": draw(st.booleans()),
-        "K": draw(st.integers(2, 7)),
+        "K": draw(st.integers(1, 7)),
         "N": draw(st.sampled_from([1, 5, 64, 300, 700])),
         "dtype": draw(st.sampled_from([torch.float32, torch.float64])),
         "seed": draw(st.integers(0, 2**20)),
@@ -169,7 +169,6 @@ def test_where_the_engine_does_not_apply_the_layer_path_runs_and_says_why(caplog
     caplog.set_level(logging.INFO, logger="batchfield.engine")
     monkeypatch.setattr(bf.engine, "_said", set())  # (said once per process otherwise)
     cases = {
-        "single model": (1, "relu", False),
         "activation": (3, "tanh", False),
         "inputs require a gradient": (3, "relu", True),
     }
@@ -183,7 +182,7 @@ def test_where_the_engine_does_not_apply_the_layer_path_runs_and_says_why(caplog
             (g,) = torch.autograd.grad(y.sum(), x, create_graph=True)
             g.square().sum().backward()
     text = caplog.text
-    assert "a single model" in text and "activation other than" in text
+    assert "activation other than" in text
     assert "require a gradient" in text
 
 

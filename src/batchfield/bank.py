@@ -497,6 +497,10 @@ class ModelBank:
 
     def _select(self, ids: list[int]) -> dict[str, Tensor]:
         window = contiguous_window(ids)
+        if window is not None and window.start == 0 and window.stop == self.capacity:
+            # every slot: a view of the whole stack, whose backward is a reshape (a slice's
+            # backward would allocate a zero stack and copy the gradient into it)
+            return {k: p.view_as(p) for k, p in self._params.items()}
         if window is not None:
             return {k: p[window] for k, p in self._params.items()}
         index = torch.tensor(ids, dtype=torch.long, device=self.device)

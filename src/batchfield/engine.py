@@ -19,8 +19,7 @@ float64). The backward reads the layer outputs saved by the forward, as autograd
 The layer path runs instead — and the module says why once (:func:`engine_unavailable`) — on
 CUDA, without a compiler (the kernel cannot be built), with ``BATCHFIELD_FUSED=0``, for
 activations other than ReLU / identity (hidden) and identity / sigmoid (output), for dtypes other
-than float32 / float64, for a single model (``K = 1``: a plain module is as fast), and when the
-inputs require a gradient (points for an eikonal term, a trainable encoding: the layer path
+than float32 / float64, and when the inputs require a gradient (points for an eikonal term, a trainable encoding: the layer path
 supports double backward, the engine does not).
 """
 
@@ -82,8 +81,8 @@ def engine_unavailable(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> str
         torch._C._functorch.is_batchedtensor(layer.weight) for layer in layers
     ):
         return "inside torch.vmap"
-    if layers[0].weight.dim() != 3 or layers[0].weight.shape[0] < 2:
-        return "a single model (a plain module is as fast)"
+    if layers[0].weight.dim() != 3:
+        return "parameters without a slot dimension (a single plain module)"
     if any(layer.activation not in (0, 1, 2) for layer in layers):
         return "an activation other than ReLU, identity or sigmoid"
     if not _fits(inputs, layers):
