@@ -781,6 +781,9 @@ bool own_gemm_used() { return own_gemm_available() && g_own_gemm.load(); }
 // Each model (and, in the forward, each block of its rows) runs on one thread, with the same
 // product as the object field's kernel; the backward reads the saved layer outputs.
 
+// the engine's per-thread scratch buffers (slots of scratch(); the object field uses 0 .. 12, 15)
+enum ChainScratch : int { kChainWeightsT = 13, kChainGrads = 14 };
+
 struct Program {
   int64_t K = 0, N = 0, P = 0, L = 0;
   std::vector<int64_t> in_width;   // per input piece
@@ -892,7 +895,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
       int64_t total = 0;
       std::vector<int64_t> off(p.L);
       for (int64_t l = 0; l < p.L; ++l) off[l] = total, total += p.in_total[l] * p.out_width[l];
-      T* wt = scratch<T>(13, total);
+      T* wt = scratch<T>(kChainWeightsT, total);
       for (int64_t l = 0; l < p.L; ++l) {
         const T* w = weights[l].data_ptr<T>() + k * p.out_width[l] * p.in_total[l];
         transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
@@ -964,7 +967,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
       std::vector<int64_t> goff(p.L);
       int64_t total = 0;
       for (int64_t l = 0; l < p.L; ++l) goff[l] = total, total += n * p.out_width[l];
-      T* g = scratch<T>(14, total);
+      T* g = scratch<T>(kChainGrads, total);
       for (int64_t l = 0; l < p.L; ++l) {
         const int64_t count = n * p.out_width[l];
         if (grad_outs[l].has_value())
