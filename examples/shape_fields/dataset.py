@@ -1,0 +1,173 @@
+"""The weight dataset: safetensors shards of flattened weights plus a JSON manifest.
+
+Layout of a ``shape-fields fit`` folder::
+
+    manifest.json                 every shape: id, source and hash, normalisation, shard and row,
+                                  training metrics; the architecture (parameter names, shapes and
+                                  their order in a flat row) and the fit settings
+    rank-<r>/shard-00000.safetensors   {"weights": [n, P] float32, "shape_index": [n] int64}
+    rank-<r>/manifest.json        that rank's shapes (what a restart reads to skip them)
+    rank-<r>/state.pt             that rank's bank and in-flight shapes (a checkpoint)
+
+A generative model over weights reads ``weights`` rows directly; :func:`load_dataset` gives them
+back with the manifest, and :func:`field_from_row` turns a row into a plain ``nn.Module``.
+Shards and manifests are written to a temporary name and renamed, so a crash never leaves half a
+file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+import batchfield as bf
+
+from .shapes import Shape
+
+__all__ = ["DatasetWriter", "field_from_row", "finished_indices", "load_dataset", "merge_manifests"]
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: cannot read the manifest ({err})") from None
+
+
+def architecture(bank: bf.ModelBank) -> list[list]:
+    """``[[name, shape], …]`` in the order of a flat weight row."""
+    return [[name, list(shape)] for name, shape in bank.parameter_shapes.items()]
+
+
+def flat_row(bank: bf.ModelBank, slot: int) -> torch.Tensor:
+    """Slot ``slot``'s weights as one float32 row, in :func:`architecture` order."""
+    return torch.cat(
+        [bank.leaves[name][slot].detach().reshape(-1) for name in bank.parameter_shapes]
+    ).float()
+
+
+def finished_indices(rank_dir: Path) -> set[int]:
+    """The shapes a rank has already written (from its manifest)."""
+    path = Path(rank_dir) / "manifest.json"
+    if not path.exists():
+        return set()
+    return {int(r["index"]) for r in _read_json(path)["shapes"]}
+
+
+class DatasetWriter:
+    """One rank's shards and manifest (see the module docstring)."""
+
+    def __init__(self, rank_dir: Path, rank: int, shard_size: int, bank: bf.ModelBank) -> None:
+        self.dir, self.rank, self.shard_size = Path(rank_dir), rank, shard_size
+        self.arch = architecture(bank)
+        path = self.dir / "manifest.json"
+        self.records: list[dict] = _read_json(path)["shapes"] if path.exists() else []
+        self.shards = sorted(self.dir.glob("shard-*.safetensors"))
+        self.rows: list[torch.Tensor] = []
+        self.pending: list[dict] = []
+
+    def add(self, shape: Shape, bank: bf.ModelBank, slot: int, metrics: dict) -> None:
+        """Queue a finished shape (written by the next :meth:`flush`)."""
+        self.rows.append(flat_row(bank, slot))
+        self.pending.append(
+            {
+                "index": shape.index,
+                "id": shape.name,
+                "source": f"procedural:{shape.family}",
+                "hash": shape.digest,
+                "normalisation": {"centre": [0.0, 0.0, 0.0], "scale": 1.0},
+                "metrics": metrics,
+            }
+        )
+
+    def flush(self) -> None:
+        """Write the queued shapes as new shards, then the manifest that lists them."""
+        while self.rows:
+            rows, self.rows = self.rows[: self.shard_size], self.rows[self.shard_size :]
+            records, self.pending = self.pending[: len(rows)], self.pending[len(rows) :]
+            name = f"shard-{len(self.shards):05d}.safetensors"
+            tmp = self.dir / f".{name}.tmp"
+            save_file(
+                {
+                    "weights": torch.stack(rows).contiguous(),
+                    "shape_index": torch.tensor([r["index"] for r in records], dtype=torch.int64),
+                },
+                str(tmp),
+                metadata={"architecture": json.dumps(self.arch)},
+            )
+            os.replace(tmp, self.dir / name)
+            self.shards.append(self.dir / name)
+            for row, r in enumerate(records):
+                r["shard"], r["row"] = f"{self.dir.name}/{name}", row
+            self.records.extend(records)
+            _write_json(self.dir / "manifest.json", {"rank": self.rank, "shapes": self.records})
+
+
+def merge_manifests(out: Path, world: int, cfg: Any, count: int, shape_seed: int = 0) -> Path:
+    """Gather every rank's manifest into ``out/manifest.json`` (shapes sorted by index)."""
+    out = Path(out)
+    shapes, arch = [], None
+    for r in range(world):
+        path = out / f"rank-{r}" / "manifest.json"
+        if path.exists():
+            shapes += _read_json(path)["shapes"]
+        shard = next(iter(sorted((out / f"rank-{r}").glob("shard-*.safetensors"))), None)
+        if shard is not None and arch is None:
+            from safetensors import safe_open
+
+            with safe_open(str(shard), "pt") as f:
+                arch = json.loads(f.metadata()["architecture"])
+    shapes.sort(key=lambda r: r["index"])
+    manifest = {
+        "format": "batchfield-shape-fields/1",
+        "shapes_in_set": count,
+        "shape_set": {"kind": "procedural", "count": count, "seed": shape_seed},
+        "shapes": shapes,
+        "architecture": arch,
+        "parameters_per_shape": sum(int(torch.tensor(s).prod()) for _, s in arch) if arch else 0,
+        "config": dataclasses.asdict(cfg),
+    }
+    _write_json(out / "manifest.json", manifest)
+    return out / "manifest.json"
+
+
+def load_dataset(folder: Path) -> tuple[torch.Tensor, dict]:
+    """All weight rows ``[S, P]`` (in manifest order) and the manifest of a fit folder."""
+    folder = Path(folder)
+    manifest = _read_json(folder / "manifest.json")
+    cache: dict[str, dict] = {}
+    rows = []
+    for r in manifest["shapes"]:
+        if r["shard"] not in cache:
+            cache[r["shard"]] = load_file(str(folder / r["shard"]))
+        rows.append(cache[r["shard"]]["weights"][r["row"]])
+    return (
+        torch.stack(rows) if rows else torch.empty(0, manifest["parameters_per_shape"])
+    ), manifest
+
+
+def field_from_row(row: torch.Tensor, arch: list, factory) -> torch.nn.Module:
+    """A plain module (``factory()``) holding the weights of one flat row."""
+    module = factory()
+    params = dict(module.named_parameters())
+    offset = 0
+    with torch.no_grad():
+        for name, shape in arch:
+            n = int(torch.tensor(shape).prod())
+            params[name].copy_(row[offset : offset + n].reshape(shape))
+            offset += n
+    if offset != row.numel():
+        raise ValueError(f"a row of {row.numel()} weights does not fit the architecture ({offset})")
+    return module

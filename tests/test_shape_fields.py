@@ -1,0 +1,134 @@
+"""The shape_fields example: procedural shapes, fitting many shapes per step through a bank, the
+safetensors dataset, restart without refitting, and two processes under torchrun (gloo)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("safetensors")
+pytest.importorskip("tyro")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples"))
+
+from shape_fields import fit as fit_module  # noqa: E402
+from shape_fields.cli import main  # noqa: E402
+from shape_fields.dataset import field_from_row, load_dataset  # noqa: E402
+from shape_fields.fit import FitConfig, make_field  # noqa: E402
+from shape_fields.shapes import FAMILIES, ProceduralShapes, training_points  # noqa: E402
+
+SMALL = ["--points", "3000", "--batch", "512", "--max-steps", "120", "--slots", "3",
+         "--checkpoint-every", "20", "--no-progress"]  # fmt: skip
+
+
+def test_procedural_shapes_are_distinct_bounded_and_deterministic():
+    shapes = ProceduralShapes(300, seed=0)
+    assert len({s.digest for s in shapes}) == 300
+    assert [s.family for s in list(shapes)[:4]] == list(FAMILIES)
+    g = torch.Generator().manual_seed(0)
+    outside = torch.rand(20_000, 3, generator=g) * 2 - 1
+    outside = outside[(outside.abs() > 0.9).any(-1)]
+    for s in list(shapes)[:40]:
+        assert not s.occupancy(outside).any(), s.name  # inside the normalised box
+        inside = s.occupancy(torch.rand(20_000, 3, generator=g) * 2 - 1).float().mean()
+        assert 0.002 < inside < 0.6, s.name
+    assert ProceduralShapes(300, seed=0)[17].digest == shapes[17].digest
+    assert ProceduralShapes(300, seed=1)[17].digest != shapes[17].digest
+    pts, labels = training_points(shapes[3], 4000, torch.Generator().manual_seed(1))
+    assert pts.shape == (4000, 3) and 0.1 < labels.mean() < 0.9  # near-surface points on both sides
+    with pytest.raises(IndexError, match=r"outside 0\.\.299"):
+        shapes[300]
+
+
+def test_fit_writes_a_dataset_a_generative_model_can_read(tmp_path):
+    summary = main(["fit", "--shapes", "5", "--out", str(tmp_path), *SMALL])
+    assert summary["fitted"] == 5
+    rows, manifest = load_dataset(tmp_path)
+    assert rows.shape == (5, manifest["parameters_per_shape"])
+    assert [r["index"] for r in manifest["shapes"]] == list(range(5))
+    assert all(len(r["hash"]) == 64 and r["metrics"]["steps"] <= 120 for r in manifest["shapes"])
+    cfg = FitConfig(**manifest["config"])
+    field = field_from_row(rows[2], manifest["architecture"], lambda: make_field(cfg))
+    shape = ProceduralShapes(5)[2]
+    pts = torch.rand(20_000, 3) * 2 - 1
+    with torch.no_grad():
+        inside = field(pts).squeeze(-1) > 0
+    iou = fit_module.occupancy_iou(inside, shape.occupancy(pts))
+    assert iou > 0.6, iou  # learnt (120 steps of 512 points)
+    result = main(["eval", str(tmp_path), "--points", "20000"])
+    assert result["mean_iou"] > 0.6 and len(result["iou"]) == 5
+
+
+def test_a_restart_never_refits_a_finished_shape(tmp_path, monkeypatch):
+    calls = []
+    original = fit_module.DatasetWriter.add
+
+    def crash_after_three(self, shape, bank, slot, metrics):
+        calls.append(shape.index)
+        if len(calls) == 4:
+            raise KeyboardInterrupt  # the process dies with three shapes finished
+        return original(self, shape, bank, slot, metrics)
+
+    monkeypatch.setattr(fit_module.DatasetWriter, "add", crash_after_three)
+    with pytest.raises(KeyboardInterrupt):
+        main(["fit", "--shapes", "7", "--out", str(tmp_path), *SMALL])
+    before = json.loads((tmp_path / "rank-0" / "manifest.json").read_text())["shapes"]
+    monkeypatch.setattr(fit_module.DatasetWriter, "add", original)
+    main(["fit", "--shapes", "7", "--out", str(tmp_path), *SMALL])
+    _, manifest = load_dataset(tmp_path)
+    indices = [r["index"] for r in manifest["shapes"]]
+    assert indices == list(range(7))  # every shape once
+    kept = {r["index"]: r for r in manifest["shapes"]}
+    for r in before:  # written before the crash: kept as they were, not fitted again
+        assert (
+            kept[r["index"]]["metrics"] == r["metrics"] and kept[r["index"]]["shard"] == r["shard"]
+        )
+    with pytest.raises(SystemExit):  # other settings on the same folder: refused, one line
+        main(["fit", "--shapes", "7", "--out", str(tmp_path), *SMALL[:-1], "--lr", "0.01"])
+
+
+def test_torchrun_shards_the_shapes_over_two_processes(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "examples")}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+           "--master-port", "29517", "-m", "shape_fields", "fit", "--shapes", "6",
+           "--out", str(tmp_path), *SMALL]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows, manifest = load_dataset(tmp_path)
+    assert [r["index"] for r in manifest["shapes"]] == list(range(6)) and rows.shape[0] == 6
+    shards = {r["shard"].split("/")[0] for r in manifest["shapes"]}
+    assert shards == {"rank-0", "rank-1"}  # each rank fitted its own shapes
+    assert all(r["index"] % 2 == int(r["shard"][5]) for r in manifest["shapes"])
+
+
+def test_bad_settings_are_one_line_exit_2(tmp_path):
+    for argv in (["--max-steps", "0"], ["--lr", "nan"], ["--shapes", "0"], ["--plateau-tol", "2"]):
+        with pytest.raises(SystemExit) as err:
+            main(["fit", "--out", str(tmp_path / "x"), *argv])
+        assert err.value.code == 2
+
+
+def test_first_weights_starts_later_shapes_from_the_first_fit(tmp_path, monkeypatch):
+    """HyperDiffusion's first_weights: with one slot, shape 1 starts from shape 0's fitted weights."""
+    starts = []
+    original = fit_module.bf.ModelBank.add
+
+    def record(self, n=1, **kwargs):
+        starts.append(kwargs.get("init"))
+        return original(self, n, **kwargs)
+
+    monkeypatch.setattr(fit_module.bf.ModelBank, "add", record)
+    args = [*SMALL, "--slots", "1", "--first-weights"]
+    main(["fit", "--shapes", "3", "--out", str(tmp_path), *args])
+    rows, manifest = load_dataset(tmp_path)
+    assert starts[0] is None and starts[1] is not None and len(rows) == 3
+    cfg = FitConfig(**manifest["config"])
+    first = field_from_row(rows[0], manifest["architecture"], lambda: make_field(cfg))
+    (given,) = starts[1]
+    for (name, p), q in zip(first.named_parameters(), given.parameters()):
+        torch.testing.assert_close(p, q, msg=name)
