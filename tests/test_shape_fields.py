@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -60,8 +61,8 @@ def test_fit_writes_a_dataset_a_generative_model_can_read(tmp_path):
         inside = field(pts).squeeze(-1) > 0
     iou = fit_module.occupancy_iou(inside, shape.occupancy(pts))
     assert iou > 0.6, iou  # learnt (120 steps of 512 points)
-    result = main(["eval", str(tmp_path), "--points", "20000"])
-    assert result["mean_iou"] > 0.6 and len(result["iou"]) == 5
+    result = main(["eval", str(tmp_path), "--points", "20000", "--resolution", "32"])
+    assert result["mean"]["iou"] > 0.6 and len(result["shapes"]) == 5
 
 
 def test_a_restart_never_refits_a_finished_shape(tmp_path, monkeypatch):
@@ -132,3 +133,68 @@ def test_first_weights_starts_later_shapes_from_the_first_fit(tmp_path, monkeypa
     (given,) = starts[1]
     for (name, p), q in zip(first.named_parameters(), given.parameters()):
         torch.testing.assert_close(p, q, msg=name)
+
+
+def _mesh_folder(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    trimesh.creation.icosphere(subdivisions=2, radius=2.0).export(folder / "ball.ply")
+    trimesh.creation.box(extents=(1.0, 2.0, 0.5)).export(folder / "brick.obj")
+    holed = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    holed.update_faces(np.arange(len(holed.faces)) >= 6)  # 6 faces missing: not watertight
+    holed.export(folder / "holed.off")
+    (folder / "broken.ply").write_bytes(b"ply\nthis is not a mesh\n")
+    (folder / "empty.obj").write_text("")
+    bad = trimesh.creation.box()
+    bad.vertices[0] = [float("nan"), 0, 0]
+    bad.export(folder / "nan.obj")
+    return folder
+
+
+def test_a_folder_of_meshes_reads_skips_bad_files_and_fits(tmp_path):
+    from shape_fields.meshes import MeshShapes, winding_number
+
+    folder = _mesh_folder(tmp_path)
+    with pytest.warns(UserWarning) as caught:
+        shapes = MeshShapes(folder)
+    messages = " ".join(str(w.message) for w in caught)
+    for name in ("broken.ply", "empty.obj", "nan.obj"):
+        assert name in messages and "skipped" in messages
+    assert [s.name for s in shapes] == ["ball", "brick", "holed"]
+    ball = shapes[0]
+    assert ball.scale == pytest.approx(2.0 / 0.9, rel=1e-3)  # normalised to its own box
+    pts = torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [0.95, 0.95, 0.95]], dtype=torch.float64)
+    assert ball.occupancy(pts).tolist() == [True, True, False]
+    w = winding_number(pts, shapes[2].vertices, shapes[2].faces)  # a hole: still about 1 inside
+    assert 0.7 < abs(float(w[0])) < 1.01 and abs(float(w[2])) < 0.2
+    brick = shapes[1]
+    assert brick.occupancy(torch.tensor([[0.0, 0.85, 0.0], [0.5, 0.0, 0.0]])).tolist() == [
+        True,
+        False,
+    ]
+    summary = main(["fit", str(folder), "--out", str(tmp_path / "out"), *SMALL])
+    assert summary["fitted"] == 3
+    _, manifest = load_dataset(tmp_path / "out")
+    assert {r["source"] for r in manifest["shapes"]} == {
+        str(folder / n) for n in ("ball.ply", "brick.obj", "holed.off")
+    }
+    assert manifest["shapes"][0]["normalisation"]["scale"] == pytest.approx(ball.scale)
+    result = main(
+        [
+            "eval",
+            str(tmp_path / "out"),
+            "--points",
+            "5000",
+            "--resolution",
+            "32",
+            "--surface-points",
+            "2000",
+        ]
+    )
+    assert result["mean"]["iou"] > 0.5 and result["mean"]["chamfer"] < 0.2
+    written = main(["mesh", str(tmp_path / "out"), "--resolution", "32"])
+    assert len(written) == 3 and all(p.exists() for p in written)
+    with pytest.raises(SystemExit) as err:
+        main(["fit", str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")])
+    assert err.value.code == 2

@@ -2,7 +2,9 @@
 
     shape-fields fit --shapes 300 --out outputs/shapes          # the built-in procedural set
     torchrun --nproc-per-node 2 -m shape_fields fit --shapes 300 --out outputs/shapes
-    shape-fields eval outputs/shapes                            # IoU per shape against the exact shape
+    shape-fields fit ~/data/meshes --out outputs/my_shapes       # a folder of PLY / OBJ / OFF / GLB
+    shape-fields mesh outputs/shapes                            # marching cubes of every stored field
+    shape-fields eval outputs/shapes                            # IoU and Chamfer distance per shape
 
 Exit codes: 0 done, 2 bad input (one line), 1 a bug.
 """
@@ -15,8 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import torch
 import tyro
+
+import batchfield as bf
 
 from .fit import FitConfig, fit, make_field, occupancy_iou
 from .shapes import ProceduralShapes
@@ -25,10 +30,12 @@ log = logging.getLogger("shape_fields")
 
 
 @dataclass
-class FitArgs:
+class ShapeFitArgs:
     """Fit one field per shape (many at once; torchrun shards the shapes over processes)."""
 
-    out: Path
+    meshes: tyro.conf.Positional[Path | None] = None
+    """a folder of meshes (PLY / OBJ / OFF / GLB); without it, the built-in procedural set."""
+    out: Path = Path("outputs/shapes")
     """the dataset folder (a restart with the same settings resumes it)."""
     shapes: int = 300
     """how many shapes of the built-in procedural set."""
@@ -43,45 +50,155 @@ class FitArgs:
 
 
 @dataclass
-class EvalArgs:
-    """Volumetric IoU of every stored field against its exact shape."""
+class ShapeEvalArgs:
+    """Volumetric IoU and Chamfer distance of every stored field against its shape."""
 
     folder: tyro.conf.Positional[Path]
     points: int = 100_000
-    """uniform test points per shape."""
+    """uniform test points per shape (IoU)."""
+    resolution: int = 96
+    """marching-cubes grid for the surfaces of the Chamfer distance."""
+    surface_points: int = 10_000
+    """points sampled on each surface (Chamfer)."""
 
     def __post_init__(self) -> None:
-        if self.points < 1:
-            raise ValueError(f"--points must be >= 1, got {self.points}")
+        for name in ("points", "resolution", "surface_points"):
+            if getattr(self, name) < (8 if name == "resolution" else 1):
+                raise ValueError(f"--{name.replace('_', '-')} is too small: {getattr(self, name)}")
+
+
+@dataclass
+class ShapeMeshArgs:
+    """Marching cubes of every stored field (PLY, in the source's own coordinates)."""
+
+    folder: tyro.conf.Positional[Path]
+    resolution: int = 128
+    out: Path | None = None
+    """default: FOLDER/meshes."""
+
+    def __post_init__(self) -> None:
+        if self.resolution < 8:
+            raise ValueError(f"--resolution must be >= 8, got {self.resolution}")
 
 
 Command = (
-    Annotated[FitArgs, tyro.conf.subcommand("fit")]
-    | Annotated[EvalArgs, tyro.conf.subcommand("eval")]
+    Annotated[ShapeFitArgs, tyro.conf.subcommand("fit")]
+    | Annotated[ShapeMeshArgs, tyro.conf.subcommand("mesh")]
+    | Annotated[ShapeEvalArgs, tyro.conf.subcommand("eval")]
 )
 
 
-def evaluate(args: EvalArgs) -> dict:
-    """IoU of each stored field on uniform points in its box; writes ``eval.json``."""
+def _stored_fields(folder: Path):
+    """``(manifest, shape set, a bank holding every stored field)``."""
     from .dataset import field_from_row, load_dataset
+    from .fit import open_shape_set
 
-    rows, manifest = load_dataset(args.folder)
+    rows, manifest = load_dataset(folder)
+    if not manifest["shapes"]:
+        raise ValueError(f"{folder}/manifest.json lists no shapes")
     cfg = FitConfig(**manifest["config"])
-    shapes = ProceduralShapes(manifest["shapes_in_set"], seed=manifest["shape_set"]["seed"])
-    result = {}
+    factory = lambda: make_field(cfg)  # noqa: E731
+    modules = [field_from_row(row, manifest["architecture"], factory) for row in rows]
+    bank = bf.ModelBank(factory, capacity=len(modules), seed=0)
+    bank.add(len(modules), init=modules)
+    return manifest, open_shape_set(manifest["shape_set"]), bank
+
+
+def _surfaces(bank: bf.ModelBank, resolution: int) -> list:
+    """Marching cubes (occupancy ½) of every field in the bank, in its normalised box."""
+    K = len(bank)
+
+    @torch.no_grad()
+    def fn(points: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(bank(points)).squeeze(-1)
+
+    return bf.mesh.mesh_fields(
+        fn, torch.eye(4).repeat(K, 1, 1), torch.ones(K, 3), resolution=resolution, colour=False
+    )
+
+
+def mesh(args: ShapeMeshArgs) -> list[Path]:
+    """Write ``<id>.ply`` for every stored field; returns the paths."""
+    manifest, _, bank = _stored_fields(args.folder)
+    out = args.out or Path(args.folder) / "meshes"
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for record, surface in zip(manifest["shapes"], _surfaces(bank, args.resolution)):
+        norm = record["normalisation"]
+        v = surface.vertices * norm["scale"] + np.asarray(norm["centre"])
+        bf.mesh.Mesh(v.astype(np.float32), surface.faces).write_ply(out / f"{record['id']}.ply")
+        written.append(out / f"{record['id']}.ply")
+    log.info("wrote %d meshes to %s", len(written), out)
+    return written
+
+
+def _surface_samples(mesh, count: int, g: np.random.Generator) -> np.ndarray:
+    """``count`` points uniformly on a triangle mesh (area-weighted)."""
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    if len(f) == 0:
+        return np.zeros((0, 3))
+    tri = v[f]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = g.choice(len(f), count, p=area / area.sum())
+    r1, r2 = np.sqrt(g.random(count)), g.random(count)
+    t = tri[pick]
+    return (
+        (1 - r1)[:, None] * t[:, 0]
+        + (r1 * (1 - r2))[:, None] * t[:, 1]
+        + (r1 * r2)[:, None] * t[:, 2]
+    )
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric Chamfer distance: the mean of both directions' mean nearest-neighbour distances."""
+    from scipy.spatial import cKDTree
+
+    if len(a) == 0 or len(b) == 0:
+        return float("inf")
+    return 0.5 * float(cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+
+
+def evaluate(args: ShapeEvalArgs) -> dict:
+    """IoU (uniform points, exact occupancy) and Chamfer distance (in the normalised box, between
+    the field's surface and the shape's: the mesh itself, or for procedural shapes marching cubes
+    of the exact occupancy at the same resolution) per shape; writes ``eval.json``, ``eval.md``."""
+    manifest, shapes, bank = _stored_fields(args.folder)
+    predicted = _surfaces(bank, args.resolution)
     g = torch.Generator().manual_seed(0)
-    for row, record in zip(rows, manifest["shapes"]):
-        module = field_from_row(row, manifest["architecture"], lambda: make_field(cfg))
+    rng = np.random.default_rng(0)
+    rows = {}
+    for k, record in enumerate(manifest["shapes"]):
+        shape = shapes[record["index"]]
         pts = torch.rand(args.points, 3, generator=g) * 2 - 1
         with torch.no_grad():
-            pred = module(pts).squeeze(-1) > 0
-        result[record["id"]] = occupancy_iou(pred, shapes[record["index"]].occupancy(pts))
-    mean = sum(result.values()) / max(len(result), 1)
-    (Path(args.folder) / "eval.json").write_text(
-        json.dumps({"iou": result, "mean_iou": mean}, indent=1)
-    )
-    log.info("%d shapes, mean IoU %.3f", len(result), mean)
-    return {"iou": result, "mean_iou": mean}
+            inside = bank(pts[None], ids=[k])[0].squeeze(-1) > 0
+        truth = getattr(shape, "vertices", None)
+        if truth is None:  # procedural: the exact occupancy's surface
+            (gt,) = bf.mesh.mesh_fields(
+                lambda p, s=shape: s.occupancy(p[0]).float()[None],
+                torch.eye(4)[None],
+                torch.ones(1, 3),
+                resolution=args.resolution,
+                colour=False,
+            )
+        else:
+            gt = bf.mesh.Mesh(shape.vertices.numpy(), shape.faces.numpy())
+        rows[record["id"]] = {
+            "iou": occupancy_iou(inside, shape.occupancy(pts)),
+            "chamfer": chamfer(
+                _surface_samples(predicted[k], args.surface_points, rng),
+                _surface_samples(gt, args.surface_points, rng),
+            ),
+        }
+    mean = {m: float(np.mean([r[m] for r in rows.values()])) for m in ("iou", "chamfer")}
+    lines = ["| shape | IoU | Chamfer (normalised box) |", "|---|---|---|"]
+    lines += [f"| {n} | {r['iou']:.3f} | {r['chamfer']:.4f} |" for n, r in rows.items()]
+    lines.append(f"| **mean of {len(rows)}** | **{mean['iou']:.3f}** | **{mean['chamfer']:.4f}** |")
+    folder = Path(args.folder)
+    (folder / "eval.json").write_text(json.dumps({"shapes": rows, "mean": mean}, indent=1))
+    (folder / "eval.md").write_text("\n".join(lines) + "\n")
+    log.info("%d shapes: mean IoU %.3f, mean Chamfer %.4f", len(rows), mean["iou"], mean["chamfer"])
+    return {"shapes": rows, "mean": mean}
 
 
 def main(argv: list[str] | None = None):
@@ -89,9 +206,16 @@ def main(argv: list[str] | None = None):
     args = tyro.cli(Command, args=argv, prog="shape-fields", description=__doc__.splitlines()[0])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     try:
-        if isinstance(args, FitArgs):
-            shapes = ProceduralShapes(args.shapes, seed=args.shape_seed)
+        if isinstance(args, ShapeFitArgs):
+            if args.meshes is not None:
+                from .meshes import MeshShapes
+
+                shapes = MeshShapes(args.meshes)
+            else:
+                shapes = ProceduralShapes(args.shapes, seed=args.shape_seed)
             return fit(shapes, args.out, args.config, progress=args.progress)
+        if isinstance(args, ShapeMeshArgs):
+            return mesh(args)
         return evaluate(args)
     except (ValueError, OSError) as err:
         log.error("%s", " ".join(str(err).split()))

@@ -28,7 +28,7 @@ from safetensors.torch import load_file, save_file
 
 import batchfield as bf
 
-from .shapes import Shape
+from .shapes import Shape  # (or a meshes.MeshShape: the same attributes)
 
 __all__ = ["DatasetWriter", "field_from_row", "finished_indices", "load_dataset", "merge_manifests"]
 
@@ -85,9 +85,9 @@ class DatasetWriter:
             {
                 "index": shape.index,
                 "id": shape.name,
-                "source": f"procedural:{shape.family}",
+                "source": shape.source,
                 "hash": shape.digest,
-                "normalisation": {"centre": [0.0, 0.0, 0.0], "scale": 1.0},
+                "normalisation": shape.normalisation,
                 "metrics": metrics,
             }
         )
@@ -115,7 +115,7 @@ class DatasetWriter:
             _write_json(self.dir / "manifest.json", {"rank": self.rank, "shapes": self.records})
 
 
-def merge_manifests(out: Path, world: int, cfg: Any, count: int, shape_seed: int = 0) -> Path:
+def merge_manifests(out: Path, world: int, cfg: Any, count: int, shape_set: dict) -> Path:
     """Gather every rank's manifest into ``out/manifest.json`` (shapes sorted by index)."""
     out = Path(out)
     shapes, arch = [], None
@@ -133,7 +133,7 @@ def merge_manifests(out: Path, world: int, cfg: Any, count: int, shape_seed: int
     manifest = {
         "format": "batchfield-shape-fields/1",
         "shapes_in_set": count,
-        "shape_set": {"kind": "procedural", "count": count, "seed": shape_seed},
+        "shape_set": shape_set,
         "shapes": shapes,
         "architecture": arch,
         "parameters_per_shape": sum(int(torch.tensor(s).prod()) for _, s in arch) if arch else 0,

@@ -12,6 +12,7 @@ restart never refits a finished shape.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -30,7 +31,7 @@ from .shapes import ProceduralShapes, Shape, training_points
 
 log = logging.getLogger("shape_fields")
 
-__all__ = ["FitConfig", "fit", "make_field", "occupancy_iou"]
+__all__ = ["FitConfig", "fit", "make_field", "occupancy_iou", "open_shape_set", "shape_set"]
 
 
 @dataclass
@@ -84,6 +85,24 @@ def occupancy_iou(predicted: torch.Tensor, truth: torch.Tensor) -> float:
     return 1.0 if union == 0 else (predicted & truth).sum().item() / union
 
 
+def shape_set(shapes) -> dict:
+    """How to rebuild a shape set (stored in the manifest for ``mesh`` and ``eval``)."""
+    from .meshes import MeshShapes
+
+    if isinstance(shapes, MeshShapes):
+        return {"kind": "meshes", "folder": str(shapes.folder.resolve()), "count": len(shapes)}
+    return {"kind": "procedural", "count": len(shapes), "seed": shapes.seed}
+
+
+def open_shape_set(spec: dict):
+    """The shape set a manifest's ``shape_set`` describes."""
+    from .meshes import MeshShapes
+
+    if spec["kind"] == "meshes":
+        return MeshShapes(spec["folder"])
+    return ProceduralShapes(spec["count"], seed=spec["seed"])
+
+
 def _rank() -> tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
 
@@ -97,7 +116,7 @@ class _Live:
     best_step: int = 0
 
 
-def fit(shapes: ProceduralShapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
+def fit(shapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
     """Fit this rank's shapes into ``out`` (see the module docstring); returns a summary.
 
     With ``WORLD_SIZE > 1`` (``torchrun``), ``torch.distributed`` is initialised (gloo on CPU), and
@@ -208,8 +227,9 @@ def fit(shapes: ProceduralShapes, out: Path, cfg: FitConfig, progress: bool = Fa
     if distributed:
         torch.distributed.barrier()
     summary = {"rank": rank, "world": world, "fitted": fitted, "steps": steps, "seconds": seconds}
+    (rank_dir / "timing.json").write_text(json.dumps(summary))
     if rank == 0:
-        summary["manifest"] = str(merge_manifests(out, world, cfg, len(shapes), shapes.seed))
+        summary["manifest"] = str(merge_manifests(out, world, cfg, len(shapes), shape_set(shapes)))
     if distributed:
         torch.distributed.barrier()
     log.info("rank %d: %d shapes in %.1f s (%d steps)", rank, fitted, seconds, steps)
@@ -218,7 +238,7 @@ def fit(shapes: ProceduralShapes, out: Path, cfg: FitConfig, progress: bool = Fa
 
 @torch.no_grad()
 def _held_out_iou(module: torch.nn.Module, shape: Shape, cfg: FitConfig) -> float:
-    """IoU on 20k fresh uniform points and 20k fresh near-surface points."""
+    """IoU on fresh points, half uniform and half near the surface, as many as it trains on."""
     g = torch.Generator().manual_seed(10_000_019 + shape.index)
-    pts, truth = training_points(shape, 40_000, g)
+    pts, truth = training_points(shape, cfg.points, g)
     return occupancy_iou(module(pts).squeeze(-1) > 0, truth > 0.5)

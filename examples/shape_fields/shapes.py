@@ -50,6 +50,15 @@ class Shape:
         return f"{self.family}-{self.index:05d}"
 
     @property
+    def source(self) -> str:
+        return f"procedural:{self.family}"
+
+    @property
+    def normalisation(self) -> dict:
+        """Procedural shapes are built in their normalised box: the identity."""
+        return {"centre": [0.0, 0.0, 0.0], "scale": 1.0}
+
+    @property
     def digest(self) -> str:
         """SHA-256 of the family and parameters: the shape's identity in a dataset manifest."""
         text = json.dumps({"family": self.family, "params": self.params}, sort_keys=True)
