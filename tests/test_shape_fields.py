@@ -198,3 +198,9 @@ def test_a_folder_of_meshes_reads_skips_bad_files_and_fits(tmp_path):
     with pytest.raises(SystemExit) as err:
         main(["fit", str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")])
     assert err.value.code == 2
+
+
+def test_progress_bar_counts_shapes_and_their_rate(tmp_path, capsys):
+    main(["fit", "--shapes", "2", "--out", str(tmp_path), *SMALL[:-1]])  # (with the bar)
+    err = capsys.readouterr().err
+    assert "2/2" in err and "shape" in err and "shapes_per_s=" in err
