@@ -247,15 +247,7 @@ class RunFolder:
                 if not self.resume:
                     _remove(target)
                 continue
-            if new.is_dir():
-                old = self.out / f".{name}.old"
-                _remove(old)
-                if target.exists():
-                    os.replace(target, old)
-                os.replace(new, target)
-                _remove(old)
-            else:
-                os.replace(new, target)
+            _move_into_place(new, target)
         shutil.rmtree(self.stage, ignore_errors=True)
 
     def abandon(self) -> None:
@@ -273,6 +265,20 @@ class RunFolder:
                 p.rmdir()
             except OSError:
                 break
+
+
+def _move_into_place(new: Path, target: Path) -> None:
+    """Rename ``new`` over ``target``: a file atomically; a folder by renaming the old one away
+    first (``os.replace`` cannot replace a non-empty folder), then removing it."""
+    if not new.is_dir():
+        os.replace(new, target)
+        return
+    old = target.with_name(f".{target.name}.old")
+    _remove(old)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(new, target)
+    _remove(old)
 
 
 def _remove(path: Path) -> None:
@@ -528,18 +534,14 @@ def replace_folder(target: Path, fill) -> Any:
     ``target`` (a failure leaves ``target`` as it was). Returns what ``fill`` returns."""
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp, old = target.with_name(f".{target.name}.new"), target.with_name(f".{target.name}.old")
+    tmp = target.with_name(f".{target.name}.new")
     _remove(tmp)
     try:
         result = fill(tmp)
     except BaseException:
         _remove(tmp)
         raise
-    _remove(old)
-    if target.exists():
-        os.replace(target, old)
-    os.replace(tmp, target)
-    _remove(old)
+    _move_into_place(tmp, target)
     return result
 
 
