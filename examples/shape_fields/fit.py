@@ -146,13 +146,18 @@ def fit(shapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
         live = {int(s): _Live(**v) for s, v in state["live"].items()}
         log.info("rank %d resumes: %d finished, %d in flight", rank, len(done), len(live))
     queue = [i for i in mine if i not in done and i not in {v.index for v in live.values()}]
-    data: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    # every slot's training points, in one stack indexed by slot: a step draws all batches at once
+    pool_x = torch.zeros(bank.capacity, cfg.points, 3)
+    pool_y = torch.zeros(bank.capacity, cfg.points)
 
-    def points_of(i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        if i not in data:  # deterministic per shape: a restart draws the same points
-            g = torch.Generator().manual_seed(cfg.seed * 7919 + i)
-            data[i] = training_points(shapes[i], cfg.points, g)
-        return data[i]
+    def load_points(slot: int, i: int) -> None:
+        g = torch.Generator().manual_seed(cfg.seed * 7919 + i)  # a restart draws the same points
+        p, lab = training_points(shapes[i], cfg.points, g)
+        fill = torch.arange(cfg.points) % len(p)  # (rejection sampling may return a few less)
+        pool_x[slot], pool_y[slot] = p[fill], lab[fill]
+
+    for slot, v in live.items():
+        load_points(slot, v.index)
 
     first_module: torch.nn.Module | None = None  # the first fitted shape (first_weights)
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * rank)
@@ -168,14 +173,11 @@ def fit(shapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
             init = [first_module] if (cfg.first_weights and first_module is not None) else None
             (slot,) = bank.add(1, init=init)
             live[slot] = _Live(i)
+            load_points(slot, i)
         slots = sorted(live)
-        xs, ys = [], []
-        for s in slots:
-            p, lab = points_of(live[s].index)
-            pick = torch.randint(len(p), (cfg.batch,), generator=gen)
-            xs.append(p[pick])
-            ys.append(lab[pick])
-        x, y = torch.stack(xs), torch.stack(ys).unsqueeze(-1)
+        rows = torch.tensor(slots).unsqueeze(1)
+        pick = torch.randint(cfg.points, (len(slots), cfg.batch), generator=gen)
+        x, y = pool_x[rows, pick], pool_y[rows, pick].unsqueeze(-1)
         logits = bank(x, ids=slots)
         per_shape = F.binary_cross_entropy_with_logits(logits, y, reduction="none").mean(dim=(1, 2))
         per_shape.sum().backward()
