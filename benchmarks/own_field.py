@@ -11,7 +11,10 @@ AdamW, three ways, interleaved in one run:
 * **loop** — K plain modules, each with its own ``torch.optim.AdamW``, one after the other;
 * **plain** (K = 1 only) — one plain module and its optimiser.
 
-Every timed step is forward + MSE + backward + AdamW step. Run: ``python benchmarks/own_field.py``
+Every timed step is forward + MSE + backward + AdamW step. The table also gives each
+implementation's rate on the step's matrix products (GFLOP/s) and the *ceiling*: a 2048² ``mm``'s
+rate in the same run over torch.func's — no implementation can beat torch.func by more than that
+without doing fewer operations. Run: ``python benchmarks/own_field.py``
 (``--quick`` for a smoke run); prints a table and writes ``benchmarks/results/own_field.json``.
 """
 
@@ -141,8 +144,34 @@ def _loop_step(plain_factory, K: int):
     return step
 
 
+def step_flops(plain_factory, K: int) -> float:
+    """Floating-point operations of one training step of K models, products only: forward
+    ``2·N·in·out`` per linear layer, backward twice that (weight and input gradients; the first
+    layer has no input gradient)."""
+    linears = [m for m in plain_factory().modules() if isinstance(m, nn.Linear)]
+    total = 0.0
+    for i, m in enumerate(linears):
+        fwd = 2.0 * POINTS * m.in_features * m.out_features
+        total += fwd * (2 if i == 0 else 3)
+    return K * total
+
+
+def mm_peak(seconds: float = 1.0) -> float:
+    """GFLOP/s of a 2048² float32 ``torch.mm`` on this machine now (the roofline of the run)."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    for _ in range(2):
+        a @ b
+    reps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ b
+        reps += 1
+    return 2 * 2048**3 * reps / (time.perf_counter() - t0) / 1e9
+
+
 def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[dict]:
     rows = []
+    peak = mm_peak()
+    print(f"2048² mm: {peak:.0f} GFLOP/s", flush=True)
     for name in fields:
         stacked, plain = FIELDS[name]
         for K in ks:
@@ -166,11 +195,18 @@ def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[
             row["vs torch.func"] = med["torch.func"] / med["bank"]
             other = "plain" if K == 1 else "loop"
             row[f"vs {other}"] = med[other] / med["bank"]
+            flops = step_flops(plain, K)
+            row["bank GFLOP/s"] = flops / med["bank"] / 1e6
+            row["torch.func GFLOP/s"] = flops / med["torch.func"] / 1e6
+            row["mm peak GFLOP/s"] = peak
+            # the most any implementation could gain on torch.func: run the products at mm's peak
+            row["ceiling vs torch.func"] = peak / row["torch.func GFLOP/s"]
             rows.append(row)
             print(
                 f"| {name} | {K} | {med['bank']:.2f} | {med['torch.func']:.2f} | "
                 f"{med[other]:.2f} ({other}) | {row['vs torch.func']:.2f}x | "
-                f"{row[f'vs {other}']:.2f}x |",
+                f"{row[f'vs {other}']:.2f}x | {row['bank GFLOP/s']:.0f} | "
+                f"{row['torch.func GFLOP/s']:.0f} | {row['ceiling vs torch.func']:.2f}x |",
                 flush=True,
             )
     return rows
@@ -189,9 +225,10 @@ def main(argv: list[str] | None = None) -> dict:
         args.ks, args.fields, args.rounds, args.budget = [1, 4], args.fields[:1], 1, 0.3
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
     print(
-        "| field | K | bank ms | torch.func ms | loop / plain ms | bank vs torch.func | vs loop / plain |"
+        "| field | K | bank ms | torch.func ms | loop / plain ms | bank vs torch.func "
+        "| vs loop / plain | bank GFLOP/s | torch.func GFLOP/s | ceiling vs torch.func |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rows = bench(args.fields, args.ks, args.rounds, args.budget)
     result = {
         "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},

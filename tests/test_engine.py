@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from torch import nn
 
 import batchfield as bf
-from batchfield.encoding import FrequencyEncoding
+from batchfield.encoding import FrequencyEncoding, IcosahedralEncoding
 from batchfield.engine import Layer, engine_unavailable, run_program
 from batchfield.fused import fused_kernel, fused_kernel_error
 
@@ -236,3 +236,114 @@ def test_engine_outputs_can_be_modified_in_place():
     y.sum().backward()
     g = bank.leaves["head.bias"].grad[:4]
     torch.testing.assert_close(g, torch.full_like(g, 100.0))  # d(2 Σ y)/d bias = 2 · 50 points
+
+
+@needs_kernel
+@settings(max_examples=40, deadline=None)
+@given(
+    kind=st.sampled_from(["frequency", "icosahedral"]),
+    bands=st.integers(1, 7),
+    split=st.integers(0, 7),
+    include_input=st.booleans(),
+    min_exponent=st.integers(-2, 2),
+    hidden=st.sampled_from([5, 16, 33, 64]),
+    layers=st.integers(1, 4),
+    K=st.integers(1, 4),
+    N=st.sampled_from([1, 7, 300]),
+    chunk=st.sampled_from([1024, 64]),
+    normalise=st.booleans(),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**20),
+)
+def test_engine_stage_equals_the_encoding_in_torch(
+    kind,
+    bands,
+    split,
+    include_input,
+    min_exponent,
+    hidden,
+    layers,
+    K,
+    N,
+    chunk,
+    normalise,
+    dtype,
+    seed,
+):
+    """A chain of an encoding and an MLP runs as one program with the encoding as the engine's
+    Fourier stage: outputs and every gradient (the icosahedral directions' included) equal the
+    exported single models evaluated in torch, over bands, band splits, widths, depths, skips,
+    chunking, per-model normalisation and both dtypes."""
+    skips = (layers - 1,) if layers > 2 else ()
+    if kind == "frequency":
+        enc = lambda: FrequencyEncoding(  # noqa: E731
+            bands, min_exponent=min_exponent, include_input=include_input
+        )
+        width = enc().out_features
+
+        def factory():
+            return bf.Chain(enc(), bf.StackedMLP(width, hidden, layers, 2, skip_layers=skips))
+    else:
+        trunk = 1 + split % bands
+
+        def factory():
+            e = IcosahedralEncoding(bands, trunk)
+            d = bf.OccupancyColourMLP(
+                e.trunk_features, e.colour_features, hidden, layers, skip_layers=skips
+            )
+            return bf.Chain(e, d)
+
+    bank = bf.ModelBank(factory, capacity=K, seed=seed, dtype=dtype)
+    bank.add(K)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():  # distinct directions per model
+        for p in bank.leaves.values():
+            p.add_(0.05 * torch.randn(p.shape, generator=g, dtype=dtype))
+    x = (torch.rand(K, N, 3, generator=g, dtype=dtype) * 2 - 1) * 1.5
+    kw = {}
+    if normalise:
+        kw = {
+            "centre": torch.randn(K, 3, generator=g, dtype=dtype) * 0.1,
+            "scale": torch.rand(K, 1, generator=g, dtype=dtype) + 1,
+        }
+    previous = KERNEL.set_chunk_rows(chunk)
+    try:
+        out = bank(x, **kw)
+        outs = out if isinstance(out, tuple) else (out,)
+        assert type(outs[0].grad_fn).__name__ == "_ProgramBackward"  # the stage ran in the engine
+        sum(o.square().sum() * (0.5 + i) for i, o in enumerate(outs)).backward()
+    finally:
+        KERNEL.set_chunk_rows(previous)
+    tol = {"rtol": 5e-4, "atol": 5e-5} if dtype == torch.float32 else {"rtol": 1e-8, "atol": 1e-10}
+    for k in range(K):
+        model = bank.export(k)  # a single model: the encoding in torch, the layer path
+        kwk = {n: v[k] for n, v in kw.items()}
+        ref = model(x[k], **kwk)
+        refs = ref if isinstance(ref, tuple) else (ref,)
+        for o, r in zip(outs, refs):
+            torch.testing.assert_close(o[k], r, **tol)
+        sum(r.square().sum() * (0.5 + i) for i, r in enumerate(refs)).backward()
+        for name, p in model.named_parameters():
+            scale = p.grad.abs().max().item() + 1
+            err = (bank.leaves[name].grad[k] - p.grad).abs().max().item()
+            assert err <= tol["rtol"] * 10 * scale, (name, err)
+
+
+@needs_kernel
+def test_vmap_field_runs_as_one_engine_program():
+    """OccupancyColourField has no kernel of its own: its program is the icosahedral stage and the
+    decoder's layers, read from its modules."""
+    from batchfield.engine import FourierStage
+    from batchfield.fused import OccupancyColourField
+
+    bank = bf.ModelBank(OccupancyColourField, capacity=3, seed=0)
+    bank.add(3)
+    x = torch.rand(3, 50, 3)
+    with bank._swapped(dict(bank.leaves)):
+        stage, program, outputs = bank._template._program(x)
+    assert isinstance(stage, FourierStage) and stage.groups == (0, 4, 6) and not stage.cosines
+    assert len(program) == 4 + 3 and outputs == [4, 6]  # trunk, head, colour layer, colour out
+    kernel = fused_kernel()
+    assert not hasattr(kernel, "forward")  # the former field-specific kernel is gone
+    logit, _ = bank(x)
+    assert type(logit.grad_fn).__name__ == "_ProgramBackward"

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import batchfield as bf
-from batchfield import fused
+from batchfield import engine, fused
 from batchfield.encoding import IcosahedralEncoding
 from batchfield.fused import OccupancyColourField, fused_kernel, fused_kernel_error
 from batchfield.nn import OccupancyColourMLP
@@ -180,20 +180,47 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     x = torch.rand(K, N, 3, generator=g) * 2 - 1
     g_logit, g_rgb = torch.randn(K, N, 1, generator=g), torch.randn(K, N, 3, generator=g)
     names = list(bank.leaves)
-    dirs = bank.leaves[names[0]].detach().contiguous()
-    params = [bank.leaves[n].detach().contiguous() for n in names[1:]]
-    enc = bank.export(0).encoding
-    freqs, trunk = enc.freqs.tolist(), enc.trunk_frequencies
+    leaves = {n: p.detach().contiguous() for n, p in bank.leaves.items()}
+    with bank._swapped(leaves):  # the field's own program, read from its modules
+        stage, program, outputs = bank._template._program(x)
+    dirs, f0, groups, cosines = engine._stage_args(stage, K)
+    weights = [layer.weight for layer in program]
+    biases = [layer.bias for layer in program]
+    sources = [list(layer.sources) for layer in program]
+    acts = [layer.activation for layer in program]
     KERNEL.set_own_gemm(own_gemm)
     previous = KERNEL.set_chunk_rows(chunk)  # several chunks per task when N > chunk
     try:
-        logit, rgb, hid, colour = KERNEL.forward(x, dirs, freqs, trunk, params, skips, True)
-        grads = KERNEL.backward(
-            g_logit, g_rgb, x, dirs, freqs, trunk, params, skips, hid, colour, rgb, True
+        outs = KERNEL.chain_forward(
+            [x], weights, biases, sources, acts, outputs, True, dirs, f0, groups, cosines
+        )
+        grad_outs = [None] * len(program)
+        grad_outs[outputs[0]], grad_outs[outputs[1]] = g_logit, g_rgb
+        result = KERNEL.chain_backward(
+            grad_outs,
+            [x],
+            weights,
+            biases,
+            sources,
+            acts,
+            outs,
+            [False],
+            dirs,
+            f0,
+            groups,
+            cosines,
+            True,
         )
     finally:
         KERNEL.set_own_gemm(True)
         KERNEL.set_chunk_rows(previous)
+    L = len(program)  # the trunk's layers, its head, the colour layer, the colour output
+    logit, rgb = outs[outputs[0]], outs[outputs[1]]
+    hid = torch.stack(outs[:layers])
+    by_param = {id(layer.weight): g for layer, g in zip(program, result[1 : 1 + L])}
+    by_param.update({id(layer.bias): g for layer, g in zip(program, result[1 + L : 1 + 2 * L])})
+    grads = [result[-1]] + [by_param[id(leaves[n])] for n in names[1:]]
+    colour = outs[L - 2]
 
     def close(a, ref, what):
         err = (a.double() - ref).abs().max().item()

@@ -257,6 +257,13 @@ class FrequencyEncoding(nn.Module):
         self.num_frequencies, self.min_exponent, self.base = num_frequencies, min_exponent, base
         self.include_input, self.in_features = include_input, in_features
         self.out_features = in_features * (2 * num_frequencies + int(include_input))
+        self._eye: dict[torch.dtype, Tensor] = {}
+
+    def engine_stage(self, dtype: torch.dtype) -> tuple | None:
+        """This encoding as the fused engine's stage: ``(FourierStage, arguments)`` with
+        ``arguments`` the pieces of the one tensor it returns (see
+        :class:`~batchfield.engine.FourierStage`); what :class:`~batchfield.nn.Chain` runs."""
+        return _frequency_stage(self, dtype)
 
     def forward(
         self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
@@ -282,6 +289,18 @@ class FrequencyEncoding(nn.Module):
         )
 
 
+def _frequency_stage(enc: FrequencyEncoding, dtype: torch.dtype) -> tuple:
+    from .engine import FourierStage
+
+    eye = enc._eye.get(dtype)
+    if eye is None:
+        eye = enc._eye[dtype] = torch.eye(enc.in_features, dtype=dtype)
+    stage = FourierStage(
+        eye, enc.base * 2.0**enc.min_exponent, (0, enc.num_frequencies), cosines=True
+    )
+    return stage, ((0, 1),) if enc.include_input else ((1,),)
+
+
 class IntegratedEncoding(FrequencyEncoding):
     """Module form of :func:`integrated_encoding`; the covariance is scaled with the points.
 
@@ -292,6 +311,11 @@ class IntegratedEncoding(FrequencyEncoding):
         >>> enc(torch.rand(10, 3), torch.full((10, 3), 1e-4)).shape
         torch.Size([10, 27])
     """
+
+    def engine_stage(self, dtype: torch.dtype) -> tuple | None:
+        """``None``: the engine has no stage for Gaussians (the encoding runs in torch, the MLP
+        after it still in the engine)."""
+        return None
 
     def forward(  # type: ignore[override]
         self,
@@ -429,6 +453,19 @@ class IcosahedralEncoding(StackedModule):
         """Reset the directions to the icosahedral axes."""
         with torch.no_grad():
             self.directions.copy_(icosahedron_directions(self.directions.dtype))
+
+    def engine_stage(self, dtype: torch.dtype) -> tuple | None:
+        """This encoding as the fused engine's stage: ``(FourierStage, arguments)``, the arguments
+        ``((x, trunk bands), (colour bands,))`` as pieces (see
+        :class:`~batchfield.engine.FourierStage`)."""
+        from .engine import FourierStage
+
+        if self.directions.dtype != dtype:
+            return None
+        T, F = self.trunk_frequencies, self.num_frequencies
+        groups = (0, T, F) if F > T else (0, T)
+        stage = FourierStage(self.directions, math.pi, groups, cosines=False)
+        return stage, ((0, 1), (2,) if F > T else ())
 
     def _sines(self, x: Tensor, bands: slice) -> Tensor:
         d = self.directions  # [21, 3] or [K, 21, 3]

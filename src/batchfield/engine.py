@@ -25,6 +25,7 @@ supports double backward, the engine does not).
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,7 +35,14 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-__all__ = ["ACTIVATION_CODES", "Layer", "activation_code", "engine_unavailable", "run_program"]
+__all__ = [
+    "ACTIVATION_CODES",
+    "FourierStage",
+    "Layer",
+    "activation_code",
+    "engine_unavailable",
+    "run_program",
+]
 
 log = logging.getLogger(__name__)
 
@@ -61,13 +69,50 @@ class Layer:
     activation: int
 
 
+@dataclass(frozen=True)
+class FourierStage:
+    """The first step of a program that computes its input pieces from points ``x [K, N, D]``.
+
+    ``P0 = base_frequency · x Dᵀ`` with ``D = directions`` (``[nd, D]`` shared, or ``[K, nd, D]``
+    one per model), and band ``l`` is ``sin(2^l P0)`` — followed by ``cos(2^l P0)`` when
+    ``cosines`` — for ``l = 0 … groups[-1] - 1``. The program's input pieces are then: piece ``0``
+    the points themselves, piece ``1 + g`` the bands ``groups[g] … groups[g + 1] - 1``, band after
+    band, each band its ``nd`` sines then its ``nd`` cosines. :func:`frequency_encoding
+    <batchfield.encoding.frequency_encoding>` is the stage with ``directions = I``, cosines and one
+    group; :class:`~batchfield.encoding.IcosahedralEncoding` the stage with its 21 (trainable)
+    axes, sines only, and two groups (the trunk's bands and the colour head's). The engine
+    computes the stage in cache per chunk of rows (the higher bands by the double-angle
+    recursion), never stores it, and gives ``directions`` its gradient when it requires one.
+
+    Attributes:
+        directions: ``[nd, D]`` or ``[K, nd, D]``.
+        base_frequency: ``f_0``; band ``l`` has frequency ``f_0 · 2^l``.
+        groups: band boundaries, ``0 = groups[0] < … < groups[-1]`` (the number of bands).
+        cosines: also the cosine of each band.
+    """
+
+    directions: Tensor
+    base_frequency: float
+    groups: tuple[int, ...]
+    cosines: bool
+
+    def piece_widths(self, in_features: int) -> list[int]:
+        """The widths of the pieces the stage hands the program, piece 0 (the points) first."""
+        per_band = self.directions.shape[-2] * (2 if self.cosines else 1)
+        return [in_features] + [per_band * (b - a) for a, b in zip(self.groups, self.groups[1:])]
+
+
 def activation_code(module: nn.Module) -> int | None:
     """The engine's code of an activation module, or ``None`` if it does not run it."""
     return ACTIVATION_CODES.get(type(module))
 
 
-def engine_unavailable(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> str | None:
-    """Why a program cannot run in the engine (one line), or ``None`` when it can."""
+def engine_unavailable(
+    inputs: Sequence[Tensor], layers: Sequence[Layer], stage: FourierStage | None = None
+) -> str | None:
+    """Why a program cannot run in the engine (one line), or ``None`` when it can.
+
+    With a ``stage``, ``inputs`` is the points ``[x]`` (the stage makes the program's pieces)."""
     from .fused import fused_kernel, fused_kernel_error
 
     x = inputs[0]
@@ -85,7 +130,11 @@ def engine_unavailable(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> str
         return "parameters without a slot dimension (a single plain module)"
     if any(layer.activation not in (0, 1, 2) for layer in layers):
         return "an activation other than ReLU, identity or sigmoid"
-    if not _fits(inputs, layers):
+    if stage is not None:
+        reason = _stage_unavailable(inputs, layers, stage)
+        if reason is not None:
+            return reason
+    if not _fits(inputs, layers, stage):
         return "the inputs do not fit the layers (the layer path names the mismatch)"
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "chain_forward"):
@@ -93,7 +142,29 @@ def engine_unavailable(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> str
     return None
 
 
-def _fits(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> bool:
+def _stage_unavailable(
+    inputs: Sequence[Tensor], layers: Sequence[Layer], stage: FourierStage
+) -> str | None:
+    d = stage.directions
+    if len(inputs) != 1 or inputs[0].dim() != 3:
+        return "a stage reads one [K, N, D] tensor of points"
+    if d.dtype != inputs[0].dtype:
+        return f"the stage's directions are {d.dtype}, the points {inputs[0].dtype}"
+    if d.device != inputs[0].device or torch._C._functorch.is_batchedtensor(d):
+        return "the stage's directions are not plain CPU tensors"
+    if d.dim() not in (2, 3) or d.shape[-1] != inputs[0].shape[-1]:
+        return f"the stage's directions {tuple(d.shape)} do not fit points {tuple(inputs[0].shape)}"
+    if d.dim() == 3 and d.shape[0] != layers[0].weight.shape[0]:
+        return "the stage holds directions for another number of models"
+    g = stage.groups
+    if len(g) < 2 or g[0] != 0 or any(b <= a for a, b in itertools.pairwise(g)):
+        return f"the stage's band groups {g} do not increase from 0"
+    return None
+
+
+def _fits(
+    inputs: Sequence[Tensor], layers: Sequence[Layer], stage: FourierStage | None = None
+) -> bool:
     """Whether every input is ``[K, N, *]`` for the layers' ``K`` and every layer's sources add up
     to its weight's input width."""
     K = layers[0].weight.shape[0]
@@ -101,6 +172,8 @@ def _fits(inputs: Sequence[Tensor], layers: Sequence[Layer]) -> bool:
     if any(x.dim() != 3 or x.shape[:2] != lead for x in inputs) or lead[0] != K:
         return False
     widths = [x.shape[-1] for x in inputs]
+    if stage is not None:
+        widths = stage.piece_widths(widths[0])
     for layer in layers:
         w = layer.weight
         if w.dim() != 3 or w.shape[0] != K or any(s >= len(widths) for s in layer.sources):
@@ -121,21 +194,38 @@ def say_once(owner: str, reason: str) -> None:
         log.info("%s runs on the layer path: %s", owner, reason)
 
 
+def _stage_args(stage: FourierStage | None, K: int) -> tuple:
+    """The kernel's stage arguments ``(directions [K, nd, D] or None, f0, groups, cosines)``."""
+    if stage is None:
+        return None, 1.0, [], False
+    d = stage.directions
+    d = (d.expand(K, *d.shape) if d.dim() == 2 else d).contiguous()
+    return d, float(stage.base_frequency), list(stage.groups), bool(stage.cosines)
+
+
 class _Program(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, meta: tuple, *tensors: Tensor) -> tuple[Tensor, ...]:
-        kernel, P, sources, acts, has_bias, outputs = meta
+        kernel, P, sources, acts, has_bias, outputs, stage = meta
         L = len(sources)
         inputs = [t.contiguous() for t in tensors[:P]]
         weights = [t.contiguous() for t in tensors[P : P + L]]
         it = iter(tensors[P + L :])
         biases = [next(it).contiguous() if b else None for b in has_bias]
-        outs = kernel.chain_forward(inputs, weights, biases, sources, acts)
+        dirs = next(it) if stage is not None else None  # [K, nd, D] (expanded by run_program)
+        f0, groups, cosines = stage if stage is not None else (1.0, [], False)
+        outs = kernel.chain_forward(
+            inputs, weights, biases, sources, acts, outputs, True, dirs, f0, groups, cosines
+        )
         # the backward reads a layer's output only through its activation or as another layer's
         # source: the rest (an identity head) is not saved, so it may be modified in place
-        read = {s - P for srcs in sources for s in srcs if s >= P}
+        base = P if stage is None else len(stage[1])  # source number of layer 0's output
+        read = {s - base for srcs in sources for s in srcs if s >= base}
         kept = [o if (j in read or acts[j] != 0) else o.new_empty(0) for j, o in enumerate(outs)]
-        ctx.save_for_backward(*inputs, *weights, *[b for b in biases if b is not None], *kept)
+        stage_saved = [dirs] if dirs is not None else []
+        ctx.save_for_backward(
+            *inputs, *weights, *[b for b in biases if b is not None], *stage_saved, *kept
+        )
         ctx.meta = meta
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None (see backward)
         return tuple(outs[j] for j in outputs)
@@ -143,32 +233,55 @@ class _Program(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, *grads: Tensor | None) -> tuple:
-        kernel, P, sources, acts, has_bias, outputs = ctx.meta
+        kernel, P, sources, acts, has_bias, outputs, stage = ctx.meta
         L = len(sources)
         saved = ctx.saved_tensors
         inputs, weights = list(saved[:P]), list(saved[P : P + L])
         nb = sum(has_bias)
         it = iter(saved[P + L : P + L + nb])
         biases = [next(it) if b else None for b in has_bias]
-        outs = list(saved[P + L + nb :])
+        rest = list(saved[P + L + nb :])
+        dirs = rest.pop(0) if stage is not None else None
+        outs = rest
+        f0, groups, cosines = stage if stage is not None else (1.0, [], False)
         grad_outs: list[Tensor | None] = [None] * L
         for j, g in zip(outputs, grads):
             if g is not None:
                 grad_outs[j] = g.contiguous() if grad_outs[j] is None else grad_outs[j] + g
         needs = ctx.needs_input_grad[1:]
+        need_dirs = stage is not None and bool(needs[-1])
         result = kernel.chain_backward(
-            grad_outs, inputs, weights, biases, sources, acts, outs, list(needs[:P])
+            grad_outs,
+            inputs,
+            weights,
+            biases,
+            sources,
+            acts,
+            outs,
+            list(needs[:P]),
+            dirs,
+            f0,
+            groups,
+            cosines,
+            need_dirs,
         )
-        g_in, g_w, g_b = result[:P], result[P : P + L], result[P + L :]
+        g_in, g_w, g_b, g_dirs = (
+            result[:P],
+            result[P : P + L],
+            result[P + L : P + 2 * L],
+            result[-1],
+        )
         # layers that feed no output with a gradient get none (as autograd leaves .grad unset,
         # so torch.optim and ModelBank.step skip those parameters)
+        base = P if stage is None else len(groups)  # pieces: the points, then the band groups
         live = {j for j, g in enumerate(grad_outs) if g is not None}
         for j in range(L - 1, -1, -1):
             if j in live:
-                live.update(s - P for s in sources[j] if s >= P)
-        reached = {s for j in live for s in sources[j] if s < P}
+                live.update(s - base for s in sources[j] if s >= base)
+        reached = {s for j in live for s in sources[j] if s < base}
         out: list[Tensor | None] = [
-            g if need and i in reached else None for i, (g, need) in enumerate(zip(g_in, needs[:P]))
+            g if need and i in reached and stage is None else None
+            for i, (g, need) in enumerate(zip(g_in, needs[:P]))
         ]
         out += [
             g if need and j in live else None
@@ -180,22 +293,31 @@ class _Program(torch.autograd.Function):
             for j, (g, b) in enumerate(zip(g_b, has_bias))
             if b
         ]
+        if stage is not None:
+            out.append(g_dirs if need_dirs and any(s >= 1 for s in reached) else None)
         return (None, *out)
 
 
 def run_program(
-    inputs: Sequence[Tensor], layers: Sequence[Layer], outputs: Sequence[int]
+    inputs: Sequence[Tensor],
+    layers: Sequence[Layer],
+    outputs: Sequence[int],
+    stage: FourierStage | None = None,
 ) -> tuple[Tensor, ...]:
     """Run a program in the engine (check :func:`engine_unavailable` first).
 
     Args:
-        inputs: ``P`` input pieces ``[K, N, width_p]``.
+        inputs: ``P`` input pieces ``[K, N, width_p]`` — or, with a ``stage``, the points
+            ``[x]`` ``[K, N, D]`` from which the stage makes the pieces.
         layers: the program.
         outputs: indices of the layers whose outputs to return.
+        stage: an optional :class:`FourierStage` in front of the layers.
 
     Returns:
         The outputs ``[K, N, out]`` of the layers in ``outputs``, differentiable with respect to
-        the inputs, weights and biases (once: no double backward).
+        the inputs, weights, biases and the stage's directions (once: no double backward). When
+        nothing requires a gradient (or grad mode is off), only the returned layers are stored:
+        the others live in per-thread scratch one chunk of rows at a time.
 
     Example (a two-layer MLP for 4 models, against the same arithmetic in torch):
         >>> K, N = 4, 100
@@ -212,14 +334,38 @@ def run_program(
 
     kernel = fused_kernel()
     P = len(inputs)
+    K = layers[0].weight.shape[0]
+    sources = [list(layer.sources) for layer in layers]
+    acts = [int(layer.activation) for layer in layers]
+    dirs, f0, groups, cosines = _stage_args(stage, K)
+    tensors = [*inputs, *(layer.weight for layer in layers)]
+    tensors += [layer.bias for layer in layers if layer.bias is not None]
+    if stage is not None:
+        tensors.append(stage.directions)
+    if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
+        outs = kernel.chain_forward(
+            [t.contiguous() for t in inputs],
+            [layer.weight.contiguous() for layer in layers],
+            [None if layer.bias is None else layer.bias.contiguous() for layer in layers],
+            sources,
+            acts,
+            list(outputs),
+            False,
+            dirs,
+            f0,
+            groups,
+            cosines,
+        )
+        return tuple(outs[j] for j in outputs)
     meta = (
         kernel,
         P,
-        [list(layer.sources) for layer in layers],
-        [int(layer.activation) for layer in layers],
+        sources,
+        acts,
         [layer.bias is not None for layer in layers],
         list(outputs),
+        None if stage is None else (f0, groups, cosines),
     )
-    tensors = [*inputs, *(layer.weight for layer in layers)]
-    tensors += [layer.bias for layer in layers if layer.bias is not None]
+    if stage is not None:
+        tensors[-1] = dirs  # the expanded [K, nd, D] view: its gradient flows back to the source
     return _Program.apply(meta, *tensors)

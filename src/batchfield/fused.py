@@ -1,35 +1,27 @@
-"""vMAP's object model as one module, with a fused CPU kernel for many stacked models.
+"""vMAP's object model as one module, and the build of batchfield's fused CPU engine.
 
 :class:`OccupancyColourField` is :class:`~batchfield.encoding.IcosahedralEncoding` followed by
 :class:`~batchfield.nn.OccupancyColourMLP` — vMAP's per-object field — as a single
 :class:`~batchfield.nn.StackedModule` with the same parameter names as the two modules composed by
-hand. Evaluated with stacked parameters on the CPU (inside a :class:`~batchfield.ModelBank`), its
-forward and backward run in a small C++ kernel instead of through autograd layer by layer:
+hand. Evaluated with stacked parameters on the CPU (inside a :class:`~batchfield.ModelBank`), it
+runs as one program of the fused engine (:mod:`batchfield.engine`) — the encoding as the engine's
+Fourier stage (21 trainable directions, sines only, its bands split between the trunk and the
+colour head), the decoder as its layers — the same engine that runs every other stacked field;
+there is no kernel of its own.
 
-* the ``K`` models are shared out over the threads, and each model's whole forward (or backward)
-  runs on one thread on its own ``[N, width]`` matrices, which stay in that core's cache — where
-  the layer path streams ``[K, N, width]`` tensors through memory once per operation and runs the
-  per-model products through batched GEMM, which is slow at these skinny shapes;
-* every product runs in one register-tiled micro-kernel (AVX-512, float32) with no packing of
-  its operands, bias and ReLU applied in its store; the heads and the ReLU backward are single
-  passes over rows in cache, and the encoding's higher bands come from the double-angle recursion
-  (``sin 2a = 2 sin a cos a``), which also hands the backward its cosines. Without AVX-512, and in
-  float64, the products run through ``at::mm``.
+:func:`fused_kernel` compiles the engine's C++ source (``csrc/engine.cpp``) on first use with
+:func:`torch.utils.cpp_extension.load` (a C++ compiler and ``ninja``, a dependency of batchfield,
+are needed; the build takes ~40 s once and is cached). When it cannot be built, the module warns
+once and uses the layer path; ``BATCHFIELD_FUSED=0`` in the environment turns the engine off.
 
 Same arithmetic, summed in another order, so the results equal the layer path's to rounding
 (float64: ~1e-15; the property tests compare both with a per-model reference, in float32 too).
-The kernel is compiled on first use with :func:`torch.utils.cpp_extension.load` (a C++ compiler
-and ``ninja``, a dependency of batchfield, are needed; the build takes ~40 s once and is cached).
-When it cannot be built, the module warns once and uses the layer path; ``BATCHFIELD_FUSED=0`` in
-the environment turns the kernel off.
-
 On CUDA, inside :func:`torch.vmap`, for a single unstacked model, or when the points require a
 gradient, the layer path runs. Benchmarks: ``docs/performance.md``.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import os
 import shutil
@@ -40,8 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor, nn
-from torch.autograd.function import once_differentiable
+from torch import Tensor
 
 from .encoding import IcosahedralEncoding, normalize
 from .nn import InitSpec, OccupancyColourMLP, StackedModule
@@ -50,7 +41,7 @@ __all__ = ["OccupancyColourField", "fused_kernel", "fused_kernel_error"]
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).with_name("csrc") / "object_field.cpp"
+_SOURCE = Path(__file__).with_name("csrc") / "engine.cpp"
 _lock = threading.Lock()
 _kernel: Any = None
 _error: str | None = None
@@ -76,8 +67,8 @@ def _build_variant() -> tuple[str, list[str]]:
     products run in the kernel's own micro-kernel; the name keeps the builds for different CPUs
     apart in torch's extension cache (a shared cache on a mixed cluster stays safe)."""
     if _cpu_capability() == "AVX512":
-        return "batchfield_object_field_avx512", _AVX512_FLAGS
-    return "batchfield_object_field", []
+        return "batchfield_engine_avx512", _AVX512_FLAGS
+    return "batchfield_engine", []
 
 
 def _cpu_capability() -> str:
@@ -100,7 +91,7 @@ def fused_kernel() -> Any | None:
 
     Example:
         >>> kernel = fused_kernel()
-        >>> kernel is None or hasattr(kernel, "forward")
+        >>> kernel is None or hasattr(kernel, "chain_forward")
         True
     """
     global _kernel, _error, _tried
@@ -118,7 +109,7 @@ def fused_kernel() -> Any | None:
             from torch.utils.cpp_extension import load
 
             name, isa_flags = _build_variant()
-            log.info("building batchfield's fused kernel %s (once; cached by torch)", name)
+            log.info("building batchfield's fused engine %s (once; cached by torch)", name)
             _kernel = load(
                 name=name,
                 sources=[str(_SOURCE)],
@@ -137,53 +128,6 @@ def fused_kernel_error() -> str | None:
     if _disabled_by_env():
         return "disabled by BATCHFIELD_FUSED=0"
     return _error
-
-
-class _FusedField(torch.autograd.Function):
-    @staticmethod
-    def forward(
-        ctx: Any,
-        x: Tensor,
-        directions: Tensor,
-        kernel: Any,
-        freqs: list[float],
-        trunk_bands: int,
-        skips: list[int],
-        *params: Tensor,
-    ) -> tuple[Tensor, Tensor]:
-        logit, rgb, hidden, colour_hidden = kernel.forward(
-            x, directions, freqs, trunk_bands, list(params), skips, True
-        )
-        ctx.save_for_backward(x, directions, hidden, colour_hidden, rgb, *params)
-        ctx.meta = (kernel, freqs, trunk_bands, skips)
-        return logit, rgb
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx: Any, grad_logit: Tensor | None, grad_rgb: Tensor | None) -> tuple:
-        x, directions, hidden, colour_hidden, rgb, *params = ctx.saved_tensors
-        kernel, freqs, trunk_bands, skips = ctx.meta
-        grad_logit = (
-            torch.zeros_like(rgb[..., :1]) if grad_logit is None else grad_logit.contiguous()
-        )
-        grad_rgb = torch.zeros_like(rgb) if grad_rgb is None else grad_rgb.contiguous()
-        need_dirs = bool(ctx.needs_input_grad[1])
-        grads = kernel.backward(
-            grad_logit,
-            grad_rgb,
-            x,
-            directions,
-            freqs,
-            trunk_bands,
-            list(params),
-            skips,
-            hidden,
-            colour_hidden,
-            rgb,
-            need_dirs,
-        )
-        param_grads = [g if need else None for g, need in zip(grads[1:], ctx.needs_input_grad[6:])]
-        return (None, grads[0] if need_dirs else None, None, None, None, None, *param_grads)
 
 
 class OccupancyColourField(StackedModule):
@@ -246,42 +190,15 @@ class OccupancyColourField(StackedModule):
             init=init,
         )
         self.fused = fused
-        trunk = self.decoder.trunk
-        self._param_names = [
-            f"decoder.trunk.layers.{i}.{n}"
-            for i in range(len(trunk.layers))
-            for n in ("weight", "bias")
-        ] + [
-            f"decoder.{m}.{n}"
-            for m in ("trunk.head", "colour_hidden", "colour_out")
-            for n in ("weight", "bias")
-        ]
-        # (module path, ".", attribute): read at call time, so a bank's swapped stacks are seen
-        self._param_paths = [name.rpartition(".") for name in self._param_names]
 
-    def _fused_reason(self, x: Tensor) -> str | None:
-        """Why the fused kernel does not apply to this call (``None``: it applies)."""
-        weight = self.decoder.colour_out.weight
-        if weight.dim() != 3:
-            return "the parameters are not stacked (a single model, or inside torch.vmap)"
-        if x.device.type != "cpu":
-            return f"the points are on {x.device}"
-        if x.dtype not in (torch.float32, torch.float64):
-            return f"dtype {x.dtype}"
-        if x.requires_grad:
-            return "the points require a gradient"
-        if x.dim() < 2 or x.shape[0] != weight.shape[0]:
-            return "the points' first dimension is not the models'"
-        d = self.decoder
-        if not (
-            type(d.activation) is nn.ReLU
-            and type(d.trunk.activation) is nn.ReLU
-            and type(d.trunk.output_activation) is nn.Identity
-        ):
-            return "the decoder's activations are not ReLU"
-        if any(layer.bias is None for layer in (*d.trunk.layers, d.trunk.head)):
-            return "a layer has no bias"
-        return None
+    def _program(self, x: Tensor) -> tuple:
+        """``(stage, layers, outputs)``: this field as one program of the engine."""
+        stage_args = self.encoding.engine_stage(x.dtype)
+        if stage_args is None:
+            return None, None, None
+        stage, arguments = stage_args
+        layers, outputs = self.decoder.engine_program(arguments, base=len(stage.groups))
+        return stage, layers, outputs
 
     def forward(
         self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None
@@ -290,17 +207,28 @@ class OccupancyColourField(StackedModule):
         as in :func:`~batchfield.encoding.normalize`)."""
         if centre is not None or scale is not None:
             x = normalize(x, centre, scale)  # a centre / scale with a gradient makes x need one
-        if self.fused is not False:
-            reason = self._fused_reason(x)
-            kernel = fused_kernel() if reason is None else None
-            if kernel is not None:
-                return self._forward_fused(kernel, x)
-            if self.fused is True and reason is None:
+        weight = self.decoder.colour_out.weight
+        if self.fused is not False and weight.dim() == 3 and x.dim() >= 2:
+            from .engine import engine_unavailable, run_program, say_once
+
+            lead = x.shape[:-1]
+            flat = x.reshape(x.shape[0], -1, x.shape[-1])
+            stage, layers, outputs = self._program(x)
+            if stage is None:
+                reason: str | None = f"the encoding's directions are not {x.dtype}"
+            else:
+                reason = engine_unavailable([flat], layers, stage)
+            if reason is None:
+                logit, rgb = run_program([flat], layers, outputs, stage)
+                if x.dim() == 3:
+                    return logit, rgb
+                return logit.reshape(*lead, 1), rgb.reshape(*lead, 3)
+            if self.fused is True:
                 raise RuntimeError(
-                    f"OccupancyColourField(fused=True): the fused kernel is unavailable "
-                    f"({fused_kernel_error()})"
+                    f"OccupancyColourField(fused=True): the engine does not apply: {reason}"
                 )
-            if reason is None and not getattr(OccupancyColourField, "_warned", False):
+            unavailable = fused_kernel() is None
+            if unavailable and not getattr(OccupancyColourField, "_warned", False):
                 OccupancyColourField._warned = True
                 warnings.warn(
                     f"batchfield's fused kernel is unavailable ({fused_kernel_error()}); "
@@ -308,46 +236,7 @@ class OccupancyColourField(StackedModule):
                     RuntimeWarning,
                     stacklevel=2,
                 )
+            elif not unavailable:
+                say_once("OccupancyColourField", reason)
         trunk, colour = self.encoding(x)
         return self.decoder(trunk, colour)
-
-    def _forward_fused(self, kernel: Any, x: Tensor) -> tuple[Tensor, Tensor]:
-        enc = self.encoding
-        lead = x.shape[:-1]
-        flat = x.reshape(x.shape[0], -1, 3).contiguous()
-        dtype = flat.dtype
-        params = [getattr(self.get_submodule(m), n) for m, _, n in self._param_paths]
-        for name, p in zip(["encoding.directions", *self._param_names], [enc.directions, *params]):
-            if p.dtype != dtype:
-                raise ValueError(f"parameter {name} has dtype {p.dtype} but the points {dtype}")
-        freqs = enc.freqs.tolist()
-        if any(b != 2.0 * a for a, b in itertools.pairwise(freqs)):
-            raise ValueError(f"the encoding's bands must double from one to the next, got {freqs}")
-        skips = list(self.decoder.trunk.skip_layers)
-        directions = enc.directions
-        if directions.dim() == 2:  # frozen directions: one shared buffer
-            directions = directions.expand(flat.shape[0], -1, -1)
-        if not (
-            torch.is_grad_enabled()
-            and (enc.directions.requires_grad or any(p.requires_grad for p in params))
-        ):  # inference: nothing is saved, memory does not grow with the number of models
-            logit, rgb, *_ = kernel.forward(
-                flat,
-                directions.contiguous(),
-                freqs,
-                enc.trunk_frequencies,
-                [p.contiguous() for p in params],
-                skips,
-                False,
-            )
-            return logit.reshape(*lead, 1), rgb.reshape(*lead, 3)
-        logit, rgb = _FusedField.apply(
-            flat,
-            directions.contiguous(),
-            kernel,
-            freqs,
-            enc.trunk_frequencies,
-            skips,
-            *(p.contiguous() for p in params),
-        )
-        return logit.reshape(*lead, 1), rgb.reshape(*lead, 3)

@@ -420,6 +420,13 @@ class StackedMLP(StackedModule):
         )
         return layers, [last + 1] + ([last] if return_hidden else [])
 
+    def engine_program(
+        self, arguments: Sequence[Sequence[int]], base: int
+    ) -> tuple[list, list[int]]:
+        """The program of this MLP called with ``len(arguments)`` positional arguments whose pieces
+        are the sources ``arguments[i]`` (all of them, in order, are the input pieces)."""
+        return self.program(tuple(s for arg in arguments for s in arg), base=base)
+
 
 class OccupancyColourMLP(StackedModule):
     """vMAP's per-object decoder: an occupancy trunk and a colour head, stackable over slots.
@@ -516,18 +523,33 @@ class OccupancyColourMLP(StackedModule):
         rgb = torch.sigmoid(self.colour_out(c))
         return _unflatten(logit, lead), _unflatten(rgb, lead)
 
-    def program(self, trunk_pieces: int = 1, colour_pieces: int = 1) -> tuple[list, list[int]]:
-        """This decoder as a program of the fused engine: the trunk (inputs ``0 …
-        trunk_pieces-1``) with its occupancy head, then ``colour_hidden`` reading the trunk's last
-        hidden layer and the colour pieces, then ``colour_out`` with a sigmoid. Returns
-        ``(layers, [occupancy head, colour output])``."""
+    def program(
+        self,
+        trunk_pieces: int | Sequence[int] = 1,
+        colour_pieces: int | Sequence[int] = 1,
+        base: int | None = None,
+    ) -> tuple[list, list[int]]:
+        """This decoder as a program of the fused engine: the trunk (reading the sources
+        ``trunk_pieces``; an int ``t`` means ``0 … t-1``) with its occupancy head, then
+        ``colour_hidden`` reading the trunk's last hidden layer and the sources ``colour_pieces``
+        (an int ``c`` means the ``c`` sources after the trunk's), then ``colour_out`` with a
+        sigmoid. ``base`` is the source number of the first layer's output (default: one past the
+        last piece). Returns ``(layers, [occupancy head, colour output])``."""
         from .engine import Layer, activation_code
 
-        P = trunk_pieces + colour_pieces
-        layers, (head, _) = self.trunk.program(range(trunk_pieces), base=P, return_hidden=True)
-        last_hidden = P + len(self.trunk.layers) - 1
+        if isinstance(trunk_pieces, int):
+            trunk = tuple(range(trunk_pieces))
+        else:
+            trunk = tuple(trunk_pieces)
+        if isinstance(colour_pieces, int):
+            colour = tuple(range(len(trunk), len(trunk) + colour_pieces))
+        else:
+            colour = tuple(colour_pieces)
+        if base is None:
+            base = max((*trunk, *colour)) + 1
+        layers, (head, _) = self.trunk.program(trunk, base=base, return_hidden=True)
+        last_hidden = base + len(self.trunk.layers) - 1
         act = activation_code(self.activation)
-        colour = tuple(range(trunk_pieces, P))
         layers.append(
             Layer(
                 self.colour_hidden.weight,
@@ -537,9 +559,18 @@ class OccupancyColourMLP(StackedModule):
             )
         )
         layers.append(
-            Layer(self.colour_out.weight, self.colour_out.bias, (P + len(layers) - 1,), 2)
+            Layer(self.colour_out.weight, self.colour_out.bias, (base + len(layers) - 1,), 2)
         )
         return layers, [head, len(layers) - 1]
+
+    def engine_program(
+        self, arguments: Sequence[Sequence[int]], base: int
+    ) -> tuple[list, list[int]]:
+        """The program of this decoder called with ``len(arguments)`` positional arguments whose
+        pieces are the sources ``arguments[i]`` (the trunk's, then the colour head's)."""
+        trunk = tuple(arguments[0])
+        colour = tuple(arguments[1]) if len(arguments) > 1 else ()
+        return self.program(trunk, colour, base=base)
 
 
 class Chain(StackedModule):
@@ -588,9 +619,56 @@ class Chain(StackedModule):
         return list(self._modules.values())[i]
 
     def forward(self, *inputs: Tensor, **kwargs: object) -> object:
-        """Apply the members in order (see the class docstring)."""
+        """Apply the members in order (see the class docstring).
+
+        When the first member is an encoding the engine computes itself (it has
+        ``engine_stage``: :class:`~batchfield.encoding.FrequencyEncoding`,
+        :class:`~batchfield.encoding.IcosahedralEncoding`) and the second a module with
+        ``engine_program`` (:class:`StackedMLP`, :class:`OccupancyColourMLP`), the two run as one
+        program of the fused engine — encoding included — wherever the engine applies (stacked
+        CPU parameters, see :mod:`batchfield.engine`); the result is the same as member by member.
+        """
         members = list(self._modules.values())
-        out: object = members[0](*inputs, **kwargs)
-        for m in members[1:]:
+        start, out = 0, None
+        if len(members) >= 2 and len(inputs) == 1 and set(kwargs) <= {"centre", "scale"}:
+            out = _run_stage_fused(self, members[0], members[1], inputs[0], kwargs)
+            start = 2 if out is not None else 0
+        if out is None:
+            out, start = members[0](*inputs, **kwargs), 1
+        for m in members[start:]:
             out = m(*out) if isinstance(out, tuple) else m(out)
         return out
+
+
+def _run_stage_fused(
+    owner: nn.Module, encoding: nn.Module, decoder: nn.Module, x: Tensor, kwargs: dict
+) -> object | None:
+    """``decoder(encoding(x, **kwargs))`` as one engine program, or ``None`` (the reason logged
+    once) when the engine does not apply."""
+    make_stage = getattr(encoding, "engine_stage", None)
+    make_program = getattr(decoder, "engine_program", None)
+    if make_stage is None or make_program is None:
+        return None
+    from .encoding import normalize
+    from .engine import engine_unavailable, run_program, say_once
+
+    stage_args = make_stage(x.dtype)
+    if stage_args is None:
+        return None
+    stage, arguments = stage_args
+    layers, outputs = make_program(arguments, base=len(stage.groups))
+    if layers[0].weight.dim() != 3 or x.dim() < 3:
+        return None
+    if kwargs.get("centre") is not None or kwargs.get("scale") is not None:
+        x = normalize(x, kwargs.get("centre"), kwargs.get("scale"))
+    lead = x.shape[:-1]
+    flat = x.reshape(lead[0], -1, x.shape[-1])
+    reason = engine_unavailable([flat], layers, stage)
+    if reason is not None:
+        say_once(type(owner).__name__, reason)
+        return None
+    outs = tuple(
+        t if x.dim() == 3 else t.reshape(*lead, t.shape[-1])
+        for t in run_program([flat], layers, outputs, stage)
+    )
+    return outs[0] if len(outs) == 1 else outs

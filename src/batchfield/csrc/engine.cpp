@@ -1,0 +1,961 @@
+// batchfield's fused CPU engine: many stacked models of one architecture, forward and backward.
+//
+// A *program* is a list of dense layers over K stacked models. Layer l reads the concatenation
+// of its sources (input pieces 0 .. P-1, or the outputs P + j of earlier layers j), multiplies it
+// by its weight [K, out, in] (nn.Linear's layout), adds its bias [K, out] and applies its
+// activation (0 identity, 1 ReLU, 2 sigmoid). Every StackedMLP (any depth and widths, skip
+// layers, heads) and OccupancyColourMLP (a trunk, an occupancy head and a colour branch that
+// reads the trunk and extra features) is a program.
+//
+// A program may start with a *Fourier stage* that computes its input pieces from points
+// x [K, N, D] instead of reading them:
+//   P0 = f0 x D_k^T                          [N, nd]   (D_k the model's nd directions, [nd, D])
+//   band l = sin(2^l P0) (and cos(2^l P0)),  l = 0 .. F-1
+//   piece 0 = x, piece 1 + g = the bands groups[g] .. groups[g+1]-1, band after band, each band
+//   its nd sines then (with cosines) its nd cosines.
+// NeRF's frequency encoding is the stage with D_k = I (sines and cosines); vMAP's icosahedral
+// encoding the stage with the 21 trainable icosahedral axes (sines only), its bands split into
+// the trunk's and the colour head's. The backward gives the directions their gradient.
+//
+// The batched autograd path evaluates each layer for all K models at once, so every operation
+// streams [K, N, width] tensors through memory and runs the per-model products through batched
+// GEMM. Here the K models are shared out over the threads instead: each model (and, when there
+// are fewer models than threads, each block of its rows) runs on one thread, in chunks of rows
+// whose matrices stay in that core's cache, with no autograd graph:
+//  * every matrix is point-major ([N, width], rows contiguous), and every product is written so
+//    that its output and its right operand are contiguous along the output's columns; then one
+//    register-tiled micro-kernel (AVX-512, float32) serves all of them with no packing of the
+//    operands — at these sizes BLAS spends a third of its time packing;
+//  * bias and ReLU are applied in the micro-kernel's store;
+//  * the stage's higher bands come from the double-angle recursion (sin 2a = 2 sin a cos a,
+//    cos 2a = (cos a - sin a)(cos a + sin a)); the backward recomputes the stage in cache rather
+//    than reading it back from memory, and reads the saved layer outputs as autograd would.
+// Without AVX-512, and in float64, the same code runs its products through at::mm.
+#include <torch/extension.h>
+
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstring>
+#include <mutex>
+#include <type_traits>
+#include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#define BATCHFIELD_AVX512 1
+#else
+#define BATCHFIELD_AVX512 0
+#endif
+
+namespace {
+
+using at::Tensor;
+
+std::atomic<bool> g_own_gemm{true};  // float32: the micro-kernel (AVX-512 builds) or at::mm
+
+// ----------------------------------------------------------------------------------------------
+// Scratch memory: a few per-thread buffers reused across models and calls (no allocation, no
+// page faults in the loop). Slot s of type T grows to the largest size asked for.
+template <typename T>
+T* scratch(int slot, int64_t count) {
+  thread_local std::vector<T> buffers[16];
+  auto& v = buffers[slot];
+  if (static_cast<int64_t>(v.size()) < count) v.resize(static_cast<size_t>(count));
+  return v.data();
+}
+
+// ----------------------------------------------------------------------------------------------
+// The product every layer is made of:
+//   C[m, w] = (accumulate ? C[m, w] : 0) + sum_k A[m * sam + k * sak] * B[k * ldb + w]
+// for m < M, w < W, then optionally + bias[w] and ReLU. C and B are contiguous along w; A is
+// read one element at a time (broadcast), so any strides do, which lets A be a transposed view.
+#if BATCHFIELD_AVX512
+// The first `count` of 16 lanes (all 16 when count >= 16).
+inline __mmask16 lanes(int64_t count) {
+  return count >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << count) - 1u);
+}
+
+// One tile: MR rows of C by NV vectors of 16 columns (the last one masked), kept in registers
+// over the whole k loop.
+template <int MR, int NV>
+inline void tile_f32(int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
+                     int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
+                     const float* bias, bool relu) {
+  __m512 acc[MR][NV];
+#pragma GCC unroll 16
+  for (int r = 0; r < MR; ++r) {
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) {
+      const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
+      acc[r][v] = accumulate ? _mm512_maskz_loadu_ps(m, C + r * ldc + 16 * v) : _mm512_setzero_ps();
+    }
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    __m512 b[NV];
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) {
+      const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
+      b[v] = _mm512_maskz_loadu_ps(m, B + k * ldb + 16 * v);
+    }
+    const float* a = A + k * sak;
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      const __m512 ar = _mm512_set1_ps(a[r * sam]);
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(ar, b[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 4
+  for (int v = 0; v < NV; ++v) {
+    const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
+    const __m512 bv = bias ? _mm512_maskz_loadu_ps(m, bias + 16 * v) : _mm512_setzero_ps();
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      __m512 o = bias ? _mm512_add_ps(acc[r][v], bv) : acc[r][v];
+      if (relu) o = _mm512_max_ps(o, _mm512_setzero_ps());
+      _mm512_mask_storeu_ps(C + r * ldc + 16 * v, m, o);
+    }
+  }
+}
+
+// All rows for one block of up to 16 * NV columns: tiles of MAXR rows, then one of the remainder.
+template <int NV>
+void rows_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
+              int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
+              const float* bias, bool relu) {
+  constexpr int MAXR = NV == 1 ? 24 : NV == 2 ? 12 : 8;  // accumulators within 32 registers
+  int64_t m = 0;
+  for (; m + MAXR <= M; m += MAXR)
+    tile_f32<MAXR, NV>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc, accumulate, last, bias,
+                       relu);
+  const int64_t rest = M - m;
+  if (rest == 0) return;
+  A += m * sam;
+  C += m * ldc;
+  switch (rest) {
+#define BATCHFIELD_TILE(R)                                                                   \
+  case R:                                                                                    \
+    if constexpr (R < MAXR)                                                                  \
+      tile_f32<R, NV>(K, A, sam, sak, B, ldb, C, ldc, accumulate, last, bias, relu);         \
+    break;
+    BATCHFIELD_TILE(1) BATCHFIELD_TILE(2) BATCHFIELD_TILE(3) BATCHFIELD_TILE(4)
+    BATCHFIELD_TILE(5) BATCHFIELD_TILE(6) BATCHFIELD_TILE(7) BATCHFIELD_TILE(8)
+    BATCHFIELD_TILE(9) BATCHFIELD_TILE(10) BATCHFIELD_TILE(11) BATCHFIELD_TILE(12)
+    BATCHFIELD_TILE(13) BATCHFIELD_TILE(14) BATCHFIELD_TILE(15) BATCHFIELD_TILE(16)
+    BATCHFIELD_TILE(17) BATCHFIELD_TILE(18) BATCHFIELD_TILE(19) BATCHFIELD_TILE(20)
+    BATCHFIELD_TILE(21) BATCHFIELD_TILE(22) BATCHFIELD_TILE(23)
+#undef BATCHFIELD_TILE
+    default:
+      break;
+  }
+}
+
+void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
+              const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
+              const float* bias, bool relu) {
+  // column blocks of 3 vectors (48 columns) or 2, the last one masked: W = 87 runs as 48 + 39,
+  // W = 42 as one block, so each block's pass over A does as much work as it can
+  int64_t starts[64], widths[64], nvs[64], blocks = 0;
+  for (int64_t w0 = 0, vectors = (W + 15) / 16; vectors > 0 && blocks < 64; ++blocks) {
+    const int64_t nv = vectors == 4 ? 2 : std::min<int64_t>(3, vectors);
+    starts[blocks] = w0;
+    widths[blocks] = std::min<int64_t>(16 * nv, W - w0);
+    nvs[blocks] = nv;
+    w0 += widths[blocks];
+    vectors -= nv;
+  }
+  TORCH_CHECK(starts[blocks - 1] + widths[blocks - 1] == W, "gemm: too wide (", W, " columns)");
+  // panels of 24 rows (a multiple of every tile height): a panel's rows of A stay in cache while
+  // every column block passes over them, and B, read once per panel, stays in L2
+  constexpr int64_t PANEL = 24;
+  for (int64_t m0 = 0; m0 < M; m0 += PANEL) {
+    const int64_t rows = std::min(PANEL, M - m0);
+    const float* Am = A + m0 * sam;
+    float* Cm = C + m0 * ldc;
+    for (int64_t q = 0; q < blocks; ++q) {
+      const int64_t w0 = starts[q];
+      const __mmask16 last = lanes(widths[q] - 16 * (nvs[q] - 1));
+      const float* bw = bias ? bias + w0 : nullptr;
+      if (nvs[q] == 3) {
+        rows_f32<3>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
+      } else if (nvs[q] == 2) {
+        rows_f32<2>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
+      } else {
+        rows_f32<1>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
+      }
+    }
+  }
+}
+#endif
+
+template <typename T>
+void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak, const T* B,
+          int64_t ldb, T* C, int64_t ldc, bool accumulate, const T* bias = nullptr,
+          bool relu = false) {
+  if (M == 0 || W == 0) return;
+#if BATCHFIELD_AVX512
+  if constexpr (std::is_same_v<T, float>) {
+    if (g_own_gemm.load(std::memory_order_relaxed)) {
+      gemm_f32(M, W, K, A, sam, sak, B, ldb, C, ldc, accumulate, bias, relu);
+      return;
+    }
+  }
+#endif
+  const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value);
+  Tensor a = at::from_blob(const_cast<T*>(A), {M, K}, {sam, sak}, opts);
+  Tensor b = at::from_blob(const_cast<T*>(B), {K, W}, {ldb, 1}, opts);
+  Tensor c = at::from_blob(C, {M, W}, {ldc, 1}, opts);
+  if (accumulate) {
+    c.addmm_(a, b);
+  } else {
+    at::mm_out(c, a, b);
+  }
+  if (bias || relu) {
+    for (int64_t m = 0; m < M; ++m) {
+      T* row = C + m * ldc;
+      for (int64_t w = 0; w < W; ++w) {
+        T v = bias ? row[w] + bias[w] : row[w];
+        row[w] = relu && !(v > T(0)) ? T(0) : v;
+      }
+    }
+  }
+}
+
+// dst[0, count) = src[0, count), for results that are read again only much later (the saved
+// activations): with AVX-512 the stores stream past the cache, so they neither read the
+// destination lines from memory first nor evict the working set.
+template <typename T>
+void save_copy(T* dst, const T* src, int64_t count) {
+#if BATCHFIELD_AVX512
+  if constexpr (std::is_same_v<T, float>) {
+    int64_t i = 0;
+    for (; i < count && (reinterpret_cast<uintptr_t>(dst + i) & 63) != 0; ++i) dst[i] = src[i];
+    for (; i + 16 <= count; i += 16) _mm512_stream_ps(dst + i, _mm512_loadu_ps(src + i));
+    for (; i < count; ++i) dst[i] = src[i];
+    return;
+  }
+#endif
+  std::memcpy(dst, src, sizeof(T) * count);
+}
+
+// dst[c * rows + r] = scale * src[r * ld + c]: a matrix [rows, cols] (row stride ld) transposed.
+template <typename T>
+void transpose(const T* src, int64_t rows, int64_t cols, int64_t ld, T* dst, T scale = T(1)) {
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t c = 0; c < cols; ++c) dst[c * rows + r] = scale * src[r * ld + c];
+}
+
+// ----------------------------------------------------------------------------------------------
+// sin and cos of n values. float32: Cody-Waite reduction by pi/2 and minimax polynomials on
+// [-pi/4, pi/4] (error ~1 ulp; the loop vectorises). float64: the library's.
+template <typename T>
+void sincos(T* s, T* c, int64_t n) {
+  const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value);
+  Tensor x = at::from_blob(s, {n}, opts), cx = at::from_blob(c, {n}, opts);
+  at::cos_out(cx, x);
+  at::sin_out(x, x);
+}
+
+template <>
+void sincos<float>(float* __restrict s, float* __restrict c, int64_t n) {
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) {
+    const float v = s[i];
+    const float q = std::nearbyint(v * 0.636619772367581343f);  // 2 / pi
+    float r = v - q * 1.5703125f;  // pi / 2 in three parts, the first two exact in q * part
+    r -= q * 4.837512969970703125e-4f;
+    r -= q * 7.549789954891882e-8f;
+    const int qi = static_cast<int>(q);
+    const float r2 = r * r;
+    const float sp =
+        r + r * r2 * (-1.6666654611e-1f + r2 * (8.3321608736e-3f + r2 * -1.9515295891e-4f));
+    const float cp =
+        1.0f - 0.5f * r2 +
+        r2 * r2 *
+            (4.166664568298827e-2f + r2 * (-1.388731625493765e-3f + r2 * 2.443315711809948e-5f));
+    float sv = (qi & 1) ? cp : sp;
+    float cv = (qi & 1) ? sp : cp;
+    sv = (qi & 2) ? -sv : sv;
+    cv = ((qi + 1) & 2) ? -cv : cv;
+    s[i] = sv;
+    c[i] = cv;
+  }
+}
+
+// A task's rows in chunks of at most g_chunk_rows, split evenly (an object's 1200 rows: two of
+// 600; a block of the background's 8400: nine of 934), so that each chunk's matrices stay in
+// cache and the per-thread scratch stays bounded whatever the number of points. One model on
+// 2 threads, 16,800 points, forward + backward + AdamW, unchunked -> 1024-row chunks: hidden 128
+// 65 -> 52 ms, hidden 256 239 -> 168 ms (the layer path: 85 and 237 ms); 200 objects unchanged.
+int64_t g_chunk_rows = 1024;
+
+template <typename F>
+void for_each_chunk(int64_t n, const F& body) {
+  const int64_t chunks = std::max<int64_t>(1, (n + g_chunk_rows - 1) / g_chunk_rows);
+  const int64_t rows = (n + chunks - 1) / chunks;
+  for (int64_t c0 = 0; c0 < n; c0 += rows) body(c0, std::min(rows, n - c0));
+}
+
+// How many row blocks each model's N points are cut into: one when there are at least as many
+// models as threads; otherwise enough blocks to give every thread work (at least 256 rows each).
+int64_t row_blocks(int64_t K, int64_t N) {
+  const int64_t threads = at::get_num_threads();
+  if (K >= threads) return 1;
+  const int64_t want = (threads + K - 1) / K;
+  return std::max<int64_t>(1, std::min<int64_t>(want, N / 256));
+}
+
+// Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its points on the
+// intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
+// fewer of them instead of holding up the others.
+template <typename F>
+void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body) {
+  const int64_t rows = (N + blocks - 1) / blocks;
+  auto run = [&](int64_t t) {
+    const int64_t k = t / blocks, block = t % blocks, n0 = block * rows;
+    const int64_t n = std::min(rows, N - n0);
+    if (n > 0) body(k, block, n0, n);
+  };
+  const int64_t count = K * blocks;
+  const int64_t tasks = std::min<int64_t>(count, at::get_num_threads());
+  if (tasks <= 1) {
+    at::AutoDispatchBelowADInplaceOrView guard;
+    for (int64_t t = 0; t < count; ++t) run(t);
+    return;
+  }
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
+    // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
+    at::AutoDispatchBelowADInplaceOrView guard;
+    for (int64_t t = next.fetch_add(1); t < count; t = next.fetch_add(1)) run(t);
+  });
+}
+
+}  // namespace
+
+// C = (accumulate ? C : 0) + A B (+ bias, ReLU) through the kernel's product, for tests and
+// benchmarks: C [M, W] and B [K, W] contiguous along their rows, A [M, K] with any strides.
+void gemm_op(Tensor C, const Tensor& A, const Tensor& B, bool accumulate,
+             const c10::optional<Tensor>& bias, bool relu) {
+  TORCH_CHECK(C.dim() == 2 && A.dim() == 2 && B.dim() == 2, "gemm: 2-d tensors expected");
+  TORCH_CHECK(A.size(0) == C.size(0) && A.size(1) == B.size(0) && B.size(1) == C.size(1),
+              "gemm: shapes do not match: C ", C.sizes(), ", A ", A.sizes(), ", B ", B.sizes());
+  TORCH_CHECK(C.stride(1) == 1 && B.stride(1) == 1, "gemm: C and B must be contiguous along rows");
+  TORCH_CHECK(A.scalar_type() == C.scalar_type() && B.scalar_type() == C.scalar_type(),
+              "gemm: dtypes differ");
+  TORCH_CHECK(!bias || (bias->is_contiguous() && bias->numel() == C.size(1)),
+              "gemm: bias must be contiguous with W elements");
+  AT_DISPATCH_FLOATING_TYPES(C.scalar_type(), "object_field_gemm", [&] {
+    at::AutoDispatchBelowADInplaceOrView guard;
+    gemm<scalar_t>(C.size(0), C.size(1), A.size(1), A.data_ptr<scalar_t>(), A.stride(0),
+                   A.stride(1), B.data_ptr<scalar_t>(), B.stride(0), C.data_ptr<scalar_t>(),
+                   C.stride(0), accumulate, bias ? bias->data_ptr<scalar_t>() : nullptr, relu);
+  });
+}
+
+bool own_gemm_available() { return BATCHFIELD_AVX512 != 0; }
+
+void set_own_gemm(bool on) { g_own_gemm.store(on); }
+
+bool own_gemm_used() { return own_gemm_available() && g_own_gemm.load(); }
+
+// ----------------------------------------------------------------------------------------------
+// The engine.
+
+namespace {
+
+// the named per-thread scratch buffers (slots of scratch())
+enum Scratch : int {
+  kWeightsT = 0,    // one model's weights, each transposed to [in_l, out_l]
+  kLayerOut = 1,    // inference: one chunk's outputs of the layers that are not returned
+  kGrads = 2,       // backward: one chunk's gradients of every layer output
+  kPieces = 3,      // the stage: one chunk's input pieces (after piece 0, which is x itself)
+  kPieceGrads = 4,  // backward: their gradients (trainable directions)
+  kSin = 5,         // the stage: sin of one band of a chunk, [n, nd]
+  kCos = 6,         // ... and its cos
+  kDirsT = 7,       // the stage: f0 D_k^T, [D, nd]
+  kPhaseGrad = 8,   // backward: dL/dP0 of one chunk, [n, nd]
+  kDirsGradT = 9,   // backward: dL/d(f0 D_k^T) summed over a task's chunks, [D, nd]
+};
+
+struct Stage {
+  bool on = false;
+  int64_t D = 0, nd = 0;
+  double f0 = 1.0;
+  bool cosines = false;
+  std::vector<int64_t> groups;  // band boundaries: 0 = groups[0] < ... < groups.back() = F
+  int64_t per_band() const { return nd * (cosines ? 2 : 1); }
+};
+
+struct Program {
+  int64_t K = 0, N = 0, P = 0, L = 0;
+  std::vector<int64_t> in_width;   // per input piece
+  std::vector<int64_t> out_width;  // per layer
+  std::vector<int64_t> in_total;   // per layer: sum of its sources' widths
+  Stage stage;
+};
+
+int64_t source_width(const Program& p, int64_t s) {
+  return s < p.P ? p.in_width[s] : p.out_width[s - p.P];
+}
+
+Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& inputs, double f0,
+                 const std::vector<int64_t>& groups, bool cosines) {
+  Stage st;
+  if (!dirs.has_value()) return st;
+  st.on = true;
+  TORCH_CHECK(inputs.size() == 1, "engine: a program with a stage reads one input, the points");
+  const Tensor& x = inputs[0];
+  const Tensor& d = *dirs;
+  TORCH_CHECK(d.dim() == 3 && d.is_contiguous() && d.scalar_type() == x.scalar_type() &&
+                  x.dim() == 3 && d.size(0) == x.size(0) && d.size(2) == x.size(2),
+              "engine: the stage's directions must be a contiguous [K, nd, D] tensor of the points' "
+              "dtype for points [K, N, D], got ", d.sizes(), " for ", x.sizes());
+  TORCH_CHECK(groups.size() >= 2 && groups[0] == 0, "engine: stage band groups start at 0");
+  for (size_t g = 1; g < groups.size(); ++g)
+    TORCH_CHECK(groups[g] > groups[g - 1], "engine: stage band groups must increase");
+  st.D = d.size(2), st.nd = d.size(1), st.f0 = f0, st.cosines = cosines, st.groups = groups;
+  return st;
+}
+
+Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
+                      const std::vector<c10::optional<Tensor>>& biases,
+                      const std::vector<std::vector<int64_t>>& sources,
+                      const std::vector<int64_t>& acts, const Stage& stage) {
+  Program p;
+  TORCH_CHECK(!inputs.empty(), "engine: no input");
+  TORCH_CHECK(!weights.empty(), "engine: no layer");
+  p.stage = stage;
+  p.L = static_cast<int64_t>(weights.size());
+  TORCH_CHECK(static_cast<int64_t>(biases.size()) == p.L &&
+                  static_cast<int64_t>(sources.size()) == p.L &&
+                  static_cast<int64_t>(acts.size()) == p.L,
+              "engine: one bias, source list and activation per layer");
+  const auto dtype = inputs[0].scalar_type();
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    const Tensor& x = inputs[i];
+    TORCH_CHECK(x.dim() == 3 && x.is_contiguous() && x.scalar_type() == dtype && x.is_cpu(),
+                "engine: input ", i, " must be a contiguous CPU tensor [K, N, width]");
+    if (i == 0) p.K = x.size(0), p.N = x.size(1);
+    TORCH_CHECK(x.size(0) == p.K && x.size(1) == p.N, "engine: input ", i, " is not [K, N, *]");
+    p.in_width.push_back(x.size(2));
+  }
+  if (stage.on)
+    for (size_t g = 1; g < stage.groups.size(); ++g)
+      p.in_width.push_back((stage.groups[g] - stage.groups[g - 1]) * stage.per_band());
+  p.P = static_cast<int64_t>(p.in_width.size());
+  for (int64_t l = 0; l < p.L; ++l) {
+    const Tensor& w = weights[l];
+    TORCH_CHECK(w.dim() == 3 && w.is_contiguous() && w.scalar_type() == dtype && w.size(0) == p.K,
+                "engine: weight ", l, " must be a contiguous [K, out, in] tensor of the inputs' dtype");
+    TORCH_CHECK(!sources[l].empty(), "engine: layer ", l, " reads nothing");
+    int64_t total = 0;
+    for (int64_t s : sources[l]) {
+      TORCH_CHECK(s >= 0 && s < p.P + l, "engine: layer ", l, " reads source ", s,
+                  " (inputs 0..", p.P - 1, ", then earlier layers)");
+      total += source_width(p, s);
+    }
+    TORCH_CHECK(w.size(2) == total, "engine: weight ", l, " has ", w.size(2),
+                " inputs, its sources give ", total);
+    if (biases[l].has_value()) {
+      const Tensor& b = *biases[l];
+      TORCH_CHECK(b.dim() == 2 && b.is_contiguous() && b.size(0) == p.K && b.size(1) == w.size(1) &&
+                      b.scalar_type() == dtype,
+                  "engine: bias ", l, " must be a contiguous [K, out] tensor");
+    }
+    TORCH_CHECK(acts[l] >= 0 && acts[l] <= 2, "engine: activation codes are 0, 1, 2");
+    p.out_width.push_back(w.size(1));
+    p.in_total.push_back(total);
+  }
+  return p;
+}
+
+// The stage writes all its pieces, x first, side by side into one matrix E [n, width_E] per chunk
+// of n rows: piece s in the columns [col[s], col[s + 1]); the last entry is width_E. A layer
+// that reads consecutive pieces (x and the trunk's bands) reads them as one operand.
+std::vector<int64_t> piece_columns(const Program& p) {
+  std::vector<int64_t> col(p.P + 1, 0);
+  for (int64_t s = 0; s < p.P; ++s) col[s + 1] = col[s] + p.in_width[s];
+  return col;
+}
+
+// One operand of a layer: `count` of its sources read as one matrix of `width` columns, starting
+// at source `first` (several only for consecutive stage pieces, which lie side by side in E).
+struct Operand {
+  int64_t first, count, width;
+};
+
+std::vector<std::vector<Operand>> layer_operands(const Program& p,
+                                                 const std::vector<std::vector<int64_t>>& sources) {
+  std::vector<std::vector<Operand>> ops(p.L);
+  for (int64_t l = 0; l < p.L; ++l) {
+    for (int64_t s : sources[l]) {
+      auto& v = ops[l];
+      if (p.stage.on && s < p.P && !v.empty() && v.back().first < p.P &&
+          v.back().first + v.back().count == s) {
+        v.back().count += 1, v.back().width += p.in_width[s];
+      } else {
+        v.push_back({s, 1, source_width(p, s)});
+      }
+    }
+  }
+  return ops;
+}
+
+// sin / cos of P0 = x (f0 D^T) for the n rows of x [n, D] into s, c [n, nd].
+template <typename T>
+void stage_phase(const Stage& st, const T* x, const T* dirsT, int64_t n, T* s, T* c) {
+  gemm<T>(n, st.nd, st.D, x, st.D, 1, dirsT, st.nd, s, st.nd, false);
+  sincos<T>(s, c, n * st.nd);
+}
+
+// The double-angle step of one band to the next, in place.
+template <typename T>
+inline void next_band(T* __restrict s, T* __restrict c, int64_t count) {
+#pragma omp simd
+  for (int64_t i = 0; i < count; ++i) {
+    const T sv = s[i], cv = c[i];
+    s[i] = T(2) * sv * cv;
+    c[i] = (cv - sv) * (cv + sv);
+  }
+}
+
+// Where band l of the stage goes in a chunk: piece (as an offset into the pieces buffer), that
+// piece's row width, and the band's first column within it.
+struct BandPlace {
+  int64_t offset, width, column;
+};
+
+std::vector<BandPlace> band_places(const Program& p, const std::vector<int64_t>& col) {
+  const Stage& st = p.stage;
+  std::vector<BandPlace> places;
+  for (size_t g = 0; g + 1 < st.groups.size(); ++g)
+    for (int64_t l = st.groups[g]; l < st.groups[g + 1]; ++l)
+      places.push_back({col[g + 1], col.back(), (l - st.groups[g]) * st.per_band()});
+  return places;
+}
+
+// The stage's matrix E of a chunk of n rows (s, c consumed). Row by row, the sines and cosines
+// of a row's directions stay in registers through all the bands.
+template <typename T>
+void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* pieces,
+                   const std::vector<int64_t>& col, T* s, T* c) {
+  const Stage& st = p.stage;
+  const int64_t nd = st.nd, F = st.groups.back(), width = col.back();
+  const bool cosines = st.cosines;
+  stage_phase(st, x, dirsT, n, s, c);
+  const std::vector<BandPlace> places = band_places(p, col);
+  for (int64_t r = 0; r < n; ++r) {
+    for (int64_t j = 0; j < st.D; ++j) pieces[r * width + j] = x[r * st.D + j];
+    T* __restrict sr = s + r * nd;
+    T* __restrict cr = c + r * nd;
+#if BATCHFIELD_AVX512
+    if constexpr (std::is_same_v<T, float>) {
+      for (int64_t j0 = 0; j0 < nd; j0 += 16) {
+        const __mmask16 m = lanes(nd - j0);
+        __m512 sv = _mm512_maskz_loadu_ps(m, sr + j0), cv = _mm512_maskz_loadu_ps(m, cr + j0);
+        for (int64_t l = 0; l < F; ++l) {
+          const BandPlace& b = places[l];
+          T* dst = pieces + b.offset + r * b.width + b.column;
+          _mm512_mask_storeu_ps(dst + j0, m, sv);
+          if (cosines) _mm512_mask_storeu_ps(dst + nd + j0, m, cv);
+          const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
+          cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
+          sv = next;
+        }
+      }
+      continue;
+    }
+#endif
+    for (int64_t l = 0; l < F; ++l) {
+      const BandPlace& b = places[l];
+      T* __restrict dst = pieces + b.offset + r * b.width + b.column;
+      for (int64_t j = 0; j < nd; ++j) dst[j] = sr[j];
+      if (cosines)
+        for (int64_t j = 0; j < nd; ++j) dst[nd + j] = cr[j];
+      next_band(sr, cr, nd);
+    }
+  }
+}
+
+// dL/dP0 [n, nd] = sum_l 2^l (dL/dsin_l cos_l - dL/dcos_l sin_l) from the pieces' gradients.
+template <typename T>
+void stage_backward(const Program& p, const T* x, const T* dirsT, int64_t n, const T* gpieces,
+                    const std::vector<int64_t>& col, T* s, T* c, T* gp0) {
+  const Stage& st = p.stage;
+  const int64_t nd = st.nd, F = st.groups.back();
+  const bool cosines = st.cosines;
+  stage_phase(st, x, dirsT, n, s, c);
+  const std::vector<BandPlace> places = band_places(p, col);
+  for (int64_t r = 0; r < n; ++r) {
+    T* __restrict sr = s + r * nd;
+    T* __restrict cr = c + r * nd;
+    T* __restrict acc = gp0 + r * nd;
+#if BATCHFIELD_AVX512
+    if constexpr (std::is_same_v<T, float>) {
+      for (int64_t j0 = 0; j0 < nd; j0 += 16) {
+        const __mmask16 m = lanes(nd - j0);
+        __m512 sv = _mm512_maskz_loadu_ps(m, sr + j0), cv = _mm512_maskz_loadu_ps(m, cr + j0);
+        __m512 a = _mm512_setzero_ps(), scale = _mm512_set1_ps(1.0f);
+        for (int64_t l = 0; l < F; ++l) {
+          const BandPlace& b = places[l];
+          const T* g = gpieces + b.offset + r * b.width + b.column;
+          a = _mm512_fmadd_ps(_mm512_mul_ps(scale, _mm512_maskz_loadu_ps(m, g + j0)), cv, a);
+          if (cosines)
+            a = _mm512_fnmadd_ps(_mm512_mul_ps(scale, _mm512_maskz_loadu_ps(m, g + nd + j0)), sv,
+                                 a);
+          const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
+          cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
+          sv = next;
+          scale = _mm512_add_ps(scale, scale);
+        }
+        _mm512_mask_storeu_ps(acc + j0, m, a);
+      }
+      continue;
+    }
+#endif
+    for (int64_t j = 0; j < nd; ++j) acc[j] = T(0);
+    T scale = T(1);
+    for (int64_t l = 0; l < F; ++l) {
+      const BandPlace& b = places[l];
+      const T* __restrict gs = gpieces + b.offset + r * b.width + b.column;
+      for (int64_t j = 0; j < nd; ++j) {
+        acc[j] += scale * gs[j] * cr[j];
+        if (cosines) acc[j] -= scale * gs[nd + j] * sr[j];
+      }
+      next_band(sr, cr, nd);
+      scale *= T(2);
+    }
+  }
+}
+
+// y[r, c] = (accumulate ? y[r, c] : 0) + x[r, :] . w[c, :] (+ bias[c]) for outputs narrower than
+// the micro-kernel's vectors (an occupancy head, a colour): dot products along the rows of x
+// [n, d] and of the untransposed weight w [o, d] (row stride ldw).
+template <typename T>
+void narrow_product(int64_t n, int64_t o, int64_t d, const T* x, int64_t ldx, const T* w,
+                    int64_t ldw, T* y, bool accumulate, const T* bias) {
+  for (int64_t r = 0; r < n; ++r) {
+    const T* __restrict xr = x + r * ldx;
+    for (int64_t c = 0; c < o; ++c) {
+      const T* __restrict wc = w + c * ldw;
+      T z = T(0);
+#pragma omp simd reduction(+ : z)
+      for (int64_t i = 0; i < d; ++i) z += xr[i] * wc[i];
+      T& out = y[r * o + c];
+      out = (accumulate ? out : T(0)) + z + (bias ? bias[c] : T(0));
+    }
+  }
+}
+
+// Output buffers reused across calls: a forward's layer outputs live until the backward is done
+// with them, so each call would otherwise allocate tens of MB of fresh pages — and page-fault on
+// every one of them (glibc hands large blocks back to the kernel). A buffer is reused only when
+// nothing but this pool holds it any more (no tensor, view or autograd node refers to it).
+std::mutex g_pool_mutex;
+std::vector<Tensor> g_pool;
+constexpr size_t kPoolMax = 512;
+
+Tensor pooled_empty(at::IntArrayRef shape, const at::TensorOptions& opts) {
+  std::lock_guard<std::mutex> lock(g_pool_mutex);
+  int64_t numel = 1;
+  for (int64_t d : shape) numel *= d;
+  // the pool's own tensors are never handed out (a Python object would keep them alive), only
+  // new tensors on their storage — not views, so autograd treats them as ordinary outputs (they
+  // may be modified in place) — and "free" is "no other tensor on its storage left"
+  auto on = [&](const Tensor& t) {
+    Tensor out = at::empty({0}, opts);
+    out.set_(t.storage(), 0, shape);
+    return out;
+  };
+  for (Tensor& t : g_pool) {
+    if (t.storage().use_count() == 1 && t.numel() == numel &&
+        t.scalar_type() == opts.dtype().toScalarType()) {
+      return on(t);
+    }
+  }
+  Tensor t = at::empty({numel}, opts);
+  if (g_pool.size() < kPoolMax) g_pool.push_back(t);
+  return on(t);
+}
+
+template <typename T>
+void apply_sigmoid(T* y, int64_t count) {
+  for (int64_t i = 0; i < count; ++i) y[i] = T(1) / (T(1) + std::exp(-y[i]));
+}
+
+// g *= the activation's derivative at its output y (1 ReLU, 2 sigmoid), in place.
+template <typename T>
+void activation_backward(T* __restrict g, const T* __restrict y, int64_t count, int64_t act) {
+  if (act == 1) {
+#pragma omp simd
+    for (int64_t i = 0; i < count; ++i) g[i] = y[i] > T(0) ? g[i] : T(0);
+  } else {
+#pragma omp simd
+    for (int64_t i = 0; i < count; ++i) g[i] *= y[i] * (T(1) - y[i]);
+  }
+}
+
+// sum[c] += sum_r g[r, c] over the rows of g [rows, cols].
+template <typename T>
+void add_rows(T* __restrict sum, const T* __restrict g, int64_t rows, int64_t cols) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const T* __restrict row = g + r * cols;
+#pragma omp simd
+    for (int64_t c = 0; c < cols; ++c) sum[c] += row[c];
+  }
+}
+
+// f0 D_k^T [D, nd] of model k.
+template <typename T>
+T* stage_dirs_t(const Stage& st, const Tensor& dirs, int64_t k) {
+  T* dt = scratch<T>(kDirsT, st.D * st.nd);
+  transpose(dirs.data_ptr<T>() + k * st.nd * st.D, st.nd, st.D, st.D, dt, static_cast<T>(st.f0));
+  return dt;
+}
+
+}  // namespace
+
+// The layer outputs [K, N, out_l]: every layer's when `save` (the backward reads them), else only
+// those of the layers in `returned` (the others stay in per-thread scratch, one chunk at a time,
+// so inference memory does not grow with the hidden layers). Layers not produced are empty.
+std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
+                                  const std::vector<c10::optional<Tensor>>& biases,
+                                  const std::vector<std::vector<int64_t>>& sources,
+                                  const std::vector<int64_t>& acts,
+                                  const std::vector<int64_t>& returned, bool save,
+                                  const c10::optional<Tensor>& dirs, double f0,
+                                  const std::vector<int64_t>& groups, bool cosines) {
+  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines);
+  const Program p = check_program(inputs, weights, biases, sources, acts, stage);
+  std::vector<bool> full(p.L, save);
+  for (int64_t j : returned) {
+    TORCH_CHECK(j >= 0 && j < p.L, "engine: returned layer ", j, " out of range");
+    full[j] = true;
+  }
+  const std::vector<int64_t> pcol = piece_columns(p);
+  const auto operands = layer_operands(p, sources);
+  std::vector<Tensor> outs;
+  for (int64_t l = 0; l < p.L; ++l)
+    outs.push_back(full[l] ? pooled_empty({p.K, p.N, p.out_width[l]}, inputs[0].options())
+                           : at::empty({0}, inputs[0].options()));
+  AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_forward", [&] {
+    using T = scalar_t;
+    for_each_task(p.K, p.N, row_blocks(p.K, p.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+      // the weights transposed once per task: [in_l, out_l], contiguous along the outputs
+      int64_t total = 0;
+      std::vector<int64_t> off(p.L);
+      for (int64_t l = 0; l < p.L; ++l) off[l] = total, total += p.in_total[l] * p.out_width[l];
+      T* wt = scratch<T>(kWeightsT, total);
+      for (int64_t l = 0; l < p.L; ++l) {
+        const T* w = weights[l].data_ptr<T>() + k * p.out_width[l] * p.in_total[l];
+        transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
+      }
+      const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
+      for_each_chunk(n, [&](int64_t c0, int64_t m) {
+        const int64_t row0 = n0 + c0;
+        T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
+        if (stage.on) {
+          stage_forward<T>(p, inputs[0].data_ptr<T>() + (k * p.N + row0) * stage.D, dirsT, m, E,
+                           pcol, scratch<T>(kSin, m * stage.nd), scratch<T>(kCos, m * stage.nd));
+        }
+        std::vector<int64_t> loff(p.L, 0);
+        int64_t ltotal = 0;
+        for (int64_t l = 0; l < p.L; ++l)
+          if (!full[l]) loff[l] = ltotal, ltotal += m * p.out_width[l];
+        T* local = ltotal ? scratch<T>(kLayerOut, ltotal) : nullptr;
+        auto out_of = [&](int64_t l) -> T* {
+          return full[l] ? outs[l].data_ptr<T>() + (k * p.N + row0) * p.out_width[l]
+                         : local + loff[l];
+        };
+        auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
+          if (s >= p.P) return ld = p.out_width[s - p.P], out_of(s - p.P);
+          if (stage.on) return ld = pcol.back(), E + pcol[s];
+          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (k * p.N + row0) * p.in_width[s];
+        };
+        for (int64_t l = 0; l < p.L; ++l) {
+          const int64_t o = p.out_width[l];
+          T* y = out_of(l);
+          const T* b = biases[l].has_value() ? biases[l]->data_ptr<T>() + k * o : nullptr;
+          int64_t col = 0;
+          const auto& ops = operands[l];
+          const size_t last = ops.size() - 1;
+          for (size_t i = 0; i <= last; ++i) {
+            const int64_t d = ops[i].width;
+            int64_t ld = 0;
+            const T* a = operand_of(ops[i].first, ld);
+            if (o <= 4 && acts[l] != 1) {  // a head: dot products beat a mostly masked tile
+              narrow_product(m, o, d, a, ld, weights[l].data_ptr<T>() + k * o * p.in_total[l] + col,
+                             p.in_total[l], y, i > 0, i == last ? b : nullptr);
+            } else {
+              gemm(m, o, d, a, ld, int64_t(1), wt + off[l] + col * o, o, y, o, i > 0,
+                   i == last ? b : nullptr, i == last && acts[l] == 1);
+            }
+            col += d;
+          }
+          if (acts[l] == 2) apply_sigmoid(y, m * o);
+        }
+      });
+    });
+  });
+  return outs;
+}
+
+// Gradients of every input piece (empty where not needed), every weight, every bias (empty where
+// the layer has none) and, last, the stage's directions (empty unless need_dirs), given the
+// gradients of some layer outputs (None: zero) and the saved outputs of chain_forward.
+std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& grad_outs,
+                                   const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
+                                   const std::vector<c10::optional<Tensor>>& biases,
+                                   const std::vector<std::vector<int64_t>>& sources,
+                                   const std::vector<int64_t>& acts, const std::vector<Tensor>& outs,
+                                   const std::vector<bool>& input_grad,
+                                   const c10::optional<Tensor>& dirs, double f0,
+                                   const std::vector<int64_t>& groups, bool cosines,
+                                   bool need_dirs) {
+  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines);
+  const Program p = check_program(inputs, weights, biases, sources, acts, stage);
+  const int64_t n_in = static_cast<int64_t>(inputs.size());
+  TORCH_CHECK(static_cast<int64_t>(grad_outs.size()) == p.L && static_cast<int64_t>(outs.size()) == p.L &&
+                  static_cast<int64_t>(input_grad.size()) == n_in,
+              "engine backward: one gradient and one saved output per layer, one flag per input");
+  TORCH_CHECK(!need_dirs || stage.on, "engine backward: need_dirs without a stage");
+  std::vector<bool> read(p.L, false);  // outputs the backward reads: sources of later layers
+  for (int64_t l = 0; l < p.L; ++l)
+    for (int64_t s : sources[l])
+      if (s >= p.P) read[s - p.P] = true;
+  for (int64_t l = 0; l < p.L; ++l) {
+    // an identity layer that no layer reads needs no saved output (an empty tensor may stand in)
+    const bool needed = read[l] || acts[l] != 0;
+    TORCH_CHECK((!needed && outs[l].numel() == 0) ||
+                    (outs[l].is_contiguous() &&
+                     outs[l].sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]})),
+                "engine backward: saved output ", l, " has the wrong shape");
+    if (grad_outs[l].has_value())
+      TORCH_CHECK(grad_outs[l]->is_contiguous() &&
+                      grad_outs[l]->sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]}),
+                  "engine backward: gradient ", l, " has the wrong shape");
+  }
+  const auto opts = inputs[0].options();
+  std::vector<Tensor> result;
+  for (int64_t i = 0; i < n_in; ++i)
+    result.push_back(input_grad[i] ? at::zeros({p.K, p.N, p.in_width[i]}, opts) : at::empty({0}, opts));
+  // row blocks of one model run on different threads: each writes its own weight-gradient rows
+  const int64_t blocks = row_blocks(p.K, p.N);
+  std::vector<Tensor> dw, db;
+  for (int64_t l = 0; l < p.L; ++l) {
+    dw.push_back(at::empty({blocks, p.K, p.out_width[l], p.in_total[l]}, opts));
+    db.push_back(at::empty({blocks, p.K, p.out_width[l]}, opts));
+  }
+  const std::vector<int64_t> pcol = piece_columns(p);
+  const auto operands = layer_operands(p, sources);
+  Tensor ddirs = need_dirs ? at::zeros({blocks, p.K, stage.nd, stage.D}, opts) : at::empty({0}, opts);
+  AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_backward", [&] {
+    using T = scalar_t;
+    for_each_task(p.K, p.N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+      const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
+      T* gdT = need_dirs ? scratch<T>(kDirsGradT, stage.D * stage.nd) : nullptr;
+      for_each_chunk(n, [&](int64_t c0, int64_t m) {
+        const int64_t row0 = n0 + c0;
+        const bool acc = c0 > 0;  // later chunks add to the first chunk's weight gradients
+        T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
+        T* gE = need_dirs ? scratch<T>(kPieceGrads, m * pcol.back()) : nullptr;
+        const T* x = inputs[0].data_ptr<T>() + (k * p.N + row0) * p.in_width[0];
+        if (stage.on)
+          stage_forward<T>(p, x, dirsT, m, E, pcol, scratch<T>(kSin, m * stage.nd),
+                           scratch<T>(kCos, m * stage.nd));
+        if (gE) std::fill(gE, gE + m * pcol.back(), T(0));
+        std::vector<int64_t> goff(p.L);
+        int64_t total = 0;
+        for (int64_t l = 0; l < p.L; ++l) goff[l] = total, total += m * p.out_width[l];
+        T* g = scratch<T>(kGrads, total);
+        for (int64_t l = 0; l < p.L; ++l) {
+          const int64_t count = m * p.out_width[l];
+          if (grad_outs[l].has_value())
+            std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (k * p.N + row0) * p.out_width[l],
+                        sizeof(T) * count);
+          else
+            std::fill(g + goff[l], g + goff[l] + count, T(0));
+        }
+        auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
+          if (s >= p.P)
+            return ld = p.out_width[s - p.P],
+                   outs[s - p.P].data_ptr<T>() + (k * p.N + row0) * p.out_width[s - p.P];
+          if (stage.on) return ld = pcol.back(), E + pcol[s];
+          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (k * p.N + row0) * p.in_width[s];
+        };
+        auto grad_of = [&](int64_t s, int64_t& ld) -> T* {  // where a source's gradient goes
+          if (s >= p.P) return ld = p.out_width[s - p.P], g + goff[s - p.P];
+          if (stage.on) return ld = pcol.back(), gE ? gE + pcol[s] : nullptr;
+          return ld = p.in_width[s],
+                 input_grad[s] ? result[s].data_ptr<T>() + (k * p.N + row0) * p.in_width[s]
+                               : nullptr;
+        };
+        for (int64_t l = p.L - 1; l >= 0; --l) {
+          const int64_t o = p.out_width[l], in = p.in_total[l];
+          T* gl = g + goff[l];
+          if (acts[l] != 0)
+            activation_backward(gl, outs[l].data_ptr<T>() + (k * p.N + row0) * o, m * o, acts[l]);
+          T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
+          if (!acc) std::fill(dbl, dbl + o, T(0));
+          add_rows(dbl, gl, m, o);
+          T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
+          const T* w = weights[l].data_ptr<T>() + k * o * in;
+          int64_t col = 0;
+          for (const Operand& op : operands[l]) {
+            const int64_t d = op.width;
+            int64_t ld = 0, ldg = 0;
+            const T* a = operand_of(op.first, ld);  // (sets ld: not inside the call's arguments)
+            // dW[:, col:col+d] (+)= g^T x   ([o, m] x [m, d])
+            gemm(o, d, m, gl, int64_t(1), o, a, ld, dwl + col, in, acc);
+            // d source += g W[:, col:col+d]   ([m, o] x [o, d])
+            T* gx = grad_of(op.first, ldg);
+            if (gx != nullptr) gemm(m, d, o, gl, o, int64_t(1), w + col, in, gx, ldg, true);
+            col += d;
+          }
+        }
+        if (need_dirs) {
+          T* gp0 = scratch<T>(kPhaseGrad, m * stage.nd);
+          stage_backward<T>(p, x, dirsT, m, gE, pcol, scratch<T>(kSin, m * stage.nd),
+                            scratch<T>(kCos, m * stage.nd), gp0);
+          // d(f0 D^T) (+)= x^T dL/dP0   ([D, m] x [m, nd])
+          gemm(stage.D, stage.nd, m, x, int64_t(1), stage.D, gp0, stage.nd, gdT, stage.nd, acc);
+        }
+      });
+      if (need_dirs)  // dD_k = f0 (d(f0 D^T))^T
+        transpose(gdT, stage.D, stage.nd, stage.nd,
+                  ddirs.data_ptr<T>() + (block * p.K + k) * stage.nd * stage.D,
+                  static_cast<T>(stage.f0));
+    });
+  });
+  for (int64_t l = 0; l < p.L; ++l) result.push_back(blocks == 1 ? dw[l][0] : dw[l].sum(0));
+  for (int64_t l = 0; l < p.L; ++l)
+    result.push_back(biases[l].has_value() ? (blocks == 1 ? db[l][0] : db[l].sum(0)) : at::empty({0}, opts));
+  result.push_back(need_dirs ? (blocks == 1 ? ddirs[0] : ddirs.sum(0)) : at::empty({0}, opts));
+  return result;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("chain_forward", &chain_forward, "the engine's forward: the layer outputs of a program");
+  m.def("chain_backward", &chain_backward,
+        "the engine's backward: input, weight, bias and stage-direction gradients");
+  m.def("gemm", &gemm_op, "the kernel's matrix product (tests, benchmarks)", py::arg("C"),
+        py::arg("A"), py::arg("B"), py::arg("accumulate") = false, py::arg("bias") = py::none(),
+        py::arg("relu") = false);
+  m.def(
+      "set_chunk_rows",
+      [](int64_t rows) {
+        const int64_t previous = g_chunk_rows;
+        g_chunk_rows = std::max<int64_t>(1, rows);
+        return previous;
+      },
+      "at most this many rows of a task at a time (default 1024); returns the previous value");
+  m.def("own_gemm_available", &own_gemm_available,
+        "whether this build has the AVX-512 float32 micro-kernel");
+  m.def("set_own_gemm", &set_own_gemm,
+        "float32 products: the micro-kernel (true, the default) or at::mm (false)");
+  m.def("own_gemm_used", &own_gemm_used, "whether float32 products run in the micro-kernel");
+}
