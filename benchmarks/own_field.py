@@ -13,8 +13,8 @@ AdamW, three ways, interleaved in one run:
 
 Every timed step is forward + MSE + backward + AdamW step. The table also gives each
 implementation's rate on the step's matrix products (GFLOP/s) and the *ceiling*: a 2048² ``mm``'s
-rate in the same run over torch.func's — no implementation can beat torch.func by more than that
-without doing fewer operations. Run: ``python benchmarks/own_field.py``
+rate in the same run over torch.func's (and over the loop's) — no implementation can beat
+torch.func (or the loop) by more than that without doing fewer operations. Run: ``python benchmarks/own_field.py``
 (``--quick`` for a smoke run); prints a table and writes ``benchmarks/results/own_field.json``.
 """
 
@@ -201,12 +201,14 @@ def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[
             row["mm peak GFLOP/s"] = peak
             # the most any implementation could gain on torch.func: run the products at mm's peak
             row["ceiling vs torch.func"] = peak / row["torch.func GFLOP/s"]
+            row[f"ceiling vs {other}"] = peak * med[other] / flops * 1e6
             rows.append(row)
             print(
                 f"| {name} | {K} | {med['bank']:.2f} | {med['torch.func']:.2f} | "
                 f"{med[other]:.2f} ({other}) | {row['vs torch.func']:.2f}x | "
                 f"{row[f'vs {other}']:.2f}x | {row['bank GFLOP/s']:.0f} | "
-                f"{row['torch.func GFLOP/s']:.0f} | {row['ceiling vs torch.func']:.2f}x |",
+                f"{row['torch.func GFLOP/s']:.0f} | {row['ceiling vs torch.func']:.2f}x | "
+                f"{row[f'ceiling vs {other}']:.2f}x |",
                 flush=True,
             )
     return rows
@@ -226,9 +228,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
     print(
         "| field | K | bank ms | torch.func ms | loop / plain ms | bank vs torch.func "
-        "| vs loop / plain | bank GFLOP/s | torch.func GFLOP/s | ceiling vs torch.func |"
+        "| vs loop / plain | bank GFLOP/s | torch.func GFLOP/s | ceiling vs torch.func "
+        "| ceiling vs loop / plain |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = bench(args.fields, args.ks, args.rounds, args.budget)
     result = {
         "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},

@@ -1,11 +1,15 @@
 """BatchedAdamW / BatchedAdam equal one torch.optim optimiser per slot, bit for bit."""
 
+from unittest import mock
+
 import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from batchfield.optim import BatchedAdam, BatchedAdamW
+from batchfield import optim
+from batchfield.fused import fused_kernel
+from batchfield.optim import BatchedAdam, BatchedAdamW, fused_adam
 
 lrs = st.floats(1e-4, 1e-1)
 wds = st.one_of(st.just(0.0), st.floats(1e-4, 0.5))
@@ -33,10 +37,24 @@ def optim_case(draw):
     }
 
 
+@pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("decoupled", [True, False])
 @given(case=optim_case())
-def test_batched_adam_equals_torch_optimizers(case, dtype, decoupled):
+def test_batched_adam_equals_torch_optimizers(case, dtype, decoupled, fused):
+    """Bit for bit against one torch optimiser per slot, with the engine's one-pass update (where
+    it is available and passed its check) and with the torch sequence."""
+    if fused:
+        check_against_torch(case, dtype, decoupled)
+    else:
+        with (
+            mock.patch.object(optim, "fused_adam", lambda *a: None),
+            mock.patch.object(BatchedAdamW, "_fused_kernel_for", staticmethod(lambda g: None)),
+        ):
+            check_against_torch(case, dtype, decoupled)
+
+
+def check_against_torch(case, dtype, decoupled):
     K, shapes = case["K"], case["shapes"]
     g = torch.Generator().manual_seed(case["seed"])
     stacked = {
@@ -151,3 +169,41 @@ def test_bad_arguments():
         opt.set_hparams([0], lr=-1.0)
     with pytest.raises(ValueError, match="shape"):
         opt.load_state_dict(BatchedAdamW({"w": torch.zeros(4, 2, requires_grad=True)}).state_dict())
+
+
+@pytest.mark.skipif(fused_kernel() is None, reason="the engine is not built")
+def test_the_one_pass_update_is_taken_where_torch_vectorises_with_fma():
+    """On CPU builds whose kernels use fused multiply-adds (AVX2, AVX-512) the engine's one-pass
+    Adam(W) passes its bit-identity check, for AdamW and Adam, float32 and float64 — so the
+    property test above really runs it."""
+    if torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
+        pytest.skip("torch's CPU kernels here are not the FMA ones the engine mirrors")
+    for dtype in (torch.float32, torch.float64):
+        for decoupled in (True, False):
+            assert fused_adam(dtype, (0.9, 0.999), 1e-8, decoupled) is not None
+
+
+@pytest.mark.skipif(fused_kernel() is None, reason="the engine is not built")
+def test_a_failed_identity_check_falls_back_to_the_torch_sequence(monkeypatch):
+    monkeypatch.setitem(optim._fused_checked, (torch.float32, (0.9, 0.999), 1e-8, True), False)
+    w = torch.zeros(3, 4, requires_grad=True)
+    opt = BatchedAdamW({"w": w}, lr=0.1)
+    assert opt._fused(["w"], torch.float32, w.device) is None  # no grad yet: not applicable
+    w.grad = torch.ones(3, 4)
+    assert opt._fused(["w"], torch.float32, w.device) is None  # the check said no
+    opt.step([0, 2])
+    assert torch.equal(w.detach()[1], torch.zeros(4)) and (w.detach()[0] < 0).all()
+
+
+def test_nonfinite_finds_exactly_the_faulty_slots():
+    w = torch.zeros(5, 3, 7, requires_grad=True)
+    b = torch.zeros(5, 2, requires_grad=True)
+    opt = BatchedAdamW({"w": w, "b": b})
+    w.grad = torch.full((5, 3, 7), 3e38)  # huge but finite: sums would overflow, still no fault
+    b.grad = torch.zeros(5, 2)
+    w.grad[1, 2, 6] = float("nan")
+    b.grad[3, 0] = float("-inf")
+    assert opt.nonfinite(range(5)) == [1, 3]
+    assert opt.nonfinite([0, 2, 4]) == []
+    with mock.patch.object(BatchedAdamW, "_fused_kernel_for", staticmethod(lambda g: None)):
+        assert opt.nonfinite(range(5)) == [1, 3]

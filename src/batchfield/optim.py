@@ -8,23 +8,123 @@ drift, no moment decay). The update mirrors the arithmetic of PyTorch's single-t
 operation for operation, so a slot's trajectory matches ``torch.optim.AdamW`` to the last bit on the
 same device and dtype (the property tests check this in float64 and float32).
 
-The work per step is a handful of fused tensor operations per *parameter tensor*, never a loop over
+The work per step is a handful of fused tensor operations per *parameter tensor* (on the CPU, two
+fused passes in the engine with torch's own ``sqrt`` between them), never a loop over
 models: the participating slots are a slice (no copies) when they are contiguous and a gather /
 scatter otherwise.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from .slots import SlotIds, as_slot_list, contiguous_window, per_slot_values
 
-__all__ = ["BatchedAdam", "BatchedAdamW"]
+__all__ = ["BatchedAdam", "BatchedAdamW", "fused_adam"]
 
 _STATE_VERSION = 1
+
+log = logging.getLogger(__name__)
+
+
+def _torch_update(
+    params: list[Tensor],
+    grads: list[Tensor],
+    m: list[Tensor],
+    v: list[Tensor],
+    scalars: list[tuple[Tensor, ...]],
+    beta1: float,
+    beta2: float,
+    eps: float,
+    decoupled: bool,
+) -> None:
+    """The Adam(W) arithmetic of torch.optim's single-tensor step, in place, with per-slot factors
+    ``(1 - lr·wd, -lr / (1 - beta1^t), sqrt(1 - beta2^t), wd)`` broadcast over each tensor."""
+    if decoupled:
+        torch._foreach_mul_(params, [f[0] for f in scalars])
+    else:
+        grads = [torch.addcmul(g, p, f[3]) for g, p, f in zip(grads, params, scalars)]
+    torch._foreach_lerp_(m, grads, 1 - beta1)
+    torch._foreach_mul_(v, beta2)
+    torch._foreach_addcmul_(v, grads, grads, 1 - beta2)
+    denom = torch._foreach_sqrt(v)
+    torch._foreach_div_(denom, [f[2] for f in scalars])
+    torch._foreach_add_(denom, eps)
+    update = torch._foreach_mul(m, [f[1] for f in scalars])
+    torch._foreach_div_(update, denom)
+    torch._foreach_add_(params, update)
+
+
+_fused_checked: dict[tuple, bool] = {}
+
+
+def fused_adam(
+    dtype: torch.dtype, betas: tuple[float, float], eps: float, decoupled: bool
+) -> Any | None:
+    """The engine kernel, if its fused Adam(W) passes are bit-identical to the operation-by-operation
+    torch sequence for these settings on this machine; ``None`` otherwise (no kernel, ``BATCHFIELD_FUSED=0``, or a
+    difference — then the torch sequence runs, and the reason is logged once).
+
+    The check runs once per process and setting: random parameters, gradients (with zeros, tiny
+    and huge values), moments and per-slot factors in tensors whose sizes leave every possible
+    vector tail, updated both ways and compared bit for bit.
+    """
+    from .fused import fused_kernel
+
+    kernel = fused_kernel()
+    if kernel is None or not hasattr(kernel, "adam_step"):
+        return None
+    key = (dtype, betas, eps, decoupled)
+    if key not in _fused_checked:
+        g = torch.Generator().manual_seed(0)
+        # sizes that leave every vector tail, rows shorter and longer than the kernel's blocks,
+        # and slot selections that are one span or not
+        shapes = [(5, 37), (3, 16, 33), (4, 1), (2, 64, 64), (6, 129), (3, 7001)]
+        ok = True
+        for shape in shapes:
+            cap = shape[0]
+            for ids in (list(range(cap)), [i for i in range(cap) if i != 1] or [0]):
+                n = len(ids)
+                p = torch.randn(shape, generator=g, dtype=dtype)
+                grad = torch.randn(shape, generator=g, dtype=dtype) * torch.logspace(
+                    -8, 8, shape[-1], dtype=dtype
+                )
+                grad[0, ..., :3] = 0
+                m = torch.randn(shape, generator=g, dtype=dtype) * 1e-2
+                v = torch.rand(shape, generator=g, dtype=dtype) * 1e-3
+                lr = torch.rand(n, generator=g, dtype=torch.float64) * 1e-2
+                wd = torch.rand(n, generator=g, dtype=torch.float64) * 0.1
+                t = torch.randint(1, 50, (n,), generator=g).double()
+                factors = torch.stack(
+                    [1 - lr * wd, -(lr / (1 - betas[0] ** t)), (1 - betas[1] ** t) ** 0.5, wd]
+                ).to(dtype)
+                index = torch.tensor(ids)
+                ref = [x.clone() for x in (p, m, v)]
+                rows = [x[index] for x in ref]
+                scalars = [tuple(f.view((n,) + (1,) * (len(shape) - 1)) for f in factors)]
+                _torch_update(
+                    [rows[0]], [grad[index]], [rows[1]], [rows[2]], scalars, *betas, eps, decoupled
+                )
+                for x, r in zip(ref, rows):
+                    x[index] = r
+                kernel.adam_step(
+                    [p], [grad], [m], [v], ids, factors.contiguous(), *betas, eps, decoupled
+                )
+                ok = ok and all(torch.equal(a, b) for a, b in zip(ref, (p, m, v)))
+        _fused_checked[key] = ok
+        if not ok:
+            log.info(
+                "BatchedAdamW: the engine's one-pass Adam(W) is not bit-identical to torch's on "
+                "this machine (%s, betas %s): the torch sequence runs",
+                dtype,
+                betas,
+            )
+    return kernel if _fused_checked[key] else None
 
 
 class BatchedAdamW:
@@ -210,7 +310,8 @@ class BatchedAdamW:
     def nonfinite(self, ids: SlotIds) -> list[int]:
         """The slots among ``ids`` whose gradient holds a NaN or an infinity (in any parameter).
 
-        One sum per slot and parameter tensor on the device and a single read of the
+        On the CPU with the engine built: one read-only pass over each slot's gradients in C++.
+        Otherwise one sum per slot and parameter tensor on the device and a single read of the
         ``[len(ids)]`` flags on the host; only slots whose sum is not finite (a NaN or inf, or
         rarely an overflow of large finite values) are then checked element by element.
         """
@@ -218,6 +319,10 @@ class BatchedAdamW:
         grads = [p.grad for p in self.params.values() if p.grad is not None]
         if not ids or not grads:
             return []
+        kernel = self._fused_kernel_for(grads)
+        if kernel is not None:  # one read-only pass per slot in the engine: exact, no reduction
+            flags = kernel.finite_slots(grads, ids)
+            return [i for i, good in zip(ids, flags) if not good]
         window = contiguous_window(ids)
         index = None if window is not None else torch.tensor(ids, device=grads[0].device)
         rows = [g[window] if window is not None else g.index_select(0, index) for g in grads]
@@ -280,9 +385,43 @@ class BatchedAdamW:
         wd = self.weight_decay[host_index]
         for members in groups.values():
             self._update(
-                [names[j] for j in members], steps[members[0]], lr, wd, window, dev_index, device
+                [names[j] for j in members],
+                steps[members[0]],
+                lr,
+                wd,
+                window,
+                dev_index,
+                device,
+                ids,
             )
         return ids
+
+    @staticmethod
+    def _fused_kernel_for(grads: list[Tensor]) -> Any:
+        """The engine, for a finite check of these gradients (contiguous CPU float32 / float64)."""
+        g0 = grads[0]
+        if g0.device.type != "cpu" or g0.dtype not in (torch.float32, torch.float64):
+            return None
+        if any(not g.is_contiguous() or g.dtype != g0.dtype for g in grads):
+            return None
+        from .fused import fused_kernel
+
+        kernel = fused_kernel()
+        return kernel if kernel is not None and hasattr(kernel, "finite_slots") else None
+
+    def _fused(self, names: list[str], dtype: torch.dtype, device: torch.device) -> Any:
+        """The engine's one-pass Adam(W) when it applies here and is bit-identical to the torch
+        sequence on this machine for these settings (checked once per process), else ``None``."""
+        if device.type != "cpu" or dtype not in (torch.float32, torch.float64):
+            return None
+        tensors = [self.params[k] for k in names]
+        if any(
+            not (p.data.is_contiguous() and p.grad is not None and p.grad.is_contiguous())
+            or p.grad.dtype != dtype
+            for p in tensors
+        ):
+            return None
+        return fused_adam(dtype, self.betas, self.eps, self.decoupled_weight_decay)
 
     def _update(
         self,
@@ -293,6 +432,7 @@ class BatchedAdamW:
         window: slice | None,
         dev_index: Tensor | None,
         device: torch.device,
+        ids: list[int],
     ) -> None:
         """The Adam(W) arithmetic of torch.optim's single-tensor step, on a group of parameters
         whose selected slots share step counts, with ``torch._foreach_*`` over the group."""
@@ -303,6 +443,21 @@ class BatchedAdamW:
         factors = torch.stack([1 - lr * wd, -(lr / bc[:, 0]), bc[:, 1], wd]).to(
             device=device, dtype=dtype
         )
+        kernel = self._fused(names, dtype, device)
+        if kernel is not None:  # one pass per slot and parameter, in place (bit-identical)
+            kernel.adam_step(
+                [self.params[k].data for k in names],
+                [self.params[k].grad for k in names],
+                [self.exp_avg[k] for k in names],
+                [self.exp_avg_sq[k] for k in names],
+                ids,
+                factors.contiguous(),
+                beta1,
+                beta2,
+                self.eps,
+                self.decoupled_weight_decay,
+            )
+            return
         views: dict[int, tuple[Tensor, ...]] = {}
 
         def per_slot(p: Tensor) -> tuple[Tensor, ...]:
@@ -322,20 +477,9 @@ class BatchedAdamW:
             m = [self.exp_avg[k].index_select(0, dev_index) for k in names]
             v = [self.exp_avg_sq[k].index_select(0, dev_index) for k in names]
         scalars = [per_slot(p) for p in params]
-
-        if self.decoupled_weight_decay:
-            torch._foreach_mul_(params, [f[0] for f in scalars])
-        else:
-            grads = [torch.addcmul(g, p, f[3]) for g, p, f in zip(grads, params, scalars)]
-        torch._foreach_lerp_(m, grads, 1 - beta1)
-        torch._foreach_mul_(v, beta2)
-        torch._foreach_addcmul_(v, grads, grads, 1 - beta2)
-        denom = torch._foreach_sqrt(v)
-        torch._foreach_div_(denom, [f[2] for f in scalars])
-        torch._foreach_add_(denom, self.eps)
-        update = torch._foreach_mul(m, [f[1] for f in scalars])
-        torch._foreach_div_(update, denom)
-        torch._foreach_add_(params, update)
+        _torch_update(
+            params, grads, m, v, scalars, beta1, beta2, self.eps, self.decoupled_weight_decay
+        )
 
         if window is None:
             for k, p, mk, vk in zip(names, params, m, v):
