@@ -739,6 +739,13 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
   }
   const std::vector<int64_t> pcol = piece_columns(p);
   const auto operands = layer_operands(p, sources);
+  // a stored sigmoid layer that no later layer reads (a colour output) gets its sigmoid in one
+  // vectorised pass over the whole output at the end
+  std::vector<bool> deferred(p.L, false);
+  for (int64_t l = 0; l < p.L; ++l) deferred[l] = acts[l] == 2 && full[l];
+  for (int64_t l = 0; l < p.L; ++l)
+    for (int64_t s : sources[l])
+      if (s >= p.P) deferred[s - p.P] = false;
   std::vector<Tensor> outs;
   for (int64_t l = 0; l < p.L; ++l)
     outs.push_back(full[l] ? pooled_empty({p.K, p.N, p.out_width[l]}, inputs[0].options())
@@ -797,11 +804,16 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
             }
             col += d;
           }
-          if (acts[l] == 2) apply_sigmoid(y, m * o);
+          if (acts[l] == 2 && !deferred[l]) apply_sigmoid(y, m * o);
         }
       });
     });
   });
+  for (int64_t l = 0; l < p.L; ++l)
+    if (deferred[l]) {
+      at::AutoDispatchBelowADInplaceOrView guard;
+      outs[l].sigmoid_();
+    }
   return outs;
 }
 
@@ -874,13 +886,14 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         int64_t total = 0;
         for (int64_t l = 0; l < p.L; ++l) goff[l] = total, total += m * p.out_width[l];
         T* g = scratch<T>(kGrads, total);
+        // a layer's gradient holds something once its grad_out is copied in or a later layer has
+        // written into it; the first write of a later layer then needs no zeroed buffer
+        std::vector<char> written(p.L, 0);
         for (int64_t l = 0; l < p.L; ++l) {
-          const int64_t count = m * p.out_width[l];
-          if (grad_outs[l].has_value())
-            std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (k * p.N + row0) * p.out_width[l],
-                        sizeof(T) * count);
-          else
-            std::fill(g + goff[l], g + goff[l] + count, T(0));
+          if (!grad_outs[l].has_value()) continue;
+          std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (k * p.N + row0) * p.out_width[l],
+                      sizeof(T) * m * p.out_width[l]);
+          written[l] = 1;
         }
         auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
           if (s >= p.P)
@@ -899,6 +912,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         for (int64_t l = p.L - 1; l >= 0; --l) {
           const int64_t o = p.out_width[l], in = p.in_total[l];
           T* gl = g + goff[l];
+          if (!written[l]) std::fill(gl, gl + m * o, T(0));  // no gradient reaches this layer
           if (acts[l] != 0)
             activation_backward(gl, outs[l].data_ptr<T>() + (k * p.N + row0) * o, m * o, acts[l]);
           T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
@@ -915,7 +929,10 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
             gemm(o, d, m, gl, int64_t(1), o, a, ld, dwl + col, in, acc);
             // d source += g W[:, col:col+d]   ([m, o] x [o, d])
             T* gx = grad_of(op.first, ldg);
-            if (gx != nullptr) gemm(m, d, o, gl, o, int64_t(1), w + col, in, gx, ldg, true);
+            const bool layer_source = op.first >= p.P;
+            const bool add = !layer_source || written[op.first - p.P];
+            if (gx != nullptr) gemm(m, d, o, gl, o, int64_t(1), w + col, in, gx, ldg, add);
+            if (layer_source) written[op.first - p.P] = 1;
             col += d;
           }
         }
