@@ -10,6 +10,10 @@ number of steps per shape and points per step, four ways in one run:
   HyperDiffusion's overfitting code does;
 * **torch.func** — all shapes at once with ``stack_module_state`` + ``vmap``.
 
+The engine computes with denormals flushed to zero (training drives many gradients toward zero,
+and products on denormal operands are slow); torch can do the same (``torch.set_flush_denormal``),
+so torch.func and the loop also run once that way.
+
 Quality is the volumetric IoU on held-out points (half uniform, half near the surface), so the
 rates compare like with like. Run: ``python benchmarks/shape_fields.py`` (``--quick`` for a smoke
 run); prints a table and writes ``benchmarks/results/shape_fields.json``.
@@ -170,10 +174,26 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}; "
           f"{args.shapes} shapes x {args.steps} steps x {cfg.batch} points")  # fmt: skip
     rows = []
+
+    def flushed(fn):  # torch's own flush-to-zero, which the engine uses inside itself
+        def run():
+            torch.set_flush_denormal(True)
+            try:
+                return fn()
+            finally:
+                torch.set_flush_denormal(False)
+
+        return run
+
     for name, fn in (
         ("bank (1 process)", lambda: run_bank(shapes, cfg, 1)),
         ("bank (2 processes, torchrun)", lambda: run_bank(shapes, cfg, 2)),
         ("torch.func + vmap", lambda: run_func(shapes, cfg)),
+        ("torch.func + vmap, denormals flushed", flushed(lambda: run_func(shapes, cfg))),
+        (
+            "loop, one shape at a time, denormals flushed",
+            flushed(lambda: run_loop(shapes, cfg)),
+        ),
         ("loop, one shape at a time (HyperDiffusion)", lambda: run_loop(shapes, cfg)),
     ):
         seconds, iou = fn()

@@ -215,11 +215,18 @@ def test_output_buffers_are_reused_only_when_nothing_refers_to_them():
         del y1
         y3 = bank(x1)
         assert torch.equal(view, copy[1:])  # a view keeps its buffer
-        ptr = y3.data_ptr()
         del y3, view
         y4 = bank(x1)
-        assert y4.data_ptr() in (first, ptr) and torch.equal(y4, copy)  # free: reused
-        assert y4.data_ptr() != y2.data_ptr()
+        assert y4.data_ptr() != y2.data_ptr() and torch.equal(y4, copy)
+        del y4
+        # steady state: a freed buffer is taken again (the pool is per process, so which one
+        # depends on earlier calls; from the second call on it is always the same)
+        ptrs = []
+        for _ in range(4):
+            y = bank(x1)
+            ptrs.append(y.data_ptr())
+            del y
+        assert len(set(ptrs[1:])) == 1 and first != y2.data_ptr()
     y = bank(x1)  # with a graph: the saved outputs are not reused before the backward
     (y * bank(x2)).sum().backward()
     assert torch.isfinite(bank.leaves["head.weight"].grad).all()
@@ -347,3 +354,20 @@ def test_vmap_field_runs_as_one_engine_program():
     assert not hasattr(kernel, "forward")  # the former field-specific kernel is gone
     logit, _ = bank(x)
     assert type(logit.grad_fn).__name__ == "_ProgramBackward"
+
+
+@needs_kernel
+def test_engine_flushes_denormals_only_inside_itself():
+    """The engine computes with denormals flushed to zero (so tiny gradients cannot slow it
+    down); the caller's floating-point mode is left as it was."""
+    tiny = torch.tensor([1e-40], dtype=torch.float32)
+    assert (tiny * 1.0).item() != 0.0  # IEEE here: a denormal survives a product
+    bank = bf.ModelBank(lambda: bf.StackedMLP(3, 16, 2, 1), capacity=3, seed=0)
+    bank.add(3)
+    x = torch.rand(3, 50, 3)
+    out = bank(x)
+    out.sum().backward()
+    assert type(out.grad_fn).__name__ == "_ProgramBackward"
+    assert (tiny * 1.0).item() != 0.0  # still IEEE after the engine's forward and backward
+    for k in range(3):  # and the results are the per-model ones
+        torch.testing.assert_close(out[k], bank.export(k)(x[k]), rtol=2e-4, atol=2e-5)

@@ -43,6 +43,10 @@
 #include <type_traits>
 #include <vector>
 
+#if defined(__x86_64__) || defined(_M_X64) || defined(__SSE__)
+#include <xmmintrin.h>
+#endif
+
 #if defined(__AVX512F__)
 #include <immintrin.h>
 #define BATCHFIELD_AVX512 1
@@ -308,6 +312,19 @@ int64_t row_blocks(int64_t K, int64_t N) {
   return std::max<int64_t>(1, std::min<int64_t>(want, N / 256));
 }
 
+// Denormals flushed to zero (FTZ) and read as zero (DAZ) on this thread while in scope, the
+// previous mode restored after. Training drives many gradients toward zero; once products meet
+// denormal operands (|x| < 1.2e-38 in float32) every instruction on them takes a slow microcode
+// path — a shape-field fit spent 26 s instead of 16 s in the same steps. Only the engine's layers
+// run this way; the optimiser's passes keep torch's IEEE arithmetic (bit-identical updates).
+struct FlushDenormals {
+#if defined(__x86_64__) || defined(_M_X64) || defined(__SSE__)
+  unsigned int saved = _mm_getcsr();
+  FlushDenormals() { _mm_setcsr(saved | 0x8040u); }  // FTZ (bit 15) | DAZ (bit 6)
+  ~FlushDenormals() { _mm_setcsr(saved); }
+#endif
+};
+
 // Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its points on the
 // intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
 // fewer of them instead of holding up the others.
@@ -323,6 +340,7 @@ void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body) {
   const int64_t tasks = std::min<int64_t>(count, at::get_num_threads());
   if (tasks <= 1) {
     at::AutoDispatchBelowADInplaceOrView guard;
+    FlushDenormals ftz;
     for (int64_t t = 0; t < count; ++t) run(t);
     return;
   }
@@ -330,6 +348,7 @@ void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body) {
   at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
     // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
     at::AutoDispatchBelowADInplaceOrView guard;
+    FlushDenormals ftz;
     for (int64_t t = next.fetch_add(1); t < count; t = next.fetch_add(1)) run(t);
   });
 }
