@@ -10,7 +10,9 @@ Run: ``python benchmarks/mapping.py --preset default`` (the whole 200-frame sequ
 for the first N, ``--preset tiny`` for a quick run). ``--variants NAME:key=value,...`` adds vMAP
 runs with other settings to the same process, so that a change's cost is measured against the
 settings before it on the same machine in one run, e.g.
-``--modes vmap --variants before:normalisation=box``. Prints a table and writes
+``--modes vmap --variants before:normalisation=box``. ``--viewer`` adds a vMAP run with the
+example's Rerun viewer recording to a file (its cost per frame, same process). Prints a table and
+writes
 ``benchmarks/results/mapping.json``.
 """
 
@@ -54,14 +56,38 @@ def parse_variant(text: str) -> tuple[str, dict]:
 
 
 def run(
-    mode: str, reader: ReplicaReader, frames: int, iters: int, settings: dict | None = None
+    mode: str,
+    reader: ReplicaReader,
+    frames: int,
+    iters: int,
+    settings: dict | None = None,
+    viewer_file: Path | None = None,
 ) -> dict:
     mapper = Mapper(VMapConfig(mode=mode, iters_per_frame=iters, **(settings or {})))
+    viewer = None
+    if viewer_file is not None:  # the example's viewer, recording to a file (no display)
+        from vmap_slam.runner import palette
+        from vmap_slam.viewer import MapViewer, ViewerArgs
+
+        viewer = MapViewer(ViewerArgs(save=viewer_file), palette(1022))
     t0 = time.perf_counter()
     for frame in PrefetchLoader(reader, range(frames)):
-        mapper.add_frame(frame)
+        row = mapper.add_frame(frame)
+        if viewer is not None:
+            viewer.frame(frame, mapper, row)
+    loop_s = time.perf_counter() - t0
     refine = mapper.refine(mapper.cfg.refine_steps) if mapper.cfg.refine_steps else None
     total = time.perf_counter() - t0
+    extra = {"wall_ms_per_frame": 1000 * loop_s / frames}
+    if viewer is not None:
+        t1 = time.perf_counter()
+        viewer.finish(mapper)
+        extra.update(
+            viewer_log_ms_per_frame=1000 * viewer.log_s / frames,
+            viewer_snapshot_ms_per_frame=1000 * viewer.snapshot_s / frames,
+            viewer_mesh_updates=viewer.meshes_logged,
+            viewer_finish_s=time.perf_counter() - t1,
+        )
     rows = mapper.frame_log
     bank_params = mapper.background_bank.parameters_per_model()
     objects = len(mapper.objects)
@@ -84,6 +110,7 @@ def run(
         "bytes_per_object": mapper.objects_bank.bytes_per_model()["params"]
         if mode == "vmap"
         else None,
+        **extra,
     }
 
 
@@ -101,6 +128,12 @@ def main() -> None:
         "NAME:key=value,key=value (e.g. before:normalisation=box)",
     )
     parser.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also map in vMAP mode with the example's Rerun viewer recording to a file (meshes "
+        "every 10 frames in its background thread): the viewer's cost per frame, in one run",
+    )
+    parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "mapping.json"
     )
     args = parser.parse_args()
@@ -110,14 +143,20 @@ def main() -> None:
     for text in args.variants:
         name, settings = parse_variant(text)
         rows.append({**run("vmap", reader, frames, args.iters, settings), "mode": name})
+    if args.viewer:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            row = run("vmap", reader, frames, args.iters, viewer_file=Path(tmp) / "run.rrd")
+            rows.append({**row, "mode": "vmap + viewer"})
     print(
         f"{args.preset} preset, {frames} frames, {args.iters} steps per frame, torch {torch.__version__}, {torch.get_num_threads()} threads"
     )
     print(
-        "\n| mode | objects | total s | median ms / frame | ms / step | sampling ms / frame"
-        " | refinement s | parameters | per object |"
+        "\n| mode | objects | total s | median ms / frame | wall ms / frame | ms / step"
+        " | sampling ms / frame | refinement s | parameters | per object |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         per = (
             f"{r['params_per_object']} ({r['bytes_per_object'] / 1000:.1f} KB)"
@@ -126,9 +165,17 @@ def main() -> None:
         )
         print(
             f"| {r['mode']} | {r['objects']} | {r['total_s']:.0f} | {r['median_ms_per_frame']:.0f}"
+            f" | {r['wall_ms_per_frame']:.0f}"
             f" | {r['median_ms_per_step']:.1f} | {r['ms_per_frame_by_phase']['sampling']:.1f}"
             f" | {r['refine_s']:.1f} | {r['params_total'] / 1e6:.3f} M | {per} |"
         )
+    for r in rows:
+        if "viewer_log_ms_per_frame" in r:
+            print(
+                f"\nviewer: {r['viewer_log_ms_per_frame']:.1f} ms logging and "
+                f"{r['viewer_snapshot_ms_per_frame']:.1f} ms snapshots per frame on the loop, "
+                f"{r['viewer_mesh_updates']} mesh updates, {r['viewer_finish_s']:.1f} s at the end"
+            )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -28,6 +29,7 @@ import tyro
 from .config import VMapConfig
 from .data import Realism
 from .data.synthetic import PRESETS
+from .viewer import ViewerArgs
 
 log = logging.getLogger("vmap_slam")
 
@@ -96,6 +98,8 @@ class RunArgs:
     """render the final map at this many evenly spaced poses of the sequence."""
     progress: bool = True
     """show a progress bar (frames/s, objects, loss)."""
+    viewer: ViewerArgs = field(default_factory=ViewerArgs)
+    """watch the map grow in Rerun: `--viewer` (native viewer), `--viewer.web`, `--viewer.save`."""
     log_level: LogLevel = "info"
 
     def __post_init__(self) -> None:
@@ -208,8 +212,20 @@ class CompareArgs:
         _at_least(self.object_samples, 1, "--object-samples")
 
 
+@dataclass
+class ViewArgs:
+    """Replay a finished run folder (meshes, boxes, trajectory, renders) in Rerun."""
+
+    run: tyro.conf.Positional[Path]
+    viewer: ViewerArgs = field(default_factory=ViewerArgs)
+    """where to show it (default: the native viewer; `--viewer.web` for a browser,
+    `--viewer.save FILE.rrd` for a recording)."""
+    log_level: LogLevel = "info"
+
+
 Command = (
     Annotated[RunArgs, tyro.conf.subcommand("run")]
+    | Annotated[ViewArgs, tyro.conf.subcommand("view")]
     | Annotated[MeshArgs, tyro.conf.subcommand("mesh")]
     | Annotated[RenderArgs, tyro.conf.subcommand("render")]
     | Annotated[EvalArgs, tyro.conf.subcommand("eval")]
@@ -230,7 +246,7 @@ def _setup_logging(level: str) -> None:
     logging.captureWarnings(True)  # the readers' and the bank's warnings become log lines
 
 
-def dispatch(args: RunArgs | MeshArgs | RenderArgs | EvalArgs | CompareArgs):
+def dispatch(args: RunArgs | ViewArgs | MeshArgs | RenderArgs | EvalArgs | CompareArgs):
     """Run the command that ``args`` describe; returns its result."""
     if isinstance(args, RunArgs):
         from .runner import run
@@ -240,6 +256,10 @@ def dispatch(args: RunArgs | MeshArgs | RenderArgs | EvalArgs | CompareArgs):
         from .comparison import compare
 
         return compare(args)
+    if isinstance(args, ViewArgs):
+        from .viewer import view_run
+
+        return view_run(args.run, args.viewer)
     from . import commands
 
     if isinstance(args, MeshArgs):
@@ -249,12 +269,19 @@ def dispatch(args: RunArgs | MeshArgs | RenderArgs | EvalArgs | CompareArgs):
     return commands.evaluate_command(args)
 
 
+def expand_aliases(argv: list[str]) -> list[str]:
+    """``--viewer`` alone is short for ``--viewer.live`` (the group's flags are
+    ``--viewer.<name>``)."""
+    return ["--viewer.live" if a == "--viewer" else a for a in argv]
+
+
 def main(argv: list[str] | None = None):
     """Entry point of ``vmap-slam`` and ``python -m vmap_slam``; returns the command's result.
 
     Raises:
         SystemExit: code 2 for bad input (:data:`BAD_INPUT`), after one line on the log.
     """
+    argv = expand_aliases(list(sys.argv[1:] if argv is None else argv))
     args = tyro.cli(Command, args=argv, prog="vmap-slam", description=__doc__.splitlines()[0])
     _setup_logging(args.log_level)
     try:
@@ -277,7 +304,9 @@ __all__ = [
     "MeshArgs",
     "RenderArgs",
     "RunArgs",
+    "ViewArgs",
     "dispatch",
     "entry",
+    "expand_aliases",
     "main",
 ]

@@ -55,6 +55,7 @@ from .mapper import FRAME_LOG_COLUMNS, Mapper, Recompose
 
 if TYPE_CHECKING:
     from .cli import DataArgs, RunArgs
+    from .viewer import ViewerArgs
 
 log = logging.getLogger("vmap_slam")
 
@@ -78,6 +79,7 @@ RUN_OUTPUTS = (
     "config.json",
     "timings.csv",
     "association.json",
+    "trajectory.json",
     "summary.json",
 )
 #: the value a setting had in effect before it existed, for checkpoints written without it
@@ -306,6 +308,8 @@ class RunPlan:
     report: AssociationReport | None  #: pixel-level association scoring (synthetic, predicted)
     depth_frames: int | None  #: frames with valid depth mapped so far (None: unknown, old run)
     progress: bool
+    poses: list = dataclasses.field(default_factory=list)  #: (frame index, [4, 4] pose) so far
+    viewer: Any = None  #: a :class:`~vmap_slam.viewer.MapViewer`, when one was asked for
 
     @property
     def out(self) -> Path:
@@ -373,6 +377,10 @@ def plan_run(args: RunArgs) -> RunPlan:
     if synthetic and mapper.cfg.association == "predicted":
         counts = progress_state.get("association")
         report = AssociationReport.from_counts(counts) if counts else AssociationReport()
+    if args.viewer.enabled:  # a missing Rerun is bad input, found before any folder is made
+        from .viewer import rerun_module
+
+        rerun_module()
     folder.prepare()
     return RunPlan(
         folder=folder,
@@ -388,7 +396,19 @@ def plan_run(args: RunArgs) -> RunPlan:
         report=report,
         depth_frames=progress_state.get("depth_frames"),
         progress=args.progress,
+        poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
+        viewer=open_viewer(args.viewer),
     )
+
+
+def open_viewer(args: ViewerArgs) -> Any:
+    """The run's :class:`~vmap_slam.viewer.MapViewer` (``None`` unless asked for); Rerun missing is
+    an :class:`ImportError` that says what to install."""
+    if not args.enabled:
+        return None
+    from .viewer import MapViewer
+
+    return MapViewer(args, palette(1022))
 
 
 # ---------------------------------------------------------------------------------------- map
@@ -406,6 +426,7 @@ def _checkpoint(plan: RunPlan) -> None:
             "progress": {
                 "depth_frames": plan.depth_frames,
                 "association": plan.report.counts() if plan.report is not None else None,
+                "poses": [[i, p.tolist()] for i, p in plan.poses],
             },
         },
         plan.folder.stage / "checkpoint.pt",
@@ -443,6 +464,9 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
         row = mapper.add_frame(frame)
         row["data_s"] = wait
         row["total_s"] += wait
+        plan.poses.append((int(frame.index), np.asarray(frame.pose, np.float64)))
+        if plan.viewer is not None:
+            plan.viewer.frame(frame, mapper, row)
         if plan.depth_frames is not None and bool((frame.depth > mapper.cfg.min_depth).any()):
             plan.depth_frames += 1
         if plan.report is not None:
@@ -634,6 +658,14 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
             indent=1,
         )
     )
+    (stage / "trajectory.json").write_text(
+        json.dumps(
+            {
+                "frames": [i for i, _ in plan.poses],
+                "poses": [p.tolist() for _, p in plan.poses],  # camera-to-world, OpenCV axes
+            }
+        )
+    )
     if mapper.frame_log:
         lines = [",".join(FRAME_LOG_COLUMNS)] + [
             ",".join(f"{r.get(k, 0.0):.6g}" for k in FRAME_LOG_COLUMNS) for r in mapper.frame_log
@@ -727,8 +759,12 @@ def run(args: RunArgs) -> dict:
         outcome = map_sequence(plan)
         summary = write_outputs(plan, outcome)
         plan.folder.commit()
+        if plan.viewer is not None:
+            plan.viewer.finish(plan.mapper)
     except BaseException:
         plan.folder.abandon()
+        if plan.viewer is not None:
+            plan.viewer.close()
         raise
     log_summary(summary, plan.out)
     return summary

@@ -1,0 +1,135 @@
+"""The vMAP example's viewer (Rerun): recordings read back, the web viewer headless, replay of a
+run folder, and the one-line hint when Rerun is missing."""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import sys
+import urllib.request
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from vmap_slam import cli
+from vmap_slam.viewer import INSTALL_HINT, ViewerArgs
+
+
+def entity_rows(path: Path) -> Counter:
+    """Rows logged per (entity path, static) in an .rrd file."""
+    from rerun.chunk import RrdReader
+
+    rows: Counter = Counter()
+    for chunk in RrdReader(path).stream():
+        rows[(chunk.entity_path, chunk.is_static)] += chunk.num_rows
+    return rows
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory):
+    pytest.importorskip("rerun")
+    tmp = tmp_path_factory.mktemp("viewer")
+    rrd = tmp / "run.rrd"
+    cli.main(
+        [
+            "run",
+            "--data.preset", "tiny",
+            "--out", str(tmp / "run"),
+            "--viewer.save", str(rrd),
+            "--viewer.mesh-every", "10",
+            "--no-progress",
+            "--views", "2",
+        ]
+    )  # fmt: skip
+    return tmp / "run", rrd
+
+
+def test_the_recording_of_a_tiny_run_holds_frames_boxes_meshes_and_trajectory(recorded_run):
+    run, rrd = recorded_run
+    rows = entity_rows(rrd)
+    frames = len(json.loads((run / "trajectory.json").read_text())["poses"])
+    assert frames == 20
+    for entity in ("camera", "camera/image", "camera/image/rgb", "camera/image/depth",
+                   "camera/image/instance", "trajectory"):  # fmt: skip
+        assert rows[(f"/world/{entity}", False)] == frames, entity
+    assert rows[("/plots/loss", False)] == frames
+    assert rows[("/plots/ms/total", False)] == frames
+    boxes = json.loads((run / "boxes.json").read_text())
+    assert boxes, "the tiny run made objects"
+    for instance in boxes:  # every object's box, every frame from its first
+        assert rows[(f"/world/objects/{instance}/box", False)] >= 1, instance
+    for ply in (run / "meshes").glob("object_*.ply"):  # every object with a mesh has it logged
+        instance = ply.stem.removeprefix("object_")
+        # the updates every 10 frames (those that had the object) and the final one
+        assert rows[(f"/world/objects/{instance}/mesh", False)] >= 1, instance
+    assert rows[("/world/background/mesh", False)] == 1
+
+
+def test_view_replays_a_run_folder(recorded_run, tmp_path):
+    run, _ = recorded_run
+    out = tmp_path / "view.rrd"
+    counts = cli.main(["view", str(run), "--viewer.save", str(out)])
+    boxes = json.loads((run / "boxes.json").read_text())
+    meshes = [p for p in (run / "meshes").glob("*.ply") if p.stem != "combined"]
+    assert counts == {
+        "boxes": len(boxes),
+        "meshes": len(meshes),
+        "renders": len(list((run / "renders").glob("*.png"))),
+        "poses": 20,
+    }
+    rows = entity_rows(out)
+    for instance in boxes:
+        assert rows[(f"/world/objects/{instance}/box", True)] == 1
+    assert rows[("/world/trajectory", True)] == 1 and rows[("/world/camera", False)] == 20
+
+
+def test_the_live_web_viewer_runs_without_a_display(tmp_path, caplog):
+    pytest.importorskip("rerun")
+    web, grpc = free_port(), free_port()
+    with caplog.at_level(logging.INFO, logger="vmap_slam"):
+        cli.main(
+            [
+                "run",
+                "--data.preset", "tiny",
+                "--data.frames", "3",
+                "--out", str(tmp_path / "run"),
+                "--viewer.web",
+                "--viewer.web-port", str(web),
+                "--viewer.grpc-port", str(grpc),
+                "--no-progress",
+                "--views", "0",
+            ]
+        )  # fmt: skip
+    assert f"http://localhost:{web}/?url=" in caplog.text  # the address to open, printed
+    with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=20) as page:
+        assert page.status == 200 and b"<html" in page.read().lower()
+
+
+def test_without_rerun_the_viewer_says_what_to_install(tmp_path, monkeypatch, caplog):
+    monkeypatch.setitem(sys.modules, "rerun", None)  # `import rerun` fails
+    with caplog.at_level(logging.ERROR), pytest.raises(SystemExit) as exit_:
+        cli.main(["run", "--data.preset", "tiny", "--out", str(tmp_path / "run"), "--viewer"])
+    assert exit_.value.code == 2
+    assert INSTALL_HINT in caplog.text
+    assert not (tmp_path / "run").exists()  # refused before any folder was made
+
+
+def test_viewer_flags_are_checked_and_viewer_alone_means_live():
+    args = cli.expand_aliases(["run", "--viewer", "--viewer.save", "a.rrd"])
+    assert args == ["run", "--viewer.live", "--viewer.save", "a.rrd"]
+    assert ViewerArgs(live=True).enabled and not ViewerArgs().enabled
+    for bad, flag in (
+        ({"mesh_every": -1}, "--viewer.mesh-every"),
+        ({"web_port": 0}, "--viewer.web-port"),
+        ({"save": Path("run.txt")}, "--viewer.save"),
+    ):
+        with pytest.raises(ValueError, match=flag):
+            ViewerArgs(**bad)
