@@ -94,10 +94,42 @@ def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(np.asarray(rotation, np.float64)).as_quat()
 
 
+def blueprint(rr: Any) -> Any:
+    """The viewer's layout: the 3-D map large on the left; the input frame and its instance mask,
+    and the loss and timings, on the right."""
+    rrb = rr.blueprint
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            # the objects, their boxes, the camera and its path; the room's mesh (which hides the
+            # objects from outside) and the depth's point cloud can be switched on in the viewer
+            rrb.Spatial3DView(
+                origin="world",
+                contents=["+ $origin/**", "- /world/background/**", "- /world/camera/image/depth"],
+                name="map",
+            ),
+            rrb.Vertical(
+                rrb.Horizontal(
+                    rrb.Spatial2DView(
+                        origin="world/camera/image", contents="$origin/rgb", name="input"
+                    ),
+                    rrb.Spatial2DView(
+                        origin="world/camera/image", contents="$origin/instance", name="instances"
+                    ),
+                ),
+                rrb.TimeSeriesView(origin="plots/loss", name="loss"),
+                rrb.TimeSeriesView(origin="plots/ms", name="ms per frame"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
 def open_stream(args: ViewerArgs, application: str = "vmap-slam") -> Any:
     """A Rerun recording stream with the sinks ``args`` ask for (file, native viewer, web)."""
     rr = rerun_module()
     rec = rr.RecordingStream(application)
+    layout = blueprint(rr)
     sinks: list[Any] = []
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
@@ -106,9 +138,9 @@ def open_stream(args: ViewerArgs, application: str = "vmap-slam") -> Any:
         rec.spawn(connect=False)  # start the native viewer; the sink below connects to it
         sinks.append(rr.GrpcSink())
     if sinks:
-        rec.set_sinks(*sinks)
+        rec.set_sinks(*sinks, default_blueprint=layout)
     if args.web:
-        url = rec.serve_grpc(grpc_port=args.grpc_port)
+        url = rec.serve_grpc(grpc_port=args.grpc_port, default_blueprint=layout)
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=url)
         log.info(
             "viewer: open http://localhost:%d/?url=%s (over SSH: forward ports %d and %d)",
