@@ -133,3 +133,52 @@ def test_viewer_flags_are_checked_and_viewer_alone_means_live():
     ):
         with pytest.raises(ValueError, match=flag):
             ViewerArgs(**bad)
+
+
+def test_boxes_are_labelled_with_class_and_state_and_removed_objects_cleared(tmp_path):
+    """A frozen object and one with skipped (faulty) steps are marked on their box; an object
+    that leaves the map is cleared from the view."""
+    pytest.importorskip("rerun")
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from vmap_slam.bounds import Box3D
+    from vmap_slam.runner import palette
+    from vmap_slam.viewer import MapViewer
+
+    def obj(instance, slot, class_id):
+        box = Box3D(np.eye(3), np.full(3, float(instance)), np.full(3, 0.1))
+        return SimpleNamespace(
+            instance=instance,
+            slot=slot,
+            class_id=class_id,
+            bounds=SimpleNamespace(box=box),
+            box=box,
+        )
+
+    mapper = SimpleNamespace(
+        objects={1: obj(1, 0, 7), 2: obj(2, 1, 8), 3: obj(3, 2, 9)},
+        objects_bank=SimpleNamespace(is_frozen=lambda slot: slot == 1),
+        skipped_objects=lambda: {3: 2},
+    )
+    viewer = MapViewer(ViewerArgs(save=tmp_path / "boxes.rrd", mesh_every=0), palette(16))
+    viewer.rec.set_time("frame", sequence=0)
+    viewer._log_boxes(mapper)
+    del mapper.objects[2]  # object 2 leaves the map
+    viewer.rec.set_time("frame", sequence=1)
+    viewer._log_boxes(mapper)
+    viewer.close()
+
+    from rerun.chunk import RrdReader
+
+    labels, cleared = set(), set()
+    for chunk in RrdReader(tmp_path / "boxes.rrd").stream():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if "labels" in name.lower():
+                labels.update(x for row in batch.column(name).to_pylist() if row for x in row)
+            if "clear" in name.lower():
+                cleared.add(chunk.entity_path)
+    assert {"1 class 7", "2 class 8 (frozen)", "3 class 9 (skipped 2)"} <= labels
+    assert any(path.startswith("/world/objects/2") for path in cleared)

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -30,7 +32,7 @@ def capture(url: str, out: Path, wait: float, size: tuple[int, int]) -> None:
         ["chromium", "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
          "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", f"--window-size={size[0]},{size[1]}",
          f"--remote-debugging-port={DEVTOOLS}", "about:blank"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
     try:
         for _ in range(100):
@@ -58,7 +60,7 @@ def capture(url: str, out: Path, wait: float, size: tuple[int, int]) -> None:
         shot = call("Page.captureScreenshot", format="png")
         out.write_bytes(base64.b64decode(shot["result"]["data"]))
     finally:
-        browser.kill()
+        os.killpg(browser.pid, signal.SIGKILL)
 
 
 def main() -> None:
@@ -71,7 +73,7 @@ def main() -> None:
     server = subprocess.Popen(
         [str(rerun), "--serve-web", str(args.recording), "--web-viewer-port", str(WEB),
          "--port", str(GRPC)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
     try:
         time.sleep(5)
@@ -85,8 +87,8 @@ def main() -> None:
         )
         png.unlink()
         print(f"wrote {args.out}")
-    finally:
-        server.kill()
+    finally:  # the `rerun` script starts the viewer binary as a child: stop the whole group
+        os.killpg(server.pid, signal.SIGKILL)
 
 
 if __name__ == "__main__":

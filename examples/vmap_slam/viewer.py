@@ -254,7 +254,8 @@ class MapViewer:
             )
             present.add(obj.instance)
         for gone in self.shown - present:  # removed objects disappear from the view
-            rec.log(f"world/objects/{gone}", rr.Clear(recursive=True))
+            for part in ("box", "mesh"):
+                rec.log(f"world/objects/{gone}/{part}", rr.Clear(recursive=False))
         self.shown = present
 
     # ------------------------------------------------------------------ meshes
