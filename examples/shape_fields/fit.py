@@ -42,7 +42,9 @@ class FitConfig:
     hidden: int = 128  #: width of every hidden layer (HyperDiffusion: 3 × 128)
     layers: int = 3  #: hidden layers
     bands: int = 4  #: frequency-encoding bands (HyperDiffusion: multires 4)
-    points: int = 100_000  #: training points per shape (half near the surface; HyperDiffusion: 100k)
+    points: int = (
+        100_000  #: training points per shape (half near the surface; HyperDiffusion: 100k)
+    )
     batch: int = 2048  #: points per shape per step (HyperDiffusion: 2,048)
     lr: float = 5e-3  #: AdamW learning rate (HyperDiffusion: 1e-2 with a plateau schedule)
     max_steps: int = 600  #: a shape is finished after this many steps ...
