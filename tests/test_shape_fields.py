@@ -204,3 +204,12 @@ def test_progress_bar_counts_shapes_and_their_rate(tmp_path, capsys):
     main(["fit", "--shapes", "2", "--out", str(tmp_path), *SMALL[:-1]])  # (with the bar)
     err = capsys.readouterr().err
     assert "2/2" in err and "shape" in err and "shapes_per_s=" in err
+
+
+def test_fresh_uniform_points_are_a_checked_fraction():
+    from shape_fields.fit import FitConfig
+
+    assert FitConfig().fresh_uniform == 0.25
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="--fresh-uniform"):
+            FitConfig(fresh_uniform=bad)

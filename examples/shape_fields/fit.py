@@ -56,6 +56,9 @@ class FitConfig:
     checkpoint_every: int = 100  #: steps between checkpoints (finished shapes are flushed then)
     shard_size: int = 64  #: shapes per safetensors shard
     first_weights: bool = False  #: start every shape from the first shape's fitted weights
+    #: fraction of each batch drawn uniformly in the box afresh every step and labelled exactly
+    #: (shapes with cheap exact occupancy: the procedural set; mesh shapes always use the pool)
+    fresh_uniform: float = 0.25
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -71,6 +74,8 @@ class FitConfig:
                 )
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
+        if not 0.0 <= self.fresh_uniform <= 1.0:
+            raise ValueError(f"--fresh-uniform must lie in [0, 1], got {self.fresh_uniform}")
         if not 0 <= self.plateau_tol < 1:
             raise ValueError(f"--plateau-tol must be in [0, 1), got {self.plateau_tol}")
 
@@ -180,6 +185,14 @@ def fit(shapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
         rows = torch.tensor(slots).unsqueeze(1)
         pick = torch.randint(cfg.points, (len(slots), cfg.batch), generator=gen)
         x, y = pool_x[rows, pick], pool_y[rows, pick].unsqueeze(-1)
+        fresh = int(cfg.batch * cfg.fresh_uniform)
+        if fresh:  # empty space the pool's points miss is seen too: no floaters left there
+            for j, s in enumerate(slots):
+                shape = shapes[live[s].index]
+                if getattr(shape, "cheap_occupancy", False):
+                    u = torch.rand(fresh, 3, generator=gen, dtype=torch.float64) * 2 - 1
+                    x[j, :fresh] = u.float()
+                    y[j, :fresh, 0] = shape.occupancy(u).float()
         logits = bank(x, ids=slots)
         per_shape = F.binary_cross_entropy_with_logits(logits, y, reduction="none").mean(dim=(1, 2))
         per_shape.sum().backward()

@@ -71,6 +71,8 @@ class MeshShape:
     digest: str  #: SHA-256 of the file's bytes
 
     family = "mesh"
+    #: a winding number over every face per point: too slow for fresh points every step
+    cheap_occupancy = False
 
     @property
     def name(self) -> str:

@@ -45,6 +45,9 @@ class Shape:
     family: str
     params: dict = field(default_factory=dict)
 
+    #: exact occupancy costs ~0.1 ms per 1,000 points: fresh points every step are affordable
+    cheap_occupancy = True
+
     @property
     def name(self) -> str:
         return f"{self.family}-{self.index:05d}"
