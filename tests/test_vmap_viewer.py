@@ -91,7 +91,7 @@ def test_view_replays_a_run_folder(recorded_run, tmp_path):
     assert rows[("/world/trajectory", True)] == 1 and rows[("/world/camera", False)] == 20
 
 
-def test_the_live_web_viewer_runs_without_a_display(tmp_path, caplog):
+def test_the_live_web_viewer_runs_without_a_display_and_records_too(tmp_path, caplog):
     pytest.importorskip("rerun")
     web, grpc = free_port(), free_port()
     with caplog.at_level(logging.INFO, logger="vmap_slam"):
@@ -104,6 +104,7 @@ def test_the_live_web_viewer_runs_without_a_display(tmp_path, caplog):
                 "--viewer.web",
                 "--viewer.web-port", str(web),
                 "--viewer.grpc-port", str(grpc),
+                "--viewer.save", str(tmp_path / "also.rrd"),
                 "--no-progress",
                 "--views", "0",
             ]
@@ -111,6 +112,8 @@ def test_the_live_web_viewer_runs_without_a_display(tmp_path, caplog):
     assert f"http://localhost:{web}/?url=" in caplog.text  # the address to open, printed
     with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=20) as page:
         assert page.status == 200 and b"<html" in page.read().lower()
+    # served and recorded at once: the file got the whole stream too
+    assert entity_rows(tmp_path / "also.rrd")[("/world/camera", False)] == 3
 
 
 def test_without_rerun_the_viewer_says_what_to_install(tmp_path, monkeypatch, caplog):

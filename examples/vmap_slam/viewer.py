@@ -137,15 +137,17 @@ def open_stream(args: ViewerArgs, application: str = "vmap-slam") -> Any:
     if args.live:
         rec.spawn(connect=False)  # start the native viewer; the sink below connects to it
         sinks.append(rr.GrpcSink())
+    server = rr.GrpcServerSink(port=args.grpc_port) if args.web else None
+    if server is not None:  # (one set of sinks: a file and a web viewer together both receive)
+        sinks.append(server)
     if sinks:
         rec.set_sinks(*sinks, default_blueprint=layout)
-    if args.web:
-        url = rec.serve_grpc(grpc_port=args.grpc_port, default_blueprint=layout)
-        rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=url)
+    if server is not None:
+        rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=server.uri)
         log.info(
             "viewer: open http://localhost:%d/?url=%s (over SSH: forward ports %d and %d)",
             args.web_port,
-            url,
+            server.uri,
             args.web_port,
             args.grpc_port,
         )
