@@ -154,7 +154,9 @@ def run_bank(shapes, cfg, processes: int):
 
 
 def vars_of(cfg: FitConfig) -> dict:
-    keep = ("hidden", "layers", "bands", "points", "batch", "lr", "max_steps", "slots")
+    keep = (
+        "hidden", "layers", "bands", "points", "batch", "lr", "max_steps", "slots", "fresh_uniform",
+    )  # fmt: skip
     out = {k: getattr(cfg, k) for k in keep}
     out["plateau_steps"] = cfg.max_steps + 1  # every shape runs exactly max_steps
     return out
@@ -169,7 +171,9 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.quick:
         args.shapes, args.steps = 4, 10
-    cfg = FitConfig(max_steps=args.steps, slots=args.shapes, points=8000)
+    # every implementation draws its batches from the same fixed pool (no fresh points: the loop
+    # and torch.func here do not draw them)
+    cfg = FitConfig(max_steps=args.steps, slots=args.shapes, points=8000, fresh_uniform=0.0)
     shapes = [ProceduralShapes(args.shapes)[i] for i in range(args.shapes)]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}; "
           f"{args.shapes} shapes x {args.steps} steps x {cfg.batch} points")  # fmt: skip
