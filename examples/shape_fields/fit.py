@@ -187,12 +187,12 @@ def fit(shapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
         x, y = pool_x[rows, pick], pool_y[rows, pick].unsqueeze(-1)
         fresh = int(cfg.batch * cfg.fresh_uniform)
         if fresh:  # empty space the pool's points miss is seen too: no floaters left there
-            for j, s in enumerate(slots):
+            u = torch.rand(len(slots), fresh, 3, generator=gen, dtype=torch.float64) * 2 - 1
+            for j, s in enumerate(slots):  # (each shape answers for its own points)
                 shape = shapes[live[s].index]
                 if getattr(shape, "cheap_occupancy", False):
-                    u = torch.rand(fresh, 3, generator=gen, dtype=torch.float64) * 2 - 1
-                    x[j, :fresh] = u.float()
-                    y[j, :fresh, 0] = shape.occupancy(u).float()
+                    x[j, :fresh] = u[j].float()
+                    y[j, :fresh, 0] = shape.occupancy(u[j]).float()
         logits = bank(x, ids=slots)
         per_shape = F.binary_cross_entropy_with_logits(logits, y, reduction="none").mean(dim=(1, 2))
         per_shape.sum().backward()

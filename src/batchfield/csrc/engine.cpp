@@ -543,6 +543,15 @@ inline void next_band(T* __restrict s, T* __restrict c, int64_t count) {
   }
 }
 
+#if BATCHFIELD_AVX512
+// The same step for 16 sines and cosines held in registers.
+inline void next_band16(__m512& sv, __m512& cv) {
+  const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
+  cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
+  sv = next;
+}
+#endif
+
 // Where band l of the stage goes in a chunk: piece (as an offset into the pieces buffer), that
 // piece's row width, and the band's first column within it.
 struct BandPlace {
@@ -582,9 +591,7 @@ void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* p
           T* dst = pieces + b.offset + r * b.width + b.column;
           _mm512_mask_storeu_ps(dst + j0, m, sv);
           if (cosines) _mm512_mask_storeu_ps(dst + nd + j0, m, cv);
-          const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
-          cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
-          sv = next;
+          next_band16(sv, cv);
         }
       }
       continue;
@@ -627,9 +634,7 @@ void stage_backward(const Program& p, const T* x, const T* dirsT, int64_t n, con
           if (cosines)
             a = _mm512_fnmadd_ps(_mm512_mul_ps(scale, _mm512_maskz_loadu_ps(m, g + nd + j0)), sv,
                                  a);
-          const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
-          cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
-          sv = next;
+          next_band16(sv, cv);
           scale = _mm512_add_ps(scale, scale);
         }
         _mm512_mask_storeu_ps(acc + j0, m, a);
