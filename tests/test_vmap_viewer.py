@@ -185,3 +185,17 @@ def test_boxes_are_labelled_with_class_and_state_and_removed_objects_cleared(tmp
                 cleared.add(chunk.entity_path)
     assert {"1 class 7", "2 class 8 (frozen)", "3 class 9 (skipped 2)"} <= labels
     assert any(path.startswith("/world/objects/2") for path in cleared)
+
+
+def test_a_recording_never_replaces_a_file_unless_asked(recorded_run, tmp_path, caplog):
+    run, rrd = recorded_run
+    before = rrd.read_bytes()
+    with caplog.at_level(logging.ERROR), pytest.raises(SystemExit) as exit_:
+        cli.main(["view", str(run), "--viewer.save", str(rrd)])
+    assert exit_.value.code == 2 and "--viewer.save" in caplog.text and "--overwrite" in caplog.text
+    with pytest.raises(SystemExit):  # nor does a new run: refused before any folder is made
+        cli.main(["run", "--data.preset", "tiny", "--out", str(tmp_path / "new"),
+                  "--viewer.save", str(rrd)])  # fmt: skip
+    assert rrd.read_bytes() == before and not (tmp_path / "new").exists()
+    cli.main(["view", str(run), "--viewer.save", str(rrd), "--overwrite"])
+    assert rrd.read_bytes() != before

@@ -220,6 +220,8 @@ class ViewArgs:
     viewer: ViewerArgs = field(default_factory=ViewerArgs)
     """where to show it (default: the native viewer; `--viewer.web` for a browser,
     `--viewer.save FILE.rrd` for a recording)."""
+    overwrite: bool = False
+    """replace an existing --viewer.save file."""
     log_level: LogLevel = "info"
 
 
@@ -259,7 +261,7 @@ def dispatch(args: RunArgs | ViewArgs | MeshArgs | RenderArgs | EvalArgs | Compa
     if isinstance(args, ViewArgs):
         from .viewer import view_run
 
-        return view_run(args.run, args.viewer)
+        return view_run(args.run, args.viewer, overwrite=args.overwrite)
     from . import commands
 
     if isinstance(args, MeshArgs):

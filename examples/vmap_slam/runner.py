@@ -377,10 +377,11 @@ def plan_run(args: RunArgs) -> RunPlan:
     if synthetic and mapper.cfg.association == "predicted":
         counts = progress_state.get("association")
         report = AssociationReport.from_counts(counts) if counts else AssociationReport()
-    if args.viewer.enabled:  # a missing Rerun is bad input, found before any folder is made
-        from .viewer import rerun_module
+    if args.viewer.enabled:  # bad input found before any folder is made: no Rerun, or a
+        from .viewer import check_save, rerun_module  # recording that would replace a file
 
         rerun_module()
+        check_save(args.viewer, args.overwrite)
     folder.prepare()
     return RunPlan(
         folder=folder,
@@ -397,18 +398,18 @@ def plan_run(args: RunArgs) -> RunPlan:
         depth_frames=progress_state.get("depth_frames"),
         progress=args.progress,
         poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
-        viewer=open_viewer(args.viewer),
+        viewer=open_viewer(args.viewer, args.overwrite),
     )
 
 
-def open_viewer(args: ViewerArgs) -> Any:
+def open_viewer(args: ViewerArgs, overwrite: bool = False) -> Any:
     """The run's :class:`~vmap_slam.viewer.MapViewer` (``None`` unless asked for); Rerun missing is
     an :class:`ImportError` that says what to install."""
     if not args.enabled:
         return None
     from .viewer import MapViewer
 
-    return MapViewer(args, palette(1022))
+    return MapViewer(args, palette(1022), overwrite=overwrite)
 
 
 # ---------------------------------------------------------------------------------------- map

@@ -125,9 +125,19 @@ def blueprint(rr: Any) -> Any:
     )
 
 
-def open_stream(args: ViewerArgs, application: str = "vmap-slam") -> Any:
-    """A Rerun recording stream with the sinks ``args`` ask for (file, native viewer, web)."""
+def check_save(args: ViewerArgs, overwrite: bool = False) -> None:
+    """Refuse to record over an existing file unless ``overwrite`` (``--overwrite``)."""
+    if args.save is not None and args.save.exists() and not overwrite:
+        raise FileExistsError(
+            f"--viewer.save {args.save} exists: give another file, or --overwrite to replace it"
+        )
+
+
+def open_stream(args: ViewerArgs, application: str = "vmap-slam", overwrite: bool = False) -> Any:
+    """A Rerun recording stream with the sinks ``args`` ask for (file, native viewer, web); an
+    existing ``--viewer.save`` file is replaced only with ``overwrite``."""
     rr = rerun_module()
+    check_save(args, overwrite)
     rec = rr.RecordingStream(application)
     layout = blueprint(rr)
     sinks: list[Any] = []
@@ -168,11 +178,11 @@ class MapViewer:
     snapshot itself, timed in :attr:`snapshot_s` (and the images' logging, :attr:`log_s`).
     """
 
-    def __init__(self, args: ViewerArgs, colours: np.ndarray) -> None:
+    def __init__(self, args: ViewerArgs, colours: np.ndarray, overwrite: bool = False) -> None:
         self.rr = rerun_module()
         self.args = args
         self.colours = colours
-        self.rec = open_stream(args)
+        self.rec = open_stream(args, overwrite=overwrite)
         self.trajectory: list[np.ndarray] = []
         self.shown: set[int] = set()
         self.log_s = 0.0
@@ -353,7 +363,7 @@ def mesh_archetype(rr: Any, mesh: Any, colour: list[int]) -> Any:
     )
 
 
-def view_run(run: Path, args: ViewerArgs) -> dict:
+def view_run(run: Path, args: ViewerArgs, overwrite: bool = False) -> dict:
     """Replay a finished run folder: its meshes, boxes, trajectory and renders, in the viewer
     ``args`` asks for (default: the native one). Returns what was logged (entity counts)."""
     rr = rerun_module()
@@ -367,7 +377,7 @@ def view_run(run: Path, args: ViewerArgs) -> dict:
 
     if not args.enabled:
         args = ViewerArgs(live=True, mesh_every=args.mesh_every)
-    rec = open_stream(args)
+    rec = open_stream(args, overwrite=overwrite)
     box_map = json.loads(boxes_path.read_text())
     from .runner import palette
 
@@ -428,6 +438,7 @@ __all__ = [
     "INSTALL_HINT",
     "MapViewer",
     "ViewerArgs",
+    "check_save",
     "mesh_archetype",
     "open_stream",
     "quaternion_xyzw",
