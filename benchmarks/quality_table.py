@@ -1,13 +1,16 @@
 """Object-level quality of several ``vmap-slam compare`` runs on the same frames, in one table.
 
     python benchmarks/quality_table.py NAME=FOLDER [NAME=FOLDER ...] [--json OUT]
+    python benchmarks/quality_table.py NAME=TABLE.json#ROW ...   (a row of an earlier --json)
 
 Each FOLDER is a ``vmap-slam compare --out`` folder (its ``compare.json``); each method in it
 becomes a row ``NAME:method`` (or ``NAME`` when the folder holds one method). All rows must come
 from the same frames of the same scene. Prints, per row, how many objects it made (and how many of
 those seen in the frames — 100 pixels in some frame), and the object means (Acc / Comp in cm, completion ratios < 1 / < 5 cm in %) over
 its own objects and over the objects *every* row made — compare rows on the latter. ``--json``
-writes the table's numbers (and the common ids) for the docs.
+writes the table's numbers (and the common ids) for the docs. ``NAME=TABLE.json#ROW`` takes row
+``ROW`` of an earlier ``--json`` output instead of a folder (e.g. a baseline that did not change),
+checked to be of the same frames.
 """
 
 from __future__ import annotations
@@ -27,7 +30,23 @@ def load_rows(specs: list[str]) -> tuple[dict[str, dict], dict]:
     for spec in specs:
         name, sep, folder = spec.partition("=")
         if not sep:
-            raise SystemExit(f"{spec!r}: expected NAME=FOLDER")
+            raise SystemExit(f"{spec!r}: expected NAME=FOLDER or NAME=TABLE.json#ROW")
+        if "#" in folder:
+            path, row = Path(folder.partition("#")[0]), folder.partition("#")[2]
+            try:
+                saved = json.loads(path.read_text())
+                rows[name] = {"objects": saved["rows"][row]["objects"]}
+            except (OSError, ValueError) as err:
+                raise SystemExit(f"{path}: cannot read a quality table ({err})") from None
+            except KeyError:
+                raise SystemExit(
+                    f"{path}: no row {row!r} (rows: {', '.join(saved.get('rows', {}))})"
+                ) from None
+            frames = (saved["data"], saved["frames"])
+            if info.setdefault("frames", frames) != frames:
+                raise SystemExit(f"{path}: {frames} differs from the first run's {info['frames']}")
+            info.setdefault("visible", saved.get("visible_objects"))
+            continue
         path = Path(folder) / "compare.json"
         try:
             result = json.loads(path.read_text())

@@ -179,6 +179,13 @@ def test_quality_table_compares_runs_on_their_common_objects(tmp_path):
     c = write("c", 200, {"vmap": {"objects": {}}})
     with pytest.raises(SystemExit, match="differs"):
         quality_table.main([f"new={a}", f"other={c}"])
+    # a row of an earlier table stands in for its folder (same frames only)
+    mixed = quality_table.main([f"new={a}", f"kept={tmp_path / 't.json'}#old:vmap"])
+    assert "| kept | 1 (1 of 3 seen) | 2.00 | 2.00 | 2.0 | 2.0 | 2.00 |" in mixed
+    with pytest.raises(SystemExit, match="no row 'nope'"):
+        quality_table.main([f"kept={tmp_path / 't.json'}#nope"])
+    with pytest.raises(SystemExit, match="differs"):
+        quality_table.main([f"other={c}", f"kept={tmp_path / 't.json'}#new"])
 
 
 def test_own_field_tutorial_trains_replaces_and_checkpoints(tmp_path):

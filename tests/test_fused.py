@@ -370,3 +370,49 @@ def test_build_failure_is_reported(monkeypatch, tmp_path):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "ext"))
     assert fused_kernel() is None
     assert fused_kernel_error()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    hidden=st.integers(1, 12),
+    layers=st.integers(1, 4),
+    skip=st.booleans(),
+    K=st.integers(1, 4),
+    factors=st.lists(st.floats(0.2, 8.0), min_size=4, max_size=4),
+    seed=st.integers(0, 2**16),
+)
+def test_rescale_inputs_keeps_every_field_where_it_was(hidden, layers, skip, K, factors, seed):
+    """After ``rescale_inputs_(weights, a)`` each model at ``x / a`` equals itself before at
+    ``x``: for a bank's stack with per-model factors (the bank's own aliases changed in place),
+    checked per model against the plain reference, and for a single module."""
+    torch.manual_seed(seed)
+    skips = (1,) if skip and layers > 1 else ()
+    make = lambda: OccupancyColourField(hidden, layers, skip_layers=skips)  # noqa: E731
+    bank = bf.ModelBank(make, capacity=K, seed=seed)
+    bank.add(K)
+    x = torch.rand(K, 7, 3, dtype=torch.float64) - 0.5
+    before = [reference(bank.export(i).double(), x[i]) for i in range(K)]
+    a = torch.tensor(factors[:K])
+    bank.export(0).rescale_inputs_(bank.params.flatten_keys("."), a)
+    for i in range(K):
+        after = reference(bank.export(i).double(), x[i] / a[i].double())
+        torch.testing.assert_close(after[0], before[i][0], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(after[1], before[i][1], rtol=1e-5, atol=1e-5)
+    one = make().double()
+    ref = reference(one, x[0])
+    one.rescale_inputs_(dict(one.named_parameters()), float(a[0]))
+    torch.testing.assert_close(one(x[0] / float(a[0])), ref, rtol=1e-9, atol=1e-9)
+
+
+def test_rescale_inputs_names_what_it_cannot_do():
+    field = OccupancyColourField(8, 3)
+    weights = dict(field.named_parameters())
+    with pytest.raises(ValueError, match="factor must be a finite number > 0"):
+        field.rescale_inputs_(weights, 0.0)
+    with pytest.raises(ValueError, match="factor must be a finite number > 0"):
+        field.rescale_inputs_(weights, float("nan"))
+    with pytest.raises(ValueError, match=r"factor has shape \(2,\)"):
+        field.rescale_inputs_(weights, torch.tensor([1.0, 2.0]))
+    frozen = OccupancyColourField(8, 3, trainable_directions=False)
+    with pytest.raises(ValueError, match=r"no 'encoding\.directions'"):
+        frozen.rescale_inputs_(dict(frozen.named_parameters()), 2.0)

@@ -87,10 +87,11 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
     assert done["steps"] == 3 and mapper.steps == 23 and mapper.refined
 
 
-@pytest.mark.parametrize("normalisation", ["anchored", "grow", "box"])
+@pytest.mark.parametrize("normalisation", ["anchored", "sized", "grow", "box"])
 def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
-    """Anchored frames never move once set; "grow" frames move only when the box leaves them;
-    "box" frames are the current box's; the batched call is given each object's own frame."""
+    """Anchored frames never move once set; "sized" frames keep their centre and follow the
+    box's size, never shrinking; "grow" frames move only when the box leaves them; "box" frames
+    are the current box's; the batched call is given each object's own frame."""
     reader = ReplicaReader(tiny)
     mapper = Mapper(
         VMapConfig(
@@ -109,6 +110,11 @@ def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
             elif normalisation == "box":
                 assert np.array_equal(o.centre, box.centre)
                 assert o.scale == pytest.approx(box.half.max() * mapper.cfg.box_margin)
+            elif normalisation == "sized":
+                cfg = mapper.cfg
+                reach = np.abs(box.corners() - c0).max() * cfg.box_margin
+                assert np.array_equal(o.centre, c0) and s0 <= o.scale <= cfg.object_scale
+                assert o.scale >= min(cfg.object_scale, cfg.frame_size_factor * reach) - 1e-12
             else:  # the box lies inside the frame, which is kept while it does
                 assert (np.abs(box.corners() - o.centre) <= o.scale + 1e-12).all()
                 if (np.abs(box.corners() - c0) <= s0).all():
@@ -128,6 +134,41 @@ def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
     )
     centre, scale = mapper._norm(list(mapper.objects.values()))
     assert centre.shape == (len(mapper.objects), 3) and scale.shape == (len(mapper.objects), 1)
+
+
+def test_sized_frames_grow_without_moving_the_field(tiny):
+    """A "sized" frame that grows re-expresses its field (``rescale_inputs_``): with no training,
+    every field — objects and background — gives the same occupancy and colour at the same world
+    points before and after its frame grew."""
+    reader = ReplicaReader(tiny)
+    cfg = VMapConfig(
+        iters_per_frame=0, normalisation="sized", background_normalisation="sized", object_scale=3.0
+    )
+    mapper = Mapper(cfg)
+    probes: dict[int, tuple] = {}
+    grown = set()
+    gen = torch.Generator().manual_seed(0)
+    for i in range(12):
+        mapper.add_frame(reader[i])
+        for group in mapper.query_groups():
+            out = mapper.field_fn(group)
+            for row, o in enumerate(group.members):
+                if o.instance not in probes:  # world points around the first box
+                    box = o.box
+                    pts = torch.rand(64, 3, generator=gen, dtype=torch.float64) * 2 - 1
+                    pts = pts.numpy() * box.half * 1.5 + box.centre
+                    probes[o.instance] = (torch.tensor(pts, dtype=torch.float32), o.scale, None)
+                pts, s0, ref = probes[o.instance]
+                logit, rgb = out(pts.expand(len(group.members), -1, -1).contiguous())
+                now = (logit[row], rgb[row])
+                if ref is None:
+                    probes[o.instance] = (pts, s0, now)
+                    continue
+                torch.testing.assert_close(now[0], ref[0], rtol=1e-4, atol=2e-4)
+                torch.testing.assert_close(now[1], ref[1], rtol=1e-4, atol=2e-4)
+                if o.scale > s0:
+                    grown.add(o.instance)
+    assert len(grown) >= 2, "the tiny scene's boxes grow: some frames must have grown too"
 
 
 def test_cli_run_writes_every_output(tiny_run):

@@ -18,14 +18,15 @@ class VMapConfig:
     background_hidden: int = 128  # hidden width of the background MLP (paper: 128)
     num_layers: int = 4  # MLP depth (paper: 4)
     occupancy_scale: float = 10.0  # occupancy = sigmoid(scale · logit) (paper: 10)
-    normalisation: Literal["anchored", "grow", "box"] = "anchored"
-    """Each field's coordinate frame x_field = (x - centre) / scale: "anchored" - fixed at the object's first box centre with scale object_scale / background_scale metres, so the field never moves in the world (as the released code's fixed obj_scale); "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "box" - the current box's centre and box_margin x largest half extent, re-fitted whenever the box grows (earlier versions). docs/results.md has the ablation."""
-    background_normalisation: Literal["box", "grow", "anchored"] = "box"
+    normalisation: Literal["anchored", "sized", "grow", "box"] = "anchored"
+    """Each field's coordinate frame x_field = (x - centre) / scale: "anchored" - fixed at the object's first box centre with scale object_scale / background_scale metres, so the field never moves in the world (as the released code's fixed obj_scale); "sized" - centred as "anchored", scale frame_size_factor x box_margin x the box's largest extent from that centre, at most object_scale, enlarged as the box grows with the field re-expressed in the larger frame (its surface does not move); "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "box" - the current box's centre and box_margin x largest half extent, re-fitted whenever the box grows (earlier versions). docs/results.md has the ablation."""
+    background_normalisation: Literal["box", "grow", "anchored", "sized"] = "box"
     """The background's (iMAP mode: the scene model's) frame, with the same choices; "box" keeps the scene-level results and held-out views of earlier versions (anchored at 5 m they were worse: scene completion 21.4 against 15.7 cm on default)."""
     object_scale: float = 1.0  # "anchored" frames: object coordinates / this (released obj_scale: 2.0; 1.0 measured better)
     background_scale: float = (
         5.0  # "anchored" frames: background coordinates / this (released bg_scale: 5.0)
     )
+    frame_size_factor: float = 6.0  # "sized" frames: the frame's half size / the box's
     frame_growth: float = 2.5  # "grow" frames: the frame's half size / the box's (room to grow)
     box_margin: float = 1.1  # frames are this much larger than the box's largest half extent
     object_rays: int = 120  # rays per object per step (paper: 120)
@@ -77,8 +78,8 @@ class VMapConfig:
             ("association", ("gt", "predicted")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
-            ("normalisation", ("anchored", "grow", "box")),
-            ("background_normalisation", ("anchored", "grow", "box")),
+            ("normalisation", ("anchored", "sized", "grow", "box")),
+            ("background_normalisation", ("anchored", "sized", "grow", "box")),
         ):
             if getattr(self, name) not in allowed:
                 raise bad(name, f"must be one of {allowed}")
@@ -139,6 +140,8 @@ class VMapConfig:
             raise bad("association_threshold", "must be in (0, 1]")
         if not self.min_depth < self.max_depth:
             raise bad("min_depth", f"must be below --max-depth ({self.max_depth})")
+        if not self.frame_size_factor >= 1:
+            raise bad("frame_size_factor", "must be >= 1 (a frame at least as large as the box)")
         if not self.frame_growth >= 1:
             raise bad("frame_growth", "must be >= 1 (a frame at least as large as the box)")
         if self.colour_weight < 0 or self.occupancy_weight < 0:

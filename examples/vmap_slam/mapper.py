@@ -330,13 +330,15 @@ class Mapper:
     def _update_frame(self, obj: MapObject) -> None:
         """Set the field's coordinate frame (``VMapConfig.normalisation``, and
         ``background_normalisation`` for the background): once, at the first box ("anchored");
-        from the box whenever the box leaves the frame ("grow"); or from the current box after
-        every refit ("box")."""
+        at the first box's centre with a scale that follows the box's size, the field re-expressed
+        whenever the scale grows ("sized"); from the box whenever the box leaves the frame
+        ("grow"); or from the current box after every refit ("box")."""
         if obj.bounds.box is None:
             return
         box, cfg = obj.bounds.box, self.cfg
         background = obj.instance == BACKGROUND_ID
         policy = cfg.background_normalisation if background else cfg.normalisation
+        largest = cfg.background_scale if background else cfg.object_scale
         if policy == "box":
             obj.centre = box.centre.copy()
             obj.scale = float(box.half.max()) * cfg.box_margin
@@ -347,9 +349,29 @@ class Mapper:
             if not inside:  # (re)fit: room for the box to grow before the field has to move
                 obj.centre = box.centre.copy()
                 obj.scale = float(box.half.max()) * cfg.box_margin * cfg.frame_growth
+        elif policy == "sized":
+            if obj.centre is None:
+                obj.centre = box.centre.copy()
+            reach = float(np.abs(box.corners() - obj.centre).max()) * cfg.box_margin
+            scale = min(largest, cfg.frame_size_factor * reach)
+            if obj.scale is None:
+                obj.scale = scale
+            elif scale > obj.scale:  # a larger frame, the same surface
+                bank = self.background_bank if background else self.objects_bank
+                self._template(background).rescale_inputs_(
+                    bank.params[obj.slot].flatten_keys("."), scale / obj.scale
+                )
+                obj.scale = scale
         elif obj.centre is None:
-            scale = cfg.background_scale if background else cfg.object_scale
-            obj.centre, obj.scale = box.centre.copy(), float(scale)
+            obj.centre, obj.scale = box.centre.copy(), float(largest)
+
+    def _template(self, background: bool) -> OccupancyColourField:
+        """A module of the bank's architecture (for :meth:`OccupancyColourField.rescale_inputs_`)."""
+        cfg = self.cfg
+        hidden = cfg.object_hidden
+        if background:
+            hidden = cfg.imap_hidden if cfg.mode == "imap" else cfg.background_hidden
+        return OccupancyColourField(hidden, cfg.num_layers)
 
     def _apply_freeze_policy(self, k: int) -> None:
         """Freeze objects unseen for ``freeze_after`` frames; unfreeze them when seen again."""

@@ -27,7 +27,7 @@ import os
 import shutil
 import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -190,6 +190,70 @@ class OccupancyColourField(StackedModule):
             init=init,
         )
         self.fused = fused
+
+    def rescale_inputs_(self, weights: Mapping[str, Tensor], factor: float | Tensor) -> None:
+        """Re-express fields of this architecture in a frame ``factor`` times larger, in place:
+        afterwards the field at ``x / factor`` is what it was at ``x`` (to float rounding), so a
+        caller can enlarge a field's normalisation ``scale`` by ``factor`` without moving its
+        surface.
+
+        The coordinates reach the field only through the encoding's directions (``sin(π 2^l
+        d·x)``) and the raw ``x`` columns of the trunk's first layer and skip layers; those are
+        multiplied by ``factor``, nothing else changes. Optimiser moments are left alone (Adam's
+        step depends on their ratio, which a uniformly rescaled gradient keeps).
+
+        Args:
+            weights: one model's parameters, or a stack's with a leading model dimension, by
+                dotted name — e.g. ``bank.params[i].flatten_keys(".")`` (aliases of a bank's
+                weights) or ``dict(field.named_parameters())``; changed in place, without gradient.
+            factor: ``> 0``: a number, or a tensor ``[K]`` for a stack of ``K`` models.
+
+        Raises:
+            ValueError: if ``factor`` is not finite and positive, or the weights hold no
+                trainable directions (frozen directions are a buffer shared by every model and
+                cannot absorb a per-model factor).
+
+        Example:
+            >>> field = OccupancyColourField()
+            >>> x = torch.rand(5, 3) * 0.2 - 0.1
+            >>> before = field(x)[0]
+            >>> field.rescale_inputs_(dict(field.named_parameters()), 2.0)
+            >>> torch.allclose(field(x / 2.0)[0], before, atol=1e-5)
+            True
+        """
+        f = torch.as_tensor(factor, dtype=torch.float64).detach()
+        if f.dim() > 1 or not bool(torch.isfinite(f).all()) or not bool((f > 0).all()):
+            raise ValueError(
+                f"rescale_inputs_: factor must be a finite number > 0 (or [K] of them), got {factor!r}"
+            )
+        if "encoding.directions" not in weights:
+            raise ValueError(
+                "rescale_inputs_: the weights hold no 'encoding.directions' (frozen directions "
+                "cannot absorb the factor); got " + ", ".join(sorted(weights))
+            )
+        trunk = self.decoder.trunk
+        with torch.no_grad():
+            for name, start in (
+                ("encoding.directions", None),
+                ("decoder.trunk.layers.0.weight", 0),
+                *(
+                    (f"decoder.trunk.layers.{i}.weight", trunk.hidden_features)
+                    for i in trunk.skip_layers
+                ),
+            ):
+                w = weights[name]
+                ff = f.to(dtype=w.dtype, device=w.device)
+                if ff.dim():
+                    if w.dim() != 3 or w.shape[0] != ff.shape[0]:
+                        raise ValueError(
+                            f"rescale_inputs_: factor has shape {tuple(ff.shape)} but {name} "
+                            f"has shape {tuple(w.shape)} (expected [K, …] with K = {ff.shape[0]})"
+                        )
+                    ff = ff.view(-1, 1, 1)
+                if start is None:
+                    w.mul_(ff)  # every projection d·x
+                else:
+                    w[..., start : start + 3].mul_(ff)  # the raw x columns
 
     def _program(self, x: Tensor) -> tuple:
         """``(stage, layers, outputs)``: this field as one program of the engine."""
