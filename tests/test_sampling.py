@@ -73,12 +73,16 @@ def depth_case(draw):
         torch.zeros(R, dtype=torch.float64),
     )
     other = torch.rand(R, generator=g) < 0.3
-    return depth, near, other, draw(st.integers(0, 5)), draw(st.integers(0, 10)), g
+    # where the free-space samples end (e.g. a box's exit): none, or a number per ray
+    cut = draw(st.sampled_from([None, "rays"]))
+    if cut == "rays":
+        cut = torch.rand(R, generator=g, dtype=torch.float64) * 4
+    return depth, near, other, cut, draw(st.integers(0, 5)), draw(st.integers(0, 10)), g
 
 
 @given(case=depth_case())
 def test_depth_guided_samples_per_ray(case):
-    depth, near, other, n_c, n_s, g = case
+    depth, near, other, cut, n_c, n_s, g = case
     if n_c + n_s == 0:
         with pytest.raises(ValueError):
             depth_guided_samples(depth, n_c, n_s, far=5.0)
@@ -90,6 +94,7 @@ def test_depth_guided_samples_per_ray(case):
         n_s,
         near=near,
         far=5.0,
+        stratified_far=cut,
         other=other,
         generator=g,
         surface_clip=clip,
@@ -114,6 +119,14 @@ def test_depth_guided_samples_per_ray(case):
         assert all(x <= end + tol for x in ts)
         close = [x for x in ts if x >= before - tol]
         assert len(close) >= n_s
+        # the n_c free-space samples: one per stratum of [near, end]
+        stop = before if cut is None else min(max(cut[r].item(), lo), before)
+        free = sorted(ts)[:n_c] if n_c and stop < before - tol else None
+        if free is not None:  # (they lie before every surface sample: the first n_c)
+            width = (stop - lo) / n_c
+            assert all(
+                lo + i * width - tol <= x <= lo + (i + 1) * width + tol for i, x in enumerate(free)
+            ), "free-space samples end at stratified_far"
         if other[r]:
             assert all(x <= surf + eps + tol for x in ts), (
                 "samples stop just behind another model's surface"

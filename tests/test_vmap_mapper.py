@@ -171,6 +171,40 @@ def test_sized_frames_grow_without_moving_the_field(tiny):
     assert len(grown) >= 2, "the tiny scene's boxes grow: some frames must have grown too"
 
 
+def test_box_free_space_samples_stay_in_the_box(tiny):
+    """With ``free_space="box"`` an object ray's samples lie where it crosses the object's box
+    (from the entry, less the surface samples' reach, to the exit or just past the surface);
+    rays that miss the box or see an occluder in front of it keep the camera → surface span."""
+    reader = ReplicaReader(tiny)
+    cfg = VMapConfig(iters_per_frame=0, free_space="box", object_stratified=3)
+    mapper = Mapper(cfg)
+    for i in range(6):
+        mapper.add_frame(reader[i])
+    group = next(g for g in mapper.training_groups() if g.bank is mapper.objects_bank)
+    group, batch, t = mapper._sample(group)
+    pose = torch.tensor(np.stack([o.box.matrix() for o in group.members]), dtype=torch.float32)
+    half = torch.tensor(np.stack([o.box.half for o in group.members]), dtype=torch.float32)
+    entry, exit_, hit = bf.rays.ray_obb_intersect(batch.origins, batch.dirs, pose, half * 1.05)
+    valid = batch.depth > cfg.min_depth
+    used = hit & ~(valid & (batch.depth + cfg.other_eps < entry))
+    assert used.float().mean() > 0.5, "most rays of an object's 2-D box cross its 3-D box"
+    tol = 1e-4
+    assert (t[used] >= (entry[used] - cfg.surface_eps).clamp_min(0).unsqueeze(-1) - tol).all()
+    free = t[..., : cfg.object_stratified]  # the free-space samples come first
+    assert (free[used] <= exit_[used].unsqueeze(-1) + tol).all()
+    end = torch.where(valid, batch.depth + cfg.surface_eps, exit_)
+    assert (t[used] <= torch.maximum(end, exit_)[used].unsqueeze(-1) + tol).all()
+    # the released sampling spreads the free-space samples from the camera on
+    ray = Mapper(dataclasses.replace(cfg, free_space="ray"))
+    for i in range(6):
+        ray.add_frame(reader[i])
+    rgroup = next(g for g in ray.training_groups() if g.bank is ray.objects_bank)
+    _, rbatch, rt = ray._sample(rgroup)
+    r_entry, _, r_hit = bf.rays.ray_obb_intersect(rbatch.origins, rbatch.dirs, pose, half * 1.05)
+    outside = (rt[..., 0] < r_entry - cfg.surface_eps - tol) & r_hit
+    assert outside.float().mean() > 0.2
+
+
 def test_cli_run_writes_every_output(tiny_run):
     out, summary = tiny_run
     assert summary["objects"] >= 2 and summary["steps"] == 20 * 8

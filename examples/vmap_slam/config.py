@@ -33,6 +33,8 @@ class VMapConfig:
     background_rays: int = 1200  # background rays per step (paper: 1200)
     object_stratified: int = 1  # camera→surface samples per object ray (released config: 1)
     background_stratified: int = 5  # camera→surface samples per background ray (released config: 5)
+    free_space: Literal["ray", "box"] = "ray"
+    """Where an object ray's stratified (free-space) samples go: "ray" - from the camera to just before the surface (the released code); "box" - only where the ray crosses the object's box (entry to the exit or the surface, whichever is first; rays with no depth: entry to exit), so the free space the object's field is meshed in is what they supervise."""
     surface_samples: int = 9  # samples near the surface per ray (released config: 9)
     surface_eps: float = 0.1  # surface samples: std eps/3, clipped to ±eps (metres)
     other_eps: float = 0.05  # how far behind another object's surface its rays are sampled (m)
@@ -76,6 +78,7 @@ class VMapConfig:
         for name, allowed in (
             ("mode", ("vmap", "imap")),
             ("association", ("gt", "predicted")),
+            ("free_space", ("ray", "box")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
             ("normalisation", ("anchored", "sized", "grow", "box")),

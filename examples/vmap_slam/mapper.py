@@ -448,11 +448,17 @@ class Mapper:
         if not kept.all():
             rows = np.flatnonzero(kept).tolist()
             group, batch = group.subset(rows), batch.select(rows)
+        near, far = 0.0, min(max(batch.far, 1.0) * 1.1, cfg.max_depth)
+        stratified_far = None
+        if group.bank is self.objects_bank and cfg.free_space == "box":
+            near, stratified_far, far = self._box_span(group, batch, far)
         t = depth_guided_samples(
             batch.depth,
             sampling.stratified,
             cfg.surface_samples,
-            far=min(max(batch.far, 1.0) * 1.1, cfg.max_depth),
+            near=near,
+            far=far,
+            stratified_far=stratified_far,
             min_depth=cfg.min_depth,
             surface_std=cfg.surface_eps / 3,
             surface_clip=cfg.surface_eps,
@@ -461,6 +467,29 @@ class Mapper:
             generator=self.gen,
         )
         return group, batch, t
+
+    def _box_span(
+        self, group: FieldGroup, batch: RayBatch, far: float
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Where each ray crosses its object's box (enlarged by 5%, as for meshing):
+        ``(near, stratified_far, far)``, each ``[K, n]`` — entry less ``surface_eps`` (the surface
+        samples' reach), exit, and the exit for rays with invalid depth. Rays that miss the box,
+        or whose surface lies in front of it (an occluder: samples behind it would carve what it
+        hides), keep the whole ray: ``0``, ``inf`` and ``far``."""
+        dtype = batch.origins.dtype
+        pose = torch.tensor(
+            np.stack([o.box.matrix() for o in group.members]), dtype=dtype, device=self.device
+        )
+        half = torch.tensor(
+            np.stack([o.box.half for o in group.members]), dtype=dtype, device=self.device
+        )
+        entry, exit_, hit = bf.rays.ray_obb_intersect(batch.origins, batch.dirs, pose, half * 1.05)
+        cfg = self.cfg
+        in_front = (batch.depth > cfg.min_depth) & (batch.depth + cfg.other_eps < entry)
+        use = hit & ~in_front
+        near = torch.where(use, (entry - cfg.surface_eps).clamp_min(0.0), 0.0)
+        stratified_far = torch.where(use, exit_, float("inf"))
+        return near, stratified_far, torch.where(use, exit_, far)
 
     def _loss(self, group: FieldGroup, batch: RayBatch, t: Tensor) -> Tensor:
         centre, scale = self._norm(group.members)

@@ -131,6 +131,7 @@ def depth_guided_samples(
     *,
     near: Tensor | float = 0.0,
     far: Tensor | float,
+    stratified_far: Tensor | float | None = None,
     min_depth: float = 0.0,
     surface_std: float = 0.1 / 3,
     surface_clip: float = 0.1,
@@ -144,7 +145,7 @@ def depth_guided_samples(
 
     * **valid depth** (``depth > min_depth``) of this model's pixel (or an unknown one):
       ``n_stratified`` stratified samples from ``near`` to just before the surface
-      (``depth − surface_clip``) and ``n_surface`` samples from ``N(depth, surface_std²)`` clipped to
+      (``depth − surface_clip``, or ``stratified_far`` where that is earlier) and ``n_surface`` samples from ``N(depth, surface_std²)`` clipped to
       ``depth ± surface_clip``;
     * **invalid depth**: all samples stratified over ``[near, far]``;
     * **another model's pixel** (``other`` True) with valid depth: the stratified samples as above,
@@ -156,6 +157,10 @@ def depth_guided_samples(
         n_stratified, n_surface: samples per part (vMAP objects: 1 and 9; background: 5 and 9).
         near: start of every ray (a number or ``[...]``), e.g. the entry into a model's box.
         far: end used for rays with invalid depth (vMAP: the largest depth in the batch).
+        stratified_far: optional end of the stratified (free-space) samples of rays with valid
+            depth (a number or ``[...]``, clamped to ``[near, depth − surface_clip]``), e.g. the
+            exit from a model's box: a model's free space is then sampled only where the model
+            is used, not all the way to a surface far behind it. ``None``: just before the surface.
         min_depth: depths at or below it are invalid.
         surface_std, surface_clip: the surface normal's standard deviation and clip (vMAP's
             released configuration: 0.1/3 m and 0.1 m).
@@ -196,7 +201,12 @@ def depth_guided_samples(
     before = torch.clamp(surface - surface_clip, min=near_t)
     parts = []
     if n_stratified:
-        parts.append(stratified_samples(near_t, before, n_stratified, generator=generator))
+        end = before
+        if stratified_far is not None:
+            end = torch.clamp(
+                torch.minimum(before, _as_like(stratified_far, depth, "stratified_far")), min=near_t
+            )
+        parts.append(stratified_samples(near_t, end, n_stratified, generator=generator))
     if n_surface:
         own = surface_samples(
             surface,
