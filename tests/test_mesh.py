@@ -70,6 +70,27 @@ def test_empty_field_gives_empty_mesh_and_warning():
             colour=False,
         )
     assert mesh.is_empty and mesh.vertices.shape == (0, 3)
+    # named fields, and whether the field is empty or full there
+    with pytest.warns(
+        UserWarning, match=r"object 7 never crosses occupancy 0\.5 .*everywhere above"
+    ):
+        mesh_fields(
+            lambda x: torch.ones(x.shape[:2]),
+            torch.eye(4).unsqueeze(0),
+            torch.ones(1, 3),
+            resolution=8,
+            colour=False,
+            names=["object 7"],
+        )
+    with pytest.raises(ValueError, match="2 names for 1 fields"):
+        mesh_fields(
+            lambda x: x[..., 0],
+            torch.eye(4).unsqueeze(0),
+            torch.ones(1, 3),
+            resolution=4,
+            colour=False,
+            names=["a", "b"],
+        )
 
 
 def test_queries_are_chunked_and_bounded():

@@ -39,7 +39,8 @@ class VMapConfig:
     surface_eps: float = 0.1  # surface samples: std eps/3, clipped to ±eps (metres)
     other_eps: float = 0.05  # how far behind another object's surface its rays are sampled (m)
     bbox_scale: float = 0.2  # 2-D boxes are enlarged by 20% for pixel sampling
-    min_box_pixels: int = 10  # objects whose 2-D box is at most this wide are skipped in a frame
+    min_box_pixels: int | None = None
+    """Objects whose 2-D box is at most this many pixels wide are not trained on in that frame (and get no field until a frame shows them larger); None: the released code's 10 px at Replica's 1200-pixel width, scaled to the frame's width (3 px at 320)."""
     min_depth: float = 0.0  # depth at or below this is invalid
     max_depth: float = 8.0  # the far bound of rays with invalid depth (m)
     association: Literal["gt", "predicted"] = "gt"

@@ -102,6 +102,20 @@ def frame_boxes(instance: np.ndarray, scale: float = 0.2, min_pixels: int = 10) 
     return out
 
 
+def box_threshold(width: int, min_box_pixels: int | None = None) -> int:
+    """The widest 2-D box, in pixels, that is too small to train on in an image ``width`` pixels
+    wide: ``min_box_pixels`` if given, else the released vMAP code's 10 px at Replica's 1200 px
+    width scaled to ``width`` (at least 1).
+
+    Example:
+        >>> box_threshold(1200), box_threshold(320), box_threshold(64), box_threshold(320, 10)
+        (10, 3, 1, 10)
+    """
+    if min_box_pixels is not None:
+        return int(min_box_pixels)
+    return max(1, round(10 * width / 1200))
+
+
 def prune(keyframes: list[int], size: int, rng: torch.Generator) -> None:
     """Keep at most ``size`` keyframes: drop random ones, never the latest two (in place)."""
     if size < 2:
@@ -119,7 +133,9 @@ class KeyframeStore:
     Args:
         buffer: keyframes per owner (paper / released config: 20).
         device: where the images live (and rays are drawn).
-        box_scale, min_box_pixels: see :func:`frame_boxes`.
+        box_scale, min_box_pixels: see :func:`frame_boxes`; ``min_box_pixels=None`` scales the
+            released code's 10 px at a 1200-pixel-wide image to each frame's width
+            (:func:`box_threshold`).
 
     Example:
         >>> from batchfield.rays import PinholeCamera
@@ -141,7 +157,7 @@ class KeyframeStore:
         buffer: int = 20,
         device: str | torch.device = "cpu",
         box_scale: float = 0.2,
-        min_box_pixels: int = 10,
+        min_box_pixels: int | None = None,
         rng: torch.Generator | None = None,
     ) -> None:
         if buffer < 2:
@@ -210,7 +226,10 @@ class KeyframeStore:
         self.pose[row] = torch.from_numpy(frame.pose.astype(np.float32)).to(self.device)
         self.intrinsics[row] = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], device=self.device)
         self.rows[k], self.frames[k] = row, frame
-        self.boxes[k] = frame_boxes(frame.instance, self.box_scale, self.min_box_pixels)
+        width = frame.instance.shape[1]
+        self.boxes[k] = frame_boxes(
+            frame.instance, self.box_scale, box_threshold(width, self.min_box_pixels)
+        )
         self.max_depth[k] = float(frame.depth.max(initial=0.0))
         self.live = k
         return k

@@ -300,7 +300,8 @@ class Mapper:
         return frame, self.store.insert(frame), world, valid
 
     def _update_objects(self, frame: Frame, k: int, world: np.ndarray, valid: np.ndarray) -> None:
-        """New objects get a slot; every object seen grows its bounds and keyframes; so does the
+        """New objects get a slot (once their 2-D box is large enough to train on, see
+        ``min_box_pixels``); every object seen grows its bounds and keyframes; so does the
         background; frames no list refers to any more leave the store."""
         cfg = self.cfg
         for i in (int(i) for i in np.unique(frame.instance) if i > 0):
@@ -308,6 +309,8 @@ class Mapper:
             if mask.sum() < cfg.min_points:
                 continue
             obj = self.objects.get(i)
+            if obj is None and i not in self.store.boxes[k]:
+                continue  # too small to draw rays from (min_box_pixels): no field it can't train
             if obj is None:  # a new object: a fresh slot, no effect on the others
                 (slot,) = self.objects_bank.add()
                 classes, counts = np.unique(frame.semantic[mask], return_counts=True)
@@ -796,7 +799,12 @@ class Mapper:
         pose = torch.tensor(np.stack([b.matrix() for b in group.boxes]), dtype=torch.float32)
         half = torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32) * 1.05
         meshes = bf.mesh.mesh_fields(
-            self.field_fn(group), pose, half, voxel_size=self.cfg.mesh_voxel, max_resolution=128
+            self.field_fn(group),
+            pose,
+            half,
+            voxel_size=self.cfg.mesh_voxel,
+            max_resolution=128,
+            names=[f"object {o.instance}" for o in group.members],
         )
         return {o.instance: m for o, m in zip(group.members, meshes)}
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -214,6 +214,7 @@ def mesh_fields(
     points_per_call: int = 2**18,
     colour: bool = True,
     dtype: torch.dtype = torch.float32,
+    names: Sequence[str] | None = None,
 ) -> list[Mesh]:
     """Meshes of ``K`` fields, each extracted inside its oriented box.
 
@@ -229,10 +230,11 @@ def mesh_fields(
             ``points_per_call // K`` points per model), which bounds the memory of a call.
         colour: query vertex colours (``fn`` must return the pair).
         dtype: dtype of the points handed to ``fn``.
+        names: what to call each field in warnings (default ``"field k"``), e.g. ``"object 7"``.
 
     Returns:
         ``K`` :class:`Mesh` objects; a field that never crosses ``level`` inside its box gives an
-        empty mesh and a warning.
+        empty mesh and a warning that says whether it is empty or full there.
 
     Example:
         >>> def sphere(x):  # two models, spheres of radius 0.5 and 0.8 around the origin
@@ -272,6 +274,8 @@ def mesh_fields(
     half = half_extents.double().cpu()
     to_world = lambda k, local: local @ rot[k].T + centre[k]  # noqa: E731
 
+    if names is not None and len(names) != K:
+        raise ValueError(f"names: {len(names)} names for {K} fields")
     sizes = [int(res[k].prod()) for k in range(K)]
     getters = [lambda a, b, k=k: to_world(k, _grid_slice(res[k], half[k], a, b)) for k in range(K)]
     occupancy = query_points(fn, getters, sizes, chunk_points=chunk_points, dtype=dtype)
@@ -279,8 +283,11 @@ def mesh_fields(
     for k in range(K):
         volume = occupancy[k].reshape(*res[k].tolist()).numpy()
         if not volume.min() < level < volume.max():
+            name = names[k] if names is not None else f"field {k}"
+            side = "above" if volume.min() >= level else "below"
             warnings.warn(
-                f"field {k} never crosses occupancy {level} inside its box: empty mesh",
+                f"{name} never crosses occupancy {level} inside its box (everywhere {side} it): "
+                "empty mesh",
                 stacklevel=2,
             )
             meshes.append(Mesh())
