@@ -124,11 +124,16 @@ def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
         assert bg.scale == mapper.cfg.background_scale
     elif normalisation == "box":
         assert bg.scale == pytest.approx(bg.box.half.max() * mapper.cfg.box_margin)
-    # the default: objects anchored, the background's frame its box's
+    # the default: objects' frames sized, the background's frame its box's
     default = Mapper(VMapConfig(iters_per_frame=0))
+    assert default.cfg.normalisation == "sized" and default.cfg.free_space == "box"
     for i in range(3):
         default.add_frame(reader[i])
-    assert all(o.scale == default.cfg.object_scale for o in default.objects.values())
+    cfg = default.cfg
+    for o in default.objects.values():
+        reach = np.abs(o.box.corners() - o.centre).max() * cfg.box_margin
+        target = min(cfg.object_scale, cfg.frame_size_factor * reach)
+        assert target - 1e-9 <= o.scale <= cfg.object_scale
     assert default.background.scale == pytest.approx(
         default.background.box.half.max() * default.cfg.box_margin
     )

@@ -18,7 +18,7 @@ class VMapConfig:
     background_hidden: int = 128  # hidden width of the background MLP (paper: 128)
     num_layers: int = 4  # MLP depth (paper: 4)
     occupancy_scale: float = 10.0  # occupancy = sigmoid(scale · logit) (paper: 10)
-    normalisation: Literal["anchored", "sized", "grow", "box"] = "anchored"
+    normalisation: Literal["anchored", "sized", "grow", "box"] = "sized"
     """Each field's coordinate frame x_field = (x - centre) / scale: "anchored" - fixed at the object's first box centre with scale object_scale / background_scale metres, so the field never moves in the world (as the released code's fixed obj_scale); "sized" - centred as "anchored", scale frame_size_factor x box_margin x the box's largest extent from that centre, at most object_scale, enlarged as the box grows with the field re-expressed in the larger frame (its surface does not move); "grow" - the box's centre and frame_growth x box_margin x its largest half extent, kept while the box stays inside it (re-fitted, and the field moved, only when the box leaves it); "box" - the current box's centre and box_margin x largest half extent, re-fitted whenever the box grows (earlier versions). docs/results.md has the ablation."""
     background_normalisation: Literal["box", "grow", "anchored", "sized"] = "box"
     """The background's (iMAP mode: the scene model's) frame, with the same choices; "box" keeps the scene-level results and held-out views of earlier versions (anchored at 5 m they were worse: scene completion 21.4 against 15.7 cm on default)."""
@@ -33,7 +33,7 @@ class VMapConfig:
     background_rays: int = 1200  # background rays per step (paper: 1200)
     object_stratified: int = 1  # camera→surface samples per object ray (released config: 1)
     background_stratified: int = 5  # camera→surface samples per background ray (released config: 5)
-    free_space: Literal["ray", "box"] = "ray"
+    free_space: Literal["box", "ray"] = "box"
     """Where an object ray's stratified (free-space) samples go: "ray" - from the camera to just before the surface (the released code); "box" - only where the ray crosses the object's box (entry to the exit or the surface, whichever is first; rays with no depth: entry to exit), so the free space the object's field is meshed in is what they supervise."""
     surface_samples: int = 9  # samples near the surface per ray (released config: 9)
     surface_eps: float = 0.1  # surface samples: std eps/3, clipped to ±eps (metres)
