@@ -31,7 +31,9 @@ class VMapConfig:
     box_margin: float = 1.1  # frames are this much larger than the box's largest half extent
     object_rays: int = 120  # rays per object per step (paper: 120)
     background_rays: int = 1200  # background rays per step (paper: 1200)
-    object_stratified: int = 1  # camera→surface samples per object ray (released config: 1)
+    object_stratified: int = (
+        1  # free-space samples per object ray, see free_space (released config: 1)
+    )
     background_stratified: int = 5  # camera→surface samples per background ray (released config: 5)
     free_space: Literal["box", "ray"] = "box"
     """Where an object ray's stratified (free-space) samples go: "ray" - from the camera to just before the surface (the released code); "box" - only where the ray crosses the object's box (entry to the exit or the surface, whichever is first; rays with no depth: entry to exit), so the free space the object's field is meshed in is what they supervise."""
