@@ -416,3 +416,15 @@ def test_rescale_inputs_names_what_it_cannot_do():
     frozen = OccupancyColourField(8, 3, trainable_directions=False)
     with pytest.raises(ValueError, match=r"no 'encoding\.directions'"):
         frozen.rescale_inputs_(dict(frozen.named_parameters()), 2.0)
+
+
+def test_rescale_inputs_checks_everything_before_changing_a_weight():
+    bank = bf.ModelBank(lambda: OccupancyColourField(8, 3), capacity=2, seed=0)
+    bank.add(2)
+    before = {k: v.clone() for k, v in bank.params.flatten_keys(".").items()}
+    weights = dict(bank.params.flatten_keys(".").items())
+    weights["decoder.trunk.layers.2.weight"] = weights["decoder.trunk.layers.2.weight"][0]
+    with pytest.raises(ValueError, match=r"decoder\.trunk\.layers\.2\.weight has shape"):
+        bank.export(0).rescale_inputs_(weights, torch.tensor([2.0, 3.0]))
+    for k, v in bank.params.flatten_keys(".").items():
+        assert torch.equal(v, before[k]), f"{k} changed by a rejected call"

@@ -26,7 +26,7 @@ class VMapConfig:
     background_scale: float = (
         5.0  # "anchored" frames: background coordinates / this (released bg_scale: 5.0)
     )
-    frame_size_factor: float = 6.0  # "sized" frames: the frame's half size / the box's
+    frame_size_factor: float = 6.0  # "sized" frames: half size / the box's reach from the centre
     frame_growth: float = 2.5  # "grow" frames: the frame's half size / the box's (room to grow)
     box_margin: float = 1.1  # frames are this much larger than the box's largest half extent
     object_rays: int = 120  # rays per object per step (paper: 120)

@@ -186,6 +186,12 @@ class Mapper:
             seed=cfg.seed,
         )
         scene_hidden = cfg.imap_hidden if cfg.mode == "imap" else cfg.background_hidden
+        with torch.random.fork_rng(devices=[]):  # (their random weights are never used)
+            #: one module of each bank's architecture (background: True), for rescale_inputs_
+            self._fields = {
+                False: OccupancyColourField(cfg.object_hidden, cfg.num_layers),
+                True: OccupancyColourField(scene_hidden, cfg.num_layers),
+            }
         self.background_bank = bf.ModelBank(
             lambda: OccupancyColourField(scene_hidden, cfg.num_layers),
             capacity=1,
@@ -361,20 +367,12 @@ class Mapper:
                 obj.scale = scale
             elif scale > obj.scale:  # a larger frame, the same surface
                 bank = self.background_bank if background else self.objects_bank
-                self._template(background).rescale_inputs_(
+                self._fields[background].rescale_inputs_(
                     bank.params[obj.slot].flatten_keys("."), scale / obj.scale
                 )
                 obj.scale = scale
         elif obj.centre is None:
             obj.centre, obj.scale = box.centre.copy(), float(largest)
-
-    def _template(self, background: bool) -> OccupancyColourField:
-        """A module of the bank's architecture (for :meth:`OccupancyColourField.rescale_inputs_`)."""
-        cfg = self.cfg
-        hidden = cfg.object_hidden
-        if background:
-            hidden = cfg.imap_hidden if cfg.mode == "imap" else cfg.background_hidden
-        return OccupancyColourField(hidden, cfg.num_layers)
 
     def _apply_freeze_policy(self, k: int) -> None:
         """Freeze objects unseen for ``freeze_after`` frames; unfreeze them when seen again."""

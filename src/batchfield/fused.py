@@ -232,24 +232,26 @@ class OccupancyColourField(StackedModule):
                 "cannot absorb the factor); got " + ", ".join(sorted(weights))
             )
         trunk = self.decoder.trunk
+        targets = [
+            ("encoding.directions", None),
+            ("decoder.trunk.layers.0.weight", 0),
+            *(
+                (f"decoder.trunk.layers.{i}.weight", trunk.hidden_features)
+                for i in trunk.skip_layers
+            ),
+        ]
+        for name, _ in targets:  # every check before any weight changes
+            w = weights[name]
+            if f.dim() and (w.dim() != 3 or w.shape[0] != f.shape[0]):
+                raise ValueError(
+                    f"rescale_inputs_: factor has shape {tuple(f.shape)} but {name} has shape "
+                    f"{tuple(w.shape)} (expected [K, …] with K = {f.shape[0]})"
+                )
         with torch.no_grad():
-            for name, start in (
-                ("encoding.directions", None),
-                ("decoder.trunk.layers.0.weight", 0),
-                *(
-                    (f"decoder.trunk.layers.{i}.weight", trunk.hidden_features)
-                    for i in trunk.skip_layers
-                ),
-            ):
+            for name, start in targets:
                 w = weights[name]
                 ff = f.to(dtype=w.dtype, device=w.device)
-                if ff.dim():
-                    if w.dim() != 3 or w.shape[0] != ff.shape[0]:
-                        raise ValueError(
-                            f"rescale_inputs_: factor has shape {tuple(ff.shape)} but {name} "
-                            f"has shape {tuple(w.shape)} (expected [K, …] with K = {ff.shape[0]})"
-                        )
-                    ff = ff.view(-1, 1, 1)
+                ff = ff.view(-1, 1, 1) if ff.dim() else ff
                 if start is None:
                     w.mul_(ff)  # every projection d·x
                 else:
