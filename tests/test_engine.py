@@ -227,9 +227,45 @@ def test_output_buffers_are_reused_only_when_nothing_refers_to_them():
             ptrs.append(y.data_ptr())
             del y
         assert len(set(ptrs[1:])) == 1 and first != y2.data_ptr()
+        y = bank(x1)
+        assert fused_kernel().in_pool(y)  # the steady state is the pool's, not malloc's luck
+        del y
     y = bank(x1)  # with a graph: the saved outputs are not reused before the backward
     (y * bank(x2)).sum().backward()
     assert torch.isfinite(bank.leaves["head.weight"].grad).all()
+
+
+@needs_kernel
+def test_a_full_buffer_pool_still_reuses_buffers_for_the_current_shapes():
+    """A process that ran many shapes before (a test suite, a sweep) fills the pool; new shapes
+    then take the place of free buffers instead of being allocated fresh on every call."""
+    kernel = fused_kernel()
+    bank = bf.ModelBank(lambda: bf.StackedMLP(3, 8, 3, 2), seed=0)
+    bank.add(2)
+    capacity = bf.engine.buffer_pool().capacity
+    with torch.no_grad():
+        n = 1
+        while bf.engine.buffer_pool().entries < capacity:  # distinct shapes until it is full
+            bank(torch.randn(2, n, 3))
+            n += 1
+        held = bank(torch.randn(2, 1, 3))  # a live output is never evicted
+        x = torch.randn(2, 100_003, 3)
+        ptrs = []
+        for _ in range(3):
+            y = bank(x)
+            ptrs.append(y.data_ptr())
+            assert kernel.in_pool(y)
+            del y
+        assert len(set(ptrs)) == 1
+        pool = bf.engine.buffer_pool()
+        assert pool.entries == capacity and pool.free < capacity
+        assert kernel.in_pool(held)
+        freed = bf.engine.release_buffers()
+        after = bf.engine.buffer_pool()
+        assert freed > 0 and after.free == 0 and after.entries >= 1  # `held` stays pooled
+        assert kernel.in_pool(held) and torch.isfinite(held).all()
+        del held
+        assert bf.engine.buffer_pool().free >= 1  # its buffer is free now, and stays pooled
 
 
 @needs_kernel

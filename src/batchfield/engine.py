@@ -37,10 +37,13 @@ from torch.autograd.function import once_differentiable
 
 __all__ = [
     "ACTIVATION_CODES",
+    "BufferPool",
     "FourierStage",
     "Layer",
     "activation_code",
+    "buffer_pool",
     "engine_unavailable",
+    "release_buffers",
     "run_program",
 ]
 
@@ -184,6 +187,56 @@ def _fits(
             return False
         widths.append(w.shape[1])
     return True
+
+
+@dataclass(frozen=True)
+class BufferPool:
+    """What the engine's pool of reused output buffers holds (:func:`buffer_pool`).
+
+    The forward's layer outputs and the backward's gradients are allocated from this pool: a buffer
+    is handed out again once nothing refers to it any more (no tensor, view or autograd graph), so
+    a training loop does not allocate — and page-fault on — fresh memory on every step. The pool
+    keeps at most ``capacity`` buffers, per process; when it is full, a new shape takes the place
+    of the free buffer that has gone unused longest.
+    """
+
+    entries: int  #: buffers in the pool
+    free: int  #: of those, buffers that nothing refers to (the next call may take them)
+    bytes: int  #: memory the pool's buffers hold, free or not
+    capacity: int  #: at most this many buffers are pooled
+
+
+def buffer_pool() -> BufferPool | None:
+    """The state of the engine's output-buffer pool, or ``None`` when the engine is not built.
+
+    Example::
+
+        >>> pool = buffer_pool()  # doctest: +SKIP
+        >>> pool.entries <= pool.capacity  # doctest: +SKIP
+        True
+    """
+    from .fused import fused_kernel
+
+    kernel = fused_kernel()
+    if kernel is None or not hasattr(kernel, "pool_info"):
+        return None
+    entries, free, nbytes = kernel.pool_info()
+    return BufferPool(int(entries), int(free), int(nbytes), int(kernel.pool_capacity()))
+
+
+def release_buffers() -> int:
+    """Frees the pooled output buffers that nothing refers to; returns how many bytes were freed.
+
+    Buffers still in use (a live output, a graph not yet backpropagated) stay. Useful after a
+    large evaluation in a long-lived process; the next call of the engine allocates again.
+    Returns 0 when the engine is not built.
+    """
+    from .fused import fused_kernel
+
+    kernel = fused_kernel()
+    if kernel is None or not hasattr(kernel, "release_pool"):
+        return 0
+    return int(kernel.release_pool())
 
 
 def say_once(owner: str, reason: str) -> None:

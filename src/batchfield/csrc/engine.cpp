@@ -696,15 +696,68 @@ Tensor pooled_empty(at::IntArrayRef shape, const at::TensorOptions& opts) {
     out.set_(t.storage(), 0, shape);
     return out;
   };
-  for (Tensor& t : g_pool) {
-    if (t.storage().use_count() == 1 && t.numel() == numel &&
-        t.scalar_type() == opts.dtype().toScalarType()) {
-      return on(t);
+  // the free buffer of this size taken last (it is the warmest in cache, and a steady loop gets
+  // the same buffer on every call); taken buffers move to the back, so the front holds those
+  // unused longest: a full pool gives up its oldest free buffer for a new shape — a process that
+  // has run many shapes before (a test suite, a sweep) still reuses the buffers of its current
+  // shapes instead of allocating fresh ones on every call
+  const auto dtype = opts.dtype().toScalarType();
+  for (size_t i = g_pool.size(); i-- > 0;) {
+    Tensor& t = g_pool[i];
+    if (t.storage().use_count() == 1 && t.numel() == numel && t.scalar_type() == dtype) {
+      Tensor taken = std::move(t);
+      g_pool.erase(g_pool.begin() + static_cast<std::ptrdiff_t>(i));
+      g_pool.push_back(std::move(taken));
+      return on(g_pool.back());
     }
   }
   Tensor t = at::empty({numel}, opts);
-  if (g_pool.size() < kPoolMax) g_pool.push_back(t);
+  if (g_pool.size() >= kPoolMax) {
+    size_t oldest_free = 0;
+    while (oldest_free < g_pool.size() && g_pool[oldest_free].storage().use_count() != 1) {
+      ++oldest_free;
+    }
+    if (oldest_free == g_pool.size()) return on(t);  // every pooled buffer is in use
+    g_pool.erase(g_pool.begin() + static_cast<std::ptrdiff_t>(oldest_free));
+  }
+  g_pool.push_back(t);
   return on(t);
+}
+
+// (entries, entries that nothing else refers to, bytes held) of the output pool
+std::vector<int64_t> pool_info() {
+  std::lock_guard<std::mutex> lock(g_pool_mutex);
+  int64_t free_entries = 0, bytes = 0;
+  for (const Tensor& t : g_pool) {
+    free_entries += t.storage().use_count() == 1;
+    bytes += static_cast<int64_t>(t.storage().nbytes());
+  }
+  return {static_cast<int64_t>(g_pool.size()), free_entries, bytes};
+}
+
+// whether a tensor's storage is one of the pool's buffers
+bool in_pool(const Tensor& x) {
+  std::lock_guard<std::mutex> lock(g_pool_mutex);
+  for (const Tensor& t : g_pool) {
+    if (t.storage().is_alias_of(x.storage())) return true;
+  }
+  return false;
+}
+
+// frees every pooled buffer that nothing refers to; returns the bytes given back
+int64_t release_pool() {
+  std::lock_guard<std::mutex> lock(g_pool_mutex);
+  int64_t bytes = 0;
+  std::vector<Tensor> kept;
+  for (Tensor& t : g_pool) {
+    if (t.storage().use_count() == 1) {
+      bytes += static_cast<int64_t>(t.storage().nbytes());
+    } else {
+      kept.push_back(std::move(t));
+    }
+  }
+  g_pool = std::move(kept);
+  return bytes;
 }
 
 template <typename T>
@@ -1196,4 +1249,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_own_gemm", &set_own_gemm,
         "float32 products: the micro-kernel (true, the default) or at::mm (false)");
   m.def("own_gemm_used", &own_gemm_used, "whether float32 products run in the micro-kernel");
+  m.def("pool_info", &pool_info,
+        "(entries, free entries, bytes) of the pool of reused output buffers");
+  m.def("in_pool", &in_pool, "whether a tensor lives in one of the pool's buffers");
+  m.def("release_pool", &release_pool,
+        "frees the pooled output buffers that nothing refers to; returns the bytes freed");
+  m.def("pool_capacity", []() { return static_cast<int64_t>(kPoolMax); },
+        "at most this many buffers are pooled");
 }
