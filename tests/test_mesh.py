@@ -60,6 +60,70 @@ def test_box_shape_and_vertex_colours():
     np.testing.assert_allclose(mesh.colours, (mesh.vertices + 2) / 4, atol=1e-6)
 
 
+def test_fill_cavities_removes_closed_bubbles_and_keeps_open_ones():
+    """Model 0: a solid ball (r 0.8) with a closed bubble (r 0.3) inside; model 1: the same
+    ball with a tunnel from the bubble to the outside (an open cavity). Filling drops the bubble's
+    surface in model 0 only; every model comes out as when meshed alone."""
+    pose = boxes([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [0.0, 0.4])
+    half = torch.ones(2, 3)
+
+    def field(x):
+        r = x.norm(dim=-1)
+        solid = torch.minimum(0.8 - r, r - 0.3)  # > 0 in the shell between the two spheres
+        tunnel = 0.15 - x[..., :2].norm(dim=-1)  # a cylinder along z, through model 1's shell
+        tunnel = torch.where(x[..., 2] > 0, tunnel, torch.full_like(tunnel, -1.0))
+        open_ = torch.minimum(solid, -tunnel)
+        return torch.sigmoid(torch.stack([solid[0], open_[1]]) * 200)
+
+    plain = mesh_fields(field, pose, half, resolution=56, colour=False)
+    filled = mesh_fields(field, pose, half, resolution=56, colour=False, fill_cavities=True)
+    voxel = 2 / 55
+    r_plain = np.linalg.norm(plain[0].vertices, axis=1)
+    assert (r_plain < 0.5).any()  # the bubble's surface is there without filling
+    r_filled = np.linalg.norm(filled[0].vertices, axis=1)
+    assert np.abs(r_filled - 0.8).max() <= voxel  # only the outer sphere is left
+    # the open cavity is seen from outside: its surface stays
+    np.testing.assert_array_equal(filled[1].vertices, plain[1].vertices)
+    assert (np.linalg.norm(filled[1].vertices, axis=1) < 0.5).any()
+    # batched = per model
+    for k in range(2):
+        one = lambda x, k=k: field(x.expand(2, -1, -1))[k : k + 1]  # noqa: E731
+        (alone,) = mesh_fields(
+            one, pose[k : k + 1], half[k : k + 1], resolution=56, colour=False, fill_cavities=True
+        )
+        np.testing.assert_array_equal(alone.vertices, filled[k].vertices)
+        np.testing.assert_array_equal(alone.faces, filled[k].faces)
+
+
+def test_closed_by_a_second_field_fills_a_hollow_open_into_it():
+    """A ball whose hollow opens downwards into a floor (z < -0.55): filling alone keeps the
+    hollow (it reaches the box's boundary through the floor), filling closed by the floor drops
+    it; the floor itself is never meshed; closed_by needs fill_cavities."""
+    pose = torch.eye(4).unsqueeze(0)
+    half = torch.ones(1, 3)
+
+    def ball(x):
+        r = x.norm(dim=-1)
+        shell = torch.minimum(0.8 - r, r - 0.4)
+        hole = 0.2 - x[..., :2].norm(dim=-1)  # a vertical tunnel below the hollow, to the floor
+        hole = torch.where(x[..., 2] < 0, hole, torch.full_like(hole, -1.0))
+        return torch.sigmoid(torch.minimum(shell, -hole) * 200)
+
+    def floor(x):
+        return torch.sigmoid((-0.55 - x[..., 2]) * 200)
+
+    kw = dict(resolution=56, colour=False, fill_cavities=True)
+    (alone,) = mesh_fields(ball, pose, half, **kw)
+    (closed,) = mesh_fields(ball, pose, half, closed_by=floor, **kw)
+    assert (np.linalg.norm(alone.vertices, axis=1) < 0.5).any()  # open: kept
+    r = np.linalg.norm(closed.vertices, axis=1)
+    assert not (r < 0.5).any() and closed.vertices[:, 2].min() > -0.81  # no hollow, no floor
+    # the mouth of the tunnel, where the ball meets the floor, is not the hollow: still meshed
+    assert (closed.vertices[:, 2] < -0.5).any()
+    with pytest.raises(ValueError, match="closed_by"):
+        mesh_fields(ball, pose, half, resolution=8, colour=False, closed_by=floor)
+
+
 def test_empty_field_gives_empty_mesh_and_warning():
     with pytest.warns(UserWarning, match="never crosses"):
         (mesh,) = mesh_fields(

@@ -278,6 +278,18 @@ def test_mesh_and_render_subcommands(tiny_run, tmp_path):
     )
     assert 1 not in counts and len(counts) == summary["objects"] - 1
     assert (tmp_path / "m" / "combined.ply").exists()
+    # a larger mesh box and cavities closed with the background: the same objects, each mesh
+    # within its scaled box
+    args = ["--out", str(tmp_path / "m2"), "--box-scale", "1.3", "--cavities", "fill-scene"]
+    counts2 = main(["mesh", str(out), *args])
+    assert set(counts2) == set(counts) | {1}
+    boxes = json.loads((out / "boxes.json").read_text())
+    for i in counts2:
+        if counts2[i]:
+            v = bf.mesh.Mesh.read_ply(tmp_path / "m2" / f"object_{i}.ply").vertices
+            b = boxes[str(i)]
+            local = (v - np.asarray(b["centre"])) @ np.asarray(b["rotation"])
+            assert (np.abs(local) <= 1.3 * np.asarray(b["half_extents"]) + 1e-4).all()
     written = main(["render", str(out), "--frames", "3", "--out", str(tmp_path / "r")])
     assert [p.name for p in written] == ["frame_00003.png"] and written[0].exists()
     pose = tmp_path / "pose.txt"
@@ -686,6 +698,8 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
         {"background_scale": -5.0},
         {"frame_growth": 0.5},
         {"refine_steps": -1},
+        {"mesh_box_scale": 0.9},
+        {"mesh_cavities": "fill-all"},
     ],
 )
 def test_frame_and_refinement_settings_are_checked(bad):

@@ -116,6 +116,11 @@ class MeshArgs:
     """where to write the PLY files (default: RUN/meshes)."""
     voxel: float | None = None
     """marching-cubes voxel in metres (default: the run's mesh_voxel)."""
+    box_scale: float | None = None
+    """extract each object's mesh in its box scaled by this (default: the run's mesh_box_scale)."""
+    cavities: Literal["keep", "fill", "fill-scene"] | None = None
+    """hollows inside an object's mesh (see `vmap-slam run --help`, --mesh-cavities; default:
+    the run's setting)."""
     transforms: Path | None = None
     """a JSON of edits per object id (see `vmap-slam render --help`)."""
     device: str = "cpu"
@@ -123,6 +128,7 @@ class MeshArgs:
 
     def __post_init__(self) -> None:
         _positive(self.voxel, "--voxel")
+        _positive(self.box_scale, "--box-scale")
 
 
 @dataclass

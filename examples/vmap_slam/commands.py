@@ -46,6 +46,10 @@ def mesh(args: MeshArgs) -> dict:
     mapper, _ = load_run(args.run, parse_device(args.device))
     if args.voxel is not None:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_voxel=args.voxel)
+    if args.box_scale is not None:
+        mapper.cfg = dataclasses.replace(mapper.cfg, mesh_box_scale=args.box_scale)
+    if args.cavities is not None:
+        mapper.cfg = dataclasses.replace(mapper.cfg, mesh_cavities=args.cavities)
     edit = load_edit(args.transforms, mapper)
     if args.out is None:
         out = Path(args.run) / "meshes"

@@ -68,6 +68,10 @@ class VMapConfig:
     colour_weight: float = 5.0  # λ1: weight of the colour loss
     occupancy_weight: float = 10.0  # λ2: weight of the occupancy loss
     mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)
+    mesh_box_scale: float = 1.05  # object meshes are extracted in the object's box scaled by this (room for the field beyond the observed points)
+    mesh_cavities: Literal["keep", "fill", "fill-scene"] = (
+        "keep"  # hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)
+    )
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -82,6 +86,7 @@ class VMapConfig:
             ("mode", ("vmap", "imap")),
             ("association", ("gt", "predicted")),
             ("free_space", ("ray", "box")),
+            ("mesh_cavities", ("keep", "fill", "fill-scene")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
             ("normalisation", ("anchored", "sized", "grow", "box")),
@@ -146,6 +151,8 @@ class VMapConfig:
             raise bad("association_threshold", "must be in (0, 1]")
         if not self.min_depth < self.max_depth:
             raise bad("min_depth", f"must be below --max-depth ({self.max_depth})")
+        if not self.mesh_box_scale >= 1:
+            raise bad("mesh_box_scale", "must be >= 1 (a mesh box at least as large as the box)")
         if not self.frame_size_factor >= 1:
             raise bad("frame_size_factor", "must be >= 1 (a frame at least as large as the box)")
         if not self.frame_growth >= 1:

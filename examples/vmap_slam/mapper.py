@@ -787,15 +787,31 @@ class Mapper:
         )
         return mesh
 
+    def _background_occupancy(self):
+        """``points [K, N, 3] → occupancy [K, N]`` of the background model at every point (None
+        before the background has a box)."""
+        bg = self.background
+        if not len(bg.bounds):
+            return None
+        fn = self.field_fn(FieldGroup(self.background_bank, [bg]))
+
+        def occupancy(points: Tensor) -> Tensor:
+            occ, _ = fn(points.reshape(1, -1, 3))
+            return occ.reshape(points.shape[:2])
+
+        return occupancy
+
     def meshes(self, edit: Recompose | None = None) -> dict[int, bf.mesh.Mesh]:
-        """One mesh per object (instance id → mesh), extracted inside its box enlarged by 5%;
+        """One mesh per object (instance id → mesh), extracted inside its box scaled by
+        ``mesh_box_scale`` (5% larger by default);
         with ``edit``, moved objects' meshes are where the edit puts them, removed ones absent."""
         groups = [g for g in self.query_groups(edit) if g.bank is self.objects_bank]
         if not groups:
             return {}
         (group,) = groups
         pose = torch.tensor(np.stack([b.matrix() for b in group.boxes]), dtype=torch.float32)
-        half = torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32) * 1.05
+        half = torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32)
+        half = half * self.cfg.mesh_box_scale
         meshes = bf.mesh.mesh_fields(
             self.field_fn(group),
             pose,
@@ -803,6 +819,10 @@ class Mapper:
             voxel_size=self.cfg.mesh_voxel,
             max_resolution=128,
             names=[f"object {o.instance}" for o in group.members],
+            fill_cavities=self.cfg.mesh_cavities != "keep",
+            closed_by=self._background_occupancy()
+            if self.cfg.mesh_cavities == "fill-scene"
+            else None,
         )
         return {o.instance: m for o, m in zip(group.members, meshes)}
 

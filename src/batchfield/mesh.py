@@ -202,6 +202,21 @@ def query_points(
     return (occ, col) if with_colour else occ
 
 
+def _fill_cavities(volume: np.ndarray, level: float, walls: np.ndarray | None = None) -> np.ndarray:
+    """``volume`` with its enclosed free cells (below ``level`` and outside ``walls``, not
+    6-connected to the grid's boundary through such cells) raised to the volume's maximum."""
+    from scipy.ndimage import binary_fill_holes
+
+    solid = volume >= level
+    closed = solid if walls is None else solid | walls
+    enclosed = binary_fill_holes(closed) & ~closed
+    if not enclosed.any():
+        return volume
+    filled = volume.copy()
+    filled[enclosed] = max(float(volume.max()), level)
+    return filled
+
+
 def mesh_fields(
     fn: FieldFn,
     box_to_world: Tensor,
@@ -215,6 +230,8 @@ def mesh_fields(
     colour: bool = True,
     dtype: torch.dtype = torch.float32,
     names: Sequence[str] | None = None,
+    fill_cavities: bool = False,
+    closed_by: FieldFn | None = None,
 ) -> list[Mesh]:
     """Meshes of ``K`` fields, each extracted inside its oriented box.
 
@@ -231,6 +248,14 @@ def mesh_fields(
         colour: query vertex colours (``fn`` must return the pair).
         dtype: dtype of the points handed to ``fn``.
         names: what to call each field in warnings (default ``"field k"``), e.g. ``"object 7"``.
+        fill_cavities: mesh each field from the outside: grid cells below ``level`` that no path
+            of such cells (6-connected) joins to the box's boundary — closed bubbles inside a
+            solid, which no camera can see — count as occupied, so their inner surfaces are not
+            meshed. Surfaces open to the boundary are kept.
+        closed_by: with ``fill_cavities``, a second batched field (same points → occupancy
+            ``[K, M]``, or a pair) whose occupied space (≥ ``level``) also closes cavities — e.g.
+            the floor or table an object stands on, from a background model: a hollow that
+            opens only into the support counts as enclosed. It is never meshed itself.
 
     Returns:
         ``K`` :class:`Mesh` objects; a field that never crosses ``level`` inside its box gives an
@@ -279,6 +304,13 @@ def mesh_fields(
     sizes = [int(res[k].prod()) for k in range(K)]
     getters = [lambda a, b, k=k: to_world(k, _grid_slice(res[k], half[k], a, b)) for k in range(K)]
     occupancy = query_points(fn, getters, sizes, chunk_points=chunk_points, dtype=dtype)
+    if closed_by is not None and not fill_cavities:
+        raise ValueError("closed_by is used only with fill_cavities=True")
+    closing = (
+        query_points(closed_by, getters, sizes, chunk_points=chunk_points, dtype=dtype)
+        if closed_by is not None
+        else None
+    )
     meshes: list[Mesh] = []
     for k in range(K):
         volume = occupancy[k].reshape(*res[k].tolist()).numpy()
@@ -292,6 +324,9 @@ def mesh_fields(
             )
             meshes.append(Mesh())
             continue
+        if fill_cavities:
+            walls = None if closing is None else closing[k].reshape(volume.shape).numpy() >= level
+            volume = _fill_cavities(volume, level, walls)
         spacing = tuple(float(2 * half[k, a] / (res[k, a] - 1)) for a in range(3))
         verts, faces, _, _ = marching_cubes(volume, level=level, spacing=spacing)
         local = torch.from_numpy(verts.astype(np.float64)) - half[k]
