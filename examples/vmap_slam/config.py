@@ -67,6 +67,7 @@ class VMapConfig:
     weight_decay: float = 0.013  # AdamW weight decay (released config: 0.013)
     colour_weight: float = 5.0  # λ1: weight of the colour loss
     occupancy_weight: float = 10.0  # λ2: weight of the occupancy loss
+    depth_on_unknown: bool = True  # apply the depth loss on pixels of unknown instance (mask borders) too, as the released code does; their depth may be another object's or the background's
     mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)
     mesh_box_scale: float = 1.05  # object meshes are extracted in the object's box scaled by this (room for the field beyond the observed points)
     mesh_cavities: Literal["keep", "fill", "fill-scene"] = (

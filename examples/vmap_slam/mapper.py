@@ -508,6 +508,7 @@ class Mapper:
             min_depth=self.cfg.min_depth,
             colour_weight=self.cfg.colour_weight,
             occupancy_weight=self.cfg.occupancy_weight,
+            depth_on_unknown=self.cfg.depth_on_unknown,
         ).total
 
     def refine(self, steps: int) -> dict[str, float]:
