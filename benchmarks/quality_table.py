@@ -4,7 +4,8 @@
     python benchmarks/quality_table.py NAME=TABLE.json#ROW ...   (a row of an earlier --json)
 
 Each FOLDER is a ``vmap-slam compare --out`` folder (its ``compare.json``); each method in it
-becomes a row ``NAME:method`` (or ``NAME`` when the folder holds one method). All rows must come
+becomes a row ``NAME:method`` (or ``NAME`` when the folder holds one method); ``FOLDER@METHOD``
+takes only that method's row, named ``NAME``. All rows must come
 from the same frames of the same scene. Prints, per row, how many objects it made (and how many of
 those seen in the frames — 100 pixels in some frame), and the object means (Acc / Comp in cm, completion ratios < 1 / < 5 cm in %) over
 its own objects and over the objects *every* row made — compare rows on the latter. ``--json``
@@ -47,12 +48,17 @@ def load_rows(specs: list[str]) -> tuple[dict[str, dict], dict]:
                 raise SystemExit(f"{path}: {frames} differs from the first run's {info['frames']}")
             info.setdefault("visible", saved.get("visible_objects"))
             continue
+        folder, _, pick = folder.partition("@")
         path = Path(folder) / "compare.json"
         try:
             result = json.loads(path.read_text())
         except (OSError, ValueError) as err:
             raise SystemExit(f"{path}: cannot read a compare result ({err})") from None
         methods = result["methods"]
+        if pick:
+            if pick not in methods:
+                raise SystemExit(f"{path}: no method {pick!r} (methods: {', '.join(methods)})")
+            methods = {pick: methods[pick]}
         for method, r in methods.items():
             rows[name if len(methods) == 1 else f"{name}:{method}"] = r
         frames = (result["data"], result["frames"])

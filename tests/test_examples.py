@@ -186,6 +186,11 @@ def test_quality_table_compares_runs_on_their_common_objects(tmp_path):
         quality_table.main([f"kept={tmp_path / 't.json'}#nope"])
     with pytest.raises(SystemExit, match="differs"):
         quality_table.main([f"other={c}", f"kept={tmp_path / 't.json'}#new"])
+    # FOLDER@METHOD: one method of a folder, under the row's own name
+    picked = quality_table.main([f"TSDF={b}@tsdf", f"new={a}"])
+    assert "| TSDF | 1 (1 of 3 seen) | 0.00 |" in picked and "old:vmap" not in picked
+    with pytest.raises(SystemExit, match="no method 'imap'"):
+        quality_table.main([f"x={b}@imap"])
 
 
 def test_own_field_tutorial_trains_replaces_and_checkpoints(tmp_path):
