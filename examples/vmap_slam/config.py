@@ -67,6 +67,9 @@ class VMapConfig:
     weight_decay: float = 0.013  # AdamW weight decay (released config: 0.013)
     colour_weight: float = 5.0  # λ1: weight of the colour loss
     occupancy_weight: float = 10.0  # λ2: weight of the occupancy loss
+    unknown_free_margin: float | None = (
+        None  # if set: on object rays of unknown instance (mask borders), the opacity reached more than this many metres in front of the observed depth is penalised like the occupancy loss (the space in front of the first surface is free, whoever's surface it is); None: no loss on them but depth (the released code)
+    )
     depth_on_unknown: bool = True  # apply the depth loss on pixels of unknown instance (mask borders) too, as the released code does; their depth may be another object's or the background's
     mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)
     mesh_box_scale: float = 1.05  # object meshes are extracted in the object's box scaled by this (room for the field beyond the observed points)
@@ -152,6 +155,8 @@ class VMapConfig:
             raise bad("association_threshold", "must be in (0, 1]")
         if not self.min_depth < self.max_depth:
             raise bad("min_depth", f"must be below --max-depth ({self.max_depth})")
+        if self.unknown_free_margin is not None and not self.unknown_free_margin >= 0:
+            raise bad("unknown_free_margin", "must be >= 0 (or None: off)")
         if not self.mesh_box_scale >= 1:
             raise bad("mesh_box_scale", "must be >= 1 (a mesh box at least as large as the box)")
         if not self.frame_size_factor >= 1:

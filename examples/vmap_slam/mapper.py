@@ -20,7 +20,7 @@ from torch import Tensor
 
 import batchfield as bf
 from batchfield.fused import OccupancyColourField
-from batchfield.losses import OTHER, vmap_loss
+from batchfield.losses import OTHER, UNKNOWN, masked_mean, vmap_loss
 from batchfield.render import render_rays, termination_weights_from_logits
 from batchfield.sampling import depth_guided_samples
 
@@ -497,7 +497,7 @@ class Mapper:
         logit, rgb = group.bank(batch.points(t), ids=group.ids, centre=centre, scale=scale)
         weights = termination_weights_from_logits(logit.squeeze(-1), self.cfg.occupancy_scale)
         out = render_rays(weights, t, rgb)
-        return vmap_loss(
+        loss = vmap_loss(
             out.depth,
             out.colour,
             out.opacity,
@@ -510,6 +510,15 @@ class Mapper:
             occupancy_weight=self.cfg.occupancy_weight,
             depth_on_unknown=self.cfg.depth_on_unknown,
         ).total
+        margin = self.cfg.unknown_free_margin
+        if margin is not None and group.bank is self.objects_bank:
+            # a pixel of unknown instance still shows the first surface along its ray: whatever
+            # it belongs to, the space in front of it is free, for this object too
+            unknown = (batch.state == UNKNOWN) & (batch.depth > self.cfg.min_depth)
+            front = t < (batch.depth - margin).unsqueeze(-1)
+            in_front = (weights * front).sum(-1)  # the opacity reached before the surface
+            loss = loss + self.cfg.occupancy_weight * masked_mean(in_front, unknown).sum()
+        return loss
 
     def refine(self, steps: int) -> dict[str, float]:
         """Train every object (and the background) ``steps`` more steps on rays drawn from *all*
