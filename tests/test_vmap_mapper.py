@@ -22,7 +22,7 @@ from vmap_slam.association import AssociationReport
 from vmap_slam.cli import main
 from vmap_slam.config import VMapConfig
 from vmap_slam.data import Realism, ReplicaReader, generate
-from vmap_slam.mapper import Mapper, Recompose
+from vmap_slam.mapper import FieldGroup, Mapper, Recompose
 from vmap_slam.recompose import load_edit
 
 
@@ -749,3 +749,57 @@ def test_an_object_with_a_nan_field_is_skipped_and_reported(tiny):
     for k, v in bank.leaves.items():
         assert torch.equal(v[victim.slot], frozen[k])
         assert torch.isfinite(v[[o.slot for o in others]]).all()
+
+
+def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny, tmp_path):
+    """The free-space term on unknown pixels changes nothing where no pixel is unknown (bit for
+    bit), changes the objects' training where the mask borders are unknown, and lowers the
+    opacity those fields reach in front of the unknown pixels' depth."""
+
+    def train(root, margin):
+        reader = ReplicaReader(root)
+        mapper = Mapper(VMapConfig(iters_per_frame=5, unknown_free_margin=margin, seed=0))
+        for i in range(2):
+            mapper.add_frame(reader[i])
+        return mapper, reader
+
+    def weights(mapper):
+        return torch.cat([p.detach().flatten() for p in mapper.objects_bank.leaves.values()])
+
+    plain, _ = train(tiny, None)
+    same, _ = train(tiny, 0.05)
+    assert torch.equal(weights(plain), weights(same))  # no unknown pixel: no change at all
+    banded = generate("tiny", seed=0, out=tmp_path / "band", realism=Realism(unknown_band=True))
+    off, reader = train(banded, None)
+    on, _ = train(banded, 0.05)
+    assert not torch.equal(weights(off), weights(on))
+
+    def opacity_in_front(mapper):
+        """Mean occupancy of the objects' fields inside their boxes, in front of the unknown
+        pixels' depth (less 5 cm)."""
+        frame = reader[1]
+        band = frame.instance < 0
+        total, count = 0.0, 0
+        for obj in mapper.objects.values():
+            rows = np.flatnonzero(band.reshape(-1))
+            if not len(rows):
+                continue
+            d = torch.as_tensor(frame.depth.reshape(-1)[rows], dtype=torch.float32)
+            cam = frame.camera
+            v, u = np.divmod(rows, cam.width)
+            dirs_cam = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(len(u))], 1)
+            dirs = torch.as_tensor(dirs_cam @ frame.pose[:3, :3].T, dtype=torch.float32)
+            origin = torch.as_tensor(frame.pose[:3, 3], dtype=torch.float32)
+            t = torch.linspace(0.05, 1.0, 24).view(1, -1) * (d - 0.05).clamp_min(0.05).view(-1, 1)
+            pts = origin + dirs.unsqueeze(1) * t.unsqueeze(-1)  # [R, 24, 3]
+            inside = torch.from_numpy(obj.box.contains(pts.reshape(-1, 3).double().numpy()))
+            if not inside.any():
+                continue
+            with torch.no_grad():
+                field = mapper.field_fn(FieldGroup(mapper.objects_bank, [obj]))
+                occ, _ = field(pts.reshape(1, -1, 3))
+            total += float(occ.reshape(-1)[inside].sum())
+            count += int(inside.sum())
+        return total / max(count, 1)
+
+    assert opacity_in_front(on) < opacity_in_front(off)
