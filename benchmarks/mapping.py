@@ -19,6 +19,7 @@ writes
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import statistics
@@ -31,7 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 from vmap_slam.config import VMapConfig
-from vmap_slam.data import PrefetchLoader, ReplicaReader, generate
+from vmap_slam.data import PrefetchLoader, Realism, ReplicaReader, generate
 from vmap_slam.mapper import Mapper
 
 PHASES = ("association_s", "bounds_s", "sampling_s", "training_s")
@@ -53,6 +54,25 @@ def parse_variant(text: str) -> tuple[str, dict]:
         except ValueError:
             settings[key.strip().replace("-", "_")] = value
     return name, settings
+
+
+def parse_realism(text: str) -> Realism:
+    """``"key=value,..."`` → :class:`Realism` (values parsed as JSON where they parse)."""
+    fields = {f.name for f in dataclasses.fields(Realism)}
+    kw = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in fields:
+            raise SystemExit(f"--realism {text!r}: {item!r} is not KEY=VALUE of a Realism field")
+        try:
+            kw[key] = json.loads(value)
+        except ValueError:
+            kw[key] = value
+    try:
+        return Realism(**kw)
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"--realism {text!r}: {err}") from None
 
 
 def run(
@@ -134,10 +154,16 @@ def main() -> None:
         "every 10 frames in its background thread): the viewer's cost per frame, in one run",
     )
     parser.add_argument(
+        "--realism",
+        default="",
+        help="the scene's sensor and segmenter imperfections, key=value,... of "
+        "vmap_slam.data.Realism (e.g. depth_noise=0.0015,unknown_band=true)",
+    )
+    parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "mapping.json"
     )
     args = parser.parse_args()
-    reader = ReplicaReader(generate(args.preset, 0))
+    reader = ReplicaReader(generate(args.preset, 0, realism=parse_realism(args.realism)))
     frames = len(reader) if args.frames is None else min(args.frames, len(reader))
     rows = [run(mode, reader, frames, args.iters) for mode in args.modes]
     for text in args.variants:
@@ -187,6 +213,7 @@ def main() -> None:
                 },
                 "command": "python benchmarks/mapping.py " + " ".join(sys.argv[1:]),
                 "preset": args.preset,
+                "realism": dataclasses.asdict(parse_realism(args.realism)),
                 "rows": rows,
             },
             indent=2,

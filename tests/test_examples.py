@@ -75,6 +75,10 @@ def test_mapping_benchmark_quick(tmp_path):
             "2",
             "--iters",
             "1",
+            "--realism",
+            "unknown_band=true",
+            "--variants",
+            "margin:unknown_free_margin=0.05",
             "--out",
             str(out),
         ],
@@ -82,7 +86,10 @@ def test_mapping_benchmark_quick(tmp_path):
         capture_output=True,
         text=True,
     )
-    rows = {r["mode"]: r for r in json.loads(out.read_text())["rows"]}
+    saved = json.loads(out.read_text())
+    assert saved["realism"]["unknown_band"] is True and saved["realism"]["depth_noise"] == 0
+    rows = {r["mode"]: r for r in saved["rows"]}
+    assert rows["margin"]["objects"] == rows["vmap"]["objects"]
     assert rows["vmap"]["params_per_object"] == 11_363 and rows["imap"]["objects"] == 0
     assert rows["imap"]["params_total"] > rows["vmap"]["params_per_object"]
     assert set(rows["vmap"]["ms_per_frame_by_phase"]) == {

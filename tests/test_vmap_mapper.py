@@ -751,7 +751,7 @@ def test_an_object_with_a_nan_field_is_skipped_and_reported(tiny):
         assert torch.isfinite(v[[o.slot for o in others]]).all()
 
 
-def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny, tmp_path):
+def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny):
     """The free-space term on unknown pixels changes nothing where no pixel is unknown (bit for
     bit), changes the objects' training where the mask borders are unknown, and lowers the
     opacity those fields reach in front of the unknown pixels' depth."""
@@ -769,7 +769,7 @@ def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny, tmp_p
     plain, _ = train(tiny, None)
     same, _ = train(tiny, 0.05)
     assert torch.equal(weights(plain), weights(same))  # no unknown pixel: no change at all
-    banded = generate("tiny", seed=0, out=tmp_path / "band", realism=Realism(unknown_band=True))
+    banded = generate("tiny", seed=0, realism=Realism(unknown_band=True))  # (cached: shared)
     off, reader = train(banded, None)
     on, _ = train(banded, 0.05)
     assert not torch.equal(weights(off), weights(on))
