@@ -139,7 +139,13 @@ def main() -> None:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--frames", type=int, default=None, help="default: the whole sequence")
     parser.add_argument("--iters", type=int, default=20)
-    parser.add_argument("--modes", nargs="+", choices=["vmap", "imap"], default=["vmap", "imap"])
+    parser.add_argument(
+        "--modes",
+        nargs="*",
+        choices=["vmap", "imap"],
+        default=["vmap", "imap"],
+        help="default: vmap imap; none with --variants: only the variants",
+    )
     parser.add_argument(
         "--variants",
         nargs="+",

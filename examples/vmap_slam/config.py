@@ -68,7 +68,7 @@ class VMapConfig:
     colour_weight: float = 5.0  # λ1: weight of the colour loss
     occupancy_weight: float = 10.0  # λ2: weight of the occupancy loss
     unknown_free_margin: float | None = (
-        None  # if set: on object rays of unknown instance (mask borders), the opacity reached more than this many metres in front of the observed depth is penalised like the occupancy loss (the space in front of the first surface is free, whoever's surface it is); None: no loss on them but depth (the released code)
+        0.05  # on object rays of unknown instance (mask borders), the opacity reached more than this many metres in front of the observed depth is penalised like the occupancy loss (the space in front of the first surface is free, whoever's surface it is); None: no loss on them but depth (the released code)
     )
     depth_on_unknown: bool = True  # apply the depth loss on pixels of unknown instance (mask borders) too, as the released code does; their depth may be another object's or the background's
     mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)

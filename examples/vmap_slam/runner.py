@@ -83,7 +83,12 @@ RUN_OUTPUTS = (
     "summary.json",
 )
 #: the value a setting had in effect before it existed, for checkpoints written without it
-LEGACY_SETTINGS = {"normalisation": "box", "background_normalisation": "box", "free_space": "ray"}
+LEGACY_SETTINGS = {
+    "normalisation": "box",
+    "background_normalisation": "box",
+    "free_space": "ray",
+    "unknown_free_margin": None,
+}
 
 
 # ---------------------------------------------------------------------------------------- inputs
