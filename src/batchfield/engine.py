@@ -211,8 +211,8 @@ def buffer_pool() -> BufferPool | None:
 
     Example::
 
-        >>> pool = buffer_pool()  # doctest: +SKIP
-        >>> pool.entries <= pool.capacity  # doctest: +SKIP
+        >>> pool = buffer_pool()
+        >>> pool is None or 0 <= pool.free <= pool.entries <= pool.capacity
         True
     """
     from .fused import fused_kernel
