@@ -299,13 +299,13 @@ def mesh_fields(
     half = half_extents.double().cpu()
     to_world = lambda k, local: local @ rot[k].T + centre[k]  # noqa: E731
 
+    if closed_by is not None and not fill_cavities:
+        raise ValueError("closed_by is used only with fill_cavities=True")
     if names is not None and len(names) != K:
         raise ValueError(f"names: {len(names)} names for {K} fields")
     sizes = [int(res[k].prod()) for k in range(K)]
     getters = [lambda a, b, k=k: to_world(k, _grid_slice(res[k], half[k], a, b)) for k in range(K)]
     occupancy = query_points(fn, getters, sizes, chunk_points=chunk_points, dtype=dtype)
-    if closed_by is not None and not fill_cavities:
-        raise ValueError("closed_by is used only with fill_cavities=True")
     closing = (
         query_points(closed_by, getters, sizes, chunk_points=chunk_points, dtype=dtype)
         if closed_by is not None
