@@ -269,6 +269,13 @@ CASES = [
     # mesh
     ("mesh-missing-run", ["mesh", "{tmp}/nothing"], None, ["nothing"]),
     ("mesh-voxel-zero", ["mesh", "{done}", "--voxel", "0"], None, ["--voxel"]),
+    ("mesh-box-scale-small", ["mesh", "{done}", "--box-scale", "0.5"], None, ["--box-scale"]),
+    (
+        "run-unknown-margin",
+        [*RUN, "--unknown-free-margin=-1", "--out", "{tmp}/o"],
+        None,
+        ["--unknown-free-margin"],
+    ),
     (
         "mesh-transforms-missing",
         ["mesh", "{done}", "--transforms", "{tmp}/edit.json"],

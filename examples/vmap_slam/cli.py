@@ -128,7 +128,13 @@ class MeshArgs:
 
     def __post_init__(self) -> None:
         _positive(self.voxel, "--voxel")
-        _positive(self.box_scale, "--box-scale")
+        if self.box_scale is not None and not (
+            math.isfinite(self.box_scale) and self.box_scale >= 1
+        ):
+            raise ValueError(
+                f"--box-scale must be a finite number >= 1 (the mesh box at least the object's "
+                f"box), got {self.box_scale}"
+            )
 
 
 @dataclass
