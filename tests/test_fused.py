@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 
 import pytest
 import torch
@@ -428,3 +429,38 @@ def test_rescale_inputs_checks_everything_before_changing_a_weight():
         bank.export(0).rescale_inputs_(weights, torch.tensor([2.0, 3.0]))
     for k, v in bank.params.flatten_keys(".").items():
         assert torch.equal(v, before[k]), f"{k} changed by a rejected call"
+
+
+def test_a_stale_build_lock_is_removed_and_a_live_one_waited_for(tmp_path, caplog):
+    """A build killed mid-way leaves torch's ``lock`` file behind, and torch waits for it forever:
+    the engine's build removes a lock older than the timeout (warning, naming it) and waits for
+    a younger one until its build ends."""
+    import threading
+    import time
+
+    lock = tmp_path / "lock"
+    fused._wait_for_build_lock(tmp_path, stale_after=1.0)  # no lock: returns at once
+    lock.touch()
+    old = time.time() - 30
+    os.utime(lock, (old, old))
+    with pytest.warns(UserWarning, match=r"stale build lock .*lock \(30 s old"):
+        fused._wait_for_build_lock(tmp_path, stale_after=10.0)
+    assert not lock.exists()
+
+    lock.touch()  # a live build: its lock goes away when it ends
+    timer = threading.Timer(0.5, lock.unlink)
+    timer.start()
+    start = time.monotonic()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a live lock is never removed
+        fused._wait_for_build_lock(tmp_path, stale_after=60.0)
+    timer.join()
+    assert time.monotonic() - start >= 0.4 and not lock.exists()
+
+
+def test_the_build_directory_follows_torch_extensions_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    assert fused._build_directory("batchfield_engine") == tmp_path / "batchfield_engine"
+    monkeypatch.delenv("TORCH_EXTENSIONS_DIR")
+    default = fused._build_directory("batchfield_engine")
+    assert default.name == "batchfield_engine" and default.parent.name.endswith("_cpu")

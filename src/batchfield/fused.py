@@ -25,7 +25,9 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import sys
 import threading
+import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -71,6 +73,57 @@ def _build_variant() -> tuple[str, list[str]]:
     return "batchfield_engine", []
 
 
+def _build_directory(name: str) -> Path:
+    """Where the engine is built and cached: torch's extension folder for CPU builds
+    (``$TORCH_EXTENSIONS_DIR`` if set, else ``~/.cache/torch_extensions/py3XX_cpu``), ``/name``."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if root is None:
+        from torch.utils.cpp_extension import get_default_build_root
+
+        py = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
+        root = os.path.join(get_default_build_root(), f"{py}_cpu")
+    return Path(root) / name
+
+
+#: a build lock older than this many seconds is left by a build that died (the build takes
+#: ~40 s); ``BATCHFIELD_BUILD_LOCK_TIMEOUT`` in the environment overrides it
+STALE_LOCK_SECONDS = 600.0
+
+
+def _wait_for_build_lock(directory: Path, stale_after: float | None = None) -> None:
+    """Wait while another process builds the engine in ``directory`` (its ``lock`` file exists);
+    a lock older than ``stale_after`` seconds was left by an interrupted build (a killed process
+    never removes it, and torch would wait for it forever): it is removed, with a warning that
+    names it. Says once, after 10 s, what it is waiting for."""
+    if stale_after is None:
+        stale_after = float(os.environ.get("BATCHFIELD_BUILD_LOCK_TIMEOUT", STALE_LOCK_SECONDS))
+    lock = directory / "lock"
+    start, said = time.monotonic(), False
+    while True:
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:
+            return
+        if age > stale_after:
+            warnings.warn(
+                f"removing the stale build lock {lock} ({age:.0f} s old: an interrupted build of "
+                "batchfield's fused engine left it); building again",
+                stacklevel=3,
+            )
+            lock.unlink(missing_ok=True)
+            return
+        if not said and time.monotonic() - start > 10:
+            log.warning(
+                "waiting for another process's build of batchfield's fused engine (lock file %s, "
+                "%.0f s old; removed as stale after %.0f s)",
+                lock,
+                age,
+                stale_after,
+            )
+            said = True
+        time.sleep(0.2)
+
+
 def _cpu_capability() -> str:
     try:
         return str(torch.backends.cpu.get_cpu_capability())
@@ -110,9 +163,13 @@ def fused_kernel() -> Any | None:
 
             name, isa_flags = _build_variant()
             log.info("building batchfield's fused engine %s (once; cached by torch)", name)
+            directory = _build_directory(name)
+            directory.mkdir(parents=True, exist_ok=True)
+            _wait_for_build_lock(directory)
             _kernel = load(
                 name=name,
                 sources=[str(_SOURCE)],
+                build_directory=str(directory),
                 extra_cflags=["-O3", "-fopenmp", *isa_flags],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
