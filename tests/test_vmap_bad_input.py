@@ -277,6 +277,12 @@ CASES = [
         ["--unknown-free-margin"],
     ),
     (
+        "run-unknown-guard",
+        [*RUN, "--unknown-free-guard=-1", "--out", "{tmp}/o"],
+        None,
+        ["--unknown-free-guard"],
+    ),
+    (
         "mesh-transforms-missing",
         ["mesh", "{done}", "--transforms", "{tmp}/edit.json"],
         None,

@@ -15,7 +15,7 @@ from batchfield.losses import OTHER, THIS, UNKNOWN
 from batchfield.rays import PinholeCamera
 from vmap_slam.bounds import Box3D, ObjectBounds, fit_box
 from vmap_slam.data.frames import Frame
-from vmap_slam.keyframes import KeyframeStore, frame_boxes, prune
+from vmap_slam.keyframes import KeyframeStore, frame_boxes, near_depth, prune
 
 
 def rotation(yaw: float, pitch: float = 0.0) -> np.ndarray:
@@ -172,13 +172,48 @@ def test_store_shares_frames_and_memory_is_independent_of_objects():
         )
 
 
+def near_reference(depth: np.ndarray, guard: int, min_depth: float = 0.0) -> np.ndarray:
+    """:func:`near_depth` pixel by pixel: the smallest depth > min_depth in the window."""
+    H, W = depth.shape
+    out = np.full((H, W), np.inf)
+    for y in range(H):
+        for x in range(W):
+            win = depth[max(0, y - guard) : y + guard + 1, max(0, x - guard) : x + guard + 1]
+            valid = win[win > min_depth]
+            if len(valid):
+                out[y, x] = valid.min()
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(0, 10_000),
+    st.integers(1, 9),
+    st.integers(1, 9),
+    st.integers(0, 3),
+    st.floats(0.0, 0.5),
+    st.integers(1, 3),
+)
+def test_near_depth_equals_a_per_pixel_reference(seed, H, W, guard, invalid, batch):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.2, 4, (batch, H, W)).astype(np.float32)
+    depth[rng.random((batch, H, W)) < invalid] = 0  # invalid pixels never count
+    got = near_depth(torch.from_numpy(depth), guard, min_depth=0.3).numpy()
+    for b in range(batch):
+        np.testing.assert_array_equal(got[b], near_reference(depth[b], guard, 0.3))
+    one = near_depth(torch.from_numpy(depth[0]), guard, min_depth=0.3).numpy()
+    np.testing.assert_array_equal(one, got[0])  # [H, W] as [1, H, W]
+
+
 @settings(max_examples=30, deadline=None)
-@given(st.integers(0, 10_000), st.integers(1, 40), st.booleans())
-def test_batched_sampling_equals_a_per_ray_reference(seed, n, whole):
+@given(st.integers(0, 10_000), st.integers(1, 40), st.booleans(), st.integers(0, 2))
+def test_batched_sampling_equals_a_per_ray_reference(seed, n, whole, guard):
     """Every sampled ray is a pixel of a window frame inside the owner's box, and its depth, colour,
-    direction and state are that pixel's (checked ray by ray)."""
-    store = KeyframeStore(buffer=4)
+    direction, state and near depth (the smallest within ``guard`` pixels) are that pixel's
+    (checked ray by ray)."""
+    store = KeyframeStore(buffer=4, guard=guard)
     frames = [store.insert(make_frame(i, seed + i)) for i in range(4)]
+    near = {k: near_reference(store.frames[k].depth, guard) for k in frames}
     owners = [0, 1, 2, 3] if whole else [1, 2, 3]
     windows = [frames[: 1 + (o % 4)] for o in owners]
     out = store.sample(owners, windows, n, torch.Generator().manual_seed(seed), whole_image=whole)
@@ -201,29 +236,39 @@ def test_batched_sampling_equals_a_per_ray_reference(seed, n, whole):
             y0, y1, x0, x1 = (0, 24, 0, 32) if whole else store.boxes[k][owner]
             assert y0 <= v < y1 and x0 <= u < x1
             assert float(out.depth[i, j]) == float(f.depth[v, u])
+            if guard:
+                assert float(out.near_depth[i, j]) == float(near[k][v, u])
+            else:
+                assert out.near_depth is None
             assert torch.equal(out.rgb[i, j], torch.from_numpy(f.rgb[v, u]).float() / 255)
             inst = int(f.instance[v, u])
             expected = THIS if inst == owner else (UNKNOWN if inst < 0 else OTHER)
             assert int(out.state[i, j]) == expected
         counts = list(per_frame.values())
         assert max(counts) - min(counts) <= 1, "rays spread evenly over the usable frames"
+    if guard:
+        rows = [len(owners) - 1, 0]  # reordered: select keeps the near depths with their rays
+        picked = out.select(rows)
+        assert torch.equal(picked.near_depth, out.near_depth[rows])
     with pytest.raises(ValueError, match="owners but"):
         store.sample([1], [], n, torch.Generator())
+    with pytest.raises(ValueError, match="guard must be >= 0"):
+        KeyframeStore(guard=-1)
 
 
 def test_store_state_round_trip():
-    store = KeyframeStore(buffer=3)
+    store = KeyframeStore(buffer=3, guard=1)
     for i in range(6):
         k = store.insert(make_frame(i, i))
         store.add_keyframe(1, k, every=2)
         store.release()
-    again = KeyframeStore(buffer=3)
+    again = KeyframeStore(buffer=3, guard=1)
     again.load_state_dict(store.state_dict())
     assert again.keyframes == store.keyframes and again.live == store.live
     assert again.count == store.count and set(again.frames) == set(store.frames)
     a = store.sample([1], [store.window(1, 3)], 16, torch.Generator().manual_seed(1))
     b = again.sample([1], [again.window(1, 3)], 16, torch.Generator().manual_seed(1))
-    for name in ("origins", "dirs", "depth", "rgb", "state", "kept"):
+    for name in ("origins", "dirs", "depth", "rgb", "state", "kept", "near_depth"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     window = store.window(1, 3)
     assert a.far == b.far == max(float(store.frames[k].depth.max()) for k in window)

@@ -753,12 +753,16 @@ def test_an_object_with_a_nan_field_is_skipped_and_reported(tiny):
 
 def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny):
     """The free-space term on unknown pixels changes nothing where no pixel is unknown (bit for
-    bit), changes the objects' training where the mask borders are unknown, and lowers the
-    opacity those fields reach in front of the unknown pixels' depth."""
+    bit), changes the objects' training where the mask borders are unknown (and its guard
+    changes it again), and lowers the opacity those fields reach in front of the unknown pixels'
+    depth."""
 
-    def train(root, margin):
+    def train(root, margin, guard=1):
         reader = ReplicaReader(root)
-        mapper = Mapper(VMapConfig(iters_per_frame=5, unknown_free_margin=margin, seed=0))
+        cfg = VMapConfig(
+            iters_per_frame=5, unknown_free_margin=margin, unknown_free_guard=guard, seed=0
+        )
+        mapper = Mapper(cfg)
         for i in range(2):
             mapper.add_frame(reader[i])
         return mapper, reader
@@ -773,6 +777,12 @@ def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny):
     off, reader = train(banded, None)
     on, _ = train(banded, 0.05)
     assert not torch.equal(weights(off), weights(on))
+    # the guard ends the free space at the nearest depth beside the pixel, not its own: it
+    # changes what is penalised (and is not computed at all when the term is off)
+    unguarded, _ = train(banded, 0.05, guard=0)
+    assert not torch.equal(weights(on), weights(unguarded))
+    assert on.store.near is not None and unguarded.store.near is None
+    assert train(banded, None, guard=0)[0].store.near is None and off.store.near is None
 
     def opacity_in_front(mapper):
         """Mean occupancy of the objects' fields inside their boxes, in front of the unknown

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from batchfield.losses import OTHER, THIS, UNKNOWN
@@ -44,6 +45,10 @@ class RayBatch:
             trained on.
         far: the far bound of the batch's rays: the largest depth seen in any frame of any
             window (metres).
+        near_depth: ``[K, n]`` the smallest valid depth within the store's ``guard`` pixels of
+            each ray's pixel (its own included; ``inf`` where none is valid) — the near side of a
+            depth edge next to the pixel. ``None`` when the store keeps no guard (``guard=0``:
+            use ``depth``).
     """
 
     origins: Tensor
@@ -53,6 +58,7 @@ class RayBatch:
     state: Tensor
     kept: Tensor
     far: float
+    near_depth: Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.kept)
@@ -65,6 +71,7 @@ class RayBatch:
             self.state.index_select(0, index),
             self.kept[torch.tensor(rows, dtype=torch.long)],
             self.far,
+            None if self.near_depth is None else self.near_depth.index_select(0, index),
         )
 
     def points(self, t: Tensor) -> Tensor:
@@ -102,6 +109,31 @@ def frame_boxes(instance: np.ndarray, scale: float = 0.2, min_pixels: int = 10) 
     return out
 
 
+def near_depth(depth: Tensor, guard: int, min_depth: float = 0.0) -> Tensor:
+    """The smallest valid depth (``> min_depth``) within ``guard`` pixels of each pixel — a
+    ``(2·guard + 1)²`` window, the pixel's own depth included; ``inf`` where the window holds no
+    valid depth. Next to a depth edge this is the near side's depth: what a ray through the pixel
+    may pass within a pixel of.
+
+    Args:
+        depth: ``[H, W]`` (or ``[B, H, W]``) z-depths, ``≤ min_depth`` invalid.
+        guard: the window's half size in pixels (0: the depth itself, invalid → ``inf``).
+
+    Example:
+        >>> d = torch.tensor([[2.0, 2.0, 2.0, 0.0], [2.0, 1.0, 2.0, 2.0], [2.0, 2.0, 2.0, 2.0]])
+        >>> near_depth(d, 1)
+        tensor([[1., 1., 1., 2.],
+                [1., 1., 1., 2.],
+                [1., 1., 1., 2.]])
+    """
+    valid = torch.where(depth > min_depth, depth, torch.full_like(depth, float("inf")))
+    if guard == 0:
+        return valid
+    flat = valid.reshape(-1, 1, *depth.shape[-2:])
+    k = 2 * guard + 1
+    return (-F.max_pool2d(-flat, k, stride=1, padding=guard)).reshape(depth.shape)
+
+
 def box_threshold(width: int, min_box_pixels: int | None = None) -> int:
     """The widest 2-D box, in pixels, that is too small to train on in an image ``width`` pixels
     wide: ``min_box_pixels`` if given, else the released vMAP code's 10 px at Replica's 1200 px
@@ -136,6 +168,10 @@ class KeyframeStore:
         box_scale, min_box_pixels: see :func:`frame_boxes`; ``min_box_pixels=None`` scales the
             released code's 10 px at a 1200-pixel-wide image to each frame's width
             (:func:`box_threshold`).
+        guard: with ``guard > 0`` every frame also keeps, per pixel, the smallest valid depth
+            within ``guard`` pixels (a ``(2·guard + 1)²`` window, :func:`near_depth`; depth 0 is
+            invalid), and
+            :meth:`sample` returns it as :attr:`RayBatch.near_depth`.
 
     Example:
         >>> from batchfield.rays import PinholeCamera
@@ -159,10 +195,13 @@ class KeyframeStore:
         box_scale: float = 0.2,
         min_box_pixels: int | None = None,
         rng: torch.Generator | None = None,
+        guard: int = 0,
     ) -> None:
         if buffer < 2:
             raise ValueError(f"keyframe buffer must hold at least 2 frames, got {buffer}")
-        self.buffer, self.device = buffer, torch.device(device)
+        if guard < 0:
+            raise ValueError(f"guard must be >= 0 pixels, got {guard}")
+        self.buffer, self.device, self.guard = buffer, torch.device(device), guard
         self.box_scale, self.min_box_pixels = box_scale, min_box_pixels
         self.rng = rng if rng is not None else torch.Generator().manual_seed(0)
         self.keyframes: dict[int, list[int]] = {}
@@ -175,6 +214,7 @@ class KeyframeStore:
         self._free: list[int] = []
         self._shape: tuple[int, int] | None = None
         self.rgb = self.depth = self.instance = self.pose = self.intrinsics = None
+        self.near: Tensor | None = None  #: per row: :func:`near_depth` of its depth (guard > 0)
 
     # ------------------------------------------------------------------ storage
     def __len__(self) -> int:
@@ -201,6 +241,8 @@ class KeyframeStore:
         self.instance = grow(self.instance, H, W, dtype=torch.int32)
         self.pose = grow(self.pose, 4, 4, dtype=torch.float32)
         self.intrinsics = grow(self.intrinsics, 4, dtype=torch.float32)
+        if self.guard:
+            self.near = grow(self.near, H, W, dtype=torch.float32)
 
     def insert(self, frame: Frame) -> int:
         """Store ``frame`` as the live frame; returns its number. All frames must share a size."""
@@ -222,6 +264,8 @@ class KeyframeStore:
         cam = frame.camera
         self.rgb[row] = torch.tensor(frame.rgb, device=self.device)
         self.depth[row] = torch.from_numpy(frame.depth.astype(np.float32)).to(self.device)
+        if self.near is not None:
+            self.near[row] = near_depth(self.depth[row], self.guard)
         self.instance[row] = torch.from_numpy(frame.instance.astype(np.int32)).to(self.device)
         self.pose[row] = torch.from_numpy(frame.pose.astype(np.float32)).to(self.device)
         self.intrinsics[row] = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], device=self.device)
@@ -329,6 +373,7 @@ class KeyframeStore:
             state=state,
             kept=torch.from_numpy(used > 0),  # on the host: reading it never syncs
             far=max((self.max_depth[k] for w in windows for k in w), default=0.0),
+            near_depth=None if self.near is None else self.near.view(-1)[flat],
         )
 
     # ------------------------------------------------------------------ checkpoints
@@ -344,7 +389,9 @@ class KeyframeStore:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict` (the image tensors are rebuilt from the frames)."""
-        self.__init__(self.buffer, self.device, self.box_scale, self.min_box_pixels, self.rng)
+        self.__init__(
+            self.buffer, self.device, self.box_scale, self.min_box_pixels, self.rng, self.guard
+        )
         for k, f in sorted(state["frames"].items(), key=lambda kv: int(kv[0])):
             self.count = int(k)
             self.insert(_frame_from_state(f))

@@ -209,7 +209,12 @@ class Mapper:
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
         self.store = KeyframeStore(
-            cfg.keyframe_buffer, self.device, cfg.bbox_scale, cfg.min_box_pixels, rng=self.rng
+            cfg.keyframe_buffer,
+            self.device,
+            cfg.bbox_scale,
+            cfg.min_box_pixels,
+            rng=self.rng,
+            guard=cfg.unknown_free_guard if cfg.unknown_free_margin is not None else 0,
         )
         self._next_id = 1
         #: one row per frame: objects, seconds per phase, last step's loss
@@ -513,9 +518,11 @@ class Mapper:
         margin = self.cfg.unknown_free_margin
         if margin is not None and group.bank is self.objects_bank:
             # a pixel of unknown instance still shows the first surface along its ray: whatever
-            # it belongs to, the space in front of it is free, for this object too
+            # it belongs to, the space in front of it is free, for this object too — up to the
+            # nearest surface beside it (a border pixel's ray passes within a pixel of it)
             unknown = (batch.state == UNKNOWN) & (batch.depth > self.cfg.min_depth)
-            front = t < (batch.depth - margin).unsqueeze(-1)
+            near = batch.depth if batch.near_depth is None else batch.near_depth
+            front = t < (near - margin).unsqueeze(-1)
             in_front = (weights * front).sum(-1)  # the opacity reached before the surface
             loss = loss + self.cfg.occupancy_weight * masked_mean(in_front, unknown).sum()
         return loss

@@ -88,6 +88,7 @@ LEGACY_SETTINGS = {
     "background_normalisation": "box",
     "free_space": "ray",
     "unknown_free_margin": None,
+    "unknown_free_guard": 0,
 }
 
 
