@@ -757,7 +757,7 @@ def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny):
     changes it again), and lowers the opacity those fields reach in front of the unknown pixels'
     depth."""
 
-    def train(root, margin, guard=1):
+    def train(root, margin, guard=0):
         reader = ReplicaReader(root)
         cfg = VMapConfig(
             iters_per_frame=5, unknown_free_margin=margin, unknown_free_guard=guard, seed=0
@@ -779,10 +779,10 @@ def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny):
     assert not torch.equal(weights(off), weights(on))
     # the guard ends the free space at the nearest depth beside the pixel, not its own: it
     # changes what is penalised (and is not computed at all when the term is off)
-    unguarded, _ = train(banded, 0.05, guard=0)
-    assert not torch.equal(weights(on), weights(unguarded))
-    assert on.store.near is not None and unguarded.store.near is None
-    assert train(banded, None, guard=0)[0].store.near is None and off.store.near is None
+    guarded, _ = train(banded, 0.05, guard=1)
+    assert not torch.equal(weights(on), weights(guarded))
+    assert guarded.store.near is not None and on.store.near is None
+    assert train(banded, None, guard=1)[0].store.near is None and off.store.near is None
 
     def opacity_in_front(mapper):
         """Mean occupancy of the objects' fields inside their boxes, in front of the unknown
