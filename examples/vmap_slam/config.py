@@ -70,7 +70,7 @@ class VMapConfig:
     unknown_free_margin: float | None = (
         0.05  # on object rays of unknown instance (mask borders), the opacity reached more than this many metres in front of the observed depth is penalised like the occupancy loss (the space in front of the first surface is free, whoever's surface it is); None: no loss on them but depth (the released code)
     )
-    unknown_free_guard: int = 0  # pixels: end the free space in front of a pixel of unknown instance unknown_free_margin in front of the nearest depth within this many pixels (a 3 x 3 window at 1) instead of its own, so a thin object beside a mask border (a chair leg in front of the floor) is not carved; 0: the pixel's own depth (measured better: docs/results.md)
+    unknown_free_guard: int = 0  # pixels: end the free space in front of a pixel of unknown instance unknown_free_margin in front of the nearest depth within this many pixels (a 3 x 3 window at 1) instead of its own, so a thin object beside a mask border (a chair leg in front of the floor) is not carved; 0: the pixel's own depth (the default: the guard measured worse, docs/results.md)
     depth_on_unknown: bool = True  # apply the depth loss on pixels of unknown instance (mask borders) too, as the released code does; their depth may be another object's or the background's
     mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)
     mesh_box_scale: float = 1.05  # object meshes are extracted in the object's box scaled by this (room for the field beyond the observed points)

@@ -170,8 +170,7 @@ class KeyframeStore:
             (:func:`box_threshold`).
         guard: with ``guard > 0`` every frame also keeps, per pixel, the smallest valid depth
             within ``guard`` pixels (a ``(2·guard + 1)²`` window, :func:`near_depth`; depth 0 is
-            invalid), and
-            :meth:`sample` returns it as :attr:`RayBatch.near_depth`.
+            invalid), and :meth:`sample` returns it as :attr:`RayBatch.near_depth`.
 
     Example:
         >>> from batchfield.rays import PinholeCamera
