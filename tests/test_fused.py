@@ -431,7 +431,7 @@ def test_rescale_inputs_checks_everything_before_changing_a_weight():
         assert torch.equal(v, before[k]), f"{k} changed by a rejected call"
 
 
-def test_a_stale_build_lock_is_removed_and_a_live_one_waited_for(tmp_path, caplog):
+def test_a_stale_build_lock_is_removed_and_a_live_one_waited_for(tmp_path, monkeypatch):
     """A build killed mid-way leaves torch's ``lock`` file behind, and torch waits for it forever:
     the engine's build removes a lock older than the timeout (warning, naming it) and waits for
     a younger one until its build ends."""
@@ -456,6 +456,10 @@ def test_a_stale_build_lock_is_removed_and_a_live_one_waited_for(tmp_path, caplo
         fused._wait_for_build_lock(tmp_path, stale_after=60.0)
     timer.join()
     assert time.monotonic() - start >= 0.4 and not lock.exists()
+    monkeypatch.setenv("BATCHFIELD_BUILD_LOCK_TIMEOUT", "soon")
+    lock.touch()
+    with pytest.raises(ValueError, match="BATCHFIELD_BUILD_LOCK_TIMEOUT must be a number"):
+        fused._wait_for_build_lock(tmp_path)
 
 
 def test_the_build_directory_follows_torch_extensions_dir(tmp_path, monkeypatch):

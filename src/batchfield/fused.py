@@ -96,7 +96,13 @@ def _wait_for_build_lock(directory: Path, stale_after: float | None = None) -> N
     never removes it, and torch would wait for it forever): it is removed, with a warning that
     names it. Says once, after 10 s, what it is waiting for."""
     if stale_after is None:
-        stale_after = float(os.environ.get("BATCHFIELD_BUILD_LOCK_TIMEOUT", STALE_LOCK_SECONDS))
+        raw = os.environ.get("BATCHFIELD_BUILD_LOCK_TIMEOUT", str(STALE_LOCK_SECONDS))
+        try:
+            stale_after = float(raw)
+        except ValueError:
+            raise ValueError(
+                f"BATCHFIELD_BUILD_LOCK_TIMEOUT must be a number of seconds, got {raw!r}"
+            ) from None
     lock = directory / "lock"
     start, said = time.monotonic(), False
     while True:
