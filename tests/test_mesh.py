@@ -8,7 +8,10 @@ import torch
 
 pytest.importorskip("skimage")
 
-from batchfield.mesh import Mesh, grid_resolution, mesh_fields, query_points
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from batchfield.mesh import Mesh, grid_resolution, keep_faces_near, mesh_fields, query_points
 
 
 def rotation_z(angle):
@@ -217,3 +220,61 @@ def test_ply_round_trip(tmp_path):
     (tmp_path / "bad.ply").write_bytes(data[:-5])
     with pytest.raises(ValueError, match="truncated"):
         Mesh.read_ply(tmp_path / "bad.ply")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n_verts=st.integers(0, 12),
+    n_faces=st.integers(0, 16),
+    n_points=st.integers(0, 6),
+    radius=st.floats(0.05, 2.0),
+    coloured=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_keep_faces_near_matches_a_per_face_loop(
+    n_verts, n_faces, n_points, radius, coloured, seed
+):
+    rng = np.random.default_rng(seed)
+    verts = rng.uniform(-1, 1, (max(n_verts, 3), 3)).astype(np.float32)
+    faces = rng.integers(0, len(verts), (n_faces, 3)).astype(np.int64)
+    colours = rng.uniform(0, 1, verts.shape).astype(np.float32) if coloured else None
+    pts = rng.uniform(-1, 1, (n_points, 3))
+    mesh = Mesh(verts, faces, colours)
+    out = keep_faces_near(mesh, torch.from_numpy(pts), radius)
+    # reference: one face at a time, brute-force distances
+    kept = []
+    for f in faces:
+        c = verts[f].astype(np.float64).mean(0)
+        if n_points and min(float(np.linalg.norm(c - p)) for p in pts) <= radius:
+            kept.append(f)
+    # the kept faces, as vertex positions (and colours), in order
+    assert len(out.faces) == len(kept)
+    for f_out, f_ref in zip(out.faces, kept):
+        np.testing.assert_array_equal(out.vertices[f_out], verts[f_ref])
+        if coloured:
+            np.testing.assert_array_equal(out.colours[f_out], colours[f_ref])
+    # only the vertices the kept faces use, in their original order
+    used = sorted({int(i) for f in kept for i in f})
+    np.testing.assert_array_equal(out.vertices, verts[used])
+    assert (out.colours is None) == (not coloured)
+    assert mesh.faces.shape == (n_faces, 3)  # the input is left as it was
+
+
+def test_keep_faces_near_on_a_meshed_sphere_and_its_errors():
+    def sphere(x):
+        return torch.sigmoid((0.5 - x.norm(dim=-1)) * 50)
+
+    (mesh,) = mesh_fields(sphere, torch.eye(4)[None], torch.ones(1, 3), resolution=32, colour=False)
+    cap = np.array([[0.0, 0.0, 0.5]])  # an observation at the top of the sphere
+    near = keep_faces_near(mesh, cap, 0.2)
+    assert 0 < len(near.faces) < len(mesh.faces)
+    assert np.linalg.norm(near.vertices - cap, axis=1).max() < 0.2 + 0.1  # centroid range + a face
+    assert keep_faces_near(mesh, cap, 5.0).faces.shape == mesh.faces.shape
+    assert keep_faces_near(mesh, np.zeros((0, 3)), 1.0).is_empty
+    with pytest.raises(ValueError, match=r"points must be \[P, 3\], got \(4,\)"):
+        keep_faces_near(mesh, np.zeros(4), 1.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        keep_faces_near(mesh, np.full((1, 3), np.nan), 1.0)
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="max_distance"):
+            keep_faces_near(mesh, cap, bad)

@@ -353,6 +353,49 @@ def test_recomposition_removes_and_moves_objects(tiny_run):
     assert np.allclose(m[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
 
 
+def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
+    from scipy.spatial import cKDTree
+
+    out, _ = tiny_run
+    mapper, _ = runner.load_run(out, torch.device("cpu"))
+    full = mapper.meshes()
+    d = 0.03
+    mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=d)
+    cut = mapper.meshes()
+    assert set(cut) == set(full)
+    fewer = 0
+    for i, mesh in cut.items():
+        if full[i].is_empty:
+            assert mesh.is_empty
+            continue
+        # the kept faces are faces of the full mesh, each centred within d of an observed point
+        tris = {tuple(map(tuple, t)) for t in full[i].vertices[full[i].faces].round(6)}
+        kept = mesh.vertices[mesh.faces]
+        assert all(tuple(map(tuple, t)) in tris for t in kept.round(6))
+        dist, _ = cKDTree(mapper.objects[i].bounds.points).query(kept.mean(1))
+        assert (dist <= d + 1e-6).all()
+        dist_full, _ = cKDTree(mapper.objects[i].bounds.points).query(
+            full[i].vertices[full[i].faces].mean(1)
+        )
+        assert len(mesh.faces) == int((dist_full <= d).sum())
+        fewer += len(mesh.faces) < len(full[i].faces)
+    assert fewer > 0  # the tiny run's fields do guess surfaces beyond the range
+    # a moved object keeps the same faces, moved with it
+    target = next(i for i, m in cut.items() if not m.is_empty)
+    shift = np.eye(4)
+    shift[:3, 3] = [0.3, -0.2, 0.1]
+    moved = mapper.meshes(Recompose(move={target: shift}))[target]
+    assert len(moved.faces) == len(cut[target].faces)
+    assert np.allclose(moved.vertices, cut[target].vertices + shift[:3, 3], atol=1e-4)
+    # the mesh command: --keep-near overrides the run's setting, and a bad value is one line
+    counts = main(["mesh", str(out), "--out", str(tmp_path / "m"), "--keep-near", str(d)])
+    for i, n in counts.items():
+        assert n == len(cut[i].vertices)
+    with pytest.raises(SystemExit) as err:
+        main(["mesh", str(out), "--out", str(tmp_path / "m2"), "--keep-near", "-0.1"])
+    assert err.value.code == 2
+
+
 def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
     root = generate("tiny", seed=0, out=tmp_path / "shuffled", realism=Realism(shuffle_ids=True))
     monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: root)
@@ -700,6 +743,7 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
         {"refine_steps": -1},
         {"mesh_box_scale": 0.9},
         {"mesh_cavities": "fill-all"},
+        {"mesh_keep_near": -0.01},
     ],
 )
 def test_frame_and_refinement_settings_are_checked(bad):

@@ -121,6 +121,9 @@ class MeshArgs:
     cavities: Literal["keep", "fill", "fill-scene"] | None = None
     """hollows inside an object's mesh (see `vmap-slam run --help`, --mesh-cavities; default:
     the run's setting)."""
+    keep_near: float | None = None
+    """keep only the faces of an object's mesh within this many metres of a point observed on it
+    (see `vmap-slam run --help`, --mesh-keep-near; 0: every face; default: the run's setting)."""
     transforms: Path | None = None
     """a JSON of edits per object id (see `vmap-slam render --help`)."""
     device: str = "cpu"
@@ -128,6 +131,13 @@ class MeshArgs:
 
     def __post_init__(self) -> None:
         _positive(self.voxel, "--voxel")
+        if self.keep_near is not None and not (
+            math.isfinite(self.keep_near) and self.keep_near >= 0
+        ):
+            raise ValueError(
+                f"--keep-near must be a finite number of metres >= 0 (0: every face), "
+                f"got {self.keep_near!r}"
+            )
         if self.box_scale is not None and not (
             math.isfinite(self.box_scale) and self.box_scale >= 1
         ):

@@ -50,6 +50,8 @@ def mesh(args: MeshArgs) -> dict:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_box_scale=args.box_scale)
     if args.cavities is not None:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_cavities=args.cavities)
+    if args.keep_near is not None:
+        mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=args.keep_near)
     edit = load_edit(args.transforms, mapper)
     if args.out is None:
         out = Path(args.run) / "meshes"

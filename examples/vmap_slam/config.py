@@ -77,6 +77,7 @@ class VMapConfig:
     mesh_cavities: Literal["keep", "fill", "fill-scene"] = (
         "keep"  # hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)
     )
+    mesh_keep_near: float = 0.0  # keep only the faces of an object's mesh whose centre lies within this many metres of a point observed on the object (its merged depth points, 1 cm voxels): surfaces the field puts farther from every observation are guesses about unseen space; 0: keep every face
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -160,6 +161,8 @@ class VMapConfig:
             raise bad("unknown_free_margin", "must be >= 0 (or None: off)")
         if self.unknown_free_guard < 0:
             raise bad("unknown_free_guard", "must be >= 0 pixels")
+        if not self.mesh_keep_near >= 0:
+            raise bad("mesh_keep_near", "must be >= 0 metres (0: keep every face)")
         if not self.mesh_box_scale >= 1:
             raise bad("mesh_box_scale", "must be >= 1 (a mesh box at least as large as the box)")
         if not self.frame_size_factor >= 1:

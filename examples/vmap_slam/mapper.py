@@ -820,7 +820,8 @@ class Mapper:
 
     def meshes(self, edit: Recompose | None = None) -> dict[int, bf.mesh.Mesh]:
         """One mesh per object (instance id → mesh), extracted inside its box scaled by
-        ``mesh_box_scale`` (5% larger by default);
+        ``mesh_box_scale`` (5% larger by default) and, with ``mesh_keep_near`` > 0, cut to its
+        faces within that range of the object's observed points;
         with ``edit``, moved objects' meshes are where the edit puts them, removed ones absent."""
         groups = [g for g in self.query_groups(edit) if g.bank is self.objects_bank]
         if not groups:
@@ -841,7 +842,23 @@ class Mapper:
             if self.cfg.mesh_cavities == "fill-scene"
             else None,
         )
+        if self.cfg.mesh_keep_near > 0:
+            moves = group.field_from_world or [None] * len(group.members)
+            meshes = [
+                bf.mesh.keep_faces_near(m, _moved(o.bounds.points, f), self.cfg.mesh_keep_near)
+                if not m.is_empty
+                else m
+                for o, m, f in zip(group.members, meshes, moves)
+            ]
         return {o.instance: m for o, m in zip(group.members, meshes)}
+
+
+def _moved(points: np.ndarray, field_from_world: np.ndarray | None) -> np.ndarray:
+    """World points ``[N, 3]`` where an edit whose field-from-world transform is given puts them."""
+    if field_from_world is None:
+        return points
+    move = np.linalg.inv(field_from_world)
+    return points @ move[:3, :3].T + move[:3, 3]
 
 
 def _back_project(frame: Frame) -> tuple[np.ndarray, np.ndarray]:

@@ -89,6 +89,7 @@ LEGACY_SETTINGS = {
     "free_space": "ray",
     "unknown_free_margin": None,
     "unknown_free_guard": 0,
+    "mesh_keep_near": 0.0,
 }
 
 

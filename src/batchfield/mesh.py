@@ -9,6 +9,7 @@ come from a second batched query at the vertices.
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections.abc import Callable, Sequence
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Mesh", "grid_resolution", "mesh_fields", "query_points"]
+__all__ = ["Mesh", "grid_resolution", "keep_faces_near", "mesh_fields", "query_points"]
 
 #: A field evaluated for K models at once: world points ``[K, M, 3]`` → occupancy ``[K, M]`` or
 #: ``(occupancy [K, M], colour [K, M, 3])``.
@@ -115,6 +116,67 @@ class Mesh:
             fh.write(faces.tobytes())
         os.replace(tmp, path)
         return path
+
+
+def keep_faces_near(mesh: Mesh, points: np.ndarray | Tensor, max_distance: float) -> Mesh:
+    """The part of ``mesh`` that lies near ``points``: its faces whose centroid is within
+    ``max_distance`` (Euclidean) of at least one point, with the vertices (and colours) they use.
+
+    Meant for fields fitted to partial observations: a surface that a field puts far from
+    everything that was observed is a guess, and this keeps only what lies within a given range of
+    the evidence (e.g. an object's back-projected depth points), as a fusion method would.
+
+    Args:
+        mesh: any :class:`Mesh` (``faces`` index ``vertices``).
+        points: ``[P, 3]`` finite points in the mesh's coordinates; with ``P = 0`` nothing is near,
+            and the result is empty.
+        max_distance: the range, > 0 (same unit as the coordinates); a centroid exactly at the
+            range is kept.
+
+    Returns:
+        A new :class:`Mesh`: the kept faces in their original order, re-indexed into the vertices
+        they use (kept in their original order); ``mesh`` is not changed.
+
+    Raises:
+        ValueError: naming ``points`` or ``max_distance`` when the shape or a value is wrong.
+
+    Example:
+        >>> verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [9, 0, 0]], np.float32)
+        >>> mesh = Mesh(verts, np.array([[0, 1, 2], [1, 3, 2]]))
+        >>> kept = keep_faces_near(mesh, np.zeros((1, 3)), max_distance=1.0)
+        >>> kept.faces.tolist(), len(kept.vertices)
+        ([[0, 1, 2]], 3)
+    """
+    pts = points.detach().cpu().numpy() if isinstance(points, Tensor) else np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"keep_faces_near: points must be [P, 3], got {tuple(pts.shape)}")
+    pts = pts.astype(np.float64)
+    if not np.isfinite(pts).all():
+        raise ValueError("keep_faces_near: points hold non-finite values")
+    if not (isinstance(max_distance, (int, float)) and math.isfinite(max_distance)):
+        raise ValueError(
+            f"keep_faces_near: max_distance must be a finite number, got {max_distance!r}"
+        )
+    if not max_distance > 0:
+        raise ValueError(f"keep_faces_near: max_distance must be > 0, got {max_distance!r}")
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    verts = np.asarray(mesh.vertices)
+    if len(faces) == 0 or len(pts) == 0:
+        keep = np.zeros(len(faces), bool)
+    else:
+        from scipy.spatial import cKDTree
+
+        centroids = verts[faces].astype(np.float64).mean(axis=1)
+        dist, _ = cKDTree(pts).query(
+            centroids, k=1, distance_upper_bound=np.nextafter(max_distance, np.inf)
+        )
+        keep = dist <= max_distance
+    faces = faces[keep]
+    used = np.zeros(len(verts), bool)
+    used[faces.reshape(-1)] = True
+    index = np.cumsum(used) - 1
+    colours = None if mesh.colours is None else np.asarray(mesh.colours)[used]
+    return Mesh(verts[used], index[faces].astype(np.int64), colours)
 
 
 def grid_resolution(
