@@ -358,6 +358,8 @@ def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
 
     out, _ = tiny_run
     mapper, _ = runner.load_run(out, torch.device("cpu"))
+    assert mapper.cfg.mesh_keep_near == VMapConfig().mesh_keep_near > 0  # on by default
+    mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=0.0)
     full = mapper.meshes()
     d = 0.03
     mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=d)
