@@ -77,7 +77,7 @@ class VMapConfig:
     mesh_cavities: Literal["keep", "fill", "fill-scene"] = (
         "keep"  # hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)
     )
-    mesh_keep_near: float = 0.05  # keep only the faces of an object's mesh whose centre lies within this many metres of a point observed on the object (its merged depth points, 1 cm voxels): surfaces the field puts farther from every observation are guesses about unseen space (5 cm: the default trades some completion of unseen parts for accuracy, docs/results.md); 0: keep every face
+    mesh_keep_near: float = 0.075  # keep only the faces of an object's mesh whose centre lies within this many metres of a point observed on the object (its merged depth points, 1 cm voxels): surfaces the field puts farther from every observation are guesses about unseen space (7.5 cm: the default trades some completion of unseen parts for accuracy, docs/results.md); 0: keep every face
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
