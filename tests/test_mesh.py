@@ -275,6 +275,7 @@ def test_keep_faces_near_on_a_meshed_sphere_and_its_errors():
         keep_faces_near(mesh, np.zeros(4), 1.0)
     with pytest.raises(ValueError, match="non-finite"):
         keep_faces_near(mesh, np.full((1, 3), np.nan), 1.0)
-    for bad in (0.0, -1.0, float("inf"), float("nan")):
+    assert keep_faces_near(mesh, cap, np.float32(5.0)).faces.shape == mesh.faces.shape
+    for bad in (0.0, -1.0, float("inf"), float("nan"), "1", True, None):
         with pytest.raises(ValueError, match="max_distance"):
             keep_faces_near(mesh, cap, bad)

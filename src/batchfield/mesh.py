@@ -153,12 +153,13 @@ def keep_faces_near(mesh: Mesh, points: np.ndarray | Tensor, max_distance: float
     pts = pts.astype(np.float64)
     if not np.isfinite(pts).all():
         raise ValueError("keep_faces_near: points hold non-finite values")
-    if not (isinstance(max_distance, (int, float)) and math.isfinite(max_distance)):
+    if isinstance(max_distance, bool) or not isinstance(max_distance, (int, float, np.number)):
+        raise ValueError(f"keep_faces_near: max_distance must be a number, got {max_distance!r}")
+    if not (math.isfinite(max_distance) and max_distance > 0):
         raise ValueError(
-            f"keep_faces_near: max_distance must be a finite number, got {max_distance!r}"
+            f"keep_faces_near: max_distance must be a finite number > 0, got {max_distance!r}"
         )
-    if not max_distance > 0:
-        raise ValueError(f"keep_faces_near: max_distance must be > 0, got {max_distance!r}")
+    max_distance = float(max_distance)
     faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
     verts = np.asarray(mesh.vertices)
     if len(faces) == 0 or len(pts) == 0:
