@@ -396,6 +396,10 @@ def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
     with pytest.raises(SystemExit) as err:
         main(["mesh", str(out), "--out", str(tmp_path / "m2"), "--keep-near", "-0.1"])
     assert err.value.code == 2
+    # an object whose mesh lies wholly beyond the range of its points: an empty mesh, said
+    mapper.objects[target].bounds.points = mapper.objects[target].bounds.points + 10.0
+    with pytest.warns(UserWarning, match=rf"object {target}: no face .* empty mesh"):
+        assert mapper.meshes()[target].is_empty
 
 
 def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):

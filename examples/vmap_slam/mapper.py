@@ -12,6 +12,7 @@ import dataclasses
 import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -844,12 +845,18 @@ class Mapper:
         )
         if self.cfg.mesh_keep_near > 0:
             moves = group.field_from_world or [None] * len(group.members)
-            meshes = [
-                bf.mesh.keep_faces_near(m, _moved(o.bounds.points, f), self.cfg.mesh_keep_near)
-                if not m.is_empty
-                else m
-                for o, m, f in zip(group.members, meshes, moves)
-            ]
+            for j, (o, f) in enumerate(zip(group.members, moves)):
+                if meshes[j].is_empty:
+                    continue
+                points = _moved(o.bounds.points, f)
+                meshes[j] = bf.mesh.keep_faces_near(meshes[j], points, self.cfg.mesh_keep_near)
+                if meshes[j].is_empty:
+                    warnings.warn(
+                        f"object {o.instance}: no face of its mesh lies within "
+                        f"{self.cfg.mesh_keep_near} m of its observed points (--mesh-keep-near): "
+                        "empty mesh",
+                        stacklevel=2,
+                    )
         return {o.instance: m for o, m in zip(group.members, meshes)}
 
 
