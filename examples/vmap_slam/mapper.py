@@ -844,11 +844,14 @@ class Mapper:
             else None,
         )
         if self.cfg.mesh_keep_near > 0:
-            moves = group.field_from_world or [None] * len(group.members)
-            for j, (o, f) in enumerate(zip(group.members, moves)):
+            moves = edit.move if edit is not None else {}
+            for j, o in enumerate(group.members):
                 if meshes[j].is_empty:
                     continue
-                points = _moved(o.bounds.points, f)
+                points = o.bounds.points  # observed in world coordinates; an edit moves them too
+                if o.instance in moves:
+                    m = np.asarray(moves[o.instance], np.float64)
+                    points = points @ m[:3, :3].T + m[:3, 3]
                 meshes[j] = bf.mesh.keep_faces_near(meshes[j], points, self.cfg.mesh_keep_near)
                 if meshes[j].is_empty:
                     warnings.warn(
@@ -858,14 +861,6 @@ class Mapper:
                         stacklevel=2,
                     )
         return {o.instance: m for o, m in zip(group.members, meshes)}
-
-
-def _moved(points: np.ndarray, field_from_world: np.ndarray | None) -> np.ndarray:
-    """World points ``[N, 3]`` where an edit whose field-from-world transform is given puts them."""
-    if field_from_world is None:
-        return points
-    move = np.linalg.inv(field_from_world)
-    return points @ move[:3, :3].T + move[:3, 3]
 
 
 def _back_project(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
