@@ -104,7 +104,7 @@ def roofline(K: int, hidden: int, seconds: float, device: str | torch.device = "
 
 def per_thread_rates(hidden: int, seconds: float) -> dict:
     """One thread's fp32 rate: the large ``mm``, and the fused kernel's own product (the
-    AVX-512 micro-kernel where built) at the step's per-model shapes — forward, weight gradient
+    AVX-512 or AVX2 micro-kernel where built) at the step's per-model shapes — forward, weight gradient
     and input gradient of every layer, as the kernel runs them (one model per thread). Times the
     number of threads, the second is the ceiling the fused step can reach on this machine."""
     from batchfield.fused import fused_kernel

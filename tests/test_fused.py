@@ -132,7 +132,7 @@ def check_bank_against_reference(hidden, layers, freqs, data, K, N, seed):
     seed=st.integers(0, 2**16),
 )
 def test_kernel_product_equals_mm(M, W, K, transposed, accumulate, bias, relu, dtype, seed):
-    """The kernel's product (the AVX-512 micro-kernel in float32 where built, at::mm otherwise)
+    """The kernel's product (the AVX-512 or AVX2 micro-kernel in float32 where built, at::mm otherwise)
     against a float64 torch.mm: every tile shape, masked tail, operand stride and epilogue."""
     g = torch.Generator().manual_seed(seed)
 
@@ -240,12 +240,17 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
 
 def test_kernel_variant_matches_the_cpu():
     name, flags = fused._build_variant()
-    if fused._cpu_capability() == "AVX512":
+    capability = fused._cpu_capability()
+    if capability == "AVX512":
         assert name.endswith("_avx512") and "-mavx512f" in flags
+    elif capability == "AVX2":
+        assert name.endswith("_avx2") and {"-mavx2", "-mfma"} <= set(flags)
     else:
         assert flags == []
     if KERNEL is not None:
-        assert KERNEL.own_gemm_available() == name.endswith("_avx512")
+        isa = name.rsplit("_", 1)[-1] if name.endswith(("_avx512", "_avx2")) else ""
+        assert KERNEL.own_gemm_isa() == isa
+        assert KERNEL.own_gemm_available() == bool(isa)
 
 
 @needs_kernel

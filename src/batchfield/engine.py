@@ -13,8 +13,8 @@ modules themselves (no positional parameter-order contract: :meth:`StackedMLP.pr
 
 The engine is the C++ kernel of :mod:`batchfield.fused`: each model — and in the forward each block
 of its rows — runs on one thread with its ``[N, width]`` matrices in that core's cache, every
-product in the same register-tiled micro-kernel (AVX-512, float32; ``at::mm`` otherwise and in
-float64). The backward reads the layer outputs saved by the forward, as autograd would.
+product in the same register-tiled micro-kernel (float32, AVX-512 or AVX2 + FMA; ``at::mm``
+otherwise and in float64). The backward reads the layer outputs saved by the forward, as autograd would.
 
 The layer path runs instead — and the module says why once (:func:`engine_unavailable`) — on
 CUDA, without a compiler (the kernel cannot be built), with ``BATCHFIELD_FUSED=0``, for

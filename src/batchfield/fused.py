@@ -64,12 +64,19 @@ _AVX512_FLAGS = [
 ]
 
 
+_AVX2_FLAGS = ["-mavx2", "-mfma"]
+
+
 def _build_variant() -> tuple[str, list[str]]:
-    """The extension's name and instruction-set flags for this CPU: with AVX-512 the float32
-    products run in the kernel's own micro-kernel; the name keeps the builds for different CPUs
-    apart in torch's extension cache (a shared cache on a mixed cluster stays safe)."""
-    if _cpu_capability() == "AVX512":
+    """The extension's name and instruction-set flags for this CPU: with AVX-512, or AVX2 and
+    FMA, the float32 products run in the kernel's own micro-kernel for that instruction set; the
+    name keeps the builds for different CPUs apart in torch's extension cache (a shared cache on
+    a mixed cluster stays safe)."""
+    capability = _cpu_capability()
+    if capability == "AVX512":
         return "batchfield_engine_avx512", _AVX512_FLAGS
+    if capability == "AVX2":  # torch's AVX2 level includes FMA
+        return "batchfield_engine_avx2", _AVX2_FLAGS
     return "batchfield_engine", []
 
 
@@ -141,8 +148,9 @@ def fused_kernel() -> Any | None:
     """The compiled C++ kernel, building it on first call; ``None`` when it is unavailable.
 
     Unavailable means: ``BATCHFIELD_FUSED=0`` is set, or the build failed (no C++ compiler, no
-    ``ninja``, ...). :func:`fused_kernel_error` then says why. On a CPU with AVX-512 the build
-    includes the float32 micro-kernel (``kernel.own_gemm_used()``); its product is exposed as
+    ``ninja``, ...). :func:`fused_kernel_error` then says why. On a CPU with AVX-512, or AVX2 and
+    FMA, the build includes the float32 micro-kernel for it (``kernel.own_gemm_used()``,
+    ``kernel.own_gemm_isa()`` → ``"avx512"`` / ``"avx2"``); its product is exposed as
     ``kernel.gemm(C, A, B, accumulate=False, bias=None, relu=False)`` for tests and benchmarks,
     ``kernel.set_own_gemm(False)`` runs the float32 products through ``at::mm`` instead, and
     ``kernel.set_chunk_rows(n)`` sets how many rows of a model the kernel takes at a time (1024;

@@ -24,13 +24,13 @@
 // whose matrices stay in that core's cache, with no autograd graph:
 //  * every matrix is point-major ([N, width], rows contiguous), and every product is written so
 //    that its output and its right operand are contiguous along the output's columns; then one
-//    register-tiled micro-kernel (AVX-512, float32) serves all of them with no packing of the
-//    operands — at these sizes BLAS spends a third of its time packing;
+//    register-tiled micro-kernel (float32; AVX-512, or AVX2 + FMA) serves all of them with no
+//    packing of the operands — at these sizes BLAS spends a third of its time packing;
 //  * bias and ReLU are applied in the micro-kernel's store;
 //  * the stage's higher bands come from the double-angle recursion (sin 2a = 2 sin a cos a,
 //    cos 2a = (cos a - sin a)(cos a + sin a)); the backward recomputes the stage in cache rather
 //    than reading it back from memory, and reads the saved layer outputs as autograd would.
-// Without AVX-512, and in float64, the same code runs its products through at::mm.
+// Without AVX-512 or AVX2 + FMA, and in float64, the same code runs its products through at::mm.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
@@ -40,6 +40,7 @@
 #include <cmath>
 #include <cstring>
 #include <mutex>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -53,12 +54,19 @@
 #else
 #define BATCHFIELD_AVX512 0
 #endif
+#if !BATCHFIELD_AVX512 && defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define BATCHFIELD_AVX2 1
+#else
+#define BATCHFIELD_AVX2 0
+#endif
+#define BATCHFIELD_OWN_GEMM (BATCHFIELD_AVX512 || BATCHFIELD_AVX2)
 
 namespace {
 
 using at::Tensor;
 
-std::atomic<bool> g_own_gemm{true};  // float32: the micro-kernel (AVX-512 builds) or at::mm
+std::atomic<bool> g_own_gemm{true};  // float32: the micro-kernel (AVX-512 / AVX2 builds) or at::mm
 
 // ----------------------------------------------------------------------------------------------
 // Scratch memory: a few per-thread buffers reused across models and calls (no allocation, no
@@ -195,12 +203,147 @@ void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int6
 }
 #endif
 
+#if BATCHFIELD_AVX2
+// The same product with AVX2 + FMA (8 float32 lanes, 16 vector registers): tiles of MR rows by
+// NV vectors of 8 columns, the last vector masked when MASKED.
+inline __m256i lanes8(int64_t count) {
+  alignas(32) static const int32_t table[16] = {-1, -1, -1, -1, -1, -1, -1, -1,
+                                                0,  0,  0,  0,  0,  0,  0,  0};
+  return _mm256_loadu_si256(
+      reinterpret_cast<const __m256i*>(table + 8 - std::min<int64_t>(8, count)));
+}
+
+template <int NV, bool MASKED>
+inline __m256 load8(const float* p, int v, __m256i last) {
+  if (MASKED && v == NV - 1) return _mm256_maskload_ps(p, last);
+  return _mm256_loadu_ps(p);
+}
+
+template <int NV, bool MASKED>
+inline void store8(float* p, int v, __m256i last, __m256 x) {
+  if (MASKED && v == NV - 1) {
+    _mm256_maskstore_ps(p, last, x);
+  } else {
+    _mm256_storeu_ps(p, x);
+  }
+}
+
+template <int MR, int NV, bool MASKED>
+inline void tile8_f32(int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
+                      int64_t ldb, float* C, int64_t ldc, bool accumulate, __m256i last,
+                      const float* bias, bool relu) {
+  __m256 acc[MR][NV];
+#pragma GCC unroll 16
+  for (int r = 0; r < MR; ++r) {
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v)
+      acc[r][v] = accumulate ? load8<NV, MASKED>(C + r * ldc + 8 * v, v, last) : _mm256_setzero_ps();
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    __m256 b[NV];
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) b[v] = load8<NV, MASKED>(B + k * ldb + 8 * v, v, last);
+    const float* a = A + k * sak;
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      const __m256 ar = _mm256_broadcast_ss(a + r * sam);
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_fmadd_ps(ar, b[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 4
+  for (int v = 0; v < NV; ++v) {
+    const __m256 bv = bias ? load8<NV, MASKED>(bias + 8 * v, v, last) : _mm256_setzero_ps();
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      __m256 o = bias ? _mm256_add_ps(acc[r][v], bv) : acc[r][v];
+      if (relu) o = _mm256_max_ps(o, _mm256_setzero_ps());
+      store8<NV, MASKED>(C + r * ldc + 8 * v, v, last, o);
+    }
+  }
+}
+
+// All rows for one block of up to 8 * NV columns: tiles of MAXR rows, then one of the remainder.
+template <int NV, bool MASKED>
+void rows8_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
+               int64_t ldb, float* C, int64_t ldc, bool accumulate, __m256i last,
+               const float* bias, bool relu) {
+  constexpr int MAXR = NV == 1 ? 12 : NV == 2 ? 6 : 4;  // accumulators within 16 registers
+  int64_t m = 0;
+  for (; m + MAXR <= M; m += MAXR)
+    tile8_f32<MAXR, NV, MASKED>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc, accumulate,
+                                last, bias, relu);
+  const int64_t rest = M - m;
+  if (rest == 0) return;
+  A += m * sam;
+  C += m * ldc;
+  switch (rest) {
+#define BATCHFIELD_TILE(R)                                                                     \
+  case R:                                                                                      \
+    if constexpr (R < MAXR)                                                                    \
+      tile8_f32<R, NV, MASKED>(K, A, sam, sak, B, ldb, C, ldc, accumulate, last, bias, relu);  \
+    break;
+    BATCHFIELD_TILE(1) BATCHFIELD_TILE(2) BATCHFIELD_TILE(3) BATCHFIELD_TILE(4)
+    BATCHFIELD_TILE(5) BATCHFIELD_TILE(6) BATCHFIELD_TILE(7) BATCHFIELD_TILE(8)
+    BATCHFIELD_TILE(9) BATCHFIELD_TILE(10) BATCHFIELD_TILE(11)
+#undef BATCHFIELD_TILE
+    default:
+      break;
+  }
+}
+
+void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
+              const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
+              const float* bias, bool relu) {
+  // column blocks of 2 vectors (16 columns; the 6 x 16 tile fills the registers best), one of
+  // 3 or 1 for an odd count, the last one masked when W is not a multiple of 8
+  int64_t starts[128], widths[128], nvs[128], blocks = 0;
+  for (int64_t w0 = 0, vectors = (W + 7) / 8; vectors > 0 && blocks < 128; ++blocks) {
+    const int64_t nv = vectors == 3 ? 3 : std::min<int64_t>(2, vectors);
+    starts[blocks] = w0;
+    widths[blocks] = std::min<int64_t>(8 * nv, W - w0);
+    nvs[blocks] = nv;
+    w0 += widths[blocks];
+    vectors -= nv;
+  }
+  TORCH_CHECK(starts[blocks - 1] + widths[blocks - 1] == W, "gemm: too wide (", W, " columns)");
+  constexpr int64_t PANEL = 24;  // rows of A kept in cache while every column block passes
+  for (int64_t m0 = 0; m0 < M; m0 += PANEL) {
+    const int64_t rows = std::min(PANEL, M - m0);
+    const float* Am = A + m0 * sam;
+    float* Cm = C + m0 * ldc;
+    for (int64_t q = 0; q < blocks; ++q) {
+      const int64_t w0 = starts[q], tail = widths[q] - 8 * (nvs[q] - 1);
+      const __m256i last = lanes8(tail);
+      const bool masked = tail < 8;
+      const float* bw = bias ? bias + w0 : nullptr;
+#define BATCHFIELD_BLOCK(NV)                                                                    \
+  if (masked) {                                                                                \
+    rows8_f32<NV, true>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, \
+                        relu);                                                                 \
+  } else {                                                                                     \
+    rows8_f32<NV, false>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last,   \
+                         bw, relu);                                                            \
+  }
+      if (nvs[q] == 3) {
+        BATCHFIELD_BLOCK(3)
+      } else if (nvs[q] == 2) {
+        BATCHFIELD_BLOCK(2)
+      } else {
+        BATCHFIELD_BLOCK(1)
+      }
+#undef BATCHFIELD_BLOCK
+    }
+  }
+}
+#endif
+
 template <typename T>
 void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak, const T* B,
           int64_t ldb, T* C, int64_t ldc, bool accumulate, const T* bias = nullptr,
           bool relu = false) {
   if (M == 0 || W == 0) return;
-#if BATCHFIELD_AVX512
+#if BATCHFIELD_OWN_GEMM
   if constexpr (std::is_same_v<T, float>) {
     if (g_own_gemm.load(std::memory_order_relaxed)) {
       gemm_f32(M, W, K, A, sam, sak, B, ldb, C, ldc, accumulate, bias, relu);
@@ -375,7 +518,10 @@ void gemm_op(Tensor C, const Tensor& A, const Tensor& B, bool accumulate,
   });
 }
 
-bool own_gemm_available() { return BATCHFIELD_AVX512 != 0; }
+bool own_gemm_available() { return BATCHFIELD_OWN_GEMM != 0; }
+
+// which micro-kernel this build has: "avx512", "avx2" or "" (none: at::mm)
+std::string own_gemm_isa() { return BATCHFIELD_AVX512 ? "avx512" : BATCHFIELD_AVX2 ? "avx2" : ""; }
 
 void set_own_gemm(bool on) { g_own_gemm.store(on); }
 
@@ -1245,7 +1391,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "Adam(W) of BatchedAdamW on the selected slots of every parameter, in place");
   m.def("finite_slots", &finite_slots, "per slot: are all its gradients finite");
   m.def("own_gemm_available", &own_gemm_available,
-        "whether this build has the AVX-512 float32 micro-kernel");
+        "whether this build has a float32 micro-kernel (AVX-512, or AVX2 + FMA)");
+  m.def("own_gemm_isa", &own_gemm_isa, "the micro-kernel's instruction set: avx512, avx2 or ''");
   m.def("set_own_gemm", &set_own_gemm,
         "float32 products: the micro-kernel (true, the default) or at::mm (false)");
   m.def("own_gemm_used", &own_gemm_used, "whether float32 products run in the micro-kernel");
