@@ -12,9 +12,11 @@ AdamW, three ways, interleaved in one run:
 * **plain** (K = 1 only) — one plain module and its optimiser.
 
 Every timed step is forward + MSE + backward + AdamW step. The table also gives each
-implementation's rate on the step's matrix products (GFLOP/s) and the *ceiling*: a 2048² ``mm``'s
+implementation's rate on the step's matrix products (GFLOP/s) and the *ceiling*: the roofline
 rate in the same run over torch.func's (and over the loop's) — no implementation can beat
-torch.func (or the loop) by more than that without doing fewer operations. Run: ``python benchmarks/own_field.py``
+torch.func (or the loop) by more than that without doing fewer operations, or running its
+products faster than the roofline. The roofline is the faster of a 2048² ``mm`` and the engine's
+own product on all threads (:func:`engine_peak`; on AMD CPUs the micro-kernel outruns MKL). Run: ``python benchmarks/own_field.py``
 (``--quick`` for a smoke run); prints a table and writes ``benchmarks/results/own_field.json``.
 """
 
@@ -168,10 +170,36 @@ def mm_peak(seconds: float = 1.0) -> float:
     return 2 * 2048**3 * reps / (time.perf_counter() - t0) / 1e9
 
 
+def engine_peak(seconds: float = 1.0) -> float:
+    """GFLOP/s of the engine's own product on all threads: one 128 → 128 ReLU layer of 8 models
+    per thread × 1024 points, inference (no stored outputs) — the products alone, at the engine's
+    best shape; 0 where the engine is not built. Where its micro-kernel beats BLAS (AMD CPUs with
+    MKL, say) this, not the 2048² ``mm``, is the machine's roofline."""
+    from batchfield.engine import Layer, engine_unavailable, run_program
+
+    K = 8 * torch.get_num_threads()
+    x = torch.randn(K, 1024, 128)
+    layer = Layer(torch.randn(K, 128, 128) * 0.1, torch.zeros(K, 128), (0,), 1)
+    if engine_unavailable([x], [layer]) is not None:
+        return 0.0
+    with torch.no_grad():
+        for _ in range(2):
+            run_program([x], [layer], [0])
+        reps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            run_program([x], [layer], [0])
+            reps += 1
+    return 2 * K * 1024 * 128 * 128 * reps / (time.perf_counter() - t0) / 1e9
+
+
 def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[dict]:
     rows = []
-    peak = mm_peak()
-    print(f"2048² mm: {peak:.0f} GFLOP/s", flush=True)
+    mm, own = mm_peak(), engine_peak()
+    peak = max(mm, own)
+    print(
+        f"2048² mm: {mm:.0f} GFLOP/s; the engine's product: {own:.0f} GFLOP/s; roofline {peak:.0f}",
+        flush=True,
+    )
     for name in fields:
         stacked, plain = FIELDS[name]
         for K in ks:
@@ -198,8 +226,11 @@ def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[
             flops = step_flops(plain, K)
             row["bank GFLOP/s"] = flops / med["bank"] / 1e6
             row["torch.func GFLOP/s"] = flops / med["torch.func"] / 1e6
-            row["mm peak GFLOP/s"] = peak
-            # the most any implementation could gain on torch.func: run the products at mm's peak
+            row["mm peak GFLOP/s"] = mm
+            row["engine product GFLOP/s"] = own
+            row["roofline GFLOP/s"] = peak
+            # the most any implementation could gain on torch.func: run the products at the
+            # roofline (the faster of mm and the engine's own product)
             row["ceiling vs torch.func"] = peak / row["torch.func GFLOP/s"]
             row[f"ceiling vs {other}"] = peak * med[other] / flops * 1e6
             rows.append(row)

@@ -39,6 +39,7 @@ from torch import nn
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "examples"))
 
+from own_field import engine_peak, mm_peak  # noqa: E402
 from shape_fields.dataset import field_from_row, load_dataset  # noqa: E402
 from shape_fields.fit import FitConfig, make_field, occupancy_iou  # noqa: E402
 from shape_fields.shapes import ProceduralShapes, training_points  # noqa: E402
@@ -162,6 +163,16 @@ def vars_of(cfg: FitConfig) -> dict:
     return out
 
 
+def step_flops(cfg: FitConfig) -> float:
+    """Floating-point operations of one training step of one shape, products only: forward
+    ``2·N·in·out`` per linear layer, backward twice that (no input gradient for the first)."""
+    widths = [3 + 6 * cfg.bands] + [cfg.hidden] * cfg.layers + [1]
+    total = 0.0
+    for i, (a, b) in enumerate(itertools.pairwise(widths)):
+        total += 2.0 * cfg.batch * a * b * (2 if i == 0 else 3)
+    return total
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", type=int, default=16)
@@ -214,9 +225,25 @@ def main(argv: list[str] | None = None) -> dict:
             flush=True,
         )
     loop = rows[-1]["shapes_per_hour"]
+    flops = step_flops(cfg) * args.shapes * args.steps
+    mm, own = mm_peak(), engine_peak()
+    roofline = max(mm, own)
     for r in rows:
         r["vs loop"] = r["shapes_per_hour"] / loop
+        r["GFLOP/s"] = flops / r["seconds"] / 1e9
+    # the most any implementation could gain on a row: run every product at the roofline
+    ceiling = {r["method"]: roofline / r["GFLOP/s"] for r in rows}
+    print(
+        f"products: {flops / 1e12:.2f} TFLOP; 2048² mm {mm:.0f} GFLOP/s, the engine's product "
+        f"{own:.0f} GFLOP/s; roofline {roofline:.0f} GFLOP/s"
+    )
+    for r in rows:
+        print(
+            f"| {r['method']} | {r['GFLOP/s']:.0f} GFLOP/s | ceiling vs it {ceiling[r['method']]:.2f}x |"
+        )
     result = {"machine": {"machine": platform.machine(), "cpus": os.cpu_count()}, "shapes": args.shapes,
+              "mm GFLOP/s": mm, "engine product GFLOP/s": own, "roofline GFLOP/s": roofline,
+              "ceiling vs each row": ceiling,
               "steps_per_shape": args.steps, "points_per_step": cfg.batch, "rows": rows,
               "note": "every row times the fitting loop only (not process start-up or data generation)"}  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
