@@ -407,3 +407,28 @@ def test_engine_flushes_denormals_only_inside_itself():
     assert (tiny * 1.0).item() != 0.0  # still IEEE after the engine's forward and backward
     for k in range(3):  # and the results are the per-model ones
         torch.testing.assert_close(out[k], bank.export(k)(x[k]), rtol=2e-4, atol=2e-5)
+
+
+@needs_kernel
+@settings(max_examples=30, deadline=None)
+@given(
+    widths=st.lists(st.integers(1, 2048), min_size=1, max_size=6),
+    element=st.sampled_from([4, 8]),
+    cap=st.sampled_from([None, 37, 100, 4096]),
+)
+def test_chunks_of_wide_layers_fit_in_l2(widths, element, cap):
+    """The engine's chunk height: at most the set cap (1024 by default), and for wide layers few
+    enough rows that a layer's input and output fit in one core's L2 together (never below 64
+    rows unless the cap is lower)."""
+    previous = KERNEL.set_chunk_rows(cap) if cap is not None else None
+    try:
+        rows = KERNEL.chunk_rows(widths, widths[::-1], element)
+        limit = cap if cap is not None else 1024
+        widest = max(widths)
+        assert 1 <= rows <= limit
+        assert rows * 2 * widest * element <= KERNEL.l2_bytes() or rows == min(64, limit)
+        if 2 * widest * element * limit <= KERNEL.l2_bytes():
+            assert rows == limit  # narrow layers: the cap
+    finally:
+        if previous is not None:
+            KERNEL.set_chunk_rows(previous)

@@ -44,6 +44,10 @@
 #include <type_traits>
 #include <vector>
 
+#if defined(__linux__)
+#include <unistd.h>
+#endif
+
 #if defined(__x86_64__) || defined(_M_X64) || defined(__SSE__)
 #include <xmmintrin.h>
 #endif
@@ -437,11 +441,38 @@ void sincos<float>(float* __restrict s, float* __restrict c, int64_t n) {
 // cache and the per-thread scratch stays bounded whatever the number of points. One model on
 // 2 threads, 16,800 points, forward + backward + AdamW, unchunked -> 1024-row chunks: hidden 128
 // 65 -> 52 ms, hidden 256 239 -> 168 ms (the layer path: 85 and 237 ms); 200 objects unchanged.
+// Wide layers take fewer rows, so that a layer's input and output matrices of a chunk fit in one
+// core's L2 together: on a Zen 2 core (512 KiB L2) hidden 128 runs in chunks of 512 rows, and the
+// background step (1 model, 16,800 points) went 100 -> 89 ms, a 16-shape step of hidden 128 at
+// 2,048 points 77 -> 68 ms; hidden 32 and 64 are unchanged (best of 6 rounds each).
 int64_t g_chunk_rows = 1024;
 
+// One core's L2 cache in bytes (Linux: sysconf), 1 MiB where unknown.
+int64_t l2_bytes() {
+  static const int64_t bytes = [] {
+#if defined(__linux__) && defined(_SC_LEVEL2_CACHE_SIZE)
+    const long v = sysconf(_SC_LEVEL2_CACHE_SIZE);
+    if (v > 0) return static_cast<int64_t>(v);
+#endif
+    return int64_t(1) << 20;
+  }();
+  return bytes;
+}
+
+// The chunk height for a program: g_chunk_rows, or fewer (not below 64) where two [rows, width]
+// matrices of its widest layer would not fit in L2.
+int64_t chunk_rows_for(const std::vector<int64_t>& in_total, const std::vector<int64_t>& out_width,
+                       int64_t element) {
+  int64_t width = 1;
+  for (size_t l = 0; l < in_total.size(); ++l)
+    width = std::max({width, in_total[l], out_width[l]});
+  const int64_t fit = l2_bytes() / (2 * width * element);
+  return std::min(g_chunk_rows, std::max<int64_t>(64, fit));
+}
+
 template <typename F>
-void for_each_chunk(int64_t n, const F& body) {
-  const int64_t chunks = std::max<int64_t>(1, (n + g_chunk_rows - 1) / g_chunk_rows);
+void for_each_chunk(int64_t n, int64_t cap, const F& body) {
+  const int64_t chunks = std::max<int64_t>(1, (n + cap - 1) / cap);
   const int64_t rows = (n + chunks - 1) / chunks;
   for (int64_t c0 = 0; c0 < n; c0 += rows) body(c0, std::min(rows, n - c0));
 }
@@ -975,6 +1006,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
                            : at::empty({0}, inputs[0].options()));
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_forward", [&] {
     using T = scalar_t;
+    const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
     for_each_task(p.K, p.N, row_blocks(p.K, p.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
       // the weights transposed once per task: [in_l, out_l], contiguous along the outputs
       int64_t total = 0;
@@ -986,7 +1018,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
       }
       const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
-      for_each_chunk(n, [&](int64_t c0, int64_t m) {
+      for_each_chunk(n, chunk_rows, [&](int64_t c0, int64_t m) {
         const int64_t row0 = n0 + c0;
         T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
         if (stage.on) {
@@ -1092,10 +1124,11 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
   Tensor ddirs = need_dirs ? at::zeros({blocks, p.K, stage.nd, stage.D}, opts) : at::empty({0}, opts);
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_backward", [&] {
     using T = scalar_t;
+    const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
     for_each_task(p.K, p.N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
       const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
       T* gdT = need_dirs ? scratch<T>(kDirsGradT, stage.D * stage.nd) : nullptr;
-      for_each_chunk(n, [&](int64_t c0, int64_t m) {
+      for_each_chunk(n, chunk_rows, [&](int64_t c0, int64_t m) {
         const int64_t row0 = n0 + c0;
         const bool acc = c0 > 0;  // later chunks add to the first chunk's weight gradients
         T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
@@ -1387,6 +1420,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         return previous;
       },
       "at most this many rows of a task at a time (default 1024); returns the previous value");
+  m.def("chunk_rows", &chunk_rows_for,
+        "the chunk height for layers of these input and output widths and element size in bytes",
+        py::arg("in_widths"), py::arg("out_widths"), py::arg("element_size"));
+  m.def("l2_bytes", &l2_bytes, "one core's L2 cache in bytes, as the engine sizes its chunks");
   m.def("adam_step", &adam_step,
         "Adam(W) of BatchedAdamW on the selected slots of every parameter, in place");
   m.def("finite_slots", &finite_slots, "per slot: are all its gradients finite");
