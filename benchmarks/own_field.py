@@ -171,25 +171,28 @@ def mm_peak(seconds: float = 1.0) -> float:
 
 
 def engine_peak(seconds: float = 1.0) -> float:
-    """GFLOP/s of the engine's own product on all threads: one 128 → 128 ReLU layer of 8 models
-    per thread × 1024 points, inference (no stored outputs) — the products alone, at the engine's
-    best shape; 0 where the engine is not built. Where its micro-kernel beats BLAS (AMD CPUs with
-    MKL, say) this, not the 2048² ``mm``, is the machine's roofline."""
+    """GFLOP/s of the engine's own products on all threads: three 128 → 128 ReLU layers and a
+    one-wide head, 8 models per thread × 1024 points, inference (only the head's output leaves
+    the cache) — the products alone, at the engine's best shape; 0 where the engine is not built.
+    Where its micro-kernel beats BLAS (AMD CPUs with MKL, say) this, not the 2048² ``mm``, is the
+    machine's roofline."""
     from batchfield.engine import Layer, engine_unavailable, run_program
 
-    K = 8 * torch.get_num_threads()
-    x = torch.randn(K, 1024, 128)
-    layer = Layer(torch.randn(K, 128, 128) * 0.1, torch.zeros(K, 128), (0,), 1)
-    if engine_unavailable([x], [layer]) is not None:
+    K, N, H = 8 * torch.get_num_threads(), 1024, 128
+    x = torch.randn(K, N, H)
+    program = [Layer(torch.randn(K, H, H) * 0.1, torch.zeros(K, H), (i,), 1) for i in range(3)]
+    program.append(Layer(torch.randn(K, 1, H) * 0.1, torch.zeros(K, 1), (3,), 0))
+    if engine_unavailable([x], program) is not None:
         return 0.0
+    flops = 2.0 * K * N * (3 * H * H + H)
     with torch.no_grad():
         for _ in range(2):
-            run_program([x], [layer], [0])
+            run_program([x], program, [3])
         reps, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            run_program([x], [layer], [0])
+            run_program([x], program, [3])
             reps += 1
-    return 2 * K * 1024 * 128 * 128 * reps / (time.perf_counter() - t0) / 1e9
+    return flops * reps / (time.perf_counter() - t0) / 1e9
 
 
 def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[dict]:
