@@ -11,7 +11,7 @@ there is no kernel of its own.
 
 :func:`fused_kernel` compiles the engine's C++ source (``csrc/engine.cpp``) on first use with
 :func:`torch.utils.cpp_extension.load` (a C++ compiler and ``ninja``, a dependency of batchfield,
-are needed; the build takes ~40 s once and is cached). When it cannot be built, the module warns
+are needed; the build takes about a minute once and is cached). When it cannot be built, the module warns
 once and uses the layer path; ``BATCHFIELD_FUSED=0`` in the environment turns the engine off.
 
 Same arithmetic, summed in another order, so the results equal the layer path's to rounding
@@ -93,7 +93,7 @@ def _build_directory(name: str) -> Path:
 
 
 #: a build lock older than this many seconds is left by a build that died (the build takes
-#: ~40 s); ``BATCHFIELD_BUILD_LOCK_TIMEOUT`` in the environment overrides it
+#: about a minute); ``BATCHFIELD_BUILD_LOCK_TIMEOUT`` in the environment overrides it
 STALE_LOCK_SECONDS = 600.0
 
 
