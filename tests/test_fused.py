@@ -153,6 +153,19 @@ def test_kernel_product_equals_mm(M, W, K, transposed, accumulate, bias, relu, d
 
 
 @needs_kernel
+@pytest.mark.parametrize("W", [1023, 1024, 1025, 2100, 3100])
+def test_kernel_product_of_wide_outputs_equals_mm(W):
+    """Outputs wider than the micro-kernel driver's column blocks (slabs of 1024 columns)."""
+    g = torch.Generator().manual_seed(W)
+    A, B = torch.randn(29, 7, generator=g), torch.randn(7, W, generator=g)
+    b = torch.randn(W, generator=g)
+    C = torch.randn(29, W, generator=g)
+    expected = (C.double() + A.double() @ B.double() + b.double()).clamp_min(0)
+    KERNEL.gemm(C, A, B, True, b, True)
+    assert (C.double() - expected).abs().max() <= 1e-4
+
+
+@needs_kernel
 @pytest.mark.parametrize("own_gemm", [True, False])
 @settings(max_examples=25, deadline=None)
 @given(

@@ -153,8 +153,10 @@ def fused_kernel() -> Any | None:
     ``kernel.own_gemm_isa()`` → ``"avx512"`` / ``"avx2"``); its product is exposed as
     ``kernel.gemm(C, A, B, accumulate=False, bias=None, relu=False)`` for tests and benchmarks,
     ``kernel.set_own_gemm(False)`` runs the float32 products through ``at::mm`` instead, and
-    ``kernel.set_chunk_rows(n)`` sets how many rows of a model the kernel takes at a time (1024;
-    it returns the previous value).
+    ``kernel.set_chunk_rows(n)`` sets the most rows of a model the kernel takes at a time (1024;
+    wide layers take fewer, so that a chunk's matrices fit in the core's L2 —
+    ``kernel.chunk_rows(in_widths, out_widths, element_size)`` says how many; it returns the
+    previous value).
 
     Example:
         >>> kernel = fused_kernel()

@@ -350,7 +350,11 @@ void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak,
 #if BATCHFIELD_OWN_GEMM
   if constexpr (std::is_same_v<T, float>) {
     if (g_own_gemm.load(std::memory_order_relaxed)) {
-      gemm_f32(M, W, K, A, sam, sak, B, ldb, C, ldc, accumulate, bias, relu);
+      // slabs of at most 1024 columns, each within the micro-kernel driver's column blocks
+      constexpr int64_t kSlab = 1024;
+      for (int64_t w0 = 0; w0 < W; w0 += kSlab)
+        gemm_f32(M, std::min(kSlab, W - w0), K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate,
+                 bias ? bias + w0 : nullptr, relu);
       return;
     }
   }
