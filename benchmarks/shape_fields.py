@@ -15,7 +15,9 @@ and products on denormal operands are slow); torch can do the same (``torch.set_
 so torch.func and the loop also run once that way.
 
 Quality is the volumetric IoU on held-out points (half uniform, half near the surface), so the
-rates compare like with like. Run: ``python benchmarks/shape_fields.py`` (``--quick`` for a smoke
+rates compare like with like. Each row also gets its rate on the step's matrix products and its
+*ceiling*: the roofline (the faster of a 2048² ``mm`` and the engine's own product on all
+threads, as in ``own_field.py``) over that rate — no implementation can beat the row by more. Run: ``python benchmarks/shape_fields.py`` (``--quick`` for a smoke
 run); prints a table and writes ``benchmarks/results/shape_fields.json``.
 """
 
