@@ -88,6 +88,31 @@ T* scratch(int slot, int64_t count) {
 //   C[m, w] = (accumulate ? C[m, w] : 0) + sum_k A[m * sam + k * sak] * B[k * ldb + w]
 // for m < M, w < W, then optionally + bias[w] and ReLU. C and B are contiguous along w; A is
 // read one element at a time (broadcast), so any strides do, which lets A be a transposed view.
+// The micro-kernels' common driver: the W <= kSlab columns of a product in blocks of nv_for(the
+// vectors left) vectors of LANES floats (the last block's last vector partial), and the M rows in
+// panels of 24 (a multiple of every tile height): a panel's rows of A stay in cache while every
+// column block passes over them, and B, read once per panel, stays in L2. block(m0, rows, w0,
+// width, nv) runs one block of one panel.
+constexpr int64_t kSlab = 1024;  // at most this many columns per call (gemm cuts wider products)
+
+template <int64_t LANES, typename NvFor, typename Block>
+inline void for_each_block(int64_t M, int64_t W, const NvFor& nv_for, const Block& block) {
+  TORCH_CHECK(W <= kSlab, "gemm: ", W, " columns in one call (at most ", kSlab, ")");
+  int64_t starts[kSlab / LANES], widths[kSlab / LANES], nvs[kSlab / LANES], blocks = 0;
+  for (int64_t w0 = 0, vectors = (W + LANES - 1) / LANES; vectors > 0; ++blocks) {
+    const int64_t nv = nv_for(vectors);
+    starts[blocks] = w0;
+    widths[blocks] = std::min<int64_t>(LANES * nv, W - w0);
+    nvs[blocks] = nv;
+    w0 += widths[blocks];
+    vectors -= nv;
+  }
+  constexpr int64_t PANEL = 24;
+  for (int64_t m0 = 0; m0 < M; m0 += PANEL)
+    for (int64_t q = 0; q < blocks; ++q)
+      block(m0, std::min(PANEL, M - m0), starts[q], widths[q], nvs[q]);
+}
+
 #if BATCHFIELD_AVX512
 // The first `count` of 16 lanes (all 16 when count >= 16).
 inline __mmask16 lanes(int64_t count) {
@@ -174,36 +199,22 @@ void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int6
               const float* bias, bool relu) {
   // column blocks of 3 vectors (48 columns) or 2, the last one masked: W = 87 runs as 48 + 39,
   // W = 42 as one block, so each block's pass over A does as much work as it can
-  int64_t starts[64], widths[64], nvs[64], blocks = 0;
-  for (int64_t w0 = 0, vectors = (W + 15) / 16; vectors > 0 && blocks < 64; ++blocks) {
-    const int64_t nv = vectors == 4 ? 2 : std::min<int64_t>(3, vectors);
-    starts[blocks] = w0;
-    widths[blocks] = std::min<int64_t>(16 * nv, W - w0);
-    nvs[blocks] = nv;
-    w0 += widths[blocks];
-    vectors -= nv;
-  }
-  TORCH_CHECK(starts[blocks - 1] + widths[blocks - 1] == W, "gemm: too wide (", W, " columns)");
-  // panels of 24 rows (a multiple of every tile height): a panel's rows of A stay in cache while
-  // every column block passes over them, and B, read once per panel, stays in L2
-  constexpr int64_t PANEL = 24;
-  for (int64_t m0 = 0; m0 < M; m0 += PANEL) {
-    const int64_t rows = std::min(PANEL, M - m0);
-    const float* Am = A + m0 * sam;
-    float* Cm = C + m0 * ldc;
-    for (int64_t q = 0; q < blocks; ++q) {
-      const int64_t w0 = starts[q];
-      const __mmask16 last = lanes(widths[q] - 16 * (nvs[q] - 1));
-      const float* bw = bias ? bias + w0 : nullptr;
-      if (nvs[q] == 3) {
-        rows_f32<3>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
-      } else if (nvs[q] == 2) {
-        rows_f32<2>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
-      } else {
-        rows_f32<1>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, relu);
-      }
+  const auto nv_for = [](int64_t vectors) {
+    return vectors == 4 ? int64_t(2) : std::min<int64_t>(3, vectors);
+  };
+  for_each_block<16>(M, W, nv_for, [&](int64_t m0, int64_t rows, int64_t w0, int64_t width,
+                                       int64_t nv) {
+    const float *Am = A + m0 * sam, *Bw = B + w0, *bw = bias ? bias + w0 : nullptr;
+    float* Cm = C + m0 * ldc + w0;
+    const __mmask16 last = lanes(width - 16 * (nv - 1));
+    if (nv == 3) {
+      rows_f32<3>(rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
+    } else if (nv == 2) {
+      rows_f32<2>(rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
+    } else {
+      rows_f32<1>(rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
     }
-  }
+  });
 }
 #endif
 
@@ -301,44 +312,34 @@ void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int6
               const float* bias, bool relu) {
   // column blocks of 2 vectors (16 columns; the 6 x 16 tile fills the registers best), one of
   // 3 or 1 for an odd count, the last one masked when W is not a multiple of 8
-  int64_t starts[128], widths[128], nvs[128], blocks = 0;
-  for (int64_t w0 = 0, vectors = (W + 7) / 8; vectors > 0 && blocks < 128; ++blocks) {
-    const int64_t nv = vectors == 3 ? 3 : std::min<int64_t>(2, vectors);
-    starts[blocks] = w0;
-    widths[blocks] = std::min<int64_t>(8 * nv, W - w0);
-    nvs[blocks] = nv;
-    w0 += widths[blocks];
-    vectors -= nv;
-  }
-  TORCH_CHECK(starts[blocks - 1] + widths[blocks - 1] == W, "gemm: too wide (", W, " columns)");
-  constexpr int64_t PANEL = 24;  // rows of A kept in cache while every column block passes
-  for (int64_t m0 = 0; m0 < M; m0 += PANEL) {
-    const int64_t rows = std::min(PANEL, M - m0);
-    const float* Am = A + m0 * sam;
-    float* Cm = C + m0 * ldc;
-    for (int64_t q = 0; q < blocks; ++q) {
-      const int64_t w0 = starts[q], tail = widths[q] - 8 * (nvs[q] - 1);
-      const __m256i last = lanes8(tail);
-      const bool masked = tail < 8;
-      const float* bw = bias ? bias + w0 : nullptr;
-#define BATCHFIELD_BLOCK(NV)                                                                    \
-  if (masked) {                                                                                \
-    rows8_f32<NV, true>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last, bw, \
-                        relu);                                                                 \
-  } else {                                                                                     \
-    rows8_f32<NV, false>(rows, K, Am, sam, sak, B + w0, ldb, Cm + w0, ldc, accumulate, last,   \
-                         bw, relu);                                                            \
-  }
-      if (nvs[q] == 3) {
-        BATCHFIELD_BLOCK(3)
-      } else if (nvs[q] == 2) {
-        BATCHFIELD_BLOCK(2)
+  const auto nv_for = [](int64_t vectors) {
+    return vectors == 3 ? int64_t(3) : std::min<int64_t>(2, vectors);
+  };
+  for_each_block<8>(M, W, nv_for, [&](int64_t m0, int64_t rows, int64_t w0, int64_t width,
+                                      int64_t nv) {
+    const float *Am = A + m0 * sam, *Bw = B + w0, *bw = bias ? bias + w0 : nullptr;
+    float* Cm = C + m0 * ldc + w0;
+    const int64_t tail = width - 8 * (nv - 1);
+    const __m256i last = lanes8(tail);
+    const auto run = [&](auto nv_c, auto masked_c) {
+      rows8_f32<decltype(nv_c)::value, decltype(masked_c)::value>(
+          rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
+    };
+    const auto with_mask = [&](auto nv_c) {
+      if (tail < 8) {
+        run(nv_c, std::true_type{});
       } else {
-        BATCHFIELD_BLOCK(1)
+        run(nv_c, std::false_type{});
       }
-#undef BATCHFIELD_BLOCK
+    };
+    if (nv == 3) {
+      with_mask(std::integral_constant<int, 3>{});
+    } else if (nv == 2) {
+      with_mask(std::integral_constant<int, 2>{});
+    } else {
+      with_mask(std::integral_constant<int, 1>{});
     }
-  }
+  });
 }
 #endif
 
@@ -350,9 +351,7 @@ void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak,
 #if BATCHFIELD_OWN_GEMM
   if constexpr (std::is_same_v<T, float>) {
     if (g_own_gemm.load(std::memory_order_relaxed)) {
-      // slabs of at most 1024 columns, each within the micro-kernel driver's column blocks
-      constexpr int64_t kSlab = 1024;
-      for (int64_t w0 = 0; w0 < W; w0 += kSlab)
+      for (int64_t w0 = 0; w0 < W; w0 += kSlab)  // slabs of the driver's width
         gemm_f32(M, std::min(kSlab, W - w0), K, A, sam, sak, B + w0, ldb, C + w0, ldc, accumulate,
                  bias ? bias + w0 : nullptr, relu);
       return;
@@ -377,23 +376,6 @@ void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak,
       }
     }
   }
-}
-
-// dst[0, count) = src[0, count), for results that are read again only much later (the saved
-// activations): with AVX-512 the stores stream past the cache, so they neither read the
-// destination lines from memory first nor evict the working set.
-template <typename T>
-void save_copy(T* dst, const T* src, int64_t count) {
-#if BATCHFIELD_AVX512
-  if constexpr (std::is_same_v<T, float>) {
-    int64_t i = 0;
-    for (; i < count && (reinterpret_cast<uintptr_t>(dst + i) & 63) != 0; ++i) dst[i] = src[i];
-    for (; i + 16 <= count; i += 16) _mm512_stream_ps(dst + i, _mm512_loadu_ps(src + i));
-    for (; i < count; ++i) dst[i] = src[i];
-    return;
-  }
-#endif
-  std::memcpy(dst, src, sizeof(T) * count);
 }
 
 // dst[c * rows + r] = scale * src[r * ld + c]: a matrix [rows, cols] (row stride ld) transposed.
