@@ -432,3 +432,11 @@ def test_chunks_of_wide_layers_fit_in_l2(widths, element, cap):
     finally:
         if previous is not None:
             KERNEL.set_chunk_rows(previous)
+
+
+@needs_kernel
+def test_chunk_rows_rejects_bad_arguments():
+    with pytest.raises(RuntimeError, match="element_size"):
+        KERNEL.chunk_rows([64], [64], 0)
+    with pytest.raises(RuntimeError, match="one input and one output width"):
+        KERNEL.chunk_rows([64, 64], [64], 4)

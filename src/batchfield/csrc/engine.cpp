@@ -449,6 +449,9 @@ int64_t l2_bytes() {
 // matrices of its widest layer would not fit in L2.
 int64_t chunk_rows_for(const std::vector<int64_t>& in_total, const std::vector<int64_t>& out_width,
                        int64_t element) {
+  TORCH_CHECK(element > 0, "chunk_rows: element_size must be positive, got ", element);
+  TORCH_CHECK(in_total.size() == out_width.size(), "chunk_rows: one input and one output width "
+              "per layer, got ", in_total.size(), " and ", out_width.size());
   int64_t width = 1;
   for (size_t l = 0; l < in_total.size(); ++l)
     width = std::max({width, in_total[l], out_width[l]});
