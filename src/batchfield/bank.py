@@ -53,6 +53,27 @@ def _could_be_stacked(template: nn.Module) -> str | None:
     )
 
 
+def _views(*tensors: Tensor) -> tuple[Tensor, ...]:
+    return tuple(t.view_as(t) for t in tensors)
+
+
+class _Reached(torch.autograd.Function):
+    """Identity on the selected parameters; its backward, run once when a backward pass reaches
+    any of them, calls ``mark`` and passes the gradients through unchanged."""
+
+    @staticmethod
+    def forward(ctx: Any, mark: Callable[[], None], *params: Tensor) -> tuple[Tensor, ...]:
+        ctx.mark = mark
+        ctx.set_materialize_grads(False)
+        return _views(*params)
+
+    @staticmethod
+    def backward(ctx: Any, *grads: Tensor | None) -> tuple[Tensor | None, ...]:
+        if any(g is not None for g in grads):
+            ctx.mark()
+        return (None, *grads)
+
+
 class ModelBank:
     """Many models of one architecture in stacked slots, with per-slot AdamW state.
 
@@ -495,12 +516,16 @@ class ModelBank:
         """
         return self._select(self._resolve(ids))
 
+    def _whole(self, ids: list[int]) -> bool:
+        """Whether ``ids`` are all the slots, in order."""
+        return len(ids) == self.capacity and ids == list(range(self.capacity))
+
     def _select(self, ids: list[int]) -> dict[str, Tensor]:
+        if self._whole(ids):
+            # every slot: views of the whole stack, whose backward passes the gradient through (a
+            # slice's backward would allocate a zero stack and copy the gradient into it)
+            return dict(zip(self._params, _views(*self._params.values())))
         window = contiguous_window(ids)
-        if window is not None and window.start == 0 and window.stop == self.capacity:
-            # every slot: a view of the whole stack, whose backward is a reshape (a slice's
-            # backward would allocate a zero stack and copy the gradient into it)
-            return {k: p.view_as(p) for k, p in self._params.items()}
         if window is not None:
             return {k: p[window] for k, p in self._params.items()}
         index = torch.tensor(ids, dtype=torch.long, device=self.device)
@@ -534,9 +559,15 @@ class ModelBank:
                 raise ValueError(f"input {j} is on {x.device} but the bank lives on {self.device}")
             if x.is_floating_point() and x.dtype != self.dtype:
                 raise ValueError(f"input {j} has dtype {x.dtype} but the bank holds {self.dtype}")
-        params = self._select(ids)
-        if torch.is_grad_enabled():
-            self._record_gradients(params, ids)
+        if torch.is_grad_enabled() and self._whole(ids):
+            # every slot: the bank's leaves go straight into the marking node, whose outputs are
+            # views of the whole stack (its backward passes the gradients through, where a
+            # slice's would allocate a zero stack and copy the gradient into it)
+            params = self._record_gradients(self._params, ids)
+        else:
+            params = self._select(ids)
+            if torch.is_grad_enabled() and any(p.requires_grad for p in params.values()):
+                params = self._record_gradients(params, ids)
         if self.backend == "stacked":
             with self._swapped(params):
                 return self._template(*inputs, **kwargs)
@@ -546,17 +577,12 @@ class ModelBank:
 
         return torch.vmap(one)(params, *inputs)
 
-    def _record_gradients(self, params: Mapping[str, Tensor], ids: list[int]) -> None:
-        """Mark ``ids`` as having a gradient when a backward pass reaches these parameters (as a
-        plain module has ``.grad`` only after a backward through it, not after a forward)."""
+    def _record_gradients(self, params: Mapping[str, Tensor], ids: list[int]) -> dict[str, Tensor]:
+        """``params`` through one autograd node that marks ``ids`` as having a gradient when a
+        backward pass reaches it (as a plain module has ``.grad`` only after a backward through
+        it, not after a forward): one node per call, not a hook per parameter."""
         touched = self._touched
-
-        def reached(grad: Tensor) -> None:
-            touched.update(ids)
-
-        for p in params.values():
-            if p.requires_grad:
-                p.register_hook(reached)
+        return dict(zip(params, _Reached.apply(lambda: touched.update(ids), *params.values())))
 
     @contextlib.contextmanager
     def _swapped(self, params: Mapping[str, Tensor]) -> Iterator[None]:

@@ -490,16 +490,19 @@ struct FlushDenormals {
 
 // Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its points on the
 // intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
-// fewer of them instead of holding up the others.
+// fewer of them instead of holding up the others. The backward hands them out last first
+// (`reverse`): the outputs the forward wrote last are the likeliest still in cache (a whole
+// training step of 16 or 64 models, hidden 32 or 64: 2-3 % faster, A/B in one process).
 template <typename F>
-void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body) {
+void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body, bool reverse = false) {
   const int64_t rows = (N + blocks - 1) / blocks;
+  const int64_t count = K * blocks;
   auto run = [&](int64_t t) {
+    if (reverse) t = count - 1 - t;
     const int64_t k = t / blocks, block = t % blocks, n0 = block * rows;
     const int64_t n = std::min(rows, N - n0);
     if (n > 0) body(k, block, n0, n);
   };
-  const int64_t count = K * blocks;
   const int64_t tasks = std::min<int64_t>(count, at::get_num_threads());
   if (tasks <= 1) {
     at::AutoDispatchBelowADInplaceOrView guard;
@@ -931,25 +934,32 @@ void apply_sigmoid(T* y, int64_t count) {
   for (int64_t i = 0; i < count; ++i) y[i] = T(1) / (T(1) + std::exp(-y[i]));
 }
 
-// g *= the activation's derivative at its output y (1 ReLU, 2 sigmoid), in place.
+// g [rows, cols] *= the activation's derivative at its output y (0 identity, 1 ReLU, 2 sigmoid),
+// in place, and sum[c] += sum_r g[r, c] (the bias gradient): one pass over g, row by row.
 template <typename T>
-void activation_backward(T* __restrict g, const T* __restrict y, int64_t count, int64_t act) {
-  if (act == 1) {
-#pragma omp simd
-    for (int64_t i = 0; i < count; ++i) g[i] = y[i] > T(0) ? g[i] : T(0);
-  } else {
-#pragma omp simd
-    for (int64_t i = 0; i < count; ++i) g[i] *= y[i] * (T(1) - y[i]);
-  }
-}
-
-// sum[c] += sum_r g[r, c] over the rows of g [rows, cols].
-template <typename T>
-void add_rows(T* __restrict sum, const T* __restrict g, int64_t rows, int64_t cols) {
+void activation_backward(T* __restrict g, const T* __restrict y, T* __restrict sum, int64_t rows,
+                         int64_t cols, int64_t act) {
   for (int64_t r = 0; r < rows; ++r) {
-    const T* __restrict row = g + r * cols;
+    T* __restrict gr = g + r * cols;
+    const T* __restrict yr = y + r * cols;
+    if (act == 1) {
 #pragma omp simd
-    for (int64_t c = 0; c < cols; ++c) sum[c] += row[c];
+      for (int64_t c = 0; c < cols; ++c) {
+        const T v = yr[c] > T(0) ? gr[c] : T(0);
+        gr[c] = v;
+        sum[c] += v;
+      }
+    } else if (act == 2) {
+#pragma omp simd
+      for (int64_t c = 0; c < cols; ++c) {
+        const T v = gr[c] * (yr[c] * (T(1) - yr[c]));
+        gr[c] = v;
+        sum[c] += v;
+      }
+    } else {
+#pragma omp simd
+      for (int64_t c = 0; c < cols; ++c) sum[c] += gr[c];
+    }
   }
 }
 
@@ -1158,11 +1168,10 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
           const int64_t o = p.out_width[l], in = p.in_total[l];
           T* gl = g + goff[l];
           if (!written[l]) std::fill(gl, gl + m * o, T(0));  // no gradient reaches this layer
-          if (acts[l] != 0)
-            activation_backward(gl, outs[l].data_ptr<T>() + (k * p.N + row0) * o, m * o, acts[l]);
           T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
           if (!acc) std::fill(dbl, dbl + o, T(0));
-          add_rows(dbl, gl, m, o);
+          activation_backward(gl, acts[l] != 0 ? outs[l].data_ptr<T>() + (k * p.N + row0) * o : gl,
+                              dbl, m, o, acts[l]);
           T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
           const T* w = weights[l].data_ptr<T>() + k * o * in;
           int64_t col = 0;
@@ -1193,7 +1202,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         transpose(gdT, stage.D, stage.nd, stage.nd,
                   ddirs.data_ptr<T>() + (block * p.K + k) * stage.nd * stage.D,
                   static_cast<T>(stage.f0));
-    });
+    }, /*reverse=*/true);
   });
   for (int64_t l = 0; l < p.L; ++l) result.push_back(blocks == 1 ? dw[l][0] : dw[l].sum(0));
   for (int64_t l = 0; l < p.L; ++l)
