@@ -147,7 +147,9 @@ def open_stream(args: ViewerArgs, application: str = "vmap-slam", overwrite: boo
     if args.live:
         rec.spawn(connect=False)  # start the native viewer; the sink below connects to it
         sinks.append(rr.GrpcSink())
-    server = rr.GrpcServerSink(port=args.grpc_port) if args.web else None
+    # rerun 0.47 renamed GrpcServerSink to RelayServerSink (the old name warns, then goes)
+    server_sink = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+    server = server_sink(port=args.grpc_port) if args.web else None
     if server is not None:  # (one set of sinks: a file and a web viewer together both receive)
         sinks.append(server)
     if sinks:
