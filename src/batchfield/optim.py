@@ -20,6 +20,7 @@ import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -259,9 +260,9 @@ class BatchedAdamW:
     # ------------------------------------------------------------------ per-slot control
     def _ids(self, ids: SlotIds) -> list[int]:
         out = as_slot_list(ids)
-        for i in out:
-            if not 0 <= i < self.capacity:
-                raise ValueError(f"slot id {i} is out of range for capacity {self.capacity}")
+        if out and not (0 <= min(out) and max(out) < self.capacity):
+            bad = next(i for i in out if not 0 <= i < self.capacity)
+            raise ValueError(f"slot id {bad} is out of range for capacity {self.capacity}")
         if len(set(out)) != len(out):
             raise ValueError(f"slot ids must be unique, got {out}")
         return out
@@ -295,16 +296,16 @@ class BatchedAdamW:
             self.steps[:, index] = 0
 
     # ------------------------------------------------------------------ the update
-    def _bias_corrections(self, steps: Tensor) -> Tensor:
+    def _bias_corrections(self, steps: np.ndarray) -> np.ndarray:
         """``[n] int64`` step counts → ``[n, 2]`` (1 - b1**t, sqrt(1 - b2**t)) in float64."""
-        top = int(steps.max()) if steps.numel() else 0
+        top = int(steps.max()) if steps.size else 0
         if top >= self._bc.shape[0]:
             beta1, beta2 = self.betas
             start = self._bc.shape[0]
             stop = max(top + 1, 2 * start)
             rows = [(1 - beta1**n, (1 - beta2**n) ** 0.5) for n in range(start, stop)]
             self._bc = torch.cat([self._bc, torch.tensor(rows, dtype=torch.float64)])
-        return self._bc[steps]
+        return self._bc.numpy()[steps]
 
     @torch.no_grad()
     def nonfinite(self, ids: SlotIds) -> list[int]:
@@ -363,30 +364,35 @@ class BatchedAdamW:
                     f"gradient of {name!r} has shape {tuple(p.grad.shape)}, expected {tuple(p.shape)}"
                 )
         window = contiguous_window(ids)
-        host_index = torch.tensor(ids, dtype=torch.long)
+        host_index = torch.tensor(ids, dtype=torch.long) if window is None else None
         device = self.params[names[0]].device
-        dev_index = host_index.to(device) if window is None else None
+        dev_index = host_index.to(device) if host_index is not None else None
 
         # step counts: one indexed update for all parameters that take part
-        cols: slice | Tensor = window if window is not None else host_index
+        cols: slice | Tensor = window if window is not None else host_index  # type: ignore[assignment]
         if len(rows) == len(self.names):
             self.steps[:, cols] += 1
             steps = self.steps[:, cols]
         else:
             row_index = torch.tensor(rows, dtype=torch.long)
             block = self.steps[row_index][:, cols] + 1
-            self.steps[row_index.unsqueeze(1), host_index] = block
+            self.steps[row_index.unsqueeze(1), torch.tensor(ids, dtype=torch.long)] = block
             steps = block
-        # parameters with the same step-count pattern (usually all) share their per-slot factors
+        # parameters with the same step-count pattern (usually all: one comparison says so)
+        # share their per-slot factors
+        counts = steps.numpy()
         groups: dict[bytes, list[int]] = {}
-        for j in range(len(rows)):
-            groups.setdefault(steps[j].numpy().tobytes(), []).append(j)
-        lr = self.lr[host_index]
-        wd = self.weight_decay[host_index]
+        if (counts == counts[0]).all():
+            groups[b""] = list(range(len(rows)))
+        else:
+            for j in range(len(rows)):
+                groups.setdefault(counts[j].tobytes(), []).append(j)
+        lr = self.lr[cols]
+        wd = self.weight_decay[cols]
         for members in groups.values():
             self._update(
                 [names[j] for j in members],
-                steps[members[0]],
+                counts[members[0]],
                 lr,
                 wd,
                 window,
@@ -426,7 +432,7 @@ class BatchedAdamW:
     def _update(
         self,
         names: list[str],
-        steps: Tensor,
+        steps: np.ndarray,
         lr: Tensor,
         wd: Tensor,
         window: slice | None,
@@ -439,10 +445,11 @@ class BatchedAdamW:
         beta1, beta2 = self.betas
         dtype = self.params[names[0]].dtype
         bc = self._bias_corrections(steps)
-        # one host→device copy of all per-slot factors
-        factors = torch.stack([1 - lr * wd, -(lr / bc[:, 0]), bc[:, 1], wd]).to(
-            device=device, dtype=dtype
-        )
+        # one host→device copy of all per-slot factors (float64 on the host: numpy's elementwise
+        # arithmetic is the same IEEE arithmetic as torch's, at a fraction of the call cost)
+        lr_h, wd_h = lr.numpy(), wd.numpy()
+        host = np.stack([1 - lr_h * wd_h, -(lr_h / bc[:, 0]), bc[:, 1], wd_h])
+        factors = torch.from_numpy(host).to(device=device, dtype=dtype)
         kernel = self._fused(names, dtype, device)
         if kernel is not None:  # one pass per slot and parameter, in place (bit-identical)
             kernel.adam_step(
