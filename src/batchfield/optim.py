@@ -422,7 +422,7 @@ class BatchedAdamW:
             return None
         tensors = [self.params[k] for k in names]
         if any(
-            not (p.data.is_contiguous() and p.grad is not None and p.grad.is_contiguous())
+            not (p.is_contiguous() and p.grad is not None and p.grad.is_contiguous())
             or p.grad.dtype != dtype
             for p in tensors
         ):
