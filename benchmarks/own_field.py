@@ -76,10 +76,19 @@ class PlainIntegrated(nn.Module):
 
 
 class StackedIntegrated(bf.nn.StackedModule):
+    """The same, stackable; it hands ``Chain`` the encoding's engine stage and inputs, so the
+    integrated encoding runs in the engine (the damped stage) with the MLP after it."""
+
     def __init__(self, bands: int) -> None:
         super().__init__()
         self.enc = IntegratedEncoding(bands)
         self.out_features = self.enc.out_features
+
+    def engine_stage(self, dtype: torch.dtype) -> tuple | None:
+        return self.enc.engine_stage(dtype)
+
+    def engine_inputs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.enc.engine_inputs(x, torch.full_like(x, 1e-4), kind="diagonal")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.enc(x, torch.full_like(x, 1e-4), kind="diagonal")

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from torch import nn
 
 import batchfield as bf
-from batchfield.encoding import FrequencyEncoding, IcosahedralEncoding
+from batchfield.encoding import FrequencyEncoding, IcosahedralEncoding, IntegratedEncoding
 from batchfield.engine import Layer, engine_unavailable, run_program
 from batchfield.fused import fused_kernel, fused_kernel_error
 
@@ -187,6 +187,57 @@ def test_where_the_engine_does_not_apply_the_layer_path_runs_and_says_why(caplog
 
 
 @needs_kernel
+def test_integrated_encoding_with_variances_that_need_a_gradient_takes_the_layer_path(
+    caplog, monkeypatch
+):
+    """The damped stage gives the variances no gradient: when they require one, the chain runs on
+    the layer path (and says why), and the variances' gradient is torch's."""
+    caplog.set_level(logging.INFO, logger="batchfield.engine")
+    monkeypatch.setattr(bf.engine, "_said", set())
+    bank = bf.ModelBank(lambda: bf.Chain(IntegratedEncoding(3), bf.StackedMLP(21, 8, 2, 1)), seed=0)
+    bank.add(2)
+    x = torch.rand(2, 20, 3)
+    v = torch.full((2, 20, 3), 0.01, requires_grad=True)
+    y = bank(x, v, kind="diagonal")
+    assert type(y.grad_fn).__name__ != "_ProgramBackward"
+    y.sum().backward()
+    assert "variances require a gradient" in caplog.text
+    model = bank.export(1)
+    v1 = v.detach()[1].clone().requires_grad_(True)
+    model(x[1], v1, kind="diagonal").sum().backward()
+    torch.testing.assert_close(v.grad[1], v1.grad)
+    with torch.no_grad():  # without a gradient: the engine, equal to the layer path
+        fast = bank(x, v.detach(), kind="diagonal")
+        torch.testing.assert_close(fast, y.detach(), rtol=1e-5, atol=1e-6)
+
+
+@needs_kernel
+def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
+    x = torch.rand(2, 5, 3)
+    w, b = torch.randn(2, 4, 3), torch.randn(2, 4)
+    with pytest.raises(RuntimeError, match="variances without a stage"):
+        KERNEL.chain_forward(
+            [x], [w], [b], [[0]], [0], [0], False, None, 1.0, [], False, torch.rand(2, 5, 3)
+        )
+    eye = torch.eye(3).expand(2, 3, 3).contiguous()
+    with pytest.raises(RuntimeError, match="variances must be"):
+        KERNEL.chain_forward(
+            [x],
+            [torch.randn(2, 4, 9)],
+            [b],
+            [[0, 1]],
+            [0],
+            [0],
+            False,
+            eye,
+            1.0,
+            [0, 1],
+            True,
+            torch.rand(2, 5, 2),
+        )
+
+
+@needs_kernel
 def test_run_program_checks_its_program():
     x = torch.randn(2, 4, 3)
     w = torch.randn(2, 5, 3)
@@ -284,7 +335,7 @@ def test_engine_outputs_can_be_modified_in_place():
 @needs_kernel
 @settings(max_examples=40, deadline=None)
 @given(
-    kind=st.sampled_from(["frequency", "icosahedral"]),
+    kind=st.sampled_from(["frequency", "icosahedral", "integrated", "integrated full"]),
     bands=st.integers(1, 7),
     split=st.integers(0, 7),
     include_input=st.booleans(),
@@ -316,10 +367,12 @@ def test_engine_stage_equals_the_encoding_in_torch(
     """A chain of an encoding and an MLP runs as one program with the encoding as the engine's
     Fourier stage: outputs and every gradient (the icosahedral directions' included) equal the
     exported single models evaluated in torch, over bands, band splits, widths, depths, skips,
-    chunking, per-model normalisation and both dtypes."""
+    chunking, per-model normalisation and both dtypes; the integrated encoding (the damped stage)
+    with per-point variances or full covariances."""
     skips = (layers - 1,) if layers > 2 else ()
-    if kind == "frequency":
-        enc = lambda: FrequencyEncoding(  # noqa: E731
+    if kind in ("frequency", "integrated", "integrated full"):
+        cls = FrequencyEncoding if kind == "frequency" else IntegratedEncoding
+        enc = lambda: cls(  # noqa: E731
             bands, min_exponent=min_exponent, include_input=include_input
         )
         width = enc().out_features
@@ -343,15 +396,24 @@ def test_engine_stage_equals_the_encoding_in_torch(
         for p in bank.leaves.values():
             p.add_(0.05 * torch.randn(p.shape, generator=g, dtype=dtype))
     x = (torch.rand(K, N, 3, generator=g, dtype=dtype) * 2 - 1) * 1.5
+    args: tuple = (x,)
+    if kind == "integrated":  # per-point variances, from none to damping the low bands away
+        v = torch.rand(K, N, 3, generator=g, dtype=dtype) ** 3 * 0.5
+        args = (x, v)
+    elif kind == "integrated full":  # full covariances A Aᵀ (only their diagonals count)
+        a = torch.randn(K, N, 3, 3, generator=g, dtype=dtype) * 0.2
+        args = (x, a @ a.transpose(-1, -2))
     kw = {}
     if normalise:
         kw = {
             "centre": torch.randn(K, 3, generator=g, dtype=dtype) * 0.1,
             "scale": torch.rand(K, 1, generator=g, dtype=dtype) + 1,
         }
+    if kind.startswith("integrated"):
+        kw["kind"] = "diagonal" if kind == "integrated" else "full"
     previous = KERNEL.set_chunk_rows(chunk)
     try:
-        out = bank(x, **kw)
+        out = bank(*args, **kw)
         outs = out if isinstance(out, tuple) else (out,)
         assert type(outs[0].grad_fn).__name__ == "_ProgramBackward"  # the stage ran in the engine
         sum(o.square().sum() * (0.5 + i) for i, o in enumerate(outs)).backward()
@@ -360,8 +422,8 @@ def test_engine_stage_equals_the_encoding_in_torch(
     tol = {"rtol": 5e-4, "atol": 5e-5} if dtype == torch.float32 else {"rtol": 1e-8, "atol": 1e-10}
     for k in range(K):
         model = bank.export(k)  # a single model: the encoding in torch, the layer path
-        kwk = {n: v[k] for n, v in kw.items()}
-        ref = model(x[k], **kwk)
+        kwk = {n: (v if n == "kind" else v[k]) for n, v in kw.items()}
+        ref = model(*(a[k] for a in args), **kwk)
         refs = ref if isinstance(ref, tuple) else (ref,)
         for o, r in zip(outs, refs):
             torch.testing.assert_close(o[k], r, **tol)

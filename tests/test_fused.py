@@ -197,7 +197,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     leaves = {n: p.detach().contiguous() for n, p in bank.leaves.items()}
     with bank._swapped(leaves):  # the field's own program, read from its modules
         stage, program, outputs = bank._template._program(x)
-    dirs, f0, groups, cosines = engine._stage_args(stage, K)
+    dirs, f0, groups, cosines, variances = engine._stage_args(stage, K)
     weights = [layer.weight for layer in program]
     biases = [layer.bias for layer in program]
     sources = [list(layer.sources) for layer in program]
@@ -206,7 +206,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     previous = KERNEL.set_chunk_rows(chunk)  # several chunks per task when N > chunk
     try:
         outs = KERNEL.chain_forward(
-            [x], weights, biases, sources, acts, outputs, True, dirs, f0, groups, cosines
+            [x], weights, biases, sources, acts, outputs, True, dirs, f0, groups, cosines, variances
         )
         grad_outs = [None] * len(program)
         grad_outs[outputs[0]], grad_outs[outputs[1]] = g_logit, g_rgb
@@ -224,6 +224,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
             groups,
             cosines,
             True,
+            variances,
         )
     finally:
         KERNEL.set_own_gemm(True)

@@ -175,7 +175,18 @@ def integrated_encoding(
         >>> torch.equal(integrated_encoding(mu, torch.zeros(5, 3), 4), frequency_encoding(mu, 4))
         True
     """
-    kind = covariance_kind(mean, covariance, kind)
+    variance = _variances(mean, covariance, covariance_kind(mean, covariance, kind))
+    freqs = _bands(num_frequencies, min_exponent, base, mean)
+    scaled = mean.unsqueeze(-2) * freqs.unsqueeze(-1)  # [*, L, D]
+    damping = torch.exp(-0.5 * variance.unsqueeze(-2) * freqs.square().unsqueeze(-1))
+    feats = torch.cat([torch.sin(scaled) * damping, torch.cos(scaled) * damping], dim=-1).flatten(
+        -2
+    )
+    return torch.cat([mean, feats], dim=-1) if include_input else feats
+
+
+def _variances(mean: Tensor, covariance: Tensor, kind: Literal["diagonal", "full"]) -> Tensor:
+    """The per-coordinate variances ``[*, D]`` (the mean's shape) of ``covariance``."""
     variance = torch.diagonal(covariance, dim1=-2, dim2=-1) if kind == "full" else covariance
     try:
         variance = variance.expand_as(mean)
@@ -187,13 +198,7 @@ def integrated_encoding(
     if not torch._C._functorch.is_batchedtensor(variance) and (variance < 0).any():
         # (under torch.vmap the check would be data-dependent control flow: skipped there)
         raise ValueError("covariance has negative variances")
-    freqs = _bands(num_frequencies, min_exponent, base, mean)
-    scaled = mean.unsqueeze(-2) * freqs.unsqueeze(-1)  # [*, L, D]
-    damping = torch.exp(-0.5 * variance.unsqueeze(-2) * freqs.square().unsqueeze(-1))
-    feats = torch.cat([torch.sin(scaled) * damping, torch.cos(scaled) * damping], dim=-1).flatten(
-        -2
-    )
-    return torch.cat([mean, feats], dim=-1) if include_input else feats
+    return variance
 
 
 def covariance_kind(
@@ -313,9 +318,45 @@ class IntegratedEncoding(FrequencyEncoding):
     """
 
     def engine_stage(self, dtype: torch.dtype) -> tuple | None:
-        """``None``: the engine has no stage for Gaussians (the encoding runs in torch, the MLP
-        after it still in the engine)."""
-        return None
+        """The frequency encoding's stage (:meth:`FrequencyEncoding.engine_stage`); with the
+        variances from :meth:`engine_inputs` the engine damps its bands, so that
+        :class:`~batchfield.nn.Chain` runs the integrated encoding in the engine too."""
+        return _frequency_stage(self, dtype)
+
+    def engine_inputs(
+        self,
+        mean: Tensor,
+        covariance: Tensor,
+        centre: Tensor | None = None,
+        scale: Tensor | float | None = None,
+        kind: Literal["auto", "diagonal", "full"] = "auto",
+    ) -> tuple[Tensor, Tensor]:
+        """The engine stage's inputs for :meth:`forward`'s arguments: ``(points, variances)``,
+        the normalised means and their per-coordinate variances, both of the mean's shape."""
+        kind = covariance_kind(mean, covariance, kind)
+        mean, covariance = self._normalised(mean, covariance, centre, scale, kind)
+        return mean, _variances(mean, covariance, kind)
+
+    @staticmethod
+    def _normalised(
+        mean: Tensor,
+        covariance: Tensor,
+        centre: Tensor | None,
+        scale: Tensor | float | None,
+        kind: Literal["diagonal", "full"],
+    ) -> tuple[Tensor, Tensor]:
+        """``(mean, covariance)`` in each model's normalised frame (covariances over ``scale²``)."""
+        if centre is None and scale is None:
+            return mean, covariance
+        mean_n = normalize(mean, centre, scale)
+        if scale is not None:
+            s = _per_model(scale, mean, "scale")
+            if kind == "diagonal":
+                covariance = covariance / s**2
+            else:
+                s = s.expand_as(mean) if s.dim() else s
+                covariance = covariance / (s.unsqueeze(-1) * s.unsqueeze(-2) if s.dim() else s**2)
+        return mean_n, covariance
 
     def forward(  # type: ignore[override]
         self,
@@ -338,18 +379,7 @@ class IntegratedEncoding(FrequencyEncoding):
             ``[*, out_features]``.
         """
         kind = covariance_kind(mean, covariance, kind)
-        if centre is not None or scale is not None:
-            mean_n = normalize(mean, centre, scale)
-            if scale is not None:
-                s = _per_model(scale, mean, "scale")
-                if kind == "diagonal":
-                    covariance = covariance / s**2
-                else:
-                    s = s.expand_as(mean) if s.dim() else s
-                    covariance = covariance / (
-                        s.unsqueeze(-1) * s.unsqueeze(-2) if s.dim() else s**2
-                    )
-            mean = mean_n
+        mean, covariance = self._normalised(mean, covariance, centre, scale, kind)
         return integrated_encoding(
             mean,
             covariance,

@@ -87,17 +87,26 @@ class FourierStage:
     computes the stage in cache per chunk of rows (the higher bands by the double-angle
     recursion), never stores it, and gives ``directions`` its gradient when it requires one.
 
+    With ``variances`` — per-point variances ``[K, N, D]`` of the points, which are then the means
+    of Gaussians with diagonal covariances — every band is damped as in mip-NeRF's integrated
+    encoding (:func:`integrated_encoding <batchfield.encoding.integrated_encoding>`): band ``l``'s
+    sines and cosines of direction ``d`` are multiplied by ``exp(-½ 4^l f_0² Σ_i d_i² v_i)``, the
+    expected value of the sine and cosine of a Gaussian phase. The directions of such a stage get
+    no gradient (the integrated encoding's are fixed).
+
     Attributes:
         directions: ``[nd, D]`` or ``[K, nd, D]``.
         base_frequency: ``f_0``; band ``l`` has frequency ``f_0 · 2^l``.
         groups: band boundaries, ``0 = groups[0] < … < groups[-1]`` (the number of bands).
         cosines: also the cosine of each band.
+        variances: ``None``, or ``[K, N, D]`` variances of the points (the damped stage).
     """
 
     directions: Tensor
     base_frequency: float
     groups: tuple[int, ...]
     cosines: bool
+    variances: Tensor | None = None
 
     def piece_widths(self, in_features: int) -> list[int]:
         """The widths of the pieces the stage hands the program, piece 0 (the points) first."""
@@ -162,6 +171,19 @@ def _stage_unavailable(
     g = stage.groups
     if len(g) < 2 or g[0] != 0 or any(b <= a for a, b in itertools.pairwise(g)):
         return f"the stage's band groups {g} do not increase from 0"
+    v = stage.variances
+    if v is not None:
+        if v.shape != inputs[0].shape or v.dtype != inputs[0].dtype:
+            return (
+                f"the stage's variances {tuple(v.shape)} ({v.dtype}) do not match the points "
+                f"{tuple(inputs[0].shape)} ({inputs[0].dtype})"
+            )
+        if v.device != inputs[0].device or torch._C._functorch.is_batchedtensor(v):
+            return "the stage's variances are not a plain CPU tensor"
+        if v.requires_grad:
+            return "the variances require a gradient (the layer path supports it, the engine not)"
+        if d.requires_grad:
+            return "the directions of a damped stage require a gradient (the engine gives none)"
     return None
 
 
@@ -248,12 +270,14 @@ def say_once(owner: str, reason: str) -> None:
 
 
 def _stage_args(stage: FourierStage | None, K: int) -> tuple:
-    """The kernel's stage arguments ``(directions [K, nd, D] or None, f0, groups, cosines)``."""
+    """The kernel's stage arguments ``(directions [K, nd, D] or None, f0, groups, cosines,
+    variances or None)``."""
     if stage is None:
-        return None, 1.0, [], False
+        return None, 1.0, [], False, None
     d = stage.directions
     d = (d.expand(K, *d.shape) if d.dim() == 2 else d).contiguous()
-    return d, float(stage.base_frequency), list(stage.groups), bool(stage.cosines)
+    v = None if stage.variances is None else stage.variances.contiguous()
+    return d, float(stage.base_frequency), list(stage.groups), bool(stage.cosines), v
 
 
 class _Program(torch.autograd.Function):
@@ -266,16 +290,28 @@ class _Program(torch.autograd.Function):
         it = iter(tensors[P + L :])
         biases = [next(it).contiguous() if b else None for b in has_bias]
         dirs = next(it) if stage is not None else None  # [K, nd, D] (expanded by run_program)
-        f0, groups, cosines = stage if stage is not None else (1.0, [], False)
+        f0, groups, cosines, damped = stage if stage is not None else (1.0, [], False, False)
+        variances = next(it).contiguous() if damped else None  # [K, N, D]
         outs = kernel.chain_forward(
-            inputs, weights, biases, sources, acts, outputs, True, dirs, f0, groups, cosines
+            inputs,
+            weights,
+            biases,
+            sources,
+            acts,
+            outputs,
+            True,
+            dirs,
+            f0,
+            groups,
+            cosines,
+            variances,
         )
         # the backward reads a layer's output only through its activation or as another layer's
         # source: the rest (an identity head) is not saved, so it may be modified in place
         base = P if stage is None else len(stage[1])  # source number of layer 0's output
         read = {s - base for srcs in sources for s in srcs if s >= base}
         kept = [o if (j in read or acts[j] != 0) else o.new_empty(0) for j, o in enumerate(outs)]
-        stage_saved = [dirs] if dirs is not None else []
+        stage_saved = [t for t in (dirs, variances) if t is not None]
         ctx.save_for_backward(
             *inputs, *weights, *[b for b in biases if b is not None], *stage_saved, *kept
         )
@@ -294,15 +330,16 @@ class _Program(torch.autograd.Function):
         it = iter(saved[P + L : P + L + nb])
         biases = [next(it) if b else None for b in has_bias]
         rest = list(saved[P + L + nb :])
+        f0, groups, cosines, damped = stage if stage is not None else (1.0, [], False, False)
         dirs = rest.pop(0) if stage is not None else None
+        variances = rest.pop(0) if damped else None
         outs = rest
-        f0, groups, cosines = stage if stage is not None else (1.0, [], False)
         grad_outs: list[Tensor | None] = [None] * L
         for j, g in zip(outputs, grads):
             if g is not None:
                 grad_outs[j] = g.contiguous() if grad_outs[j] is None else grad_outs[j] + g
         needs = ctx.needs_input_grad[1:]
-        need_dirs = stage is not None and bool(needs[-1])
+        need_dirs = stage is not None and bool(needs[P + L + nb])
         result = kernel.chain_backward(
             grad_outs,
             inputs,
@@ -317,6 +354,7 @@ class _Program(torch.autograd.Function):
             groups,
             cosines,
             need_dirs,
+            variances,
         )
         g_in, g_w, g_b, g_dirs = (
             result[:P],
@@ -348,6 +386,8 @@ class _Program(torch.autograd.Function):
         ]
         if stage is not None:
             out.append(g_dirs if need_dirs and any(s >= 1 for s in reached) else None)
+        if damped:
+            out.append(None)  # the variances: no gradient (the engine refuses ones that need it)
         return (None, *out)
 
 
@@ -390,7 +430,7 @@ def run_program(
     K = layers[0].weight.shape[0]
     sources = [list(layer.sources) for layer in layers]
     acts = [int(layer.activation) for layer in layers]
-    dirs, f0, groups, cosines = _stage_args(stage, K)
+    dirs, f0, groups, cosines, variances = _stage_args(stage, K)
     tensors = [*inputs, *(layer.weight for layer in layers)]
     tensors += [layer.bias for layer in layers if layer.bias is not None]
     if stage is not None:
@@ -408,6 +448,7 @@ def run_program(
             f0,
             groups,
             cosines,
+            variances,
         )
         return tuple(outs[j] for j in outputs)
     meta = (
@@ -417,8 +458,10 @@ def run_program(
         acts,
         [layer.bias is not None for layer in layers],
         list(outputs),
-        None if stage is None else (f0, groups, cosines),
+        None if stage is None else (f0, groups, cosines, variances is not None),
     )
     if stage is not None:
         tensors[-1] = dirs  # the expanded [K, nd, D] view: its gradient flows back to the source
+        if variances is not None:
+            tensors.append(variances)
     return _Program.apply(meta, *tensors)

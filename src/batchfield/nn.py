@@ -15,6 +15,7 @@ the batched product reads the transposed view, which costs no copy.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import torch
@@ -623,6 +624,7 @@ class Chain(StackedModule):
 
         When the first member is an encoding the engine computes itself (it has
         ``engine_stage``: :class:`~batchfield.encoding.FrequencyEncoding`,
+        :class:`~batchfield.encoding.IntegratedEncoding`,
         :class:`~batchfield.encoding.IcosahedralEncoding`) and the second a module with
         ``engine_program`` (:class:`StackedMLP`, :class:`OccupancyColourMLP`), the two run as one
         program of the fused engine — encoding included — wherever the engine applies (stacked
@@ -630,8 +632,8 @@ class Chain(StackedModule):
         """
         members = list(self._modules.values())
         start, out = 0, None
-        if len(members) >= 2 and len(inputs) == 1 and set(kwargs) <= {"centre", "scale"}:
-            out = _run_stage_fused(self, members[0], members[1], inputs[0], kwargs)
+        if len(members) >= 2:
+            out = _run_stage_fused(self, members[0], members[1], inputs, kwargs)
             start = 2 if out is not None else 0
         if out is None:
             out, start = members[0](*inputs, **kwargs), 1
@@ -641,13 +643,27 @@ class Chain(StackedModule):
 
 
 def _run_stage_fused(
-    owner: nn.Module, encoding: nn.Module, decoder: nn.Module, x: Tensor, kwargs: dict
+    owner: nn.Module,
+    encoding: nn.Module,
+    decoder: nn.Module,
+    inputs: tuple[Tensor, ...],
+    kwargs: dict,
 ) -> object | None:
-    """``decoder(encoding(x, **kwargs))`` as one engine program, or ``None`` (the reason logged
-    once) when the engine does not apply."""
+    """``decoder(encoding(*inputs, **kwargs))`` as one engine program, or ``None`` (the reason
+    logged once) when the engine does not apply.
+
+    An encoding with ``engine_inputs`` (:class:`~batchfield.encoding.IntegratedEncoding`) turns
+    its arguments into the stage's points and variances; any other takes one tensor of points and
+    the keywords ``centre`` and ``scale``."""
     make_stage = getattr(encoding, "engine_stage", None)
     make_program = getattr(decoder, "engine_program", None)
-    if make_stage is None or make_program is None:
+    prepare = getattr(encoding, "engine_inputs", None)
+    if make_stage is None or make_program is None or not inputs:
+        return None
+    if prepare is None and (len(inputs) != 1 or not set(kwargs) <= {"centre", "scale"}):
+        return None
+    x = inputs[0]
+    if not isinstance(x, Tensor) or x.dim() < 3:
         return None
     from .encoding import normalize
     from .engine import engine_unavailable, run_program, say_once
@@ -657,9 +673,15 @@ def _run_stage_fused(
         return None
     stage, arguments = stage_args
     layers, outputs = make_program(arguments, base=len(stage.groups))
-    if layers[0].weight.dim() != 3 or x.dim() < 3:
+    if layers[0].weight.dim() != 3:
         return None
-    if kwargs.get("centre") is not None or kwargs.get("scale") is not None:
+    if prepare is not None:
+        x, variances = prepare(*inputs, **kwargs)
+        lead = x.shape[:-1]
+        stage = dataclasses.replace(
+            stage, variances=variances.reshape(lead[0], -1, x.shape[-1]).contiguous()
+        )
+    elif kwargs.get("centre") is not None or kwargs.get("scale") is not None:
         x = normalize(x, kwargs.get("centre"), kwargs.get("scale"))
     lead = x.shape[:-1]
     flat = x.reshape(lead[0], -1, x.shape[-1])

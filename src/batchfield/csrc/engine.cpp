@@ -13,6 +13,9 @@
 //   band l = sin(2^l P0) (and cos(2^l P0)),  l = 0 .. F-1
 //   piece 0 = x, piece 1 + g = the bands groups[g] .. groups[g+1]-1, band after band, each band
 //   its nd sines then (with cosines) its nd cosines.
+// With per-point variances v [K, N, D] of the points (Gaussians with diagonal covariances), every
+// band is damped as mip-NeRF's integrated encoding: band l times exp(-1/2 4^l f0^2 (D_k o D_k) v),
+// the variance of its phase; the damping of band l + 1 is that of band l to the 4th power.
 // NeRF's frequency encoding is the stage with D_k = I (sines and cosines); vMAP's icosahedral
 // encoding the stage with the 21 trainable icosahedral axes (sines only), its bands split into
 // the trunk's and the colour head's. The backward gives the directions their gradient.
@@ -572,6 +575,7 @@ enum Scratch : int {
 
 struct Stage {
   bool on = false;
+  bool damped = false;  // per-point variances damp the bands (mip-NeRF's integrated encoding)
   int64_t D = 0, nd = 0;
   double f0 = 1.0;
   bool cosines = false;
@@ -592,8 +596,11 @@ int64_t source_width(const Program& p, int64_t s) {
 }
 
 Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& inputs, double f0,
-                 const std::vector<int64_t>& groups, bool cosines) {
+                 const std::vector<int64_t>& groups, bool cosines,
+                 const c10::optional<Tensor>& variances) {
   Stage st;
+  TORCH_CHECK(dirs.has_value() || !variances.has_value(),
+              "engine: variances without a stage (they damp the stage's bands)");
   if (!dirs.has_value()) return st;
   st.on = true;
   TORCH_CHECK(inputs.size() == 1, "engine: a program with a stage reads one input, the points");
@@ -607,6 +614,14 @@ Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& i
   for (size_t g = 1; g < groups.size(); ++g)
     TORCH_CHECK(groups[g] > groups[g - 1], "engine: stage band groups must increase");
   st.D = d.size(2), st.nd = d.size(1), st.f0 = f0, st.cosines = cosines, st.groups = groups;
+  if (variances.has_value()) {
+    const Tensor& v = *variances;
+    TORCH_CHECK(v.is_cpu() && v.is_contiguous() && v.scalar_type() == x.scalar_type() &&
+                    v.sizes() == x.sizes(),
+                "engine: the stage's variances must be a contiguous CPU tensor of the points' "
+                "shape and dtype, got ", v.sizes(), " for points ", x.sizes());
+    st.damped = true;
+  }
   return st;
 }
 
@@ -740,12 +755,43 @@ std::vector<BandPlace> band_places(const Program& p, const std::vector<int64_t>&
 // of a row's directions stay in registers through all the bands.
 template <typename T>
 void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* pieces,
-                   const std::vector<int64_t>& col, T* s, T* c) {
+                   const std::vector<int64_t>& col, T* s, T* c, const T* v = nullptr) {
   const Stage& st = p.stage;
   const int64_t nd = st.nd, F = st.groups.back(), width = col.back();
   const bool cosines = st.cosines;
   stage_phase(st, x, dirsT, n, s, c);
   const std::vector<BandPlace> places = band_places(p, col);
+  if (st.damped) {
+    // band 0's damping exp(-1/2 sum_i dirsT[i, j]^2 v_i) per direction, then its 4th power band
+    // after band, in double (so the powers do not pile up float32 rounding)
+    std::vector<double> damp(nd);
+    for (int64_t r = 0; r < n; ++r) {
+      for (int64_t j = 0; j < st.D; ++j) pieces[r * width + j] = x[r * st.D + j];
+      for (int64_t j = 0; j < nd; ++j) {
+        double phase_var = 0.0;
+        for (int64_t i = 0; i < st.D; ++i) {
+          const double d = dirsT[i * nd + j];
+          phase_var += d * d * static_cast<double>(v[r * st.D + i]);
+        }
+        damp[j] = std::exp(-0.5 * phase_var);
+      }
+      T* __restrict sb = s + r * nd;  // the undamped sines and cosines run through the bands
+      T* __restrict cb = c + r * nd;
+      for (int64_t l = 0; l < F; ++l) {
+        const BandPlace& b = places[l];
+        T* __restrict dst = pieces + b.offset + r * b.width + b.column;
+        for (int64_t j = 0; j < nd; ++j) dst[j] = static_cast<T>(sb[j] * damp[j]);
+        if (cosines)
+          for (int64_t j = 0; j < nd; ++j) dst[nd + j] = static_cast<T>(cb[j] * damp[j]);
+        next_band(sb, cb, nd);
+        for (int64_t j = 0; j < nd; ++j) {
+          const double d2 = damp[j] * damp[j];
+          damp[j] = d2 * d2;
+        }
+      }
+    }
+    return;
+  }
   for (int64_t r = 0; r < n; ++r) {
     for (int64_t j = 0; j < st.D; ++j) pieces[r * width + j] = x[r * st.D + j];
     T* __restrict sr = s + r * nd;
@@ -982,8 +1028,9 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
                                   const std::vector<int64_t>& acts,
                                   const std::vector<int64_t>& returned, bool save,
                                   const c10::optional<Tensor>& dirs, double f0,
-                                  const std::vector<int64_t>& groups, bool cosines) {
-  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines);
+                                  const std::vector<int64_t>& groups, bool cosines,
+                                  const c10::optional<Tensor>& variances) {
+  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances);
   const Program p = check_program(inputs, weights, biases, sources, acts, stage);
   std::vector<bool> full(p.L, save);
   for (int64_t j : returned) {
@@ -1022,7 +1069,9 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
         if (stage.on) {
           stage_forward<T>(p, inputs[0].data_ptr<T>() + (k * p.N + row0) * stage.D, dirsT, m, E,
-                           pcol, scratch<T>(kSin, m * stage.nd), scratch<T>(kCos, m * stage.nd));
+                           pcol, scratch<T>(kSin, m * stage.nd), scratch<T>(kCos, m * stage.nd),
+                           stage.damped ? variances->data_ptr<T>() + (k * p.N + row0) * stage.D
+                                        : nullptr);
         }
         std::vector<int64_t> loff(p.L, 0);
         int64_t ltotal = 0;
@@ -1082,8 +1131,10 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
                                    const std::vector<bool>& input_grad,
                                    const c10::optional<Tensor>& dirs, double f0,
                                    const std::vector<int64_t>& groups, bool cosines,
-                                   bool need_dirs) {
-  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines);
+                                   bool need_dirs, const c10::optional<Tensor>& variances) {
+  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances);
+  TORCH_CHECK(!(need_dirs && stage.damped),
+              "engine backward: the directions of a damped (integrated) stage get no gradient");
   const Program p = check_program(inputs, weights, biases, sources, acts, stage);
   const int64_t n_in = static_cast<int64_t>(inputs.size());
   TORCH_CHECK(static_cast<int64_t>(grad_outs.size()) == p.L && static_cast<int64_t>(outs.size()) == p.L &&
@@ -1135,7 +1186,9 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         const T* x = inputs[0].data_ptr<T>() + (k * p.N + row0) * p.in_width[0];
         if (stage.on)
           stage_forward<T>(p, x, dirsT, m, E, pcol, scratch<T>(kSin, m * stage.nd),
-                           scratch<T>(kCos, m * stage.nd));
+                           scratch<T>(kCos, m * stage.nd),
+                           stage.damped ? variances->data_ptr<T>() + (k * p.N + row0) * stage.D
+                                        : nullptr);
         if (gE) std::fill(gE, gE + m * pcol.back(), T(0));
         std::vector<int64_t> goff(p.L);
         int64_t total = 0;
