@@ -209,6 +209,10 @@ def test_integrated_encoding_with_variances_that_need_a_gradient_takes_the_layer
     with torch.no_grad():  # without a gradient: the engine, equal to the layer path
         fast = bank(x, v.detach(), kind="diagonal")
         torch.testing.assert_close(fast, y.detach(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(TypeError, match="forward"):  # no covariance: the forward's own error
+        bank(x)
+    with pytest.raises(ValueError, match="covariance has shape"):
+        bank(x, v.detach()[:, :, :2])
 
 
 @needs_kernel

@@ -676,7 +676,10 @@ def _run_stage_fused(
     if layers[0].weight.dim() != 3:
         return None
     if prepare is not None:
-        x, variances = prepare(*inputs, **kwargs)
+        try:
+            x, variances = prepare(*inputs, **kwargs)
+        except TypeError:  # wrong arguments: the encoding's forward says so in its own words
+            return None
         lead = x.shape[:-1]
         stage = dataclasses.replace(
             stage, variances=variances.reshape(lead[0], -1, x.shape[-1]).contiguous()
