@@ -980,14 +980,15 @@ void apply_sigmoid(T* y, int64_t count) {
   for (int64_t i = 0; i < count; ++i) y[i] = T(1) / (T(1) + std::exp(-y[i]));
 }
 
-// g [rows, cols] *= the activation's derivative at its output y (0 identity, 1 ReLU, 2 sigmoid),
-// in place, and sum[c] += sum_r g[r, c] (the bias gradient): one pass over g, row by row.
+// g [rows, cols] *= the activation's derivative at its output y (0 identity, 1 ReLU, 2 sigmoid;
+// y is not read, and may be null, for the identity), in place, and sum[c] += sum_r g[r, c] (the
+// bias gradient): one pass over g, row by row.
 template <typename T>
 void activation_backward(T* __restrict g, const T* __restrict y, T* __restrict sum, int64_t rows,
                          int64_t cols, int64_t act) {
   for (int64_t r = 0; r < rows; ++r) {
     T* __restrict gr = g + r * cols;
-    const T* __restrict yr = y + r * cols;
+    const T* __restrict yr = act != 0 ? y + r * cols : nullptr;
     if (act == 1) {
 #pragma omp simd
       for (int64_t c = 0; c < cols; ++c) {
@@ -1223,7 +1224,8 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
           if (!written[l]) std::fill(gl, gl + m * o, T(0));  // no gradient reaches this layer
           T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
           if (!acc) std::fill(dbl, dbl + o, T(0));
-          activation_backward(gl, acts[l] != 0 ? outs[l].data_ptr<T>() + (k * p.N + row0) * o : gl,
+          activation_backward(gl,
+                              acts[l] != 0 ? outs[l].data_ptr<T>() + (k * p.N + row0) * o : nullptr,
                               dbl, m, o, acts[l]);
           T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
           const T* w = weights[l].data_ptr<T>() + k * o * in;
