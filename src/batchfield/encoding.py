@@ -176,6 +176,18 @@ def integrated_encoding(
         True
     """
     variance = _variances(mean, covariance, covariance_kind(mean, covariance, kind))
+    return _damped_bands(mean, variance, num_frequencies, min_exponent, base, include_input)
+
+
+def _damped_bands(
+    mean: Tensor,
+    variance: Tensor,
+    num_frequencies: int,
+    min_exponent: int,
+    base: float,
+    include_input: bool,
+) -> Tensor:
+    """The integrated encoding of means with per-coordinate variances (both ``[*, D]``)."""
     freqs = _bands(num_frequencies, min_exponent, base, mean)
     scaled = mean.unsqueeze(-2) * freqs.unsqueeze(-1)  # [*, L, D]
     damping = torch.exp(-0.5 * variance.unsqueeze(-2) * freqs.square().unsqueeze(-1))
@@ -334,29 +346,19 @@ class IntegratedEncoding(FrequencyEncoding):
         """The engine stage's inputs for :meth:`forward`'s arguments: ``(points, variances)``,
         the normalised means and their per-coordinate variances, both of the mean's shape."""
         kind = covariance_kind(mean, covariance, kind)
-        mean, covariance = self._normalised(mean, covariance, centre, scale, kind)
+        if centre is not None or scale is not None:
+            mean_n = normalize(mean, centre, scale)
+            if scale is not None:
+                s = _per_model(scale, mean, "scale")
+                if kind == "diagonal":
+                    covariance = covariance / s**2
+                else:
+                    s = s.expand_as(mean) if s.dim() else s
+                    covariance = covariance / (
+                        s.unsqueeze(-1) * s.unsqueeze(-2) if s.dim() else s**2
+                    )
+            mean = mean_n
         return mean, _variances(mean, covariance, kind)
-
-    @staticmethod
-    def _normalised(
-        mean: Tensor,
-        covariance: Tensor,
-        centre: Tensor | None,
-        scale: Tensor | float | None,
-        kind: Literal["diagonal", "full"],
-    ) -> tuple[Tensor, Tensor]:
-        """``(mean, covariance)`` in each model's normalised frame (covariances over ``scale²``)."""
-        if centre is None and scale is None:
-            return mean, covariance
-        mean_n = normalize(mean, centre, scale)
-        if scale is not None:
-            s = _per_model(scale, mean, "scale")
-            if kind == "diagonal":
-                covariance = covariance / s**2
-            else:
-                s = s.expand_as(mean) if s.dim() else s
-                covariance = covariance / (s.unsqueeze(-1) * s.unsqueeze(-2) if s.dim() else s**2)
-        return mean_n, covariance
 
     def forward(  # type: ignore[override]
         self,
@@ -378,16 +380,9 @@ class IntegratedEncoding(FrequencyEncoding):
         Returns:
             ``[*, out_features]``.
         """
-        kind = covariance_kind(mean, covariance, kind)
-        mean, covariance = self._normalised(mean, covariance, centre, scale, kind)
-        return integrated_encoding(
-            mean,
-            covariance,
-            self.num_frequencies,
-            min_exponent=self.min_exponent,
-            base=self.base,
-            include_input=self.include_input,
-            kind=kind,
+        mean, variance = self.engine_inputs(mean, covariance, centre, scale, kind)
+        return _damped_bands(
+            mean, variance, self.num_frequencies, self.min_exponent, self.base, self.include_input
         )
 
 

@@ -676,14 +676,15 @@ def _run_stage_fused(
     if layers[0].weight.dim() != 3:
         return None
     if prepare is not None:
-        try:
-            x, variances = prepare(*inputs, **kwargs)
-        except TypeError:  # wrong arguments: the encoding's forward says so in its own words
-            return None
-        lead = x.shape[:-1]
-        stage = dataclasses.replace(
-            stage, variances=variances.reshape(lead[0], -1, x.shape[-1]).contiguous()
-        )
+        if x.device.type == "cpu":  # (elsewhere the engine does not run, and says so below)
+            try:
+                x, variances = prepare(*inputs, **kwargs)
+            except TypeError:  # wrong arguments: the encoding's forward says so in its own words
+                return None
+            lead = x.shape[:-1]
+            stage = dataclasses.replace(
+                stage, variances=variances.reshape(lead[0], -1, x.shape[-1]).contiguous()
+            )
     elif kwargs.get("centre") is not None or kwargs.get("scale") is not None:
         x = normalize(x, kwargs.get("centre"), kwargs.get("scale"))
     lead = x.shape[:-1]
