@@ -229,3 +229,33 @@ def test_every_encoding_documents_its_forward():
     for cls in (FrequencyEncoding, IntegratedEncoding, IcosahedralEncoding):
         doc = cls.forward.__doc__ or ""
         assert "Returns" in doc and "centre" in doc, cls.__name__
+
+
+@pytest.mark.parametrize("include_input", [True, False])
+@pytest.mark.parametrize("layout", ["sines_then_cosines", "per_coordinate", "batchfield"])
+def test_frequency_feature_index_maps_other_layouts_onto_ours(layout, include_input):
+    """A first layer ported with the index computes the same as the original on its own
+    layout (weights in, identical pre-activations out)."""
+    from batchfield.encoding import frequency_feature_index
+
+    L, D = 3, 3
+    x = torch.rand(7, D, dtype=torch.float64)
+    ours = frequency_encoding(x, L, base=1.0, include_input=include_input)
+    sin = [torch.sin(x * 2**b) for b in range(L)]
+    cos = [torch.cos(x * 2**b) for b in range(L)]
+    if layout == "sines_then_cosines":
+        feats = sin + cos
+    elif layout == "per_coordinate":
+        feats = [
+            torch.stack([f[:, d] for b in range(L) for f in (sin[b], cos[b])], -1) for d in range(D)
+        ]
+    else:
+        feats = [t for b in range(L) for t in (sin[b], cos[b])]
+    theirs = torch.cat(([x] if include_input else []) + feats, -1)
+    index = frequency_feature_index(L, D, layout=layout, include_input=include_input)
+    assert sorted(index.tolist()) == list(range(theirs.shape[-1]))
+    torch.testing.assert_close(theirs[:, index], ours)
+    w_theirs = torch.randn(4, theirs.shape[-1], dtype=torch.float64)
+    torch.testing.assert_close(theirs @ w_theirs.T, ours @ w_theirs[:, index].T)
+    with pytest.raises(ValueError, match="layout must be"):
+        frequency_feature_index(L, D, layout="jax")

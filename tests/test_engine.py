@@ -4,8 +4,8 @@ models than threads), float32 and float64 — forward and backward."""
 
 from __future__ import annotations
 
-import logging
 import os
+import warnings
 
 import pytest
 import torch
@@ -165,43 +165,41 @@ def test_chain_rejects_modules_with_plain_parameters():
 
 
 @needs_kernel
-def test_where_the_engine_does_not_apply_the_layer_path_runs_and_says_why(caplog, monkeypatch):
-    caplog.set_level(logging.INFO, logger="batchfield.engine")
+def test_where_the_engine_does_not_apply_the_layer_path_runs_and_says_why(monkeypatch):
+    """Every fallback warns once (EngineFallbackWarning, not a log line) with its reason."""
     monkeypatch.setattr(bf.engine, "_said", set())  # (said once per process otherwise)
     cases = {
-        "activation": (3, "tanh", False),
-        "inputs require a gradient": (3, "relu", True),
+        "activation other than": (3, "tanh", False),
+        "require a gradient": (3, "relu", True),
     }
     for what, (K, act, grad) in cases.items():
         bank = bf.ModelBank(lambda a=act: bf.StackedMLP(3, 8, 2, 1, activation=a), seed=0)
         bank.add(K)
         x = torch.randn(K, 10, 3, requires_grad=grad)
-        y = bank(x)
+        with pytest.warns(bf.engine.EngineFallbackWarning, match=what):
+            y = bank(x)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # once per kind and reason
+            bank(x)
         assert type(y.grad_fn).__name__ != "_ProgramBackward", what
         if grad:  # double backward works on the layer path (an eikonal term, say)
             (g,) = torch.autograd.grad(y.sum(), x, create_graph=True)
             g.square().sum().backward()
-    text = caplog.text
-    assert "activation other than" in text
-    assert "require a gradient" in text
 
 
 @needs_kernel
-def test_integrated_encoding_with_variances_that_need_a_gradient_takes_the_layer_path(
-    caplog, monkeypatch
-):
+def test_integrated_encoding_with_variances_that_need_a_gradient_takes_the_layer_path(monkeypatch):
     """The damped stage gives the variances no gradient: when they require one, the chain runs on
     the layer path (and says why), and the variances' gradient is torch's."""
-    caplog.set_level(logging.INFO, logger="batchfield.engine")
     monkeypatch.setattr(bf.engine, "_said", set())
     bank = bf.ModelBank(lambda: bf.Chain(IntegratedEncoding(3), bf.StackedMLP(21, 8, 2, 1)), seed=0)
     bank.add(2)
     x = torch.rand(2, 20, 3)
     v = torch.full((2, 20, 3), 0.01, requires_grad=True)
-    y = bank(x, v, kind="diagonal")
+    with pytest.warns(bf.engine.EngineFallbackWarning, match="variances require a gradient"):
+        y = bank(x, v, kind="diagonal")
     assert type(y.grad_fn).__name__ != "_ProgramBackward"
     y.sum().backward()
-    assert "variances require a gradient" in caplog.text
     model = bank.export(1)
     v1 = v.detach()[1].clone().requires_grad_(True)
     model(x[1], v1, kind="diagonal").sum().backward()
@@ -219,25 +217,55 @@ def test_integrated_encoding_with_variances_that_need_a_gradient_takes_the_layer
 def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
     x = torch.rand(2, 5, 3)
     w, b = torch.randn(2, 4, 3), torch.randn(2, 4)
+    settings = dict(sources=[[0]], activations=[0], returned=[0], save=False, counts=None)
     with pytest.raises(RuntimeError, match="variances without a stage"):
         KERNEL.chain_forward(
-            [x], [w], [b], [[0]], [0], [0], False, None, 1.0, [], False, torch.rand(2, 5, 3)
+            inputs=[x],
+            weights=[w],
+            biases=[b],
+            directions=None,
+            base_frequency=1.0,
+            groups=[],
+            cosines=False,
+            variances=torch.rand(2, 5, 3),
+            **settings,
         )
     eye = torch.eye(3).expand(2, 3, 3).contiguous()
     with pytest.raises(RuntimeError, match="variances must be"):
         KERNEL.chain_forward(
-            [x],
-            [torch.randn(2, 4, 9)],
-            [b],
-            [[0, 1]],
-            [0],
-            [0],
-            False,
-            eye,
-            1.0,
-            [0, 1],
-            True,
-            torch.rand(2, 5, 2),
+            inputs=[x],
+            weights=[torch.randn(2, 4, 9)],
+            biases=[b],
+            directions=eye,
+            base_frequency=1.0,
+            groups=[0, 1],
+            cosines=True,
+            variances=torch.rand(2, 5, 2),
+            **{**settings, "sources": [[0, 1]]},
+        )
+    with pytest.raises(RuntimeError, match="counts must be"):
+        KERNEL.chain_forward(
+            inputs=[x[0]],
+            weights=[w],
+            biases=[b],
+            directions=None,
+            base_frequency=1.0,
+            groups=[],
+            cosines=False,
+            variances=None,
+            **{**settings, "counts": torch.tensor([5])},
+        )
+    with pytest.raises(RuntimeError, match="packed input 0 must be"):
+        KERNEL.chain_forward(
+            inputs=[x[0]],
+            weights=[w],
+            biases=[b],
+            directions=None,
+            base_frequency=1.0,
+            groups=[],
+            cosines=False,
+            variances=None,
+            **{**settings, "counts": torch.tensor([2, 4])},
         )
 
 

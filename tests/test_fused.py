@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import warnings
 
 import pytest
 import torch
@@ -11,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import batchfield as bf
-from batchfield import engine, fused
+from batchfield import _backend, engine
 from batchfield.encoding import IcosahedralEncoding
 from batchfield.fused import OccupancyColourField, fused_kernel, fused_kernel_error
 from batchfield.nn import OccupancyColourMLP
@@ -197,7 +196,8 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     leaves = {n: p.detach().contiguous() for n, p in bank.leaves.items()}
     with bank._swapped(leaves):  # the field's own program, read from its modules
         stage, program, outputs = bank._template._program(x)
-    dirs, f0, groups, cosines, variances = engine._stage_args(stage, K)
+    dirs = engine._expanded_directions(stage, K)
+    st = dict(base_frequency=stage.base_frequency, groups=list(stage.groups), cosines=stage.cosines)
     weights = [layer.weight for layer in program]
     biases = [layer.bias for layer in program]
     sources = [list(layer.sources) for layer in program]
@@ -205,26 +205,30 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     KERNEL.set_own_gemm(own_gemm)
     previous = KERNEL.set_chunk_rows(chunk)  # several chunks per task when N > chunk
     try:
+        common = dict(weights=weights, biases=biases, sources=sources, activations=acts)
         outs = KERNEL.chain_forward(
-            [x], weights, biases, sources, acts, outputs, True, dirs, f0, groups, cosines, variances
+            inputs=[x],
+            returned=outputs,
+            save=True,
+            directions=dirs,
+            variances=None,
+            counts=None,
+            **common,
+            **st,
         )
         grad_outs = [None] * len(program)
         grad_outs[outputs[0]], grad_outs[outputs[1]] = g_logit, g_rgb
         result = KERNEL.chain_backward(
-            grad_outs,
-            [x],
-            weights,
-            biases,
-            sources,
-            acts,
-            outs,
-            [False],
-            dirs,
-            f0,
-            groups,
-            cosines,
-            True,
-            variances,
+            grad_outputs=grad_outs,
+            inputs=[x],
+            outputs=outs,
+            input_grad=[False],
+            directions=dirs,
+            need_directions=True,
+            variances=None,
+            counts=None,
+            **common,
+            **st,
         )
     finally:
         KERNEL.set_own_gemm(True)
@@ -252,19 +256,28 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
             close(grad[k], model.get_parameter(name).grad, name)
 
 
-def test_kernel_variant_matches_the_cpu():
-    name, flags = fused._build_variant()
-    capability = fused._cpu_capability()
+def test_kernel_variant_matches_the_cpu(monkeypatch):
+    isa, flags = _backend._build_variant()
+    capability = _backend._cpu_capability()
     if capability == "AVX512":
-        assert name.endswith("_avx512") and "-mavx512f" in flags
+        assert isa == "avx512" and "-mavx512f" in flags
     elif capability == "AVX2":
-        assert name.endswith("_avx2") and {"-mavx2", "-mfma"} <= set(flags)
+        assert isa == "avx2" and {"-mavx2", "-mfma"} <= set(flags)
     else:
-        assert flags == []
-    if KERNEL is not None:
-        isa = name.rsplit("_", 1)[-1] if name.endswith(("_avx512", "_avx2")) else ""
-        assert KERNEL.own_gemm_isa() == isa
-        assert KERNEL.own_gemm_available() == bool(isa)
+        assert isa == "portable" and flags == []
+    if KERNEL is not None and "BATCHFIELD_ENGINE_ISA" not in os.environ:
+        assert KERNEL.own_gemm_isa() == ("" if isa == "portable" else isa)
+        assert KERNEL.own_gemm_available() == (isa != "portable")
+    # a lesser instruction set can be asked for (the AVX2 kernel on an AVX-512 machine), more not
+    monkeypatch.setenv("BATCHFIELD_ENGINE_ISA", "portable")
+    assert _backend._build_variant() == ("portable", [])
+    monkeypatch.setenv("BATCHFIELD_ENGINE_ISA", "avx9")
+    with pytest.raises(ValueError, match="BATCHFIELD_ENGINE_ISA must be one of"):
+        _backend._build_variant()
+    if capability != "AVX512":
+        monkeypatch.setenv("BATCHFIELD_ENGINE_ISA", "avx512")
+        with pytest.raises(ValueError, match="asks for more than this CPU runs"):
+            _backend._build_variant()
 
 
 @needs_kernel
@@ -383,10 +396,10 @@ def test_dtype_mismatch_is_named():
 
 
 def test_build_failure_is_reported(monkeypatch, tmp_path):
-    monkeypatch.setattr(fused, "_tried", False)
-    monkeypatch.setattr(fused, "_kernel", None)
-    monkeypatch.setattr(fused, "_error", None)
-    monkeypatch.setattr(fused, "_SOURCE", tmp_path / "missing.cpp")
+    monkeypatch.setattr(_backend, "_tried", False)
+    monkeypatch.setattr(_backend, "_kernel", None)
+    monkeypatch.setattr(_backend, "_error", None)
+    monkeypatch.setattr(_backend, "_SOURCE", tmp_path / "missing.cpp")
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "ext"))
     assert fused_kernel() is None
     assert fused_kernel_error()
@@ -450,40 +463,60 @@ def test_rescale_inputs_checks_everything_before_changing_a_weight():
         assert torch.equal(v, before[k]), f"{k} changed by a rejected call"
 
 
-def test_a_stale_build_lock_is_removed_and_a_live_one_waited_for(tmp_path, monkeypatch):
-    """A build killed mid-way leaves torch's ``lock`` file behind, and torch waits for it forever:
-    the engine's build removes a lock older than the timeout (warning, naming it) and waits for
-    a younger one until its build ends."""
-    import threading
+def test_a_killed_build_never_blocks_the_next(tmp_path):
+    """The build lock is an ``flock``, released by the OS when its holder dies: a process killed
+    (SIGKILL) while holding it blocks nobody, and the ``lock`` file torch's own build leaves
+    behind is removed by the next holder."""
+    import signal
+    import subprocess
+    import sys
     import time
 
-    lock = tmp_path / "lock"
-    fused._wait_for_build_lock(tmp_path, stale_after=1.0)  # no lock: returns at once
-    lock.touch()
-    old = time.time() - 30
-    os.utime(lock, (old, old))
-    with pytest.warns(UserWarning, match=r"stale build lock .*lock \(30 s old"):
-        fused._wait_for_build_lock(tmp_path, stale_after=10.0)
-    assert not lock.exists()
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import fcntl, sys, time; h = open(sys.argv[1], 'a+'); "
+            "fcntl.flock(h, fcntl.LOCK_EX); print('held', flush=True); time.sleep(600)",
+            str(tmp_path / "build.lock"),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert holder.stdout.readline().strip() == "held"
+    (tmp_path / "lock").touch()  # what torch's FileBaton leaves when its build is killed
+    entered = []
 
-    lock.touch()  # a live build: its lock goes away when it ends
-    timer = threading.Timer(0.5, lock.unlink)
-    timer.start()
-    start = time.monotonic()
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a live lock is never removed
-        fused._wait_for_build_lock(tmp_path, stale_after=60.0)
-    timer.join()
-    assert time.monotonic() - start >= 0.4 and not lock.exists()
-    monkeypatch.setenv("BATCHFIELD_BUILD_LOCK_TIMEOUT", "soon")
-    lock.touch()
-    with pytest.raises(ValueError, match="BATCHFIELD_BUILD_LOCK_TIMEOUT must be a number"):
-        fused._wait_for_build_lock(tmp_path)
+    def enter():
+        with _backend._exclusive(tmp_path):
+            entered.append(time.monotonic())
+
+    import threading
+
+    thread = threading.Thread(target=enter)
+    thread.start()
+    time.sleep(0.5)
+    assert not entered, "the lock of a live holder was not respected"
+    killed = time.monotonic()
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    thread.join(timeout=10)
+    assert entered and entered[0] - killed < 5, "a killed holder still blocked the build"
+    assert not (tmp_path / "lock").exists()
+
+
+def test_the_build_key_follows_what_the_binary_depends_on(monkeypatch):
+    """Two environments with another torch, other flags or another source get other folders."""
+    key = _backend.build_key("avx2", ["-mavx2", "-mfma"])
+    assert key == _backend.build_key("avx2", ["-mavx2", "-mfma"]) and len(key) == 12
+    assert key != _backend.build_key("avx512", ["-mavx512f"])
+    monkeypatch.setattr(torch, "__version__", "0.0.0")
+    assert key != _backend.build_key("avx2", ["-mavx2", "-mfma"])
 
 
 def test_the_build_directory_follows_torch_extensions_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
-    assert fused._build_directory("batchfield_engine") == tmp_path / "batchfield_engine"
+    assert _backend.build_directory("batchfield_engine") == tmp_path / "batchfield_engine"
     monkeypatch.delenv("TORCH_EXTENSIONS_DIR")
-    default = fused._build_directory("batchfield_engine")
+    default = _backend.build_directory("batchfield_engine")
     assert default.name == "batchfield_engine" and default.parent.name.endswith("_cpu")

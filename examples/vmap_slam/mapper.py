@@ -756,19 +756,33 @@ class Mapper:
             for group, centre, scale, box_pose, half, inv in prepared:
                 near, far, hit = bf.rays.ray_obb_intersect(o, d, box_pose, half)
                 n = int(min(512, max(16, math.ceil(float((far - near).amax()) / spacing))))
-                t = bf.sampling.stratified_samples(near, far, n, jitter=False)
-                pts = o.unsqueeze(0).unsqueeze(2) + t.unsqueeze(-1) * d.unsqueeze(0).unsqueeze(2)
+                # only the (box, ray) pairs that hit are sampled and evaluated, packed by object:
+                # cost and memory follow the samples inside boxes, not objects x rays
+                box, ray = torch.nonzero(hit, as_tuple=True)
+                t = bf.sampling.stratified_samples(near[box, ray], far[box, ray], n, jitter=False)
+                pts = o[ray].unsqueeze(1) + t.unsqueeze(-1) * d[ray].unsqueeze(1)  # [pairs, n, 3]
                 if inv is not None:
                     pts = (
-                        torch.einsum("kij,krnj->krni", inv[:, :3, :3], pts)
-                        + inv[:, None, None, :3, 3]
+                        torch.einsum("hij,hnj->hni", inv[box, :3, :3], pts) + inv[box, None, :3, 3]
                     )
-                logit, rgb = group.bank(pts, ids=group.ids, centre=centre, scale=scale)
-                w = termination_weights_from_logits(logit.squeeze(-1), self.cfg.occupancy_scale)
-                r = render_rays(w * hit.unsqueeze(-1), t, rgb)
-                depth.append(r.depth)
-                opacity.append(r.opacity)
-                colour.append(r.colour)
+                slots = torch.tensor(group.ids, device=self.device)[box]
+                logit, rgb = group.bank(
+                    pts.reshape(-1, 3),
+                    model_ids=slots.repeat_interleave(n),
+                    ids=group.ids,
+                    centre=centre,
+                    scale=scale,
+                )
+                w = termination_weights_from_logits(logit.reshape(-1, n), self.cfg.occupancy_scale)
+                r = render_rays(w, t, rgb.reshape(-1, n, 3))
+                K = hit.shape[0]
+                d_full = torch.zeros(K, len(o), device=self.device)
+                a_full = torch.zeros(K, len(o), device=self.device)
+                c_full = torch.zeros(K, len(o), 3, device=self.device)
+                d_full[box, ray], a_full[box, ray], c_full[box, ray] = r.depth, r.opacity, r.colour
+                depth.append(d_full)
+                opacity.append(a_full)
+                colour.append(c_full)
                 hits.append(hit)
             scene = bf.render.composite_fields(
                 torch.cat(depth),

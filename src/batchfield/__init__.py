@@ -12,6 +12,8 @@ The core objects:
 * :mod:`batchfield.fused` — :class:`~batchfield.fused.OccupancyColourField`, vMAP's object model
   (encoding + decoder) as one module whose stacked CPU forward and backward run in a fused C++
   kernel;
+* :mod:`batchfield.packed` — packed evaluation, ``bank(x, model_ids=ids)``: points routed to
+  models by id, any number per model, no padding;
 * :mod:`batchfield.optim` — :class:`~batchfield.optim.BatchedAdamW` / ``BatchedAdam``;
 * :mod:`batchfield.encoding` — frequency, integrated and icosahedral encodings with per-model
   normalisation;
@@ -24,7 +26,21 @@ The core objects:
 * :mod:`batchfield.io` — atomic, tensors-only checkpoints.
 """
 
-from . import encoding, engine, fused, io, losses, mesh, nn, optim, rays, render, sampling, slots
+from . import (
+    encoding,
+    engine,
+    fused,
+    io,
+    losses,
+    mesh,
+    nn,
+    optim,
+    packed,
+    rays,
+    render,
+    sampling,
+    slots,
+)
 from .bank import ModelBank
 from .fused import OccupancyColourField
 from .io import load_bank, load_state, save_bank, save_state
@@ -56,6 +72,7 @@ __all__ = [
     "mesh",
     "nn",
     "optim",
+    "packed",
     "rays",
     "render",
     "sampling",

@@ -28,8 +28,10 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor, nn
 
+from .engine import say_once
 from .nn import StackedModule
 from .optim import BatchedAdamW
+from .packed import PackedUnavailable, map_outputs, pack, pad_index
 from .slots import SlotIds, SlotTable, contiguous_window, per_slot_values
 
 __all__ = ["ModelBank"]
@@ -51,6 +53,36 @@ def _could_be_stacked(template: nn.Module) -> str | None:
         "is not itself a StackedModule: the bank falls back to torch.vmap (slower). Build it as "
         "batchfield.nn.Chain(...) (or a StackedModule subclass) to take the stacked path"
     )
+
+
+def _check_bank_dtype(dtype: torch.dtype, where: str) -> None:
+    """A bank holds float32 or float64: its weights *and* its AdamW moments live in that dtype,
+    and half-precision moments underflow and overflow (finite gradients give NaN weights)."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"{where}: dtype must be a floating dtype, got {dtype}")
+    if dtype in (torch.float16, torch.bfloat16):
+        raise ValueError(
+            f"{where}: {dtype} banks are not supported — the bank's weights are also AdamW's "
+            "master weights and its moments, which need float32 (in half precision finite "
+            "gradients give NaN weights). Keep the bank in torch.float32 and give it float32 "
+            "inputs; cast its outputs to half precision afterwards if you need them so"
+        )
+
+
+def _refuse_autocast(device: torch.device) -> None:
+    """torch.autocast would run the layer path's products in half precision but not the
+    engine's, and never the optimiser's: refused, rather than honoured on some paths only."""
+    for kind in {device.type, "cpu"}:
+        try:
+            on = torch.is_autocast_enabled(kind)
+        except (TypeError, RuntimeError):  # a device type autocast does not know
+            on = False
+        if on:
+            raise RuntimeError(
+                f"ModelBank called inside torch.autocast({kind!r}): a bank computes in its own "
+                "dtype (float32 or float64) on every path. Call it outside the autocast region, "
+                f"or inside `with torch.autocast({kind!r}, enabled=False):`"
+            )
 
 
 def _views(*tensors: Tensor) -> tuple[Tensor, ...]:
@@ -154,8 +186,7 @@ class ModelBank:
                 "ModelBank(lambda: StackedMLP(3, 32, 4, 1)); got "
                 f"{type(factory).__name__}"
             )
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+        _check_bank_dtype(dtype, "ModelBank(dtype=...)")
         if optimizer not in ("adamw", "adam"):
             raise ValueError(f"optimizer must be 'adamw' or 'adam', got {optimizer!r}")
         if on_nonfinite not in ("skip", "raise"):
@@ -531,51 +562,170 @@ class ModelBank:
         index = torch.tensor(ids, dtype=torch.long, device=self.device)
         return {k: p.index_select(0, index) for k, p in self._params.items()}
 
-    def __call__(self, *inputs: Tensor, ids: SlotIds | None = None, **kwargs: Any) -> Any:
-        return self.forward(*inputs, ids=ids, **kwargs)
+    def __call__(
+        self,
+        *inputs: Tensor,
+        ids: SlotIds | None = None,
+        model_ids: Tensor | None = None,
+        **kwargs: Any,
+    ) -> Any:
+        return self.forward(*inputs, ids=ids, model_ids=model_ids, **kwargs)
 
-    def forward(self, *inputs: Tensor, ids: SlotIds | None = None, **kwargs: Any) -> Any:
+    def forward(
+        self,
+        *inputs: Tensor,
+        ids: SlotIds | None = None,
+        model_ids: Tensor | None = None,
+        **kwargs: Any,
+    ) -> Any:
         """Evaluate the selected live models; every input is ``[len(ids), *]``.
 
         Keyword arguments other than ``ids`` are passed to the model's forward unchanged (not
         batched). When gradients are enabled and a backward pass later reaches this call's
         parameters, the selected slots have a gradient and take part in the next :meth:`step`
         (a forward alone, or a backward that does not go through this call, does not count).
+
+        With ``model_ids`` the call is **packed** (:func:`~batchfield.packed.packed_forward`):
+        every input is ``[P, *]``, point ``p`` belongs to slot ``model_ids[p]``, in any order, any
+        number of points per slot (zero included); keyword tensors are given per slot of ``ids``
+        (default: the live slots, ascending), ``[len(ids), *]``, and gathered by id. The result is
+        ``[P, *]`` in the input's order, and only the slots that received points take part in the
+        next :meth:`step`.
         """
+        _refuse_autocast(self.device)
+        if model_ids is not None:
+            return self._forward_packed(inputs, model_ids, ids, kwargs)
         ids = self._resolve(ids)
         if not ids:
             raise ValueError(
                 "no slots selected: the bank has no live models" if ids == [] else "empty ids"
             )
+        self._check_inputs(
+            inputs, len(ids), "first (slot) dimension", "the number of selected models"
+        )
+        return self._evaluate(inputs, ids, kwargs, batched_kwargs=False)
+
+    def _check_inputs(self, inputs: Sequence[Any], lead: int, what: str, meaning: str) -> None:
         for j, x in enumerate(inputs):
             if not isinstance(x, Tensor):
-                raise ValueError(f"input {j} is a {type(x).__name__}, expected a tensor")
-            if x.dim() < 1 or x.shape[0] != len(ids):
                 raise ValueError(
-                    f"input {j} has shape {tuple(x.shape)}: its first (slot) dimension must be "
-                    f"{len(ids)}, the number of selected models"
+                    f"input {j} is a {type(x).__name__}, expected a tensor (points routed to "
+                    "models go in one [P, *] tensor with model_ids=[P] slot ids)"
+                )
+            if x.is_nested:
+                raise ValueError(
+                    f"input {j} is a nested tensor: give packed points as one [P, *] tensor "
+                    "with model_ids=[P] slot ids instead"
+                )
+            if x.dim() < 1 or x.shape[0] != lead:
+                raise ValueError(
+                    f"input {j} has shape {tuple(x.shape)}: its {what} must be {lead}, {meaning}"
                 )
             if x.device != self.device:
                 raise ValueError(f"input {j} is on {x.device} but the bank lives on {self.device}")
             if x.is_floating_point() and x.dtype != self.dtype:
                 raise ValueError(f"input {j} has dtype {x.dtype} but the bank holds {self.dtype}")
+
+    def _parameters_for(self, ids: list[int]) -> dict[str, Tensor]:
+        """The stacked parameters of ``ids``, through the node that marks them reached."""
         if torch.is_grad_enabled() and self._whole(ids):
             # every slot: the bank's leaves go straight into the marking node, whose outputs are
             # views of the whole stack (its backward passes the gradients through, where a
             # slice's would allocate a zero stack and copy the gradient into it)
-            params = self._record_gradients(self._params, ids)
-        else:
-            params = self._select(ids)
-            if torch.is_grad_enabled() and any(p.requires_grad for p in params.values()):
-                params = self._record_gradients(params, ids)
+            return self._record_gradients(self._params, ids)
+        params = self._select(ids)
+        if torch.is_grad_enabled() and any(p.requires_grad for p in params.values()):
+            params = self._record_gradients(params, ids)
+        return params
+
+    def _evaluate(
+        self, inputs: Sequence[Tensor], ids: list[int], kwargs: dict, *, batched_kwargs: bool
+    ) -> Any:
+        """The models ``ids`` on inputs ``[len(ids), *]``; with ``batched_kwargs`` the keyword
+        tensors are per slot too (the vmap backend maps over them)."""
+        params = self._parameters_for(ids)
         if self.backend == "stacked":
             with self._swapped(params):
                 return self._template(*inputs, **kwargs)
+        if batched_kwargs:
+            mapped = {k: v for k, v in kwargs.items() if isinstance(v, Tensor)}
+            fixed = {k: v for k, v in kwargs.items() if not isinstance(v, Tensor)}
+
+            def each(p: dict[str, Tensor], kw: dict[str, Tensor], *xs: Tensor) -> Any:
+                return torch.func.functional_call(self._template, p, xs, {**fixed, **kw})
+
+            return torch.vmap(each)(params, mapped, *inputs)
 
         def one(p: dict[str, Tensor], *xs: Tensor) -> Any:
             return torch.func.functional_call(self._template, p, xs, kwargs)
 
         return torch.vmap(one)(params, *inputs)
+
+    def _forward_packed(
+        self, inputs: Sequence[Tensor], model_ids: Tensor, ids: SlotIds | None, kwargs: dict
+    ) -> Any:
+        """``bank(*inputs, model_ids=…, ids=…, **kwargs)``: see :mod:`batchfield.packed`."""
+        ids = self._resolve(ids)
+        if not ids:
+            raise ValueError(
+                "no slots selected: the bank has no live models" if ids == [] else "empty ids"
+            )
+        if not inputs:
+            raise ValueError("packed evaluation needs at least one input [P, *]")
+        if not isinstance(model_ids, Tensor):
+            raise ValueError(
+                f"model_ids must be a tensor of slot ids, got {type(model_ids).__name__}"
+            )
+        P = int(model_ids.shape[0]) if model_ids.dim() == 1 else -1
+        self._check_inputs(inputs, P, "first (point) dimension", "the length of model_ids")
+        packing = pack(model_ids.to(self.device), ids, self.capacity)
+        for name, value in kwargs.items():
+            if isinstance(value, Tensor) and (value.dim() < 1 or value.shape[0] != len(ids)):
+                raise ValueError(
+                    f"keyword {name!r} has shape {tuple(value.shape)}: in a packed call keyword "
+                    f"tensors are given per slot of ids, [{len(ids)}, *], and gathered by id"
+                )
+        if packing.points == 0:
+            with torch.no_grad():  # empty outputs of the right shapes, from one padded row
+                probe = [x.new_zeros((1, 1, *x.shape[1:])) for x in inputs]
+                kw = {k: v[:1] if isinstance(v, Tensor) else v for k, v in kwargs.items()}
+                out = self._evaluate(probe, ids[:1], kw, batched_kwargs=True)
+            return map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:])[:0])
+        positions = packing.positions
+        slot_kwargs = {
+            k: v.index_select(0, positions) if isinstance(v, Tensor) else v
+            for k, v in kwargs.items()
+        }
+        grouped = [x.index_select(0, packing.order) for x in inputs]
+        out = None
+        reason = self._packed_unavailable()
+        if reason is None:
+            counts = packing.counts.to(self.device)
+            point_kwargs = {
+                k: v.repeat_interleave(counts, dim=0) if isinstance(v, Tensor) else v
+                for k, v in slot_kwargs.items()
+            }
+            params = self._parameters_for(packing.slots)
+            try:
+                with self._swapped(params):
+                    out = self._template.packed_forward(packing.counts, *grouped, **point_kwargs)
+            except PackedUnavailable as exc:
+                reason = str(exc)
+        if out is None:
+            say_once(type(self._template).__name__, reason, "pads packed points")
+            index, valid = pad_index(packing.counts, self.device)
+            padded = [x[index] for x in grouped]
+            out = self._evaluate(padded, packing.slots, slot_kwargs, batched_kwargs=True)
+            out = map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:]).index_select(0, valid))
+        return map_outputs(out, lambda t: t.index_select(0, packing.inverse))
+
+    def _packed_unavailable(self) -> str | None:
+        """Why this bank's model cannot run packed points itself (``None`` if it can)."""
+        if self.backend != "stacked":
+            return "the vmap backend evaluates [K, N, *] batches"
+        if not callable(getattr(self._template, "packed_forward", None)):
+            return f"{type(self._template).__name__} has no packed_forward"
+        return None
 
     def _record_gradients(self, params: Mapping[str, Tensor], ids: list[int]) -> dict[str, Tensor]:
         """``params`` through one autograd node that marks ``ids`` as having a gradient when a
@@ -709,8 +859,7 @@ class ModelBank:
         """Move (or cast) parameters, gradients and optimiser state; returns ``self``."""
         device = torch.device(device) if device is not None else self.device
         dtype = dtype or self.dtype
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+        _check_bank_dtype(dtype, "ModelBank.to(dtype=...)")
         new_params = {}
         with torch.no_grad():
             for k, p in self._params.items():

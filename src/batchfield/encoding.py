@@ -29,6 +29,7 @@ __all__ = [
     "IcosahedralEncoding",
     "IntegratedEncoding",
     "frequency_encoding",
+    "frequency_feature_index",
     "icosahedron_directions",
     "integrated_encoding",
     "normalize",
@@ -94,6 +95,60 @@ def normalize(
             raise ValueError("scale must be positive")
         x = x / s
     return x
+
+
+def frequency_feature_index(
+    num_frequencies: int,
+    in_features: int = 3,
+    *,
+    layout: str = "sines_then_cosines",
+    include_input: bool = True,
+) -> Tensor:
+    """Where each feature of :func:`frequency_encoding` sits in another codebase's layout, for
+    porting the first layer's weights: ``W_ours = W_theirs[:, index]``.
+
+    batchfield's layout (the same as nerf-pytorch's embedder) is ``[x, sin(f_0 x), cos(f_0 x),
+    sin(f_1 x), cos(f_1 x), …]``: band after band, each band its ``D`` sines then its ``D``
+    cosines. ``layout`` names the other one:
+
+    * ``"sines_then_cosines"`` — mip-NeRF's ``pos_enc``: ``[x, sin(f_0 x), …, sin(f_{L-1} x),
+      cos(f_0 x), …, cos(f_{L-1} x)]`` (every band's sines, then every band's cosines);
+    * ``"per_coordinate"`` — coordinate after coordinate, each its bands' ``sin, cos`` pairs:
+      ``[x, sin(f_0 x_0), cos(f_0 x_0), sin(f_1 x_0), …, sin(f_0 x_1), …]``;
+    * ``"batchfield"`` — the identity.
+
+    The frequencies themselves are set by :func:`frequency_encoding`'s ``base`` (π by default;
+    ``base=1.0`` for the codebases above, which use ``2^l`` without π).
+
+    Example:
+        >>> x = torch.rand(5, 3)
+        >>> theirs = torch.cat(  # mip-NeRF's order, 2 bands
+        ...     [x] + [torch.sin(x * 2**l) for l in range(2)] + [torch.cos(x * 2**l) for l in range(2)], -1
+        ... )
+        >>> index = frequency_feature_index(2, layout="sines_then_cosines")
+        >>> torch.equal(theirs[:, index], frequency_encoding(x, 2, base=1.0))
+        True
+    """
+    L, D = int(num_frequencies), int(in_features)
+    if L < 1 or D < 1:
+        raise ValueError(f"num_frequencies and in_features must be positive, got {L} and {D}")
+    offset = D if include_input else 0
+    ours = []  # (band, function 0 sin / 1 cos, coordinate) of each of our encoded features
+    for band in range(L):
+        for fn in (0, 1):
+            ours += [(band, fn, d) for d in range(D)]
+    if layout == "batchfield":
+        where = {key: i for i, key in enumerate(ours)}
+    elif layout == "sines_then_cosines":
+        where = {(b, f, d): f * L * D + b * D + d for b, f, d in ours}
+    elif layout == "per_coordinate":
+        where = {(b, f, d): d * 2 * L + 2 * b + f for b, f, d in ours}
+    else:
+        raise ValueError(
+            f"layout must be 'batchfield', 'sines_then_cosines' or 'per_coordinate', got {layout!r}"
+        )
+    index = list(range(offset)) + [offset + where[key] for key in ours]
+    return torch.tensor(index, dtype=torch.long)
 
 
 def _bands(num_frequencies: int, min_exponent: int, base: float, like: Tensor) -> Tensor:

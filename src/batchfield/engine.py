@@ -25,8 +25,10 @@ supports double backward, the engine does not).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -35,9 +37,12 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
+from ._backend import fused_kernel, fused_kernel_error
+
 __all__ = [
     "ACTIVATION_CODES",
     "BufferPool",
+    "EngineFallbackWarning",
     "FourierStage",
     "Layer",
     "activation_code",
@@ -84,8 +89,9 @@ class FourierStage:
     <batchfield.encoding.frequency_encoding>` is the stage with ``directions = I``, cosines and one
     group; :class:`~batchfield.encoding.IcosahedralEncoding` the stage with its 21 (trainable)
     axes, sines only, and two groups (the trunk's bands and the colour head's). The engine
-    computes the stage in cache per chunk of rows (the higher bands by the double-angle
-    recursion), never stores it, and gives ``directions`` its gradient when it requires one.
+    computes the stage in cache per chunk of rows (every band from its own exact phase
+    ``2^l P0``: in float32 as accurate as ``torch.sin`` at every band), never stores it, and
+    gives ``directions`` its gradient when it requires one.
 
     With ``variances`` — per-point variances ``[K, N, D]`` of the points, which are then the means
     of Gaussians with diagonal covariances — every band is damped as in mip-NeRF's integrated
@@ -120,13 +126,15 @@ def activation_code(module: nn.Module) -> int | None:
 
 
 def engine_unavailable(
-    inputs: Sequence[Tensor], layers: Sequence[Layer], stage: FourierStage | None = None
+    inputs: Sequence[Tensor],
+    layers: Sequence[Layer],
+    stage: FourierStage | None = None,
+    counts: Tensor | None = None,
 ) -> str | None:
     """Why a program cannot run in the engine (one line), or ``None`` when it can.
 
-    With a ``stage``, ``inputs`` is the points ``[x]`` (the stage makes the program's pieces)."""
-    from .fused import fused_kernel, fused_kernel_error
-
+    With a ``stage``, ``inputs`` is the points ``[x]`` (the stage makes the program's pieces).
+    With ``counts`` (packed evaluation, see :func:`run_program`) the inputs are ``[rows, width]``."""
     x = inputs[0]
     if x.device.type != "cpu":
         return f"inputs on {x.device} (the engine is CPU-only)"
@@ -142,11 +150,15 @@ def engine_unavailable(
         return "parameters without a slot dimension (a single plain module)"
     if any(layer.activation not in (0, 1, 2) for layer in layers):
         return "an activation other than ReLU, identity or sigmoid"
+    if counts is not None and (
+        counts.dtype != torch.int64 or counts.dim() != 1 or counts.device.type != "cpu"
+    ):
+        return "packed counts must be a CPU int64 tensor [K]"
     if stage is not None:
-        reason = _stage_unavailable(inputs, layers, stage)
+        reason = _stage_unavailable(inputs, layers, stage, counts)
         if reason is not None:
             return reason
-    if not _fits(inputs, layers, stage):
+    if not _fits(inputs, layers, stage, counts):
         return "the inputs do not fit the layers (the layer path names the mismatch)"
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "chain_forward"):
@@ -155,11 +167,14 @@ def engine_unavailable(
 
 
 def _stage_unavailable(
-    inputs: Sequence[Tensor], layers: Sequence[Layer], stage: FourierStage
+    inputs: Sequence[Tensor],
+    layers: Sequence[Layer],
+    stage: FourierStage,
+    counts: Tensor | None = None,
 ) -> str | None:
     d = stage.directions
-    if len(inputs) != 1 or inputs[0].dim() != 3:
-        return "a stage reads one [K, N, D] tensor of points"
+    if len(inputs) != 1 or inputs[0].dim() != (2 if counts is not None else 3):
+        return "a stage reads one [K, N, D] (packed: [rows, D]) tensor of points"
     if d.dtype != inputs[0].dtype:
         return f"the stage's directions are {d.dtype}, the points {inputs[0].dtype}"
     if d.device != inputs[0].device or torch._C._functorch.is_batchedtensor(d):
@@ -188,14 +203,22 @@ def _stage_unavailable(
 
 
 def _fits(
-    inputs: Sequence[Tensor], layers: Sequence[Layer], stage: FourierStage | None = None
+    inputs: Sequence[Tensor],
+    layers: Sequence[Layer],
+    stage: FourierStage | None = None,
+    counts: Tensor | None = None,
 ) -> bool:
-    """Whether every input is ``[K, N, *]`` for the layers' ``K`` and every layer's sources add up
-    to its weight's input width."""
+    """Whether every input is ``[K, N, *]`` (packed: ``[sum(counts), *]``) for the layers' ``K``
+    and every layer's sources add up to its weight's input width."""
     K = layers[0].weight.shape[0]
-    lead = inputs[0].shape[:2]
-    if any(x.dim() != 3 or x.shape[:2] != lead for x in inputs) or lead[0] != K:
-        return False
+    if counts is not None:
+        rows = int(counts.sum()) if counts.numel() else 0
+        if counts.shape != (K,) or any(x.dim() != 2 or x.shape[0] != rows for x in inputs):
+            return False
+    else:
+        lead = inputs[0].shape[:2]
+        if any(x.dim() != 3 or x.shape[:2] != lead for x in inputs) or lead[0] != K:
+            return False
     widths = [x.shape[-1] for x in inputs]
     if stage is not None:
         widths = stage.piece_widths(widths[0])
@@ -237,8 +260,6 @@ def buffer_pool() -> BufferPool | None:
         >>> pool is None or 0 <= pool.free <= pool.entries <= pool.capacity
         True
     """
-    from .fused import fused_kernel
-
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "pool_info"):
         return None
@@ -253,108 +274,135 @@ def release_buffers() -> int:
     large evaluation in a long-lived process; the next call of the engine allocates again.
     Returns 0 when the engine is not built.
     """
-    from .fused import fused_kernel
-
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "release_pool"):
         return 0
     return int(kernel.release_pool())
 
 
-def say_once(owner: str, reason: str) -> None:
-    """Log at INFO, once per module kind and reason, why the layer path runs."""
-    key = f"{owner}: {reason}"
+class EngineFallbackWarning(RuntimeWarning):
+    """A slower path runs instead of the engine (the layer path, or padding of packed points),
+    and why. Given once per module kind and reason; filter it with
+    ``warnings.filterwarnings("ignore", category=EngineFallbackWarning)`` where the fallback is
+    expected (a GPU run, an eikonal term)."""
+
+
+def say_once(owner: str, reason: str, what: str = "runs on the layer path") -> None:
+    """Warn (:class:`EngineFallbackWarning`), once per module kind, fallback and reason, that a
+    slower path runs and why."""
+    key = f"{owner} {what}: {reason}"
     if key not in _said:
         _said.add(key)
-        log.info("%s runs on the layer path: %s", owner, reason)
+        warnings.warn(key, EngineFallbackWarning, stacklevel=4)
 
 
-def _stage_args(stage: FourierStage | None, K: int) -> tuple:
-    """The kernel's stage arguments ``(directions [K, nd, D] or None, f0, groups, cosines,
-    variances or None)``."""
-    if stage is None:
-        return None, 1.0, [], False, None
+@dataclass(frozen=True)
+class _Call:
+    """What one call of the engine is, besides its tensors (kept on the autograd context)."""
+
+    kernel: Any
+    pieces: int  #: P, the program's input tensors (with a stage: 1, the points)
+    sources: list[list[int]]
+    activations: list[int]
+    has_bias: list[bool]
+    returned: list[int]
+    stage: FourierStage | None  #: the stage's settings (its tensors travel as tensors)
+    counts: Tensor | None  #: packed evaluation: the rows of each model
+
+    @property
+    def layer_base(self) -> int:
+        """The source number of layer 0's output: the pieces, then the layers."""
+        return self.pieces if self.stage is None else len(self.stage.groups)
+
+    def stage_settings(self) -> dict[str, Any]:
+        st = self.stage
+        return {
+            "base_frequency": 1.0 if st is None else float(st.base_frequency),
+            "groups": [] if st is None else list(st.groups),
+            "cosines": False if st is None else bool(st.cosines),
+        }
+
+
+def _expanded_directions(stage: FourierStage, K: int) -> Tensor:
     d = stage.directions
-    d = (d.expand(K, *d.shape) if d.dim() == 2 else d).contiguous()
-    v = None if stage.variances is None else stage.variances.contiguous()
-    return d, float(stage.base_frequency), list(stage.groups), bool(stage.cosines), v
+    return (d.expand(K, *d.shape) if d.dim() == 2 else d).contiguous()
 
 
 class _Program(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, meta: tuple, *tensors: Tensor) -> tuple[Tensor, ...]:
-        kernel, P, sources, acts, has_bias, outputs, stage = meta
-        L = len(sources)
+    def forward(ctx: Any, call: _Call, *tensors: Tensor) -> tuple[Tensor, ...]:
+        P, L = call.pieces, len(call.sources)
         inputs = [t.contiguous() for t in tensors[:P]]
         weights = [t.contiguous() for t in tensors[P : P + L]]
         it = iter(tensors[P + L :])
-        biases = [next(it).contiguous() if b else None for b in has_bias]
-        dirs = next(it) if stage is not None else None  # [K, nd, D] (expanded by run_program)
-        f0, groups, cosines, damped = stage if stage is not None else (1.0, [], False, False)
-        variances = next(it).contiguous() if damped else None  # [K, N, D]
-        outs = kernel.chain_forward(
-            inputs,
-            weights,
-            biases,
-            sources,
-            acts,
-            outputs,
-            True,
-            dirs,
-            f0,
-            groups,
-            cosines,
-            variances,
+        biases = [next(it).contiguous() if b else None for b in call.has_bias]
+        dirs = next(it) if call.stage is not None else None  # [K, nd, D] (expanded)
+        damped = call.stage is not None and call.stage.variances is not None
+        variances = next(it).contiguous() if damped else None
+        outs = call.kernel.chain_forward(
+            inputs=inputs,
+            weights=weights,
+            biases=biases,
+            sources=call.sources,
+            activations=call.activations,
+            returned=call.returned,
+            save=True,
+            directions=dirs,
+            variances=variances,
+            counts=call.counts,
+            **call.stage_settings(),
         )
         # the backward reads a layer's output only through its activation or as another layer's
         # source: the rest (an identity head) is not saved, so it may be modified in place
-        base = P if stage is None else len(stage[1])  # source number of layer 0's output
-        read = {s - base for srcs in sources for s in srcs if s >= base}
-        kept = [o if (j in read or acts[j] != 0) else o.new_empty(0) for j, o in enumerate(outs)]
+        base = call.layer_base
+        read = {s - base for srcs in call.sources for s in srcs if s >= base}
+        kept = [
+            o if (j in read or call.activations[j] != 0) else o.new_empty(0)
+            for j, o in enumerate(outs)
+        ]
         stage_saved = [t for t in (dirs, variances) if t is not None]
         ctx.save_for_backward(
             *inputs, *weights, *[b for b in biases if b is not None], *stage_saved, *kept
         )
-        ctx.meta = meta
+        ctx.call = call
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None (see backward)
-        return tuple(outs[j] for j in outputs)
+        return tuple(outs[j] for j in call.returned)
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, *grads: Tensor | None) -> tuple:
-        kernel, P, sources, acts, has_bias, outputs, stage = ctx.meta
-        L = len(sources)
+        call: _Call = ctx.call
+        P, L = call.pieces, len(call.sources)
         saved = ctx.saved_tensors
         inputs, weights = list(saved[:P]), list(saved[P : P + L])
-        nb = sum(has_bias)
+        nb = sum(call.has_bias)
         it = iter(saved[P + L : P + L + nb])
-        biases = [next(it) if b else None for b in has_bias]
+        biases = [next(it) if b else None for b in call.has_bias]
         rest = list(saved[P + L + nb :])
-        f0, groups, cosines, damped = stage if stage is not None else (1.0, [], False, False)
-        dirs = rest.pop(0) if stage is not None else None
+        damped = call.stage is not None and call.stage.variances is not None
+        dirs = rest.pop(0) if call.stage is not None else None
         variances = rest.pop(0) if damped else None
         outs = rest
         grad_outs: list[Tensor | None] = [None] * L
-        for j, g in zip(outputs, grads):
+        for j, g in zip(call.returned, grads):
             if g is not None:
                 grad_outs[j] = g.contiguous() if grad_outs[j] is None else grad_outs[j] + g
         needs = ctx.needs_input_grad[1:]
-        need_dirs = stage is not None and bool(needs[P + L + nb])
-        result = kernel.chain_backward(
-            grad_outs,
-            inputs,
-            weights,
-            biases,
-            sources,
-            acts,
-            outs,
-            list(needs[:P]),
-            dirs,
-            f0,
-            groups,
-            cosines,
-            need_dirs,
-            variances,
+        need_dirs = call.stage is not None and bool(needs[P + L + nb])
+        result = call.kernel.chain_backward(
+            grad_outputs=grad_outs,
+            inputs=inputs,
+            weights=weights,
+            biases=biases,
+            sources=call.sources,
+            activations=call.activations,
+            outputs=outs,
+            input_grad=list(needs[:P]),
+            directions=dirs,
+            need_directions=need_dirs,
+            variances=variances,
+            counts=call.counts,
+            **call.stage_settings(),
         )
         g_in, g_w, g_b, g_dirs = (
             result[:P],
@@ -364,14 +412,15 @@ class _Program(torch.autograd.Function):
         )
         # layers that feed no output with a gradient get none (as autograd leaves .grad unset,
         # so torch.optim and ModelBank.step skip those parameters)
-        base = P if stage is None else len(groups)  # pieces: the points, then the band groups
+        base = call.layer_base
+        sources = call.sources
         live = {j for j, g in enumerate(grad_outs) if g is not None}
         for j in range(L - 1, -1, -1):
             if j in live:
                 live.update(s - base for s in sources[j] if s >= base)
         reached = {s for j in live for s in sources[j] if s < base}
         out: list[Tensor | None] = [
-            g if need and i in reached and stage is None else None
+            g if need and i in reached and call.stage is None else None
             for i, (g, need) in enumerate(zip(g_in, needs[:P]))
         ]
         out += [
@@ -381,10 +430,10 @@ class _Program(torch.autograd.Function):
         flags = iter(needs[P + L :])
         out += [
             g if next(flags) and j in live else None
-            for j, (g, b) in enumerate(zip(g_b, has_bias))
+            for j, (g, b) in enumerate(zip(g_b, call.has_bias))
             if b
         ]
-        if stage is not None:
+        if call.stage is not None:
             out.append(g_dirs if need_dirs and any(s >= 1 for s in reached) else None)
         if damped:
             out.append(None)  # the variances: no gradient (the engine refuses ones that need it)
@@ -396,21 +445,28 @@ def run_program(
     layers: Sequence[Layer],
     outputs: Sequence[int],
     stage: FourierStage | None = None,
+    counts: Tensor | None = None,
 ) -> tuple[Tensor, ...]:
     """Run a program in the engine (check :func:`engine_unavailable` first).
 
     Args:
         inputs: ``P`` input pieces ``[K, N, width_p]`` — or, with a ``stage``, the points
-            ``[x]`` ``[K, N, D]`` from which the stage makes the pieces.
+            ``[x]`` ``[K, N, D]`` from which the stage makes the pieces. Packed (with
+            ``counts``): ``[rows, width_p]``, model ``k``'s rows after those of models
+            ``0 … k-1``.
         layers: the program.
         outputs: indices of the layers whose outputs to return.
-        stage: an optional :class:`FourierStage` in front of the layers.
+        stage: an optional :class:`FourierStage` in front of the layers (packed: its variances
+            are ``[rows, D]`` too).
+        counts: packed evaluation — ``[K]`` int64, how many rows each model has (zeros allowed):
+            every model runs on its own rows only, with no padding, forward and backward.
 
     Returns:
-        The outputs ``[K, N, out]`` of the layers in ``outputs``, differentiable with respect to
-        the inputs, weights, biases and the stage's directions (once: no double backward). When
-        nothing requires a gradient (or grad mode is off), only the returned layers are stored:
-        the others live in per-thread scratch one chunk of rows at a time.
+        The outputs ``[K, N, out]`` (packed: ``[rows, out]``) of the layers in ``outputs``,
+        differentiable with respect to the inputs, weights, biases and the stage's directions
+        (once: no double backward). When nothing requires a gradient (or grad mode is off), only
+        the returned layers are stored: the others live in per-thread scratch one chunk of rows at
+        a time.
 
     Example (a two-layer MLP for 4 models, against the same arithmetic in torch):
         >>> K, N = 4, 100
@@ -422,46 +478,51 @@ def run_program(
         ...     (y,) = run_program([x], program, [1])
         ...     ref = torch.relu(x @ w0.transpose(1, 2) + b0[:, None]) @ w1.transpose(1, 2) + b1[:, None]
         ...     assert torch.allclose(y, ref, atol=1e-4)
+        ...     counts = torch.tensor([3, 0, 5, 2])  # packed: 10 rows; model 1 gets none
+        ...     rows = torch.randn(10, 3)
+        ...     (yp,) = run_program([rows], program, [1], counts=counts)
+        ...     model_2 = torch.relu(rows[3:8] @ w0[2].T + b0[2]) @ w1[2].T + b1[2]
+        ...     assert torch.allclose(yp[3:8], model_2, atol=1e-4)
     """
-    from .fused import fused_kernel
-
     kernel = fused_kernel()
-    P = len(inputs)
     K = layers[0].weight.shape[0]
-    sources = [list(layer.sources) for layer in layers]
-    acts = [int(layer.activation) for layer in layers]
-    dirs, f0, groups, cosines, variances = _stage_args(stage, K)
+    if counts is not None:
+        counts = counts.to(torch.int64).contiguous()
+    dirs = None if stage is None else _expanded_directions(stage, K)
+    variances = None
+    if stage is not None and stage.variances is not None:
+        variances = stage.variances.contiguous()
+    call = _Call(
+        kernel=kernel,
+        pieces=len(inputs),
+        sources=[list(layer.sources) for layer in layers],
+        activations=[int(layer.activation) for layer in layers],
+        has_bias=[layer.bias is not None for layer in layers],
+        returned=list(outputs),
+        stage=None if stage is None else dataclasses.replace(stage, directions=dirs),
+        counts=counts,
+    )
     tensors = [*inputs, *(layer.weight for layer in layers)]
     tensors += [layer.bias for layer in layers if layer.bias is not None]
     if stage is not None:
         tensors.append(stage.directions)
     if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
         outs = kernel.chain_forward(
-            [t.contiguous() for t in inputs],
-            [layer.weight.contiguous() for layer in layers],
-            [None if layer.bias is None else layer.bias.contiguous() for layer in layers],
-            sources,
-            acts,
-            list(outputs),
-            False,
-            dirs,
-            f0,
-            groups,
-            cosines,
-            variances,
+            inputs=[t.contiguous() for t in inputs],
+            weights=[layer.weight.contiguous() for layer in layers],
+            biases=[None if layer.bias is None else layer.bias.contiguous() for layer in layers],
+            sources=call.sources,
+            activations=call.activations,
+            returned=call.returned,
+            save=False,
+            directions=dirs,
+            variances=variances,
+            counts=counts,
+            **call.stage_settings(),
         )
         return tuple(outs[j] for j in outputs)
-    meta = (
-        kernel,
-        P,
-        sources,
-        acts,
-        [layer.bias is not None for layer in layers],
-        list(outputs),
-        None if stage is None else (f0, groups, cosines, variances is not None),
-    )
     if stage is not None:
         tensors[-1] = dirs  # the expanded [K, nd, D] view: its gradient flows back to the source
         if variances is not None:
             tensors.append(variances)
-    return _Program.apply(meta, *tensors)
+    return _Program.apply(call, *tensors)

@@ -9,10 +9,9 @@ Fourier stage (21 trainable directions, sines only, its bands split between the 
 colour head), the decoder as its layers — the same engine that runs every other stacked field;
 there is no kernel of its own.
 
-:func:`fused_kernel` compiles the engine's C++ source (``csrc/engine.cpp``) on first use with
-:func:`torch.utils.cpp_extension.load` (a C++ compiler and ``ninja``, a dependency of batchfield,
-are needed; the build takes about a minute once and is cached). When it cannot be built, the module warns
-once and uses the layer path; ``BATCHFIELD_FUSED=0`` in the environment turns the engine off.
+:func:`fused_kernel` (re-exported from :mod:`batchfield._backend`, the engine's build) compiles
+the engine's C++ source on first use and caches it; when it cannot be built, the layer path runs
+and says why; ``BATCHFIELD_FUSED=0`` in the environment turns the engine off.
 
 Same arithmetic, summed in another order, so the results equal the layer path's to rounding
 (float64: ~1e-15; the property tests compare both with a per-model reference, in float32 too).
@@ -23,184 +22,19 @@ gradient, the layer path runs. Benchmarks: ``docs/performance.md``.
 from __future__ import annotations
 
 import logging
-import os
-import shutil
-import sys
-import threading
-import time
 import warnings
 from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor
 
+from ._backend import fused_kernel, fused_kernel_error
 from .encoding import IcosahedralEncoding, normalize
 from .nn import InitSpec, OccupancyColourMLP, StackedModule
 
 __all__ = ["OccupancyColourField", "fused_kernel", "fused_kernel_error"]
 
 log = logging.getLogger(__name__)
-
-_SOURCE = Path(__file__).with_name("csrc") / "engine.cpp"
-_lock = threading.Lock()
-_kernel: Any = None
-_error: str | None = None
-_tried = False
-
-
-def _disabled_by_env() -> bool:
-    return os.environ.get("BATCHFIELD_FUSED", "1").strip().lower() in ("0", "false", "no", "off")
-
-
-_AVX512_FLAGS = [
-    "-mavx512f",
-    "-mavx512vl",
-    "-mavx512bw",
-    "-mavx512dq",
-    "-mfma",
-    "-mavx2",
-]
-
-
-_AVX2_FLAGS = ["-mavx2", "-mfma"]
-
-
-def _build_variant() -> tuple[str, list[str]]:
-    """The extension's name and instruction-set flags for this CPU: with AVX-512, or AVX2 and
-    FMA, the float32 products run in the kernel's own micro-kernel for that instruction set; the
-    name keeps the builds for different CPUs apart in torch's extension cache (a shared cache on
-    a mixed cluster stays safe)."""
-    capability = _cpu_capability()
-    if capability == "AVX512":
-        return "batchfield_engine_avx512", _AVX512_FLAGS
-    if capability == "AVX2":  # torch's AVX2 level includes FMA
-        return "batchfield_engine_avx2", _AVX2_FLAGS
-    return "batchfield_engine", []
-
-
-def _build_directory(name: str) -> Path:
-    """Where the engine is built and cached: torch's extension folder for CPU builds
-    (``$TORCH_EXTENSIONS_DIR`` if set, else ``~/.cache/torch_extensions/py3XX_cpu``), ``/name``."""
-    root = os.environ.get("TORCH_EXTENSIONS_DIR")
-    if root is None:
-        from torch.utils.cpp_extension import get_default_build_root
-
-        py = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
-        root = os.path.join(get_default_build_root(), f"{py}_cpu")
-    return Path(root) / name
-
-
-#: a build lock older than this many seconds is left by a build that died (the build takes
-#: about a minute); ``BATCHFIELD_BUILD_LOCK_TIMEOUT`` in the environment overrides it
-STALE_LOCK_SECONDS = 600.0
-
-
-def _wait_for_build_lock(directory: Path, stale_after: float | None = None) -> None:
-    """Wait while another process builds the engine in ``directory`` (its ``lock`` file exists);
-    a lock older than ``stale_after`` seconds was left by an interrupted build (a killed process
-    never removes it, and torch would wait for it forever): it is removed, with a warning that
-    names it. Says once, after 10 s, what it is waiting for."""
-    if stale_after is None:
-        raw = os.environ.get("BATCHFIELD_BUILD_LOCK_TIMEOUT", str(STALE_LOCK_SECONDS))
-        try:
-            stale_after = float(raw)
-        except ValueError:
-            raise ValueError(
-                f"BATCHFIELD_BUILD_LOCK_TIMEOUT must be a number of seconds, got {raw!r}"
-            ) from None
-    lock = directory / "lock"
-    start, said = time.monotonic(), False
-    while True:
-        try:
-            age = time.time() - lock.stat().st_mtime
-        except FileNotFoundError:
-            return
-        if age > stale_after:
-            warnings.warn(
-                f"removing the stale build lock {lock} ({age:.0f} s old: an interrupted build of "
-                "batchfield's fused engine left it); building again",
-                stacklevel=3,
-            )
-            lock.unlink(missing_ok=True)
-            return
-        if not said and time.monotonic() - start > 10:
-            log.warning(
-                "waiting for another process's build of batchfield's fused engine (lock file %s, "
-                "%.0f s old; removed as stale after %.0f s)",
-                lock,
-                age,
-                stale_after,
-            )
-            said = True
-        time.sleep(0.2)
-
-
-def _cpu_capability() -> str:
-    try:
-        return str(torch.backends.cpu.get_cpu_capability())
-    except Exception:  # very old or unusual builds: take the portable variant
-        return "DEFAULT"
-
-
-def fused_kernel() -> Any | None:
-    """The compiled C++ kernel, building it on first call; ``None`` when it is unavailable.
-
-    Unavailable means: ``BATCHFIELD_FUSED=0`` is set, or the build failed (no C++ compiler, no
-    ``ninja``, ...). :func:`fused_kernel_error` then says why. On a CPU with AVX-512, or AVX2 and
-    FMA, the build includes the float32 micro-kernel for it (``kernel.own_gemm_used()``,
-    ``kernel.own_gemm_isa()`` → ``"avx512"`` / ``"avx2"``); its product is exposed as
-    ``kernel.gemm(C, A, B, accumulate=False, bias=None, relu=False)`` for tests and benchmarks,
-    ``kernel.set_own_gemm(False)`` runs the float32 products through ``at::mm`` instead, and
-    ``kernel.set_chunk_rows(n)`` sets the most rows of a model the kernel takes at a time (1024;
-    wide layers take fewer, so that a chunk's matrices fit in the core's L2 —
-    ``kernel.chunk_rows(in_widths, out_widths, element_size)`` says how many; it returns the
-    previous value).
-
-    Example:
-        >>> kernel = fused_kernel()
-        >>> kernel is None or hasattr(kernel, "chain_forward")
-        True
-    """
-    global _kernel, _error, _tried
-    if _disabled_by_env():
-        return None
-    with _lock:
-        if _tried:
-            return _kernel
-        _tried = True
-        try:
-            if shutil.which("ninja") is None:  # the ninja wheel's binary, when not on PATH
-                import ninja  # type: ignore[import-not-found]
-
-                os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
-            from torch.utils.cpp_extension import load
-
-            name, isa_flags = _build_variant()
-            log.info("building batchfield's fused engine %s (once; cached by torch)", name)
-            directory = _build_directory(name)
-            directory.mkdir(parents=True, exist_ok=True)
-            _wait_for_build_lock(directory)
-            _kernel = load(
-                name=name,
-                sources=[str(_SOURCE)],
-                build_directory=str(directory),
-                extra_cflags=["-O3", "-fopenmp", *isa_flags],
-                extra_ldflags=["-fopenmp"],
-                verbose=False,
-            )
-        except Exception as exc:  # any build failure means: fall back to the layer path
-            _error = f"{type(exc).__name__}: {exc}".strip()
-            _kernel = None
-        return _kernel
-
-
-def fused_kernel_error() -> str | None:
-    """Why :func:`fused_kernel` is unavailable (``None`` if it is available or was not tried)."""
-    if _disabled_by_env():
-        return "disabled by BATCHFIELD_FUSED=0"
-    return _error
 
 
 class OccupancyColourField(StackedModule):
@@ -338,6 +172,30 @@ class OccupancyColourField(StackedModule):
         stage, arguments = stage_args
         layers, outputs = self.decoder.engine_program(arguments, base=len(stage.groups))
         return stage, layers, outputs
+
+    def packed_forward(
+        self,
+        counts: Tensor,
+        x: Tensor,
+        centre: Tensor | None = None,
+        scale: Tensor | float | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """The field on packed points ``x [rows, 3]`` grouped by model (``counts[k]`` rows of
+        model ``k``; ``centre`` / ``scale`` per point), in the engine: what
+        ``ModelBank(..., model_ids=...)`` calls (:mod:`batchfield.packed`)."""
+        from .nn import normalize_points, run_packed
+        from .packed import PackedUnavailable
+
+        if self.fused is False:
+            raise PackedUnavailable("OccupancyColourField(fused=False)")
+        if x.dim() != 2:
+            raise PackedUnavailable("the engine takes packed points [rows, 3]")
+        x = normalize_points(x, {"centre": centre, "scale": scale})
+        stage, layers, outputs = self._program(x)
+        if stage is None:
+            raise PackedUnavailable(f"the encoding's directions are not {x.dtype}")
+        logit, rgb = run_packed([x], layers, outputs, counts, stage)
+        return logit, rgb
 
     def forward(
         self, x: Tensor, centre: Tensor | None = None, scale: Tensor | float | None = None

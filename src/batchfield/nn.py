@@ -264,6 +264,38 @@ def _run_fused(
     return run_program(inputs, layers, outputs)
 
 
+def run_packed(
+    inputs: Sequence[Tensor],
+    layers: list,
+    outputs: list[int],
+    counts: Tensor,
+    stage: object | None = None,
+) -> tuple[Tensor, ...]:
+    """A program on packed inputs ``[rows, *]`` (``counts[k]`` rows of model ``k``, grouped by
+    model) in the engine; raises :class:`~batchfield.packed.PackedUnavailable` with the reason
+    when the engine does not apply (the bank then pads)."""
+    from .engine import engine_unavailable, run_program
+    from .packed import PackedUnavailable
+
+    if layers[0].weight.dim() != 3:
+        raise PackedUnavailable("parameters without a slot dimension")
+    reason = engine_unavailable(inputs, layers, stage, counts)  # type: ignore[arg-type]
+    if reason is not None:
+        raise PackedUnavailable(reason)
+    return run_program(inputs, layers, outputs, stage, counts)  # type: ignore[arg-type]
+
+
+def normalize_points(x: Tensor, kwargs: dict) -> Tensor:
+    """``(x - centre) / scale`` of packed points ``x [rows, D]`` with per-point ``centre`` and
+    ``scale`` (``[rows, *]``, or plain numbers): the same arithmetic as a per-model call."""
+    from .encoding import normalize
+
+    centre, scale = kwargs.get("centre"), kwargs.get("scale")
+    if centre is None and scale is None:
+        return x
+    return normalize(x[:, None], centre, scale)[:, 0]
+
+
 def _activate(activation: nn.Module, z: Tensor) -> Tensor:
     """Apply ``activation``; ReLU runs in place on a fresh (non-view) layer output, which saves one
     ``[S, N, hidden]`` tensor per layer (autograd keeps only the result)."""
@@ -378,6 +410,17 @@ class StackedMLP(StackedModule):
         out = h if self.head is None else self.output_activation(self.head(h))
         out, h = _unflatten(out, lead), _unflatten(h, lead)
         return (out, h) if return_hidden else out
+
+    def packed_forward(self, counts: Tensor, *inputs: Tensor) -> Tensor:
+        """The MLP on packed input pieces ``[rows, width_i]`` grouped by model (``counts[k]``
+        rows of model ``k``), in the engine; what ``ModelBank(..., model_ids=...)`` calls
+        (:mod:`batchfield.packed`)."""
+        from .packed import PackedUnavailable
+
+        if not inputs or any(x.dim() != 2 for x in inputs):
+            raise PackedUnavailable("the engine takes packed pieces [rows, width]")
+        (out,) = run_packed(inputs, *self.program(range(len(inputs))), counts)
+        return out
 
     def program(
         self, inputs: Sequence[int] = (0,), base: int | None = None, return_hidden: bool = False
@@ -618,6 +661,39 @@ class Chain(StackedModule):
 
     def __getitem__(self, i: int) -> nn.Module:
         return list(self._modules.values())[i]
+
+    def packed_forward(self, counts: Tensor, *inputs: Tensor, **kwargs: object) -> object:
+        """The chain on packed inputs ``[rows, *]`` grouped by model (``counts[k]`` rows of model
+        ``k``; keyword tensors per point), in the engine: a single member that has
+        ``packed_forward``, or an engine encoding (frequency, icosahedral) and an MLP with
+        ``centre`` / ``scale`` keywords. What ``ModelBank(..., model_ids=...)`` calls; anything
+        else raises :class:`~batchfield.packed.PackedUnavailable` (the bank pads)."""
+        from .packed import PackedUnavailable
+
+        members = list(self._modules.values())
+        if len(members) == 1 and callable(getattr(members[0], "packed_forward", None)):
+            return members[0].packed_forward(counts, *inputs, **kwargs)
+        if len(members) != 2:
+            raise PackedUnavailable(f"a Chain of {len(members)} members")
+        encoding, decoder = members
+        make_stage = getattr(encoding, "engine_stage", None)
+        make_program = getattr(decoder, "engine_program", None)
+        if make_stage is None or make_program is None:
+            raise PackedUnavailable(
+                f"{type(encoding).__name__} → {type(decoder).__name__} is not an engine program"
+            )
+        if getattr(encoding, "engine_inputs", None) is not None:
+            raise PackedUnavailable(f"{type(encoding).__name__} takes covariances")
+        if len(inputs) != 1 or inputs[0].dim() != 2 or not set(kwargs) <= {"centre", "scale"}:
+            raise PackedUnavailable("the engine takes packed points [rows, D] and centre / scale")
+        x = normalize_points(inputs[0], kwargs)
+        stage_args = make_stage(x.dtype)
+        if stage_args is None:
+            raise PackedUnavailable(f"the encoding's directions are not {x.dtype}")
+        stage, arguments = stage_args
+        layers, outputs = make_program(arguments, base=len(stage.groups))
+        outs = run_packed([x], layers, outputs, counts, stage)
+        return outs[0] if len(outs) == 1 else outs
 
     def forward(self, *inputs: Tensor, **kwargs: object) -> object:
         """Apply the members in order (see the class docstring).

@@ -17,6 +17,7 @@ scatter otherwise.
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -24,6 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._backend import fused_kernel
 from .slots import SlotIds, as_slot_list, contiguous_window, per_slot_values
 
 __all__ = ["BatchedAdam", "BatchedAdamW", "fused_adam"]
@@ -75,8 +77,6 @@ def fused_adam(
     and huge values), moments and per-slot factors in tensors whose sizes leave every possible
     vector tail, updated both ways and compared bit for bit.
     """
-    from .fused import fused_kernel
-
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "adam_step"):
         return None
@@ -119,11 +119,11 @@ def fused_adam(
                 ok = ok and all(torch.equal(a, b) for a, b in zip(ref, (p, m, v)))
         _fused_checked[key] = ok
         if not ok:
-            log.info(
+            warnings.warn(
                 "BatchedAdamW: the engine's one-pass Adam(W) is not bit-identical to torch's on "
-                "this machine (%s, betas %s): the torch sequence runs",
-                dtype,
-                betas,
+                f"this machine ({dtype}, betas {betas}): the (slower) torch sequence runs",
+                RuntimeWarning,
+                stacklevel=3,
             )
     return kernel if _fused_checked[key] else None
 
@@ -173,6 +173,14 @@ class BatchedAdamW:
     ) -> None:
         if not params:
             raise ValueError("BatchedAdamW needs at least one parameter tensor")
+        for name, p in params.items():
+            if isinstance(p, Tensor) and p.dtype in (torch.float16, torch.bfloat16):
+                raise ValueError(
+                    f"BatchedAdamW: parameter {name!r} is {p.dtype}; the optimiser keeps its "
+                    "moments in the parameters' dtype, and half-precision moments underflow and "
+                    "overflow (finite gradients give NaN weights). Keep float32 parameters "
+                    "(master weights) and cast a copy to half precision where you need one"
+                )
         beta1, beta2 = (float(b) for b in betas)
         if not (0.0 <= beta1 < 1.0 and 0.0 <= beta2 < 1.0):
             raise ValueError(f"betas must lie in [0, 1), got {betas}")
@@ -410,8 +418,6 @@ class BatchedAdamW:
             return None
         if any(not g.is_contiguous() or g.dtype != g0.dtype for g in grads):
             return None
-        from .fused import fused_kernel
-
         kernel = fused_kernel()
         return kernel if kernel is not None and hasattr(kernel, "finite_slots") else None
 

@@ -30,9 +30,10 @@
 //    register-tiled micro-kernel (float32; AVX-512, or AVX2 + FMA) serves all of them with no
 //    packing of the operands — at these sizes BLAS spends a third of its time packing;
 //  * bias and ReLU are applied in the micro-kernel's store;
-//  * the stage's higher bands come from the double-angle recursion (sin 2a = 2 sin a cos a,
-//    cos 2a = (cos a - sin a)(cos a + sin a)); the backward recomputes the stage in cache rather
-//    than reading it back from memory, and reads the saved layer outputs as autograd would.
+//  * every band's sines and cosines are computed from its own exact phase 2^l P0 (as accurate as
+//    torch.sin at every band; no recursion from band to band, whose error doubles per band); the
+//    backward recomputes the stage in cache rather than reading it back from memory, and reads
+//    the saved layer outputs as autograd would.
 // Without AVX-512 or AVX2 + FMA, and in float64, the same code runs its products through at::mm.
 #include <torch/extension.h>
 
@@ -389,8 +390,13 @@ void transpose(const T* src, int64_t rows, int64_t cols, int64_t ld, T* dst, T s
 }
 
 // ----------------------------------------------------------------------------------------------
-// sin and cos of n values. float32: Cody-Waite reduction by pi/2 and minimax polynomials on
-// [-pi/4, pi/4] (error ~1 ulp; the loop vectorises). float64: the library's.
+// sin and cos of n values. float32: the argument reduced by pi/2 with fused multiply-adds and
+// pi/2 in three float parts (the first product exact inside the FMA; the error stays ~1 ulp for
+// any phase a band of up to 2^15 times a point reaches; without FMA, the reduction runs in
+// double), then minimax polynomials on [-pi/4, pi/4] in float (error ~1 ulp; the loop
+// vectorises): as accurate as torch.sin on the same float32 phase. A reduction by products
+// rounded to float (the pi/2 parts of Cody and Waite without FMA) loses accuracy once the phase
+// passes ~10^4. float64: the library's.
 template <typename T>
 void sincos(T* s, T* c, int64_t n) {
   const auto opts = at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value);
@@ -405,9 +411,15 @@ void sincos<float>(float* __restrict s, float* __restrict c, int64_t n) {
   for (int64_t i = 0; i < n; ++i) {
     const float v = s[i];
     const float q = std::nearbyint(v * 0.636619772367581343f);  // 2 / pi
-    float r = v - q * 1.5703125f;  // pi / 2 in three parts, the first two exact in q * part
-    r -= q * 4.837512969970703125e-4f;
-    r -= q * 7.549789954891882e-8f;
+#if defined(__FMA__)
+    float r = std::fma(-q, 1.5707963705062866f, v);
+    r = std::fma(-q, -4.371138828673793e-08f, r);
+    r = std::fma(-q, -1.7151245100058819e-15f, r);
+#else
+    const float r = static_cast<float>(
+        (static_cast<double>(v) - static_cast<double>(q) * 1.5707963267948966) -
+        static_cast<double>(q) * 6.123233995736766e-17);
+#endif
     const int qi = static_cast<int>(q);
     const float r2 = r * r;
     const float sp =
@@ -491,18 +503,19 @@ struct FlushDenormals {
 #endif
 };
 
-// Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its points on the
+// Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its rows_of(k) points on the
 // intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
 // fewer of them instead of holding up the others. The backward hands them out last first
 // (`reverse`): the outputs the forward wrote last are the likeliest still in cache (a whole
 // training step of 16 or 64 models, hidden 32 or 64: 2-3 % faster, A/B in one process).
-template <typename F>
-void for_each_task(int64_t K, int64_t N, int64_t blocks, const F& body, bool reverse = false) {
-  const int64_t rows = (N + blocks - 1) / blocks;
+template <typename F, typename R>
+void for_each_task(int64_t K, const R& rows_of, int64_t blocks, const F& body,
+                   bool reverse = false) {
   const int64_t count = K * blocks;
   auto run = [&](int64_t t) {
     if (reverse) t = count - 1 - t;
-    const int64_t k = t / blocks, block = t % blocks, n0 = block * rows;
+    const int64_t k = t / blocks, block = t % blocks;
+    const int64_t N = rows_of(k), rows = (N + blocks - 1) / blocks, n0 = block * rows;
     const int64_t n = std::min(rows, N - n0);
     if (n > 0) body(k, block, n0, n);
   };
@@ -565,12 +578,14 @@ enum Scratch : int {
   kGrads = 2,       // backward: one chunk's gradients of every layer output
   kPieces = 3,      // the stage: one chunk's input pieces (after piece 0, which is x itself)
   kPieceGrads = 4,  // backward: their gradients (trainable directions)
-  kSin = 5,         // the stage: sin of one band of a chunk, [n, nd]
+  kSin = 5,         // the stage: sin of one band of a block of rows, [kBandRows, nd]
   kCos = 6,         // ... and its cos
   kDirsT = 7,       // the stage: f0 D_k^T, [D, nd]
   kPhaseGrad = 8,   // backward: dL/dP0 of one chunk, [n, nd]
   kDirsGradT = 9,   // backward: dL/d(f0 D_k^T) summed over a task's chunks, [D, nd]
   kAdamRoots = 10,  // the optimiser: torch's sqrt of a block of second moments
+  kPhase = 11,      // the stage: P0 of a chunk, [n, nd]
+  kDamp = 12,       // the damped stage (in double): one band's damping of a block, [kBandRows, nd]
 };
 
 struct Stage {
@@ -585,6 +600,18 @@ struct Stage {
 
 struct Program {
   int64_t K = 0, N = 0, P = 0, L = 0;
+  // packed: the inputs are [rows, width], model k's rows first[k] .. first[k] + count[k] - 1
+  // (segments in model order, no padding); else [K, N, width]
+  bool packed = false;
+  std::vector<int64_t> first, count;
+  int64_t row0(int64_t k) const { return packed ? first[k] : k * N; }
+  int64_t rows(int64_t k) const { return packed ? count[k] : N; }
+  int64_t total_rows() const { return packed ? (K ? first[K - 1] + count[K - 1] : 0) : K * N; }
+  // the shape of a per-point tensor of `width` columns
+  std::vector<int64_t> shape(int64_t width) const {
+    return packed ? std::vector<int64_t>{total_rows(), width}
+                  : std::vector<int64_t>{K, N, width};
+  }
   std::vector<int64_t> in_width;   // per input piece
   std::vector<int64_t> out_width;  // per layer
   std::vector<int64_t> in_total;   // per layer: sum of its sources' widths
@@ -595,9 +622,10 @@ int64_t source_width(const Program& p, int64_t s) {
   return s < p.P ? p.in_width[s] : p.out_width[s - p.P];
 }
 
+// The stage of a program over K models (points [K, N, D], or packed [rows, D]).
 Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& inputs, double f0,
                  const std::vector<int64_t>& groups, bool cosines,
-                 const c10::optional<Tensor>& variances) {
+                 const c10::optional<Tensor>& variances, int64_t K) {
   Stage st;
   TORCH_CHECK(dirs.has_value() || !variances.has_value(),
               "engine: variances without a stage (they damp the stage's bands)");
@@ -607,9 +635,10 @@ Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& i
   const Tensor& x = inputs[0];
   const Tensor& d = *dirs;
   TORCH_CHECK(d.dim() == 3 && d.is_contiguous() && d.scalar_type() == x.scalar_type() &&
-                  x.dim() == 3 && d.size(0) == x.size(0) && d.size(2) == x.size(2),
+                  (x.dim() == 3 || x.dim() == 2) && d.size(0) == K && d.size(2) == x.size(-1),
               "engine: the stage's directions must be a contiguous [K, nd, D] tensor of the points' "
-              "dtype for points [K, N, D], got ", d.sizes(), " for ", x.sizes());
+              "dtype for points [K, N, D] or packed [rows, D], got ", d.sizes(), " for ",
+              x.sizes());
   TORCH_CHECK(groups.size() >= 2 && groups[0] == 0, "engine: stage band groups start at 0");
   for (size_t g = 1; g < groups.size(); ++g)
     TORCH_CHECK(groups[g] > groups[g - 1], "engine: stage band groups must increase");
@@ -625,13 +654,31 @@ Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& i
   return st;
 }
 
+// counts: none (inputs [K, N, width]) or, packed, the rows of each model [K] (int64): inputs
+// [sum counts, width], model k's rows after those of models 0 .. k-1.
 Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
                       const std::vector<c10::optional<Tensor>>& biases,
                       const std::vector<std::vector<int64_t>>& sources,
-                      const std::vector<int64_t>& acts, const Stage& stage) {
+                      const std::vector<int64_t>& acts, const Stage& stage,
+                      const c10::optional<Tensor>& counts) {
   Program p;
   TORCH_CHECK(!inputs.empty(), "engine: no input");
   TORCH_CHECK(!weights.empty(), "engine: no layer");
+  p.packed = counts.has_value();
+  if (p.packed) {
+    const Tensor& c = *counts;
+    TORCH_CHECK(c.dim() == 1 && c.scalar_type() == at::kLong && c.is_cpu() && c.is_contiguous() &&
+                    c.size(0) == weights[0].size(0),
+                "engine: counts must be a contiguous CPU int64 tensor [K] for weights of K = ",
+                weights[0].size(0), " models, got ", c.sizes());
+    p.K = c.size(0);
+    const int64_t* n = c.data_ptr<int64_t>();
+    int64_t total = 0;
+    for (int64_t k = 0; k < p.K; ++k) {
+      TORCH_CHECK(n[k] >= 0, "engine: counts[", k, "] = ", n[k], " is negative");
+      p.first.push_back(total), p.count.push_back(n[k]), total += n[k];
+    }
+  }
   p.stage = stage;
   p.L = static_cast<int64_t>(weights.size());
   TORCH_CHECK(static_cast<int64_t>(biases.size()) == p.L &&
@@ -641,6 +688,14 @@ Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tenso
   const auto dtype = inputs[0].scalar_type();
   for (size_t i = 0; i < inputs.size(); ++i) {
     const Tensor& x = inputs[i];
+    if (p.packed) {
+      TORCH_CHECK(x.dim() == 2 && x.is_contiguous() && x.scalar_type() == dtype && x.is_cpu() &&
+                      x.size(0) == p.total_rows(),
+                  "engine: packed input ", i, " must be a contiguous CPU tensor [", p.total_rows(),
+                  " = sum of counts, width], got ", x.sizes());
+      p.in_width.push_back(x.size(1));
+      continue;
+    }
     TORCH_CHECK(x.dim() == 3 && x.is_contiguous() && x.scalar_type() == dtype && x.is_cpu(),
                 "engine: input ", i, " must be a contiguous CPU tensor [K, N, width]");
     if (i == 0) p.K = x.size(0), p.N = x.size(1);
@@ -709,32 +764,23 @@ std::vector<std::vector<Operand>> layer_operands(const Program& p,
   return ops;
 }
 
-// sin / cos of P0 = x (f0 D^T) for the n rows of x [n, D] into s, c [n, nd].
+// P0 = x (f0 D^T) [n, nd] of the n rows of x [n, D].
 template <typename T>
-void stage_phase(const Stage& st, const T* x, const T* dirsT, int64_t n, T* s, T* c) {
-  gemm<T>(n, st.nd, st.D, x, st.D, 1, dirsT, st.nd, s, st.nd, false);
-  sincos<T>(s, c, n * st.nd);
+void stage_phase(const Stage& st, const T* x, const T* dirsT, int64_t n, T* phase) {
+  gemm<T>(n, st.nd, st.D, x, st.D, 1, dirsT, st.nd, phase, st.nd, false);
 }
 
-// The double-angle step of one band to the next, in place.
+// sin and cos of band l, 2^l P0, into s and c [count]. Each band is computed from the phase
+// itself: 2^l P0 is exact (a power of two), so band l's error is that of one sin — a recursion
+// from band to band (sin 2a = 2 sin a cos a) would double the error with every band.
 template <typename T>
-inline void next_band(T* __restrict s, T* __restrict c, int64_t count) {
+void band_sincos(const T* __restrict phase, int64_t count, int64_t l, T* __restrict s,
+                 T* __restrict c) {
+  const T scale = std::ldexp(T(1), static_cast<int>(l));
 #pragma omp simd
-  for (int64_t i = 0; i < count; ++i) {
-    const T sv = s[i], cv = c[i];
-    s[i] = T(2) * sv * cv;
-    c[i] = (cv - sv) * (cv + sv);
-  }
+  for (int64_t i = 0; i < count; ++i) s[i] = phase[i] * scale;
+  sincos<T>(s, c, count);
 }
-
-#if BATCHFIELD_AVX512
-// The same step for 16 sines and cosines held in registers.
-inline void next_band16(__m512& sv, __m512& cv) {
-  const __m512 next = _mm512_mul_ps(_mm512_add_ps(sv, sv), cv);
-  cv = _mm512_mul_ps(_mm512_sub_ps(cv, sv), _mm512_add_ps(cv, sv));
-  sv = next;
-}
-#endif
 
 // Where band l of the stage goes in a chunk: piece (as an offset into the pieces buffer), that
 // piece's row width, and the band's first column within it.
@@ -751,74 +797,53 @@ std::vector<BandPlace> band_places(const Program& p, const std::vector<int64_t>&
   return places;
 }
 
-// The stage's matrix E of a chunk of n rows (s, c consumed). Row by row, the sines and cosines
-// of a row's directions stay in registers through all the bands.
+// Rows of a chunk whose sines and cosines of every band stay in L1 together (s, c: [kBandRows, nd]).
+constexpr int64_t kBandRows = 16;
+
+// The stage's matrix E of a chunk of n rows: blocks of kBandRows rows, band after band (s, c:
+// scratch [kBandRows, nd]; phase: [n, nd]).
 template <typename T>
 void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* pieces,
-                   const std::vector<int64_t>& col, T* s, T* c, const T* v = nullptr) {
+                   const std::vector<int64_t>& col, T* s, T* c, T* phase, const T* v = nullptr) {
   const Stage& st = p.stage;
   const int64_t nd = st.nd, F = st.groups.back(), width = col.back();
   const bool cosines = st.cosines;
-  stage_phase(st, x, dirsT, n, s, c);
-  const std::vector<BandPlace> places = band_places(p, col);
-  if (st.damped) {
-    // band 0's damping exp(-1/2 sum_i dirsT[i, j]^2 v_i) per direction, then its 4th power band
-    // after band, in double (so the powers do not pile up float32 rounding)
-    std::vector<double> damp(nd);
-    for (int64_t r = 0; r < n; ++r) {
-      for (int64_t j = 0; j < st.D; ++j) pieces[r * width + j] = x[r * st.D + j];
-      for (int64_t j = 0; j < nd; ++j) {
-        double phase_var = 0.0;
-        for (int64_t i = 0; i < st.D; ++i) {
-          const double d = dirsT[i * nd + j];
-          phase_var += d * d * static_cast<double>(v[r * st.D + i]);
-        }
-        damp[j] = std::exp(-0.5 * phase_var);
-      }
-      T* __restrict sb = s + r * nd;  // the undamped sines and cosines run through the bands
-      T* __restrict cb = c + r * nd;
-      for (int64_t l = 0; l < F; ++l) {
-        const BandPlace& b = places[l];
-        T* __restrict dst = pieces + b.offset + r * b.width + b.column;
-        for (int64_t j = 0; j < nd; ++j) dst[j] = static_cast<T>(sb[j] * damp[j]);
-        if (cosines)
-          for (int64_t j = 0; j < nd; ++j) dst[nd + j] = static_cast<T>(cb[j] * damp[j]);
-        next_band(sb, cb, nd);
-        for (int64_t j = 0; j < nd; ++j) {
-          const double d2 = damp[j] * damp[j];
-          damp[j] = d2 * d2;
-        }
-      }
-    }
-    return;
-  }
-  for (int64_t r = 0; r < n; ++r) {
+  stage_phase(st, x, dirsT, n, phase);
+  for (int64_t r = 0; r < n; ++r)
     for (int64_t j = 0; j < st.D; ++j) pieces[r * width + j] = x[r * st.D + j];
-    T* __restrict sr = s + r * nd;
-    T* __restrict cr = c + r * nd;
-#if BATCHFIELD_AVX512
-    if constexpr (std::is_same_v<T, float>) {
-      for (int64_t j0 = 0; j0 < nd; j0 += 16) {
-        const __mmask16 m = lanes(nd - j0);
-        __m512 sv = _mm512_maskz_loadu_ps(m, sr + j0), cv = _mm512_maskz_loadu_ps(m, cr + j0);
-        for (int64_t l = 0; l < F; ++l) {
-          const BandPlace& b = places[l];
-          T* dst = pieces + b.offset + r * b.width + b.column;
-          _mm512_mask_storeu_ps(dst + j0, m, sv);
-          if (cosines) _mm512_mask_storeu_ps(dst + nd + j0, m, cv);
-          next_band16(sv, cv);
+  const std::vector<BandPlace> places = band_places(p, col);
+  // the damped stage: band 0's damping exp(-1/2 sum_i dirsT[i, j]^2 v_i) per point and direction,
+  // then its 4th power band after band, in double (so the powers do not pile up float32 rounding)
+  double* damp = st.damped ? scratch<double>(kDamp, kBandRows * nd) : nullptr;
+  for (int64_t r0 = 0; r0 < n; r0 += kBandRows) {
+    const int64_t rows = std::min(kBandRows, n - r0), count = rows * nd;
+    if (damp != nullptr) {
+      for (int64_t r = 0; r < rows; ++r)
+        for (int64_t j = 0; j < nd; ++j) {
+          double phase_var = 0.0;
+          for (int64_t i = 0; i < st.D; ++i) {
+            const double d = dirsT[i * nd + j];
+            phase_var += d * d * static_cast<double>(v[(r0 + r) * st.D + i]);
+          }
+          damp[r * nd + j] = std::exp(-0.5 * phase_var);
+        }
+    }
+    for (int64_t l = 0; l < F; ++l) {
+      band_sincos(phase + r0 * nd, count, l, s, c);
+      if (damp != nullptr) {
+        for (int64_t i = 0; i < count; ++i) {
+          s[i] = static_cast<T>(s[i] * damp[i]);
+          c[i] = static_cast<T>(c[i] * damp[i]);
+          const double d2 = damp[i] * damp[i];
+          damp[i] = d2 * d2;
         }
       }
-      continue;
-    }
-#endif
-    for (int64_t l = 0; l < F; ++l) {
       const BandPlace& b = places[l];
-      T* __restrict dst = pieces + b.offset + r * b.width + b.column;
-      for (int64_t j = 0; j < nd; ++j) dst[j] = sr[j];
-      if (cosines)
-        for (int64_t j = 0; j < nd; ++j) dst[nd + j] = cr[j];
-      next_band(sr, cr, nd);
+      for (int64_t r = 0; r < rows; ++r) {
+        T* __restrict dst = pieces + b.offset + (r0 + r) * b.width + b.column;
+        std::memcpy(dst, s + r * nd, sizeof(T) * nd);
+        if (cosines) std::memcpy(dst + nd, c + r * nd, sizeof(T) * nd);
+      }
     }
   }
 }
@@ -826,48 +851,29 @@ void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* p
 // dL/dP0 [n, nd] = sum_l 2^l (dL/dsin_l cos_l - dL/dcos_l sin_l) from the pieces' gradients.
 template <typename T>
 void stage_backward(const Program& p, const T* x, const T* dirsT, int64_t n, const T* gpieces,
-                    const std::vector<int64_t>& col, T* s, T* c, T* gp0) {
+                    const std::vector<int64_t>& col, T* s, T* c, T* phase, T* gp0) {
   const Stage& st = p.stage;
   const int64_t nd = st.nd, F = st.groups.back();
   const bool cosines = st.cosines;
-  stage_phase(st, x, dirsT, n, s, c);
+  stage_phase(st, x, dirsT, n, phase);
   const std::vector<BandPlace> places = band_places(p, col);
-  for (int64_t r = 0; r < n; ++r) {
-    T* __restrict sr = s + r * nd;
-    T* __restrict cr = c + r * nd;
-    T* __restrict acc = gp0 + r * nd;
-#if BATCHFIELD_AVX512
-    if constexpr (std::is_same_v<T, float>) {
-      for (int64_t j0 = 0; j0 < nd; j0 += 16) {
-        const __mmask16 m = lanes(nd - j0);
-        __m512 sv = _mm512_maskz_loadu_ps(m, sr + j0), cv = _mm512_maskz_loadu_ps(m, cr + j0);
-        __m512 a = _mm512_setzero_ps(), scale = _mm512_set1_ps(1.0f);
-        for (int64_t l = 0; l < F; ++l) {
-          const BandPlace& b = places[l];
-          const T* g = gpieces + b.offset + r * b.width + b.column;
-          a = _mm512_fmadd_ps(_mm512_mul_ps(scale, _mm512_maskz_loadu_ps(m, g + j0)), cv, a);
-          if (cosines)
-            a = _mm512_fnmadd_ps(_mm512_mul_ps(scale, _mm512_maskz_loadu_ps(m, g + nd + j0)), sv,
-                                 a);
-          next_band16(sv, cv);
-          scale = _mm512_add_ps(scale, scale);
-        }
-        _mm512_mask_storeu_ps(acc + j0, m, a);
-      }
-      continue;
-    }
-#endif
-    for (int64_t j = 0; j < nd; ++j) acc[j] = T(0);
-    T scale = T(1);
+  std::fill(gp0, gp0 + n * nd, T(0));
+  for (int64_t r0 = 0; r0 < n; r0 += kBandRows) {
+    const int64_t rows = std::min(kBandRows, n - r0);
     for (int64_t l = 0; l < F; ++l) {
+      band_sincos(phase + r0 * nd, rows * nd, l, s, c);
+      const T scale = std::ldexp(T(1), static_cast<int>(l));
       const BandPlace& b = places[l];
-      const T* __restrict gs = gpieces + b.offset + r * b.width + b.column;
-      for (int64_t j = 0; j < nd; ++j) {
-        acc[j] += scale * gs[j] * cr[j];
-        if (cosines) acc[j] -= scale * gs[nd + j] * sr[j];
+      for (int64_t r = 0; r < rows; ++r) {
+        const T* __restrict gs = gpieces + b.offset + (r0 + r) * b.width + b.column;
+        const T* __restrict sr = s + r * nd;
+        const T* __restrict cr = c + r * nd;
+        T* __restrict acc = gp0 + (r0 + r) * nd;
+        for (int64_t j = 0; j < nd; ++j) {
+          acc[j] += scale * gs[j] * cr[j];
+          if (cosines) acc[j] -= scale * gs[nd + j] * sr[j];
+        }
       }
-      next_band(sr, cr, nd);
-      scale *= T(2);
     }
   }
 }
@@ -1030,9 +1036,11 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
                                   const std::vector<int64_t>& returned, bool save,
                                   const c10::optional<Tensor>& dirs, double f0,
                                   const std::vector<int64_t>& groups, bool cosines,
-                                  const c10::optional<Tensor>& variances) {
-  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances);
-  const Program p = check_program(inputs, weights, biases, sources, acts, stage);
+                                  const c10::optional<Tensor>& variances,
+                                  const c10::optional<Tensor>& counts) {
+  TORCH_CHECK(!weights.empty(), "engine: no layer");
+  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances, weights[0].size(0));
+  const Program p = check_program(inputs, weights, biases, sources, acts, stage, counts);
   std::vector<bool> full(p.L, save);
   for (int64_t j : returned) {
     TORCH_CHECK(j >= 0 && j < p.L, "engine: returned layer ", j, " out of range");
@@ -1049,12 +1057,14 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
       if (s >= p.P) deferred[s - p.P] = false;
   std::vector<Tensor> outs;
   for (int64_t l = 0; l < p.L; ++l)
-    outs.push_back(full[l] ? pooled_empty({p.K, p.N, p.out_width[l]}, inputs[0].options())
+    outs.push_back(full[l] ? pooled_empty(p.shape(p.out_width[l]), inputs[0].options())
                            : at::empty({0}, inputs[0].options()));
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_forward", [&] {
     using T = scalar_t;
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
-    for_each_task(p.K, p.N, row_blocks(p.K, p.N), [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+    const auto rows_of = [&](int64_t k) { return p.rows(k); };
+    const int64_t blocks = row_blocks(p.K, p.K ? p.total_rows() / p.K : 0);
+    for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t, int64_t n0, int64_t n) {
       // the weights transposed once per task: [in_l, out_l], contiguous along the outputs
       int64_t total = 0;
       std::vector<int64_t> off(p.L);
@@ -1069,9 +1079,10 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         const int64_t row0 = n0 + c0;
         T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
         if (stage.on) {
-          stage_forward<T>(p, inputs[0].data_ptr<T>() + (k * p.N + row0) * stage.D, dirsT, m, E,
-                           pcol, scratch<T>(kSin, m * stage.nd), scratch<T>(kCos, m * stage.nd),
-                           stage.damped ? variances->data_ptr<T>() + (k * p.N + row0) * stage.D
+          stage_forward<T>(p, inputs[0].data_ptr<T>() + (p.row0(k) + row0) * stage.D, dirsT, m, E,
+                           pcol, scratch<T>(kSin, kBandRows * stage.nd), scratch<T>(kCos, kBandRows * stage.nd),
+                           scratch<T>(kPhase, m * stage.nd),
+                           stage.damped ? variances->data_ptr<T>() + (p.row0(k) + row0) * stage.D
                                         : nullptr);
         }
         std::vector<int64_t> loff(p.L, 0);
@@ -1080,13 +1091,13 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
           if (!full[l]) loff[l] = ltotal, ltotal += m * p.out_width[l];
         T* local = ltotal ? scratch<T>(kLayerOut, ltotal) : nullptr;
         auto out_of = [&](int64_t l) -> T* {
-          return full[l] ? outs[l].data_ptr<T>() + (k * p.N + row0) * p.out_width[l]
+          return full[l] ? outs[l].data_ptr<T>() + (p.row0(k) + row0) * p.out_width[l]
                          : local + loff[l];
         };
         auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
           if (s >= p.P) return ld = p.out_width[s - p.P], out_of(s - p.P);
           if (stage.on) return ld = pcol.back(), E + pcol[s];
-          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (k * p.N + row0) * p.in_width[s];
+          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s];
         };
         for (int64_t l = 0; l < p.L; ++l) {
           const int64_t o = p.out_width[l];
@@ -1132,11 +1143,13 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
                                    const std::vector<bool>& input_grad,
                                    const c10::optional<Tensor>& dirs, double f0,
                                    const std::vector<int64_t>& groups, bool cosines,
-                                   bool need_dirs, const c10::optional<Tensor>& variances) {
-  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances);
+                                   bool need_dirs, const c10::optional<Tensor>& variances,
+                                   const c10::optional<Tensor>& counts) {
+  TORCH_CHECK(!weights.empty(), "engine backward: no layer");
+  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances, weights[0].size(0));
   TORCH_CHECK(!(need_dirs && stage.damped),
               "engine backward: the directions of a damped (integrated) stage get no gradient");
-  const Program p = check_program(inputs, weights, biases, sources, acts, stage);
+  const Program p = check_program(inputs, weights, biases, sources, acts, stage, counts);
   const int64_t n_in = static_cast<int64_t>(inputs.size());
   TORCH_CHECK(static_cast<int64_t>(grad_outs.size()) == p.L && static_cast<int64_t>(outs.size()) == p.L &&
                   static_cast<int64_t>(input_grad.size()) == n_in,
@@ -1151,19 +1164,20 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
     const bool needed = read[l] || acts[l] != 0;
     TORCH_CHECK((!needed && outs[l].numel() == 0) ||
                     (outs[l].is_contiguous() &&
-                     outs[l].sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]})),
+                     outs[l].sizes() == at::IntArrayRef(p.shape(p.out_width[l]))),
                 "engine backward: saved output ", l, " has the wrong shape");
     if (grad_outs[l].has_value())
       TORCH_CHECK(grad_outs[l]->is_contiguous() &&
-                      grad_outs[l]->sizes() == at::IntArrayRef({p.K, p.N, p.out_width[l]}),
+                      grad_outs[l]->sizes() == at::IntArrayRef(p.shape(p.out_width[l])),
                   "engine backward: gradient ", l, " has the wrong shape");
   }
   const auto opts = inputs[0].options();
   std::vector<Tensor> result;
   for (int64_t i = 0; i < n_in; ++i)
-    result.push_back(input_grad[i] ? at::zeros({p.K, p.N, p.in_width[i]}, opts) : at::empty({0}, opts));
+    result.push_back(input_grad[i] ? at::zeros(p.shape(p.in_width[i]), opts) : at::empty({0}, opts));
   // row blocks of one model run on different threads: each writes its own weight-gradient rows
-  const int64_t blocks = row_blocks(p.K, p.N);
+  const int64_t blocks = row_blocks(p.K, p.K ? p.total_rows() / p.K : 0);
+  const auto rows_of = [&](int64_t k) { return p.rows(k); };
   std::vector<Tensor> dw, db;
   for (int64_t l = 0; l < p.L; ++l) {
     // pooled, as the forward's outputs: fresh gradient buffers would page-fault every step
@@ -1176,7 +1190,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_backward", [&] {
     using T = scalar_t;
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
-    for_each_task(p.K, p.N, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+    for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
       const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
       T* gdT = need_dirs ? scratch<T>(kDirsGradT, stage.D * stage.nd) : nullptr;
       for_each_chunk(n, chunk_rows, [&](int64_t c0, int64_t m) {
@@ -1184,11 +1198,11 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         const bool acc = c0 > 0;  // later chunks add to the first chunk's weight gradients
         T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
         T* gE = need_dirs ? scratch<T>(kPieceGrads, m * pcol.back()) : nullptr;
-        const T* x = inputs[0].data_ptr<T>() + (k * p.N + row0) * p.in_width[0];
+        const T* x = inputs[0].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[0];
         if (stage.on)
-          stage_forward<T>(p, x, dirsT, m, E, pcol, scratch<T>(kSin, m * stage.nd),
-                           scratch<T>(kCos, m * stage.nd),
-                           stage.damped ? variances->data_ptr<T>() + (k * p.N + row0) * stage.D
+          stage_forward<T>(p, x, dirsT, m, E, pcol, scratch<T>(kSin, kBandRows * stage.nd),
+                           scratch<T>(kCos, kBandRows * stage.nd), scratch<T>(kPhase, m * stage.nd),
+                           stage.damped ? variances->data_ptr<T>() + (p.row0(k) + row0) * stage.D
                                         : nullptr);
         if (gE) std::fill(gE, gE + m * pcol.back(), T(0));
         std::vector<int64_t> goff(p.L);
@@ -1200,22 +1214,22 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         std::vector<char> written(p.L, 0);
         for (int64_t l = 0; l < p.L; ++l) {
           if (!grad_outs[l].has_value()) continue;
-          std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (k * p.N + row0) * p.out_width[l],
+          std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (p.row0(k) + row0) * p.out_width[l],
                       sizeof(T) * m * p.out_width[l]);
           written[l] = 1;
         }
         auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
           if (s >= p.P)
             return ld = p.out_width[s - p.P],
-                   outs[s - p.P].data_ptr<T>() + (k * p.N + row0) * p.out_width[s - p.P];
+                   outs[s - p.P].data_ptr<T>() + (p.row0(k) + row0) * p.out_width[s - p.P];
           if (stage.on) return ld = pcol.back(), E + pcol[s];
-          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (k * p.N + row0) * p.in_width[s];
+          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s];
         };
         auto grad_of = [&](int64_t s, int64_t& ld) -> T* {  // where a source's gradient goes
           if (s >= p.P) return ld = p.out_width[s - p.P], g + goff[s - p.P];
           if (stage.on) return ld = pcol.back(), gE ? gE + pcol[s] : nullptr;
           return ld = p.in_width[s],
-                 input_grad[s] ? result[s].data_ptr<T>() + (k * p.N + row0) * p.in_width[s]
+                 input_grad[s] ? result[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s]
                                : nullptr;
         };
         for (int64_t l = p.L - 1; l >= 0; --l) {
@@ -1225,7 +1239,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
           T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
           if (!acc) std::fill(dbl, dbl + o, T(0));
           activation_backward(gl,
-                              acts[l] != 0 ? outs[l].data_ptr<T>() + (k * p.N + row0) * o : nullptr,
+                              acts[l] != 0 ? outs[l].data_ptr<T>() + (p.row0(k) + row0) * o : nullptr,
                               dbl, m, o, acts[l]);
           T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
           const T* w = weights[l].data_ptr<T>() + k * o * in;
@@ -1247,8 +1261,8 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         }
         if (need_dirs) {
           T* gp0 = scratch<T>(kPhaseGrad, m * stage.nd);
-          stage_backward<T>(p, x, dirsT, m, gE, pcol, scratch<T>(kSin, m * stage.nd),
-                            scratch<T>(kCos, m * stage.nd), gp0);
+          stage_backward<T>(p, x, dirsT, m, gE, pcol, scratch<T>(kSin, kBandRows * stage.nd),
+                            scratch<T>(kCos, kBandRows * stage.nd), scratch<T>(kPhase, m * stage.nd), gp0);
           // d(f0 D^T) (+)= x^T dL/dP0   ([D, m] x [m, nd])
           gemm(stage.D, stage.nd, m, x, int64_t(1), stage.D, gp0, stage.nd, gdT, stage.nd, acc);
         }
@@ -1459,9 +1473,18 @@ std::vector<bool> finite_slots(const std::vector<Tensor>& grads, const std::vect
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("chain_forward", &chain_forward, "the engine's forward: the layer outputs of a program");
+  // Python calls these by keyword (batchfield/engine.py): the names are the contract
+  m.def("chain_forward", &chain_forward, "the engine's forward: the layer outputs of a program",
+        py::arg("inputs"), py::arg("weights"), py::arg("biases"), py::arg("sources"),
+        py::arg("activations"), py::arg("returned"), py::arg("save"), py::arg("directions"),
+        py::arg("base_frequency"), py::arg("groups"), py::arg("cosines"), py::arg("variances"),
+        py::arg("counts"));
   m.def("chain_backward", &chain_backward,
-        "the engine's backward: input, weight, bias and stage-direction gradients");
+        "the engine's backward: input, weight, bias and stage-direction gradients",
+        py::arg("grad_outputs"), py::arg("inputs"), py::arg("weights"), py::arg("biases"),
+        py::arg("sources"), py::arg("activations"), py::arg("outputs"), py::arg("input_grad"),
+        py::arg("directions"), py::arg("base_frequency"), py::arg("groups"), py::arg("cosines"),
+        py::arg("need_directions"), py::arg("variances"), py::arg("counts"));
   m.def("gemm", &gemm_op, "the kernel's matrix product (tests, benchmarks)", py::arg("C"),
         py::arg("A"), py::arg("B"), py::arg("accumulate") = false, py::arg("bias") = py::none(),
         py::arg("relu") = false);
