@@ -35,9 +35,9 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import batchfield as bf  # noqa: E402
-from batchfield.encoding import FrequencyEncoding  # noqa: E402
-from own_field import engine_peak, mm_peak  # noqa: E402
+import batchfield as bf
+from batchfield.encoding import FrequencyEncoding
+from own_field import engine_peak, mm_peak
 
 HERE = Path(__file__).resolve().parent
 BANDS, HIDDEN, LAYERS, OUT = 10, 32, 4, 4

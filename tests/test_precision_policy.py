@@ -23,7 +23,7 @@ def test_half_precision_banks_are_refused_with_what_to_do(dtype):
         bank.to(dtype=dtype)
     assert bank.dtype == torch.float32  # nothing changed
     assert all(torch.equal(before[k], v) for k, v in bank.leaves.items())
-    with pytest.raises(ValueError, match="parameter 'w' is .*master weights"):
+    with pytest.raises(ValueError, match=r"parameter 'w' is .*master weights"):
         bf.optim.BatchedAdamW({"w": torch.zeros(2, 3, dtype=dtype, requires_grad=True)})
 
 
