@@ -4,6 +4,7 @@ models than threads), float32 and float64 — forward and backward."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import warnings
 
@@ -15,7 +16,7 @@ from torch import nn
 
 import batchfield as bf
 from batchfield.encoding import FrequencyEncoding, IcosahedralEncoding, IntegratedEncoding
-from batchfield.engine import Layer, engine_unavailable, run_program
+from batchfield.engine import FourierStage, Layer, engine_unavailable, run_program
 from batchfield.fused import fused_kernel, fused_kernel_error
 
 KERNEL = fused_kernel()
@@ -223,11 +224,11 @@ def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
             inputs=[x],
             weights=[w],
             biases=[b],
-            directions=None,
-            base_frequency=1.0,
+            directions=[],
+            base_frequency=[],
             groups=[],
-            cosines=False,
-            variances=torch.rand(2, 5, 3),
+            cosines=[],
+            variances=[torch.rand(2, 5, 3)],
             **settings,
         )
     eye = torch.eye(3).expand(2, 3, 3).contiguous()
@@ -236,11 +237,11 @@ def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
             inputs=[x],
             weights=[torch.randn(2, 4, 9)],
             biases=[b],
-            directions=eye,
-            base_frequency=1.0,
-            groups=[0, 1],
-            cosines=True,
-            variances=torch.rand(2, 5, 2),
+            directions=[eye],
+            base_frequency=[1.0],
+            groups=[[0, 1]],
+            cosines=[True],
+            variances=[torch.rand(2, 5, 2)],
             **{**settings, "sources": [[0, 1]]},
         )
     with pytest.raises(RuntimeError, match="counts must be"):
@@ -248,11 +249,11 @@ def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
             inputs=[x[0]],
             weights=[w],
             biases=[b],
-            directions=None,
-            base_frequency=1.0,
+            directions=[],
+            base_frequency=[],
             groups=[],
-            cosines=False,
-            variances=None,
+            cosines=[],
+            variances=[],
             **{**settings, "counts": torch.tensor([5])},
         )
     with pytest.raises(RuntimeError, match="packed input 0 must be"):
@@ -260,11 +261,11 @@ def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
             inputs=[x[0]],
             weights=[w],
             biases=[b],
-            directions=None,
-            base_frequency=1.0,
+            directions=[],
+            base_frequency=[],
             groups=[],
-            cosines=False,
-            variances=None,
+            cosines=[],
+            variances=[],
             **{**settings, "counts": torch.tensor([2, 4])},
         )
 
@@ -534,3 +535,89 @@ def test_chunk_rows_rejects_bad_arguments():
         KERNEL.chunk_rows([64], [64], 0)
     with pytest.raises(RuntimeError, match="one input and one output width"):
         KERNEL.chunk_rows([64, 64], [64], 4)
+
+
+def _stage_reference(x, dirs, f0, groups, cosines):
+    """A stage's pieces in plain torch: ``x``, then its band groups."""
+    phase = f0 * torch.einsum("knd,kjd->knj", x, dirs)
+    bands = []
+    for band in range(groups[-1]):
+        p = phase * 2.0**band
+        bands.append(torch.cat([torch.sin(p), torch.cos(p)], -1) if cosines else torch.sin(p))
+    return [x] + [torch.cat(bands[a:b], -1) for a, b in itertools.pairwise(groups)]
+
+
+@needs_kernel
+@settings(max_examples=25, deadline=None)
+@given(
+    K=st.integers(1, 3),
+    N=st.integers(1, 40),
+    packed=st.booleans(),
+    cos0=st.booleans(),
+    cos1=st.booleans(),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_two_stages_one_per_input_equal_torch(K, N, packed, cos0, cos1, seed):
+    """A program with two Fourier stages (a position and a view direction, each with its own
+    trainable directions, bands and groups): outputs and every gradient, directions included,
+    equal plain torch in float64 — dense [K, N, D] and packed."""
+    g = torch.Generator().manual_seed(seed)
+    dt = torch.float64
+    stages = [
+        FourierStage(
+            torch.randn(K, 5, 3, generator=g, dtype=dt).requires_grad_(), 1.5, (0, 2, 3), cos0
+        ),
+        FourierStage(
+            torch.randn(K, 4, 3, generator=g, dtype=dt).requires_grad_(), 1.0, (0, 2), cos1
+        ),
+    ]
+    widths = stages[0].piece_widths(3) + stages[1].piece_widths(3)  # pieces 0..2, then 3..4
+    # layer 0 reads the position's pieces 0, 1; layer 1 (the head) reads layer 0, the position's
+    # piece 2 and the direction's pieces 3, 4
+    w0 = torch.randn(K, 6, widths[0] + widths[1], generator=g, dtype=dt).requires_grad_()
+    w1 = torch.randn(K, 2, 6 + widths[2] + widths[3] + widths[4], generator=g, dtype=dt)
+    w1.requires_grad_()
+    b0 = torch.randn(K, 6, generator=g, dtype=dt).requires_grad_()
+    layers = [Layer(w0, b0, (0, 1), 1), Layer(w1, None, (5, 2, 3, 4), 0)]
+    x = torch.rand(K, N, 3, generator=g, dtype=dt)
+    d = torch.rand(K, N, 3, generator=g, dtype=dt)
+    if packed:
+        counts = torch.randint(0, N + 1, (K,), generator=g)
+        rows = int(counts.sum())
+        xs, ds = x.reshape(-1, 3)[:rows], d.reshape(-1, 3)[:rows]
+        assert engine_unavailable([xs, ds], layers, stages, counts) is None
+        (y,) = run_program([xs, ds], layers, [1], stages, counts)
+        firsts = torch.cumsum(counts, 0) - counts
+        segments = [(k, int(firsts[k]), int(counts[k])) for k in range(K)]
+    else:
+        assert engine_unavailable([x, d], layers, stages) is None
+        (y,) = run_program([x, d], layers, [1], stages)
+    gy = torch.randn(y.shape, generator=g, dtype=dt)
+    params = [w0, b0, w1, stages[0].directions, stages[1].directions]
+    got = torch.autograd.grad((y * gy).sum(), params)
+    if packed:
+        ref_y = torch.zeros_like(y)
+        ref_loss = 0
+        for k, a, n in segments:
+            pk = _stage_reference(
+                xs[None, a : a + n], stages[0].directions[k : k + 1], 1.5, (0, 2, 3), cos0
+            )
+            pk += _stage_reference(
+                ds[None, a : a + n], stages[1].directions[k : k + 1], 1.0, (0, 2), cos1
+            )
+            h = torch.relu(torch.cat([pk[0], pk[1]], -1) @ w0[k].T + b0[k])
+            yk = torch.cat([h, pk[2], pk[3], pk[4]], -1) @ w1[k].T
+            ref_y[a : a + n] = yk[0].detach()
+            ref_loss = ref_loss + (yk[0] * gy[a : a + n]).sum()
+    else:
+        pk = _stage_reference(x, stages[0].directions, 1.5, (0, 2, 3), cos0)
+        pk += _stage_reference(d, stages[1].directions, 1.0, (0, 2), cos1)
+        h = torch.relu(torch.cat([pk[0], pk[1]], -1) @ w0.transpose(1, 2) + b0[:, None])
+        ref = torch.cat([h, pk[2], pk[3], pk[4]], -1) @ w1.transpose(1, 2)
+        ref_y, ref_loss = ref.detach(), (ref * gy).sum()
+    torch.testing.assert_close(y, ref_y, atol=1e-10, rtol=1e-9)
+    if not isinstance(ref_loss, int):
+        want = torch.autograd.grad(ref_loss, params, allow_unused=True)
+        for name, a, b in zip(["w0", "b0", "w1", "dirs0", "dirs1"], got, want):
+            b = torch.zeros_like(a) if b is None else b
+            torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-8, msg=name)

@@ -196,8 +196,10 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
     leaves = {n: p.detach().contiguous() for n, p in bank.leaves.items()}
     with bank._swapped(leaves):  # the field's own program, read from its modules
         stage, program, outputs = bank._template._program(x)
-    dirs = engine._expanded_directions(stage, K)
-    st = dict(base_frequency=stage.base_frequency, groups=list(stage.groups), cosines=stage.cosines)
+    dirs = [engine._expanded_directions(stage, K)]
+    st = dict(
+        base_frequency=[stage.base_frequency], groups=[list(stage.groups)], cosines=[stage.cosines]
+    )
     weights = [layer.weight for layer in program]
     biases = [layer.bias for layer in program]
     sources = [list(layer.sources) for layer in program]
@@ -211,7 +213,7 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
             returned=outputs,
             save=True,
             directions=dirs,
-            variances=None,
+            variances=[None],
             counts=None,
             **common,
             **st,
@@ -224,8 +226,8 @@ def test_fused_float32_matches_float64_reference(own_gemm, hidden, layers, K, N,
             outputs=outs,
             input_grad=[False],
             directions=dirs,
-            need_directions=True,
-            variances=None,
+            need_directions=[True],
+            variances=[None],
             counts=None,
             **common,
             **st,

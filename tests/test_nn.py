@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from torch import nn
 
+import batchfield as bf
 from batchfield.nn import INITS, OccupancyColourMLP, StackedLinear, StackedMLP, get_activation
 from reference import ReferenceMLP, linear_from
 
@@ -220,3 +221,35 @@ def test_stacked_modules_accept_extra_middle_dims():
             {k[6:]: v for k, v in params.items() if k.startswith("trunk.")},
             (x[..., :3], x[:, :4, :, 3:]),
         )
+
+
+def test_parallel_feeds_a_view_dependent_field_and_names_bad_calls():
+    """Chain(Parallel(position encoding, direction encoding), OccupancyColourMLP): NeRF's and
+    KiloNeRF's view-dependent field. In a bank it runs in the engine (one stage per input) and
+    equals each slot's plain module; keywords normalise the position only."""
+    from batchfield.encoding import FrequencyEncoding
+    from batchfield.nn import Chain, OccupancyColourMLP, Parallel
+
+    field = lambda: Chain(  # noqa: E731
+        Parallel(FrequencyEncoding(4, base=1.0), FrequencyEncoding(2, base=1.0)),
+        OccupancyColourMLP(27, 15, 16, 3),
+    )
+    bank = bf.ModelBank(field, seed=0, dtype=torch.float64)
+    bank.add(3)
+    x, d = torch.rand(3, 20, 3, dtype=torch.float64), torch.rand(3, 20, 3, dtype=torch.float64)
+    centre = torch.rand(3, 3, dtype=torch.float64)
+    sigma, rgb = bank(x, d, centre=centre)
+    if bf.fused.fused_kernel() is not None:
+        assert type(sigma.grad_fn).__name__ == "_ProgramBackward"
+    for k in range(3):
+        ref_sigma, ref_rgb = bank.export(k)(x[k], d[k], centre=centre[k])
+        torch.testing.assert_close(sigma[k], ref_sigma)
+        torch.testing.assert_close(rgb[k], ref_rgb)
+    names = [n for n, _ in field().named_parameters()]
+    assert names[0] == "1.trunk.layers.0.weight"
+    with pytest.raises(ValueError, match="Parallel of 2 members takes 2 inputs"):
+        field()(x[0])
+    with pytest.raises(ValueError, match=r"member 1 \(Linear\) has parameters"):
+        Parallel(FrequencyEncoding(2), torch.nn.Linear(3, 3))
+    with pytest.raises(ValueError, match="at least one"):
+        Parallel()

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import batchfield as bf
 from batchfield.encoding import FrequencyEncoding, IcosahedralEncoding, IntegratedEncoding
 from batchfield.fused import OccupancyColourField
-from batchfield.nn import Chain, OccupancyColourMLP, StackedMLP
+from batchfield.nn import Chain, OccupancyColourMLP, Parallel, StackedMLP
 
 
 class PlainField(torch.nn.Module):
@@ -49,6 +49,14 @@ def _kinds():
             (),
         ),
         "vmap field": (lambda: OccupancyColourField(8, 3), (3,), ("centre", "scale")),
+        "view-dependent (Parallel)": (
+            lambda: Chain(
+                Parallel(FrequencyEncoding(3, base=1.0), FrequencyEncoding(2, base=1.0)),
+                OccupancyColourMLP(21, 15, 8, 3),
+            ),
+            (3, 3),
+            ("centre", "scale"),
+        ),
         "integrated (pads)": (
             lambda: Chain(IntegratedEncoding(3), StackedMLP(21, 8, 2, 1)),
             (3, 3),
@@ -199,16 +207,23 @@ def test_packed_runs_in_the_engine_without_padding(monkeypatch):
     entered = []
     original = packed.pad_index
     monkeypatch.setattr("batchfield.bank.pad_index", lambda *a: entered.append(1) or original(*a))
-    for factory in (
-        lambda: StackedMLP(3, 8, 2, 1),
-        lambda: Chain(FrequencyEncoding(3), StackedMLP(21, 8, 2, 1)),
-        lambda: OccupancyColourField(8, 3),
+    for factory, inputs in (
+        (lambda: StackedMLP(3, 8, 2, 1), 1),
+        (lambda: Chain(FrequencyEncoding(3), StackedMLP(21, 8, 2, 1)), 1),
+        (lambda: OccupancyColourField(8, 3), 1),
+        (
+            lambda: Chain(
+                Parallel(FrequencyEncoding(3), FrequencyEncoding(2)),
+                OccupancyColourMLP(21, 15, 8, 3),
+            ),
+            2,
+        ),
     ):
         bank = bf.ModelBank(factory, capacity=4, seed=0)
         bank.add(4)
-        x = torch.rand(50, 3)
+        xs = [torch.rand(50, 3) for _ in range(inputs)]
         with warnings.catch_warnings():
             warnings.simplefilter("error")
-            out = bank(x, model_ids=torch.randint(0, 4, (50,)))
+            out = bank(*xs, model_ids=torch.randint(0, 4, (50,)))
         sum(o.sum() for o in _flatten(out)).backward()
     assert not entered

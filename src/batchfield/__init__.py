@@ -6,7 +6,8 @@ The core objects:
   fly, each with its own AdamW state and hyper-parameters;
 * :mod:`batchfield.nn` — stacked layers (:class:`~batchfield.nn.StackedLinear`,
   :class:`~batchfield.nn.StackedMLP`, :class:`~batchfield.nn.OccupancyColourMLP`) and
-  :class:`~batchfield.nn.Chain` to compose them;
+  :class:`~batchfield.nn.Chain` and :class:`~batchfield.nn.Parallel` (several inputs, each with
+  its own encoding) to compose them;
 * :mod:`batchfield.engine` — the fused CPU engine that runs any stacked MLP program (forward and
   backward) for many models at once;
 * :mod:`batchfield.fused` — :class:`~batchfield.fused.OccupancyColourField`, vMAP's object model
@@ -44,7 +45,7 @@ from . import (
 from .bank import ModelBank
 from .fused import OccupancyColourField
 from .io import load_bank, load_state, save_bank, save_state
-from .nn import Chain, OccupancyColourMLP, StackedLinear, StackedMLP, StackedModule
+from .nn import Chain, OccupancyColourMLP, Parallel, StackedLinear, StackedMLP, StackedModule
 from .optim import BatchedAdam, BatchedAdamW
 from .slots import SlotTable
 
@@ -57,6 +58,7 @@ __all__ = [
     "ModelBank",
     "OccupancyColourField",
     "OccupancyColourMLP",
+    "Parallel",
     "SlotTable",
     "StackedLinear",
     "StackedMLP",

@@ -125,16 +125,29 @@ def activation_code(module: nn.Module) -> int | None:
     return ACTIVATION_CODES.get(type(module))
 
 
+Stages = FourierStage | Sequence[FourierStage] | None
+
+
+def as_stages(stage: Stages) -> tuple[FourierStage, ...]:
+    """``None``, one :class:`FourierStage` or several, as a tuple (one per program input)."""
+    if stage is None:
+        return ()
+    if isinstance(stage, FourierStage):
+        return (stage,)
+    return tuple(stage)
+
+
 def engine_unavailable(
     inputs: Sequence[Tensor],
     layers: Sequence[Layer],
-    stage: FourierStage | None = None,
+    stage: Stages = None,
     counts: Tensor | None = None,
 ) -> str | None:
     """Why a program cannot run in the engine (one line), or ``None`` when it can.
 
-    With a ``stage``, ``inputs`` is the points ``[x]`` (the stage makes the program's pieces).
-    With ``counts`` (packed evaluation, see :func:`run_program`) the inputs are ``[rows, width]``."""
+    With stages (one :class:`FourierStage` per input), ``inputs`` are the points each stage
+    encodes (the stages make the program's pieces). With ``counts`` (packed evaluation, see
+    :func:`run_program`) the inputs are ``[rows, width]``."""
     x = inputs[0]
     if x.device.type != "cpu":
         return f"inputs on {x.device} (the engine is CPU-only)"
@@ -154,11 +167,14 @@ def engine_unavailable(
         counts.dtype != torch.int64 or counts.dim() != 1 or counts.device.type != "cpu"
     ):
         return "packed counts must be a CPU int64 tensor [K]"
-    if stage is not None:
-        reason = _stage_unavailable(inputs, layers, stage, counts)
+    stages = as_stages(stage)
+    if stages and len(stages) != len(inputs):
+        return f"{len(stages)} stages for {len(inputs)} inputs (one stage per input)"
+    for i, st in enumerate(stages):
+        reason = _stage_unavailable([inputs[i]], layers, st, counts)
         if reason is not None:
-            return reason
-    if not _fits(inputs, layers, stage, counts):
+            return reason if len(stages) == 1 else f"input {i}: {reason}"
+    if not _fits(inputs, layers, stages, counts):
         return "the inputs do not fit the layers (the layer path names the mismatch)"
     kernel = fused_kernel()
     if kernel is None or not hasattr(kernel, "chain_forward"):
@@ -205,7 +221,7 @@ def _stage_unavailable(
 def _fits(
     inputs: Sequence[Tensor],
     layers: Sequence[Layer],
-    stage: FourierStage | None = None,
+    stages: tuple[FourierStage, ...] = (),
     counts: Tensor | None = None,
 ) -> bool:
     """Whether every input is ``[K, N, *]`` (packed: ``[sum(counts), *]``) for the layers' ``K``
@@ -220,8 +236,8 @@ def _fits(
         if any(x.dim() != 3 or x.shape[:2] != lead for x in inputs) or lead[0] != K:
             return False
     widths = [x.shape[-1] for x in inputs]
-    if stage is not None:
-        widths = stage.piece_widths(widths[0])
+    if stages:
+        widths = [w for st, x in zip(stages, inputs) for w in st.piece_widths(x.shape[-1])]
     for layer in layers:
         w = layer.weight
         if w.dim() != 3 or w.shape[0] != K or any(s >= len(widths) for s in layer.sources):
@@ -306,20 +322,27 @@ class _Call:
     activations: list[int]
     has_bias: list[bool]
     returned: list[int]
-    stage: FourierStage | None  #: the stage's settings (its tensors travel as tensors)
+    stages: tuple[FourierStage, ...]  #: the stages' settings (their tensors travel as tensors)
     counts: Tensor | None  #: packed evaluation: the rows of each model
 
     @property
     def layer_base(self) -> int:
         """The source number of layer 0's output: the pieces, then the layers."""
-        return self.pieces if self.stage is None else len(self.stage.groups)
+        return sum(len(st.groups) for st in self.stages) if self.stages else self.pieces
+
+    def band_pieces(self, i: int) -> range:
+        """The program pieces of stage ``i``'s bands (its points are the piece before)."""
+        first = sum(len(st.groups) for st in self.stages[:i])
+        return range(first + 1, first + len(self.stages[i].groups))
+
+    def damped(self) -> list[bool]:
+        return [st.variances is not None for st in self.stages]
 
     def stage_settings(self) -> dict[str, Any]:
-        st = self.stage
         return {
-            "base_frequency": 1.0 if st is None else float(st.base_frequency),
-            "groups": [] if st is None else list(st.groups),
-            "cosines": False if st is None else bool(st.cosines),
+            "base_frequency": [float(st.base_frequency) for st in self.stages],
+            "groups": [list(st.groups) for st in self.stages],
+            "cosines": [bool(st.cosines) for st in self.stages],
         }
 
 
@@ -336,9 +359,8 @@ class _Program(torch.autograd.Function):
         weights = [t.contiguous() for t in tensors[P : P + L]]
         it = iter(tensors[P + L :])
         biases = [next(it).contiguous() if b else None for b in call.has_bias]
-        dirs = next(it) if call.stage is not None else None  # [K, nd, D] (expanded)
-        damped = call.stage is not None and call.stage.variances is not None
-        variances = next(it).contiguous() if damped else None
+        dirs = [next(it) for _ in call.stages]  # [K, nd, D] each (expanded)
+        variances = [next(it).contiguous() if d else None for d in call.damped()]
         outs = call.kernel.chain_forward(
             inputs=inputs,
             weights=weights,
@@ -360,7 +382,7 @@ class _Program(torch.autograd.Function):
             o if (j in read or call.activations[j] != 0) else o.new_empty(0)
             for j, o in enumerate(outs)
         ]
-        stage_saved = [t for t in (dirs, variances) if t is not None]
+        stage_saved = [*dirs, *(v for v in variances if v is not None)]
         ctx.save_for_backward(
             *inputs, *weights, *[b for b in biases if b is not None], *stage_saved, *kept
         )
@@ -379,16 +401,16 @@ class _Program(torch.autograd.Function):
         it = iter(saved[P + L : P + L + nb])
         biases = [next(it) if b else None for b in call.has_bias]
         rest = list(saved[P + L + nb :])
-        damped = call.stage is not None and call.stage.variances is not None
-        dirs = rest.pop(0) if call.stage is not None else None
-        variances = rest.pop(0) if damped else None
+        S = len(call.stages)
+        dirs, rest = rest[:S], rest[S:]
+        variances = [rest.pop(0) if d else None for d in call.damped()]
         outs = rest
         grad_outs: list[Tensor | None] = [None] * L
         for j, g in zip(call.returned, grads):
             if g is not None:
                 grad_outs[j] = g.contiguous() if grad_outs[j] is None else grad_outs[j] + g
         needs = ctx.needs_input_grad[1:]
-        need_dirs = call.stage is not None and bool(needs[P + L + nb])
+        need_dirs = [bool(needs[P + L + nb + i]) for i in range(S)]
         result = call.kernel.chain_backward(
             grad_outputs=grad_outs,
             inputs=inputs,
@@ -408,7 +430,7 @@ class _Program(torch.autograd.Function):
             result[:P],
             result[P : P + L],
             result[P + L : P + 2 * L],
-            result[-1],
+            result[P + 2 * L :],
         )
         # layers that feed no output with a gradient get none (as autograd leaves .grad unset,
         # so torch.optim and ModelBank.step skip those parameters)
@@ -420,7 +442,7 @@ class _Program(torch.autograd.Function):
                 live.update(s - base for s in sources[j] if s >= base)
         reached = {s for j in live for s in sources[j] if s < base}
         out: list[Tensor | None] = [
-            g if need and i in reached and call.stage is None else None
+            g if need and i in reached and not call.stages else None
             for i, (g, need) in enumerate(zip(g_in, needs[:P]))
         ]
         out += [
@@ -433,10 +455,11 @@ class _Program(torch.autograd.Function):
             for j, (g, b) in enumerate(zip(g_b, call.has_bias))
             if b
         ]
-        if call.stage is not None:
-            out.append(g_dirs if need_dirs and any(s >= 1 for s in reached) else None)
-        if damped:
-            out.append(None)  # the variances: no gradient (the engine refuses ones that need it)
+        for i in range(S):
+            bands = call.band_pieces(i)
+            out.append(g_dirs[i] if need_dirs[i] and any(s in bands for s in reached) else None)
+        # the variances: no gradient (the engine refuses ones that need it)
+        out += [None for d in call.damped() if d]
         return (None, *out)
 
 
@@ -444,20 +467,21 @@ def run_program(
     inputs: Sequence[Tensor],
     layers: Sequence[Layer],
     outputs: Sequence[int],
-    stage: FourierStage | None = None,
+    stage: Stages = None,
     counts: Tensor | None = None,
 ) -> tuple[Tensor, ...]:
     """Run a program in the engine (check :func:`engine_unavailable` first).
 
     Args:
-        inputs: ``P`` input pieces ``[K, N, width_p]`` — or, with a ``stage``, the points
-            ``[x]`` ``[K, N, D]`` from which the stage makes the pieces. Packed (with
-            ``counts``): ``[rows, width_p]``, model ``k``'s rows after those of models
-            ``0 … k-1``.
+        inputs: ``P`` input pieces ``[K, N, width_p]`` — or, with stages, the points ``[K, N, D_i]``
+            of each stage, from which the stages make the pieces. Packed (with ``counts``):
+            ``[rows, width_p]``, model ``k``'s rows after those of models ``0 … k-1``.
         layers: the program.
         outputs: indices of the layers whose outputs to return.
-        stage: an optional :class:`FourierStage` in front of the layers (packed: its variances
-            are ``[rows, D]`` too).
+        stage: an optional :class:`FourierStage` in front of the layers, or one per input (a
+            NeRF-style field: the position's and the view direction's); the program's pieces are
+            then the stages' pieces, stage after stage (packed: the variances are
+            ``[rows, D]`` too).
         counts: packed evaluation — ``[K]`` int64, how many rows each model has (zeros allowed):
             every model runs on its own rows only, with no padding, forward and backward.
 
@@ -488,10 +512,9 @@ def run_program(
     K = layers[0].weight.shape[0]
     if counts is not None:
         counts = counts.to(torch.int64).contiguous()
-    dirs = None if stage is None else _expanded_directions(stage, K)
-    variances = None
-    if stage is not None and stage.variances is not None:
-        variances = stage.variances.contiguous()
+    stages = as_stages(stage)
+    dirs = [_expanded_directions(st, K) for st in stages]
+    variances = [None if st.variances is None else st.variances.contiguous() for st in stages]
     call = _Call(
         kernel=kernel,
         pieces=len(inputs),
@@ -499,13 +522,12 @@ def run_program(
         activations=[int(layer.activation) for layer in layers],
         has_bias=[layer.bias is not None for layer in layers],
         returned=list(outputs),
-        stage=None if stage is None else dataclasses.replace(stage, directions=dirs),
+        stages=tuple(dataclasses.replace(st, directions=d) for st, d in zip(stages, dirs)),
         counts=counts,
     )
     tensors = [*inputs, *(layer.weight for layer in layers)]
     tensors += [layer.bias for layer in layers if layer.bias is not None]
-    if stage is not None:
-        tensors.append(stage.directions)
+    tensors += [st.directions for st in stages]
     if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
         outs = kernel.chain_forward(
             inputs=[t.contiguous() for t in inputs],
@@ -521,8 +543,7 @@ def run_program(
             **call.stage_settings(),
         )
         return tuple(outs[j] for j in outputs)
-    if stage is not None:
-        tensors[-1] = dirs  # the expanded [K, nd, D] view: its gradient flows back to the source
-        if variances is not None:
-            tensors.append(variances)
+    if stages:  # the expanded [K, nd, D] views: their gradients flow back to the sources
+        tensors[len(tensors) - len(stages) :] = dirs
+        tensors += [v for v in variances if v is not None]
     return _Program.apply(call, *tensors)

@@ -27,6 +27,7 @@ __all__ = [
     "INITS",
     "Chain",
     "OccupancyColourMLP",
+    "Parallel",
     "StackedLinear",
     "StackedMLP",
     "StackedModule",
@@ -612,9 +613,99 @@ class OccupancyColourMLP(StackedModule):
     ) -> tuple[list, list[int]]:
         """The program of this decoder called with ``len(arguments)`` positional arguments whose
         pieces are the sources ``arguments[i]`` (the trunk's, then the colour head's)."""
+        if len(arguments) > 2:
+            raise ValueError(
+                f"OccupancyColourMLP takes a trunk input and a colour input, got {len(arguments)}"
+            )
         trunk = tuple(arguments[0])
         colour = tuple(arguments[1]) if len(arguments) > 1 else ()
         return self.program(trunk, colour, base=base)
+
+
+class Parallel(StackedModule):
+    """Several inputs, each through its own module: ``Parallel(a, b)(x, d)`` is
+    ``(*a(x, **kwargs), *b(d))``.
+
+    The members' outputs are handed on side by side (a member that returns a tuple contributes its
+    elements), so ``Chain(Parallel(position_encoding, direction_encoding), decoder)`` feeds a
+    decoder that takes several arguments: with :class:`OccupancyColourMLP` the position's
+    encoding feeds the trunk (occupancy or density) and the direction's the colour head — NeRF's
+    and KiloNeRF's view-dependent field. Keyword arguments (an encoding's per-model ``centre=`` /
+    ``scale=``) go to the first member only: they normalise the position, not the direction.
+
+    When every member is an encoding the engine computes (:class:`~batchfield.encoding.FrequencyEncoding`,
+    :class:`~batchfield.encoding.IcosahedralEncoding`), such a chain runs in the engine as one
+    program with one Fourier stage per input, packed evaluation included.
+
+    Every member must be a :class:`StackedModule` or have no parameters; parameter names are
+    ``"0.…"``, ``"1.…"`` as in :class:`Chain`.
+
+    Example (KiloNeRF's cell: position 10 bands, direction 4 bands, base 1, hidden 32):
+        >>> from batchfield.encoding import FrequencyEncoding
+        >>> from batchfield import ModelBank
+        >>> cell = lambda: Chain(
+        ...     Parallel(FrequencyEncoding(10, base=1.0), FrequencyEncoding(4, base=1.0)),
+        ...     OccupancyColourMLP(63, 27, 32, 4),
+        ... )
+        >>> bank = ModelBank(cell, seed=0)
+        >>> ids = bank.add(8)
+        >>> sigma, rgb = bank(torch.rand(8, 100, 3), torch.rand(8, 100, 3))  # positions, directions
+        >>> sigma.shape, rgb.shape
+        (torch.Size([8, 100, 1]), torch.Size([8, 100, 3]))
+    """
+
+    def __init__(self, *modules: nn.Module) -> None:
+        super().__init__()
+        if not modules:
+            raise ValueError("Parallel needs at least one module")
+        for i, m in enumerate(modules):
+            if not isinstance(m, nn.Module):
+                raise ValueError(f"Parallel member {i} is a {type(m).__name__}, not an nn.Module")
+            if not isinstance(m, StackedModule) and any(True for _ in m.parameters()):
+                raise ValueError(
+                    f"Parallel member {i} ({type(m).__name__}) has parameters but is not a "
+                    "batchfield StackedModule: build it from batchfield.nn layers"
+                )
+            self.add_module(str(i), m)
+
+    def __len__(self) -> int:
+        return len(self._modules)
+
+    def forward(self, *inputs: Tensor, **kwargs: object) -> tuple[Tensor, ...]:
+        """Apply member ``i`` to input ``i`` (keywords to the first); the outputs side by side."""
+        members = list(self._modules.values())
+        if len(inputs) != len(members):
+            raise ValueError(
+                f"Parallel of {len(members)} members takes {len(members)} inputs, one per "
+                f"member, got {len(inputs)}"
+            )
+        outs: list[Tensor] = []
+        for i, (m, x) in enumerate(zip(members, inputs)):
+            out = m(x, **kwargs) if i == 0 else m(x)
+            outs.extend(out if isinstance(out, tuple) else (out,))
+        return tuple(outs)
+
+    def engine_stage(self, dtype: torch.dtype) -> tuple | None:
+        """One stage per member, and the members' arguments, each a tuple of program pieces
+        (stage after stage: a member's pieces follow the previous members'); ``None`` when a
+        member is not an engine encoding."""
+        from .engine import as_stages
+
+        stages: list = []
+        arguments: list[tuple[int, ...]] = []
+        for m in self._modules.values():
+            make = getattr(m, "engine_stage", None)
+            if make is None or getattr(m, "engine_inputs", None) is not None:
+                return None
+            made = make(dtype)
+            if made is None:
+                return None
+            stage, args = made
+            (stage,) = as_stages(stage)
+            base = sum(len(st.groups) for st in stages)
+            arguments += [tuple(base + s for s in arg) for arg in args]
+            stages.append(stage)
+        return tuple(stages), tuple(arguments)
 
 
 class Chain(StackedModule):
@@ -684,15 +775,24 @@ class Chain(StackedModule):
             )
         if getattr(encoding, "engine_inputs", None) is not None:
             raise PackedUnavailable(f"{type(encoding).__name__} takes covariances")
-        if len(inputs) != 1 or inputs[0].dim() != 2 or not set(kwargs) <= {"centre", "scale"}:
+        if (
+            not inputs
+            or any(t.dim() != 2 for t in inputs)
+            or not set(kwargs) <= {"centre", "scale"}
+        ):
             raise PackedUnavailable("the engine takes packed points [rows, D] and centre / scale")
-        x = normalize_points(inputs[0], kwargs)
-        stage_args = make_stage(x.dtype)
+        from .engine import as_stages
+
+        stage_args = make_stage(inputs[0].dtype)
         if stage_args is None:
-            raise PackedUnavailable(f"the encoding's directions are not {x.dtype}")
+            raise PackedUnavailable(f"the encoding's directions are not {inputs[0].dtype}")
         stage, arguments = stage_args
-        layers, outputs = make_program(arguments, base=len(stage.groups))
-        outs = run_packed([x], layers, outputs, counts, stage)
+        stages = as_stages(stage)
+        if len(stages) != len(inputs):
+            raise PackedUnavailable(f"{len(inputs)} inputs for {len(stages)} encodings")
+        points = [normalize_points(inputs[0], kwargs), *inputs[1:]]
+        layers, outputs = make_program(arguments, base=sum(len(st.groups) for st in stages))
+        outs = run_packed(points, layers, outputs, counts, stages)
         return outs[0] if len(outs) == 1 else outs
 
     def forward(self, *inputs: Tensor, **kwargs: object) -> object:
@@ -726,51 +826,63 @@ def _run_stage_fused(
     kwargs: dict,
 ) -> object | None:
     """``decoder(encoding(*inputs, **kwargs))`` as one engine program, or ``None`` (the reason
-    logged once) when the engine does not apply.
+    said once) when the engine does not apply.
 
     An encoding with ``engine_inputs`` (:class:`~batchfield.encoding.IntegratedEncoding`) turns
-    its arguments into the stage's points and variances; any other takes one tensor of points and
-    the keywords ``centre`` and ``scale``."""
+    its arguments into the stage's points and variances; any other takes one tensor of points per
+    stage (:class:`Parallel`: one per member) and the keywords ``centre`` and ``scale``, which
+    normalise the first input."""
     make_stage = getattr(encoding, "engine_stage", None)
     make_program = getattr(decoder, "engine_program", None)
     prepare = getattr(encoding, "engine_inputs", None)
     if make_stage is None or make_program is None or not inputs:
         return None
-    if prepare is None and (len(inputs) != 1 or not set(kwargs) <= {"centre", "scale"}):
+    if prepare is None and not set(kwargs) <= {"centre", "scale"}:
         return None
     x = inputs[0]
     if not isinstance(x, Tensor) or x.dim() < 3:
         return None
     from .encoding import normalize
-    from .engine import engine_unavailable, run_program, say_once
+    from .engine import as_stages, engine_unavailable, run_program, say_once
 
     stage_args = make_stage(x.dtype)
     if stage_args is None:
         return None
     stage, arguments = stage_args
-    layers, outputs = make_program(arguments, base=len(stage.groups))
+    stages = as_stages(stage)
+    if prepare is None and len(inputs) != len(stages):
+        return None
+    if any(not isinstance(t, Tensor) or t.shape[:-1] != x.shape[:-1] for t in inputs[1:]):
+        return None  # (the layer path names the mismatch)
+    layers, outputs = make_program(arguments, base=sum(len(st.groups) for st in stages))
     if layers[0].weight.dim() != 3:
         return None
+    points = list(inputs)
     if prepare is not None:
-        if x.device.type == "cpu":  # (elsewhere the engine does not run, and says so below)
-            try:
-                x, variances = prepare(*inputs, **kwargs)
-            except TypeError:  # wrong arguments: the encoding's forward says so in its own words
-                return None
-            lead = x.shape[:-1]
-            stage = dataclasses.replace(
-                stage, variances=variances.reshape(lead[0], -1, x.shape[-1]).contiguous()
-            )
+        if x.device.type != "cpu":  # the engine does not run there: the layer path says so
+            say_once(type(owner).__name__, f"inputs on {x.device} (the engine is CPU-only)")
+            return None
+        try:
+            x, variances = prepare(*inputs, **kwargs)
+        except TypeError:  # wrong arguments: the encoding's forward says so in its own words
+            return None
+        lead = x.shape[:-1]
+        points = [x]
+        stages = (
+            dataclasses.replace(
+                stages[0], variances=variances.reshape(lead[0], -1, x.shape[-1]).contiguous()
+            ),
+        )
     elif kwargs.get("centre") is not None or kwargs.get("scale") is not None:
-        x = normalize(x, kwargs.get("centre"), kwargs.get("scale"))
-    lead = x.shape[:-1]
-    flat = x.reshape(lead[0], -1, x.shape[-1])
-    reason = engine_unavailable([flat], layers, stage)
+        points[0] = normalize(x, kwargs.get("centre"), kwargs.get("scale"))
+    lead = points[0].shape[:-1]
+    flat = [t.reshape(lead[0], -1, t.shape[-1]) for t in points]
+    reason = engine_unavailable(flat, layers, stages)
     if reason is not None:
         say_once(type(owner).__name__, reason)
         return None
     outs = tuple(
-        t if x.dim() == 3 else t.reshape(*lead, t.shape[-1])
-        for t in run_program([flat], layers, outputs, stage)
+        t if len(lead) == 2 else t.reshape(*lead, t.shape[-1])
+        for t in run_program(flat, layers, outputs, stages)
     )
     return outs[0] if len(outs) == 1 else outs

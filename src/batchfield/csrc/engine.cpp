@@ -7,12 +7,13 @@
 // layers, heads) and OccupancyColourMLP (a trunk, an occupancy head and a colour branch that
 // reads the trunk and extra features) is a program.
 //
-// A program may start with a *Fourier stage* that computes its input pieces from points
-// x [K, N, D] instead of reading them:
+// A program may start with *Fourier stages*, one per input, that compute its input pieces from
+// points x [K, N, D] instead of reading them:
 //   P0 = f0 x D_k^T                          [N, nd]   (D_k the model's nd directions, [nd, D])
 //   band l = sin(2^l P0) (and cos(2^l P0)),  l = 0 .. F-1
-//   piece 0 = x, piece 1 + g = the bands groups[g] .. groups[g+1]-1, band after band, each band
-//   its nd sines then (with cosines) its nd cosines.
+//   stage pieces: x, then the bands groups[g] .. groups[g+1]-1, band after band, each band its nd
+//   sines then (with cosines) its nd cosines; the program's pieces are the stages' pieces, stage
+//   after stage (a NeRF-style field: the position's stage, then the view direction's).
 // With per-point variances v [K, N, D] of the points (Gaussians with diagonal covariances), every
 // band is damped as mip-NeRF's integrated encoding: band l times exp(-1/2 4^l f0^2 (D_k o D_k) v),
 // the variance of its phase; the damping of band l + 1 is that of band l to the 4th power.
@@ -516,8 +517,9 @@ void for_each_task(int64_t K, const R& rows_of, int64_t blocks, const F& body,
     if (reverse) t = count - 1 - t;
     const int64_t k = t / blocks, block = t % blocks;
     const int64_t N = rows_of(k), rows = (N + blocks - 1) / blocks, n0 = block * rows;
-    const int64_t n = std::min(rows, N - n0);
-    if (n > 0) body(k, block, n0, n);
+    // every task runs, an empty one (a model with fewer rows than blocks, or none) with n = 0:
+    // the backward must still clear its share of the weight gradients
+    body(k, block, std::min(n0, N), std::max<int64_t>(0, std::min(rows, N - n0)));
   };
   const int64_t tasks = std::min<int64_t>(count, at::get_num_threads());
   if (tasks <= 1) {
@@ -588,13 +590,15 @@ enum Scratch : int {
   kDamp = 12,       // the damped stage (in double): one band's damping of a block, [kBandRows, nd]
 };
 
+// One Fourier stage: the encoding of one input of the program (its points x [*, D]).
 struct Stage {
-  bool on = false;
   bool damped = false;  // per-point variances damp the bands (mip-NeRF's integrated encoding)
   int64_t D = 0, nd = 0;
   double f0 = 1.0;
   bool cosines = false;
   std::vector<int64_t> groups;  // band boundaries: 0 = groups[0] < ... < groups.back() = F
+  int64_t first_piece = 0;      // the program piece of its points; its band groups follow
+  int64_t dirs_offset = 0;      // where its f0 D_k^T starts in a task's [sum D nd] scratch
   int64_t per_band() const { return nd * (cosines ? 2 : 1); }
 };
 
@@ -615,43 +619,68 @@ struct Program {
   std::vector<int64_t> in_width;   // per input piece
   std::vector<int64_t> out_width;  // per layer
   std::vector<int64_t> in_total;   // per layer: sum of its sources' widths
-  Stage stage;
+  // with stages, input i is stage i's points, and the pieces are stage after stage its points
+  // then its band groups; without, the pieces are the inputs
+  std::vector<Stage> stages;
+  bool staged() const { return !stages.empty(); }
+  int64_t dirs_total() const {
+    int64_t t = 0;
+    for (const Stage& st : stages) t += st.D * st.nd;
+    return t;
+  }
 };
 
 int64_t source_width(const Program& p, int64_t s) {
   return s < p.P ? p.in_width[s] : p.out_width[s - p.P];
 }
 
-// The stage of a program over K models (points [K, N, D], or packed [rows, D]).
-Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& inputs, double f0,
-                 const std::vector<int64_t>& groups, bool cosines,
-                 const c10::optional<Tensor>& variances, int64_t K) {
-  Stage st;
-  TORCH_CHECK(dirs.has_value() || !variances.has_value(),
+// The stages of a program over K models, one per input (points [K, N, D], or packed
+// [rows, D]); none when `dirs` is empty.
+std::vector<Stage> make_stages(const std::vector<Tensor>& dirs, const std::vector<Tensor>& inputs,
+                               const std::vector<double>& f0, const std::vector<std::vector<int64_t>>& groups,
+                               const std::vector<bool>& cosines,
+                               const std::vector<c10::optional<Tensor>>& variances, int64_t K) {
+  std::vector<Stage> stages;
+  const size_t S = dirs.size();
+  TORCH_CHECK(S > 0 || variances.empty(),
               "engine: variances without a stage (they damp the stage's bands)");
-  if (!dirs.has_value()) return st;
-  st.on = true;
-  TORCH_CHECK(inputs.size() == 1, "engine: a program with a stage reads one input, the points");
-  const Tensor& x = inputs[0];
-  const Tensor& d = *dirs;
-  TORCH_CHECK(d.dim() == 3 && d.is_contiguous() && d.scalar_type() == x.scalar_type() &&
-                  (x.dim() == 3 || x.dim() == 2) && d.size(0) == K && d.size(2) == x.size(-1),
-              "engine: the stage's directions must be a contiguous [K, nd, D] tensor of the points' "
-              "dtype for points [K, N, D] or packed [rows, D], got ", d.sizes(), " for ",
-              x.sizes());
-  TORCH_CHECK(groups.size() >= 2 && groups[0] == 0, "engine: stage band groups start at 0");
-  for (size_t g = 1; g < groups.size(); ++g)
-    TORCH_CHECK(groups[g] > groups[g - 1], "engine: stage band groups must increase");
-  st.D = d.size(2), st.nd = d.size(1), st.f0 = f0, st.cosines = cosines, st.groups = groups;
-  if (variances.has_value()) {
-    const Tensor& v = *variances;
-    TORCH_CHECK(v.is_cpu() && v.is_contiguous() && v.scalar_type() == x.scalar_type() &&
-                    v.sizes() == x.sizes(),
-                "engine: the stage's variances must be a contiguous CPU tensor of the points' "
-                "shape and dtype, got ", v.sizes(), " for points ", x.sizes());
-    st.damped = true;
+  TORCH_CHECK(f0.size() == S && groups.size() == S && cosines.size() == S &&
+                  (variances.size() == S || (S == 0 && variances.empty())),
+              "engine: one base frequency, band-group list, cosine flag and variance entry per "
+              "stage (", S, " directions)");
+  if (S == 0) return stages;
+  TORCH_CHECK(inputs.size() == S, "engine: a program with stages reads one input per stage, got ",
+              inputs.size(), " inputs for ", S, " stages");
+  int64_t piece = 0, dirs_offset = 0;
+  for (size_t i = 0; i < S; ++i) {
+    Stage st;
+    const Tensor& x = inputs[i];
+    const Tensor& d = dirs[i];
+    TORCH_CHECK(d.dim() == 3 && d.is_contiguous() && d.scalar_type() == x.scalar_type() &&
+                    (x.dim() == 3 || x.dim() == 2) && d.size(0) == K && d.size(2) == x.size(-1),
+                "engine: stage ", i, "'s directions must be a contiguous [K, nd, D] tensor of its "
+                "points' dtype for points [K, N, D] or packed [rows, D], got ", d.sizes(), " for ",
+                x.sizes());
+    TORCH_CHECK(groups[i].size() >= 2 && groups[i][0] == 0,
+                "engine: stage band groups start at 0");
+    for (size_t g = 1; g < groups[i].size(); ++g)
+      TORCH_CHECK(groups[i][g] > groups[i][g - 1], "engine: stage band groups must increase");
+    st.D = d.size(2), st.nd = d.size(1), st.f0 = f0[i], st.cosines = cosines[i];
+    st.groups = groups[i];
+    st.first_piece = piece, st.dirs_offset = dirs_offset;
+    piece += static_cast<int64_t>(st.groups.size());
+    dirs_offset += st.D * st.nd;
+    if (variances[i].has_value()) {
+      const Tensor& v = *variances[i];
+      TORCH_CHECK(v.is_cpu() && v.is_contiguous() && v.scalar_type() == x.scalar_type() &&
+                      v.sizes() == x.sizes(),
+                  "engine: the stage's variances must be a contiguous CPU tensor of the points' "
+                  "shape and dtype, got ", v.sizes(), " for points ", x.sizes());
+      st.damped = true;
+    }
+    stages.push_back(st);
   }
-  return st;
+  return stages;
 }
 
 // counts: none (inputs [K, N, width]) or, packed, the rows of each model [K] (int64): inputs
@@ -659,7 +688,7 @@ Stage make_stage(const c10::optional<Tensor>& dirs, const std::vector<Tensor>& i
 Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
                       const std::vector<c10::optional<Tensor>>& biases,
                       const std::vector<std::vector<int64_t>>& sources,
-                      const std::vector<int64_t>& acts, const Stage& stage,
+                      const std::vector<int64_t>& acts, const std::vector<Stage>& stages,
                       const c10::optional<Tensor>& counts) {
   Program p;
   TORCH_CHECK(!inputs.empty(), "engine: no input");
@@ -679,7 +708,7 @@ Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tenso
       p.first.push_back(total), p.count.push_back(n[k]), total += n[k];
     }
   }
-  p.stage = stage;
+  p.stages = stages;
   p.L = static_cast<int64_t>(weights.size());
   TORCH_CHECK(static_cast<int64_t>(biases.size()) == p.L &&
                   static_cast<int64_t>(sources.size()) == p.L &&
@@ -702,9 +731,16 @@ Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tenso
     TORCH_CHECK(x.size(0) == p.K && x.size(1) == p.N, "engine: input ", i, " is not [K, N, *]");
     p.in_width.push_back(x.size(2));
   }
-  if (stage.on)
-    for (size_t g = 1; g < stage.groups.size(); ++g)
-      p.in_width.push_back((stage.groups[g] - stage.groups[g - 1]) * stage.per_band());
+  if (p.staged()) {  // the pieces: stage after stage, its points, then its band groups
+    const std::vector<int64_t> raw = p.in_width;
+    p.in_width.clear();
+    for (size_t i = 0; i < p.stages.size(); ++i) {
+      const Stage& st = p.stages[i];
+      p.in_width.push_back(raw[i]);
+      for (size_t g = 1; g < st.groups.size(); ++g)
+        p.in_width.push_back((st.groups[g] - st.groups[g - 1]) * st.per_band());
+    }
+  }
   p.P = static_cast<int64_t>(p.in_width.size());
   for (int64_t l = 0; l < p.L; ++l) {
     const Tensor& w = weights[l];
@@ -753,7 +789,7 @@ std::vector<std::vector<Operand>> layer_operands(const Program& p,
   for (int64_t l = 0; l < p.L; ++l) {
     for (int64_t s : sources[l]) {
       auto& v = ops[l];
-      if (p.stage.on && s < p.P && !v.empty() && v.back().first < p.P &&
+      if (p.staged() && s < p.P && !v.empty() && v.back().first < p.P &&
           v.back().first + v.back().count == s) {
         v.back().count += 1, v.back().width += p.in_width[s];
       } else {
@@ -788,12 +824,12 @@ struct BandPlace {
   int64_t offset, width, column;
 };
 
-std::vector<BandPlace> band_places(const Program& p, const std::vector<int64_t>& col) {
-  const Stage& st = p.stage;
+std::vector<BandPlace> band_places(const Stage& st, const std::vector<int64_t>& col) {
   std::vector<BandPlace> places;
   for (size_t g = 0; g + 1 < st.groups.size(); ++g)
     for (int64_t l = st.groups[g]; l < st.groups[g + 1]; ++l)
-      places.push_back({col[g + 1], col.back(), (l - st.groups[g]) * st.per_band()});
+      places.push_back(
+          {col[st.first_piece + g + 1], col.back(), (l - st.groups[g]) * st.per_band()});
   return places;
 }
 
@@ -803,15 +839,14 @@ constexpr int64_t kBandRows = 16;
 // The stage's matrix E of a chunk of n rows: blocks of kBandRows rows, band after band (s, c:
 // scratch [kBandRows, nd]; phase: [n, nd]).
 template <typename T>
-void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* pieces,
+void stage_forward(const Stage& st, const T* x, const T* dirsT, int64_t n, T* pieces,
                    const std::vector<int64_t>& col, T* s, T* c, T* phase, const T* v = nullptr) {
-  const Stage& st = p.stage;
-  const int64_t nd = st.nd, F = st.groups.back(), width = col.back();
+  const int64_t nd = st.nd, F = st.groups.back(), width = col.back(), x0 = col[st.first_piece];
   const bool cosines = st.cosines;
   stage_phase(st, x, dirsT, n, phase);
   for (int64_t r = 0; r < n; ++r)
-    for (int64_t j = 0; j < st.D; ++j) pieces[r * width + j] = x[r * st.D + j];
-  const std::vector<BandPlace> places = band_places(p, col);
+    for (int64_t j = 0; j < st.D; ++j) pieces[r * width + x0 + j] = x[r * st.D + j];
+  const std::vector<BandPlace> places = band_places(st, col);
   // the damped stage: band 0's damping exp(-1/2 sum_i dirsT[i, j]^2 v_i) per point and direction,
   // then its 4th power band after band, in double (so the powers do not pile up float32 rounding)
   double* damp = st.damped ? scratch<double>(kDamp, kBandRows * nd) : nullptr;
@@ -850,13 +885,12 @@ void stage_forward(const Program& p, const T* x, const T* dirsT, int64_t n, T* p
 
 // dL/dP0 [n, nd] = sum_l 2^l (dL/dsin_l cos_l - dL/dcos_l sin_l) from the pieces' gradients.
 template <typename T>
-void stage_backward(const Program& p, const T* x, const T* dirsT, int64_t n, const T* gpieces,
+void stage_backward(const Stage& st, const T* x, const T* dirsT, int64_t n, const T* gpieces,
                     const std::vector<int64_t>& col, T* s, T* c, T* phase, T* gp0) {
-  const Stage& st = p.stage;
   const int64_t nd = st.nd, F = st.groups.back();
   const bool cosines = st.cosines;
   stage_phase(st, x, dirsT, n, phase);
-  const std::vector<BandPlace> places = band_places(p, col);
+  const std::vector<BandPlace> places = band_places(st, col);
   std::fill(gp0, gp0 + n * nd, T(0));
   for (int64_t r0 = 0; r0 < n; r0 += kBandRows) {
     const int64_t rows = std::min(kBandRows, n - r0);
@@ -1016,12 +1050,24 @@ void activation_backward(T* __restrict g, const T* __restrict y, T* __restrict s
   }
 }
 
-// f0 D_k^T [D, nd] of model k.
+// f0 D_k^T [D, nd] of model k for every stage, side by side (stage i's at its dirs_offset).
 template <typename T>
-T* stage_dirs_t(const Stage& st, const Tensor& dirs, int64_t k) {
-  T* dt = scratch<T>(kDirsT, st.D * st.nd);
-  transpose(dirs.data_ptr<T>() + k * st.nd * st.D, st.nd, st.D, st.D, dt, static_cast<T>(st.f0));
+T* stage_dirs_t(const Program& p, const std::vector<Tensor>& dirs, int64_t k) {
+  if (!p.staged()) return nullptr;
+  T* dt = scratch<T>(kDirsT, p.dirs_total());
+  for (size_t i = 0; i < p.stages.size(); ++i) {
+    const Stage& st = p.stages[i];
+    transpose(dirs[i].data_ptr<T>() + k * st.nd * st.D, st.nd, st.D, st.D, dt + st.dirs_offset,
+              static_cast<T>(st.f0));
+  }
   return dt;
+}
+
+// The widest stage's nd (scratch sizes).
+int64_t widest_stage(const Program& p) {
+  int64_t nd = 0;
+  for (const Stage& st : p.stages) nd = std::max(nd, st.nd);
+  return nd;
 }
 
 }  // namespace
@@ -1034,13 +1080,15 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
                                   const std::vector<std::vector<int64_t>>& sources,
                                   const std::vector<int64_t>& acts,
                                   const std::vector<int64_t>& returned, bool save,
-                                  const c10::optional<Tensor>& dirs, double f0,
-                                  const std::vector<int64_t>& groups, bool cosines,
-                                  const c10::optional<Tensor>& variances,
+                                  const std::vector<Tensor>& dirs, const std::vector<double>& f0,
+                                  const std::vector<std::vector<int64_t>>& groups,
+                                  const std::vector<bool>& cosines,
+                                  const std::vector<c10::optional<Tensor>>& variances,
                                   const c10::optional<Tensor>& counts) {
   TORCH_CHECK(!weights.empty(), "engine: no layer");
-  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances, weights[0].size(0));
-  const Program p = check_program(inputs, weights, biases, sources, acts, stage, counts);
+  const std::vector<Stage> stages =
+      make_stages(dirs, inputs, f0, groups, cosines, variances, weights[0].size(0));
+  const Program p = check_program(inputs, weights, biases, sources, acts, stages, counts);
   std::vector<bool> full(p.L, save);
   for (int64_t j : returned) {
     TORCH_CHECK(j >= 0 && j < p.L, "engine: returned layer ", j, " out of range");
@@ -1065,6 +1113,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
     const auto rows_of = [&](int64_t k) { return p.rows(k); };
     const int64_t blocks = row_blocks(p.K, p.K ? p.total_rows() / p.K : 0);
     for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+      if (n == 0) return;
       // the weights transposed once per task: [in_l, out_l], contiguous along the outputs
       int64_t total = 0;
       std::vector<int64_t> off(p.L);
@@ -1074,16 +1123,18 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         const T* w = weights[l].data_ptr<T>() + k * p.out_width[l] * p.in_total[l];
         transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
       }
-      const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
+      const T* dirsT = stage_dirs_t<T>(p, dirs, k);
+      const int64_t wide = widest_stage(p);
       for_each_chunk(n, chunk_rows, [&](int64_t c0, int64_t m) {
         const int64_t row0 = n0 + c0;
-        T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
-        if (stage.on) {
-          stage_forward<T>(p, inputs[0].data_ptr<T>() + (p.row0(k) + row0) * stage.D, dirsT, m, E,
-                           pcol, scratch<T>(kSin, kBandRows * stage.nd), scratch<T>(kCos, kBandRows * stage.nd),
-                           scratch<T>(kPhase, m * stage.nd),
-                           stage.damped ? variances->data_ptr<T>() + (p.row0(k) + row0) * stage.D
-                                        : nullptr);
+        T* E = p.staged() ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
+        for (size_t i = 0; i < p.stages.size(); ++i) {
+          const Stage& st = p.stages[i];
+          const int64_t at = (p.row0(k) + row0) * st.D;
+          stage_forward<T>(st, inputs[i].data_ptr<T>() + at, dirsT + st.dirs_offset, m, E, pcol,
+                           scratch<T>(kSin, kBandRows * wide), scratch<T>(kCos, kBandRows * wide),
+                           scratch<T>(kPhase, m * wide),
+                           st.damped ? variances[i]->data_ptr<T>() + at : nullptr);
         }
         std::vector<int64_t> loff(p.L, 0);
         int64_t ltotal = 0;
@@ -1096,7 +1147,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         };
         auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
           if (s >= p.P) return ld = p.out_width[s - p.P], out_of(s - p.P);
-          if (stage.on) return ld = pcol.back(), E + pcol[s];
+          if (p.staged()) return ld = pcol.back(), E + pcol[s];
           return ld = p.in_width[s], inputs[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s];
         };
         for (int64_t l = 0; l < p.L; ++l) {
@@ -1133,7 +1184,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
 }
 
 // Gradients of every input piece (empty where not needed), every weight, every bias (empty where
-// the layer has none) and, last, the stage's directions (empty unless need_dirs), given the
+// the layer has none) and, last, each stage's directions (empty unless need_dirs), given the
 // gradients of some layer outputs (None: zero) and the saved outputs of chain_forward.
 std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& grad_outs,
                                    const std::vector<Tensor>& inputs, const std::vector<Tensor>& weights,
@@ -1141,20 +1192,28 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
                                    const std::vector<std::vector<int64_t>>& sources,
                                    const std::vector<int64_t>& acts, const std::vector<Tensor>& outs,
                                    const std::vector<bool>& input_grad,
-                                   const c10::optional<Tensor>& dirs, double f0,
-                                   const std::vector<int64_t>& groups, bool cosines,
-                                   bool need_dirs, const c10::optional<Tensor>& variances,
+                                   const std::vector<Tensor>& dirs, const std::vector<double>& f0,
+                                   const std::vector<std::vector<int64_t>>& groups,
+                                   const std::vector<bool>& cosines,
+                                   const std::vector<bool>& need_dirs,
+                                   const std::vector<c10::optional<Tensor>>& variances,
                                    const c10::optional<Tensor>& counts) {
   TORCH_CHECK(!weights.empty(), "engine backward: no layer");
-  const Stage stage = make_stage(dirs, inputs, f0, groups, cosines, variances, weights[0].size(0));
-  TORCH_CHECK(!(need_dirs && stage.damped),
-              "engine backward: the directions of a damped (integrated) stage get no gradient");
-  const Program p = check_program(inputs, weights, biases, sources, acts, stage, counts);
+  const std::vector<Stage> stages =
+      make_stages(dirs, inputs, f0, groups, cosines, variances, weights[0].size(0));
+  TORCH_CHECK(need_dirs.size() == stages.size(),
+              "engine backward: one need_directions flag per stage");
+  bool any_dirs = false;
+  for (size_t i = 0; i < stages.size(); ++i) {
+    TORCH_CHECK(!(need_dirs[i] && stages[i].damped),
+                "engine backward: the directions of a damped (integrated) stage get no gradient");
+    any_dirs = any_dirs || need_dirs[i];
+  }
+  const Program p = check_program(inputs, weights, biases, sources, acts, stages, counts);
   const int64_t n_in = static_cast<int64_t>(inputs.size());
   TORCH_CHECK(static_cast<int64_t>(grad_outs.size()) == p.L && static_cast<int64_t>(outs.size()) == p.L &&
                   static_cast<int64_t>(input_grad.size()) == n_in,
               "engine backward: one gradient and one saved output per layer, one flag per input");
-  TORCH_CHECK(!need_dirs || stage.on, "engine backward: need_dirs without a stage");
   std::vector<bool> read(p.L, false);  // outputs the backward reads: sources of later layers
   for (int64_t l = 0; l < p.L; ++l)
     for (int64_t s : sources[l])
@@ -1186,24 +1245,44 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
   }
   const std::vector<int64_t> pcol = piece_columns(p);
   const auto operands = layer_operands(p, sources);
-  Tensor ddirs = need_dirs ? at::zeros({blocks, p.K, stage.nd, stage.D}, opts) : at::empty({0}, opts);
+  std::vector<Tensor> ddirs;  // per stage: [blocks, K, nd, D] where its directions need one
+  for (size_t i = 0; i < p.stages.size(); ++i)
+    ddirs.push_back(need_dirs[i]
+                        ? at::zeros({blocks, p.K, p.stages[i].nd, p.stages[i].D}, opts)
+                        : at::empty({0}, opts));
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_backward", [&] {
     using T = scalar_t;
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
     for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
-      const T* dirsT = stage.on ? stage_dirs_t<T>(stage, *dirs, k) : nullptr;
-      T* gdT = need_dirs ? scratch<T>(kDirsGradT, stage.D * stage.nd) : nullptr;
+      if (n == 0) {  // no rows: this task's share of every gradient is zero
+        for (int64_t l = 0; l < p.L; ++l) {
+          const int64_t o = p.out_width[l], in = p.in_total[l];
+          T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
+          T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
+          std::fill(dwl, dwl + o * in, T(0));
+          std::fill(dbl, dbl + o, T(0));
+        }
+        return;  // (the directions' gradients start at zero)
+      }
+      const T* dirsT = stage_dirs_t<T>(p, dirs, k);
+      T* gdT = any_dirs ? scratch<T>(kDirsGradT, p.dirs_total()) : nullptr;
+      const int64_t wide = widest_stage(p);
       for_each_chunk(n, chunk_rows, [&](int64_t c0, int64_t m) {
         const int64_t row0 = n0 + c0;
         const bool acc = c0 > 0;  // later chunks add to the first chunk's weight gradients
-        T* E = stage.on ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
-        T* gE = need_dirs ? scratch<T>(kPieceGrads, m * pcol.back()) : nullptr;
-        const T* x = inputs[0].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[0];
-        if (stage.on)
-          stage_forward<T>(p, x, dirsT, m, E, pcol, scratch<T>(kSin, kBandRows * stage.nd),
-                           scratch<T>(kCos, kBandRows * stage.nd), scratch<T>(kPhase, m * stage.nd),
-                           stage.damped ? variances->data_ptr<T>() + (p.row0(k) + row0) * stage.D
-                                        : nullptr);
+        T* E = p.staged() ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
+        T* gE = any_dirs ? scratch<T>(kPieceGrads, m * pcol.back()) : nullptr;
+        auto points = [&](size_t i) {  // stage i's points of this chunk
+          return inputs[i].data_ptr<T>() + (p.row0(k) + row0) * p.stages[i].D;
+        };
+        for (size_t i = 0; i < p.stages.size(); ++i) {
+          const Stage& st = p.stages[i];
+          stage_forward<T>(st, points(i), dirsT + st.dirs_offset, m, E, pcol,
+                           scratch<T>(kSin, kBandRows * wide), scratch<T>(kCos, kBandRows * wide),
+                           scratch<T>(kPhase, m * wide),
+                           st.damped ? variances[i]->data_ptr<T>() + (p.row0(k) + row0) * st.D
+                                     : nullptr);
+        }
         if (gE) std::fill(gE, gE + m * pcol.back(), T(0));
         std::vector<int64_t> goff(p.L);
         int64_t total = 0;
@@ -1222,12 +1301,12 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
           if (s >= p.P)
             return ld = p.out_width[s - p.P],
                    outs[s - p.P].data_ptr<T>() + (p.row0(k) + row0) * p.out_width[s - p.P];
-          if (stage.on) return ld = pcol.back(), E + pcol[s];
+          if (p.staged()) return ld = pcol.back(), E + pcol[s];
           return ld = p.in_width[s], inputs[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s];
         };
         auto grad_of = [&](int64_t s, int64_t& ld) -> T* {  // where a source's gradient goes
           if (s >= p.P) return ld = p.out_width[s - p.P], g + goff[s - p.P];
-          if (stage.on) return ld = pcol.back(), gE ? gE + pcol[s] : nullptr;
+          if (p.staged()) return ld = pcol.back(), gE ? gE + pcol[s] : nullptr;
           return ld = p.in_width[s],
                  input_grad[s] ? result[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s]
                                : nullptr;
@@ -1259,24 +1338,33 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
             col += d;
           }
         }
-        if (need_dirs) {
-          T* gp0 = scratch<T>(kPhaseGrad, m * stage.nd);
-          stage_backward<T>(p, x, dirsT, m, gE, pcol, scratch<T>(kSin, kBandRows * stage.nd),
-                            scratch<T>(kCos, kBandRows * stage.nd), scratch<T>(kPhase, m * stage.nd), gp0);
+        for (size_t i = 0; i < p.stages.size(); ++i) {
+          if (!need_dirs[i]) continue;
+          const Stage& st = p.stages[i];
+          T* gp0 = scratch<T>(kPhaseGrad, m * wide);
+          stage_backward<T>(st, points(i), dirsT + st.dirs_offset, m, gE, pcol,
+                            scratch<T>(kSin, kBandRows * wide), scratch<T>(kCos, kBandRows * wide),
+                            scratch<T>(kPhase, m * wide), gp0);
           // d(f0 D^T) (+)= x^T dL/dP0   ([D, m] x [m, nd])
-          gemm(stage.D, stage.nd, m, x, int64_t(1), stage.D, gp0, stage.nd, gdT, stage.nd, acc);
+          gemm(st.D, st.nd, m, points(i), int64_t(1), st.D, gp0, st.nd, gdT + st.dirs_offset,
+               st.nd, acc);
         }
       });
-      if (need_dirs)  // dD_k = f0 (d(f0 D^T))^T
-        transpose(gdT, stage.D, stage.nd, stage.nd,
-                  ddirs.data_ptr<T>() + (block * p.K + k) * stage.nd * stage.D,
-                  static_cast<T>(stage.f0));
+      for (size_t i = 0; i < p.stages.size(); ++i) {
+        if (!need_dirs[i]) continue;
+        const Stage& st = p.stages[i];  // dD_k = f0 (d(f0 D^T))^T
+        transpose(gdT + st.dirs_offset, st.D, st.nd, st.nd,
+                  ddirs[i].data_ptr<T>() + (block * p.K + k) * st.nd * st.D,
+                  static_cast<T>(st.f0));
+      }
     }, /*reverse=*/true);
   });
   for (int64_t l = 0; l < p.L; ++l) result.push_back(blocks == 1 ? dw[l][0] : dw[l].sum(0));
   for (int64_t l = 0; l < p.L; ++l)
     result.push_back(biases[l].has_value() ? (blocks == 1 ? db[l][0] : db[l].sum(0)) : at::empty({0}, opts));
-  result.push_back(need_dirs ? (blocks == 1 ? ddirs[0] : ddirs.sum(0)) : at::empty({0}, opts));
+  for (size_t i = 0; i < p.stages.size(); ++i)
+    result.push_back(need_dirs[i] ? (blocks == 1 ? ddirs[i][0] : ddirs[i].sum(0))
+                                  : at::empty({0}, opts));
   return result;
 }
 
