@@ -585,7 +585,7 @@ class ModelBank:
         parameters, the selected slots have a gradient and take part in the next :meth:`step`
         (a forward alone, or a backward that does not go through this call, does not count).
 
-        With ``model_ids`` the call is **packed** (:func:`~batchfield.packed.packed_forward`):
+        With ``model_ids`` the call is **packed** (:mod:`batchfield.packed`):
         every input is ``[P, *]``, point ``p`` belongs to slot ``model_ids[p]``, in any order, any
         number of points per slot (zero included); keyword tensors are given per slot of ``ids``
         (default: the live slots, ascending), ``[len(ids), *]``, and gathered by id. The result is
