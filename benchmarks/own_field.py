@@ -241,6 +241,8 @@ def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[
             row["mm peak GFLOP/s"] = mm
             row["engine product GFLOP/s"] = own
             row["roofline GFLOP/s"] = peak
+            row["bank: share of roofline"] = row["bank GFLOP/s"] / peak
+            row["torch.func: share of roofline"] = row["torch.func GFLOP/s"] / peak
             # the most any implementation could gain on torch.func: run the products at the
             # roofline (the faster of mm and the engine's own product)
             row["ceiling vs torch.func"] = peak / row["torch.func GFLOP/s"]
@@ -250,7 +252,8 @@ def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[
                 f"| {name} | {K} | {med['bank']:.2f} | {med['torch.func']:.2f} | "
                 f"{med[other]:.2f} ({other}) | {row['vs torch.func']:.2f}x | "
                 f"{row[f'vs {other}']:.2f}x | {row['bank GFLOP/s']:.0f} | "
-                f"{row['torch.func GFLOP/s']:.0f} | {row['ceiling vs torch.func']:.2f}x | "
+                f"{row['torch.func GFLOP/s']:.0f} | {row['bank: share of roofline']:.0%} | "
+                f"{row['torch.func: share of roofline']:.0%} | {row['ceiling vs torch.func']:.2f}x | "
                 f"{row[f'ceiling vs {other}']:.2f}x |",
                 flush=True,
             )
@@ -271,10 +274,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}")
     print(
         "| field | K | bank ms | torch.func ms | loop / plain ms | bank vs torch.func "
-        "| vs loop / plain | bank GFLOP/s | torch.func GFLOP/s | ceiling vs torch.func "
-        "| ceiling vs loop / plain |"
+        "| vs loop / plain | bank GFLOP/s | torch.func GFLOP/s | bank: share of roofline "
+        "| torch.func: share of roofline | ceiling vs torch.func | ceiling vs loop / plain |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = bench(args.fields, args.ks, args.rounds, args.budget)
     result = {
         "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},

@@ -137,3 +137,21 @@ def test_a_bank_at_sixteen_bands_trains_like_per_model_torch_in_float32():
             torch_drift = float((p.detach().double() - ref[name].detach()).abs().max())
             bank_drift = float((batched[name].detach().double() - ref[name].detach()).abs().max())
             assert bank_drift <= 4 * torch_drift + 1e-6, (name, bank_drift, torch_drift)
+
+
+def test_the_icosahedral_stage_is_as_accurate_as_torch():
+    """vMAP's encoding (21 icosahedral axes, base π, sines only) at 6 and at 16 bands."""
+    from batchfield.encoding import icosahedron_directions
+
+    dirs = icosahedron_directions().to(torch.float32)
+    x = torch.rand(2, 1500, 3, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    for bands in (6, 16):
+        stage = FourierStage(dirs, math.pi, (0, bands), cosines=False)
+        got = _stage_bands(x, stage)
+        proj64 = x.double() @ dirs.double().T * math.pi
+        ref = torch.cat([torch.sin(proj64 * 2.0**b) for b in range(bands)], -1)
+        proj32 = x @ dirs.T
+        torch32 = torch.cat([torch.sin(proj32 * (math.pi * 2.0**b)) for b in range(bands)], -1)
+        mine = _per_band_error(got, ref, bands, 21)
+        theirs = _per_band_error(torch32, ref, bands, 21)
+        assert (mine <= 2 * theirs + 2.5e-7).all(), (bands, mine, theirs)

@@ -26,6 +26,7 @@ supports double backward, the engine does not).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import itertools
 import logging
 import warnings
@@ -41,6 +42,7 @@ from ._backend import fused_kernel, fused_kernel_error
 
 __all__ = [
     "ACTIVATION_CODES",
+    "Activation",
     "BufferPool",
     "EngineFallbackWarning",
     "FourierStage",
@@ -54,8 +56,21 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+
+class Activation(enum.IntEnum):
+    """The activations the engine runs; their values are the codes the C++ side reads."""
+
+    IDENTITY = 0
+    RELU = 1
+    SIGMOID = 2
+
+
 #: the activations the engine runs, by module type
-ACTIVATION_CODES: dict[type, int] = {nn.Identity: 0, nn.ReLU: 1, nn.Sigmoid: 2}
+ACTIVATION_CODES: dict[type, Activation] = {
+    nn.Identity: Activation.IDENTITY,
+    nn.ReLU: Activation.RELU,
+    nn.Sigmoid: Activation.SIGMOID,
+}
 _said: set[str] = set()
 
 
@@ -68,7 +83,8 @@ class Layer:
         bias: ``[K, out]`` or ``None``.
         sources: what the layer reads, concatenated in this order: ``0 … P-1`` the program's input
             pieces, ``P + j`` the output of layer ``j < l``.
-        activation: ``0`` identity, ``1`` ReLU, ``2`` sigmoid (:data:`ACTIVATION_CODES`).
+        activation: an :class:`Activation` (or its code: ``0`` identity, ``1`` ReLU, ``2``
+            sigmoid; :data:`ACTIVATION_CODES` maps module types to them).
     """
 
     weight: Tensor
@@ -120,7 +136,7 @@ class FourierStage:
         return [in_features] + [per_band * (b - a) for a, b in zip(self.groups, self.groups[1:])]
 
 
-def activation_code(module: nn.Module) -> int | None:
+def activation_code(module: nn.Module) -> Activation | None:
     """The engine's code of an activation module, or ``None`` if it does not run it."""
     return ACTIVATION_CODES.get(type(module))
 
@@ -161,7 +177,7 @@ def engine_unavailable(
         return "inside torch.vmap"
     if layers[0].weight.dim() != 3:
         return "parameters without a slot dimension (a single plain module)"
-    if any(layer.activation not in (0, 1, 2) for layer in layers):
+    if any(layer.activation not in tuple(Activation) for layer in layers):
         return "an activation other than ReLU, identity or sigmoid"
     if counts is not None and (
         counts.dtype != torch.int64 or counts.dim() != 1 or counts.device.type != "cpu"

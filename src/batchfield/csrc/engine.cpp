@@ -573,6 +573,9 @@ bool own_gemm_used() { return own_gemm_available() && g_own_gemm.load(); }
 
 namespace {
 
+// The activations, by the codes Python's batchfield.engine.Activation gives them.
+enum Activation : int64_t { kIdentity = 0, kRelu = 1, kSigmoid = 2 };
+
 // the named per-thread scratch buffers (slots of scratch())
 enum Scratch : int {
   kWeightsT = 0,    // one model's weights, each transposed to [in_l, out_l]
@@ -761,7 +764,8 @@ Program check_program(const std::vector<Tensor>& inputs, const std::vector<Tenso
                       b.scalar_type() == dtype,
                   "engine: bias ", l, " must be a contiguous [K, out] tensor");
     }
-    TORCH_CHECK(acts[l] >= 0 && acts[l] <= 2, "engine: activation codes are 0, 1, 2");
+    TORCH_CHECK(acts[l] >= kIdentity && acts[l] <= kSigmoid,
+                "engine: activation codes are 0 (identity), 1 (ReLU), 2 (sigmoid)");
     p.out_width.push_back(w.size(1));
     p.in_total.push_back(total);
   }
@@ -1029,14 +1033,14 @@ void activation_backward(T* __restrict g, const T* __restrict y, T* __restrict s
   for (int64_t r = 0; r < rows; ++r) {
     T* __restrict gr = g + r * cols;
     const T* __restrict yr = act != 0 ? y + r * cols : nullptr;
-    if (act == 1) {
+    if (act == kRelu) {
 #pragma omp simd
       for (int64_t c = 0; c < cols; ++c) {
         const T v = yr[c] > T(0) ? gr[c] : T(0);
         gr[c] = v;
         sum[c] += v;
       }
-    } else if (act == 2) {
+    } else if (act == kSigmoid) {
 #pragma omp simd
       for (int64_t c = 0; c < cols; ++c) {
         const T v = gr[c] * (yr[c] * (T(1) - yr[c]));
@@ -1099,7 +1103,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
   // a stored sigmoid layer that no later layer reads (a colour output) gets its sigmoid in one
   // vectorised pass over the whole output at the end
   std::vector<bool> deferred(p.L, false);
-  for (int64_t l = 0; l < p.L; ++l) deferred[l] = acts[l] == 2 && full[l];
+  for (int64_t l = 0; l < p.L; ++l) deferred[l] = acts[l] == kSigmoid && full[l];
   for (int64_t l = 0; l < p.L; ++l)
     for (int64_t s : sources[l])
       if (s >= p.P) deferred[s - p.P] = false;
@@ -1161,16 +1165,16 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
             const int64_t d = ops[i].width;
             int64_t ld = 0;
             const T* a = operand_of(ops[i].first, ld);
-            if (o <= 4 && acts[l] != 1) {  // a head: dot products beat a mostly masked tile
+            if (o <= 4 && acts[l] != kRelu) {  // a head: dot products beat a mostly masked tile
               narrow_product(m, o, d, a, ld, weights[l].data_ptr<T>() + k * o * p.in_total[l] + col,
                              p.in_total[l], y, i > 0, i == last ? b : nullptr);
             } else {
               gemm(m, o, d, a, ld, int64_t(1), wt + off[l] + col * o, o, y, o, i > 0,
-                   i == last ? b : nullptr, i == last && acts[l] == 1);
+                   i == last ? b : nullptr, i == last && acts[l] == kRelu);
             }
             col += d;
           }
-          if (acts[l] == 2 && !deferred[l]) apply_sigmoid(y, m * o);
+          if (acts[l] == kSigmoid && !deferred[l]) apply_sigmoid(y, m * o);
         }
       });
     });
@@ -1220,7 +1224,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
       if (s >= p.P) read[s - p.P] = true;
   for (int64_t l = 0; l < p.L; ++l) {
     // an identity layer that no layer reads needs no saved output (an empty tensor may stand in)
-    const bool needed = read[l] || acts[l] != 0;
+    const bool needed = read[l] || acts[l] != kIdentity;
     TORCH_CHECK((!needed && outs[l].numel() == 0) ||
                     (outs[l].is_contiguous() &&
                      outs[l].sizes() == at::IntArrayRef(p.shape(p.out_width[l]))),
@@ -1318,7 +1322,7 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
           T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
           if (!acc) std::fill(dbl, dbl + o, T(0));
           activation_backward(gl,
-                              acts[l] != 0 ? outs[l].data_ptr<T>() + (p.row0(k) + row0) * o : nullptr,
+                              acts[l] != kIdentity ? outs[l].data_ptr<T>() + (p.row0(k) + row0) * o : nullptr,
                               dbl, m, o, acts[l]);
           T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
           const T* w = weights[l].data_ptr<T>() + k * o * in;
