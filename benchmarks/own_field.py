@@ -23,7 +23,6 @@ own product on all threads (:func:`engine_peak`; on AMD CPUs the micro-kernel ou
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -38,6 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 import batchfield as bf
 from batchfield.encoding import FrequencyEncoding, IntegratedEncoding
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write
 
 HERE = Path(__file__).resolve().parent
 POINTS = 512
@@ -279,16 +281,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = bench(args.fields, args.ks, args.rounds, args.budget)
-    result = {
-        "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},
-        "command": "python benchmarks/own_field.py " + " ".join(argv or sys.argv[1:]),
-        "points_per_model": POINTS,
-        "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
-    return result
+    return write(args.out, "own_field.py", argv, points_per_model=POINTS, rows=rows)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ of the in-run roofline (the faster of a 2048² ``mm`` and the engine's own produ
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -36,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import batchfield as bf
+from _results import write
 from batchfield.encoding import FrequencyEncoding
 from own_field import engine_peak, mm_peak
 
@@ -230,15 +230,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = bench(args.ks, args.max_points, args.rounds, args.budget)
-    result = {
-        "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},
-        "command": "python benchmarks/packed.py " + " ".join(argv or sys.argv[1:]),
-        "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
-    return result
+    return write(args.out, "packed.py", argv, rows=rows)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ Prints a table and writes ``benchmarks/results/render_ab.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import subprocess
@@ -26,6 +25,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write
 
 HERE = Path(__file__).resolve().parent
 
@@ -91,16 +93,9 @@ def main(argv: list[str] | None = None) -> dict:
         print("largest difference of the renders:", diff)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    result = {
-        "command": "python benchmarks/render_ab.py " + " ".join(argv or sys.argv[1:]),
-        "frames": args.frames,
-        "rows": rows,
-        "largest difference": diff,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
-    return result
+    return write(
+        args.out, "render_ab.py", argv, frames=args.frames, rows=rows, largest_difference=diff
+    )
 
 
 if __name__ == "__main__":

@@ -218,56 +218,30 @@ def test_integrated_encoding_with_variances_that_need_a_gradient_takes_the_layer
 def test_the_engine_refuses_variances_without_a_stage_or_of_the_wrong_shape():
     x = torch.rand(2, 5, 3)
     w, b = torch.randn(2, 4, 3), torch.randn(2, 4)
+    no_stage = dict(directions=[], base_frequency=[], groups=[], cosines=[], variances=[])
     settings = dict(sources=[[0]], activations=[0], returned=[0], save=False, counts=None)
+
+    def forward(**changes):
+        args = {"inputs": [x], "weights": [w], "biases": [b], **no_stage, **settings, **changes}
+        return KERNEL.chain_forward(**args)
+
     with pytest.raises(RuntimeError, match="variances without a stage"):
-        KERNEL.chain_forward(
-            inputs=[x],
-            weights=[w],
-            biases=[b],
-            directions=[],
-            base_frequency=[],
-            groups=[],
-            cosines=[],
-            variances=[torch.rand(2, 5, 3)],
-            **settings,
-        )
+        forward(variances=[torch.rand(2, 5, 3)])
     eye = torch.eye(3).expand(2, 3, 3).contiguous()
     with pytest.raises(RuntimeError, match="variances must be"):
-        KERNEL.chain_forward(
-            inputs=[x],
+        forward(
             weights=[torch.randn(2, 4, 9)],
-            biases=[b],
             directions=[eye],
             base_frequency=[1.0],
             groups=[[0, 1]],
             cosines=[True],
             variances=[torch.rand(2, 5, 2)],
-            **{**settings, "sources": [[0, 1]]},
+            sources=[[0, 1]],
         )
     with pytest.raises(RuntimeError, match="counts must be"):
-        KERNEL.chain_forward(
-            inputs=[x[0]],
-            weights=[w],
-            biases=[b],
-            directions=[],
-            base_frequency=[],
-            groups=[],
-            cosines=[],
-            variances=[],
-            **{**settings, "counts": torch.tensor([5])},
-        )
+        forward(inputs=[x[0]], counts=torch.tensor([5]))
     with pytest.raises(RuntimeError, match="packed input 0 must be"):
-        KERNEL.chain_forward(
-            inputs=[x[0]],
-            weights=[w],
-            biases=[b],
-            directions=[],
-            base_frequency=[],
-            groups=[],
-            cosines=[],
-            variances=[],
-            **{**settings, "counts": torch.tensor([2, 4])},
-        )
+        forward(inputs=[x[0]], counts=torch.tensor([2, 4]))
 
 
 @needs_kernel

@@ -691,32 +691,38 @@ class ModelBank:
                 kw = {k: v[:1] if isinstance(v, Tensor) else v for k, v in kwargs.items()}
                 out = self._evaluate(probe, ids[:1], kw, batched_kwargs=True)
             return map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:])[:0])
-        positions = packing.positions
+        reason = self._packed_unavailable()
+        if reason is None:
+            # the engine takes the whole stack with a count per slot (zero for those without
+            # points): no gather of the parameters, and only the reached slots are marked
+            order = packing.slot_order
+            grouped = [x.index_select(0, order) for x in inputs]
+            where = packing.point_positions.index_select(0, order)
+            point_kwargs = {
+                k: v.index_select(0, where) if isinstance(v, Tensor) else v
+                for k, v in kwargs.items()
+            }
+            params = self._params
+            if torch.is_grad_enabled():
+                params = self._record_gradients(self._params, packing.slots)
+            try:
+                with self._swapped(params):
+                    out = self._template.packed_forward(
+                        packing.slot_counts, *grouped, **point_kwargs
+                    )
+                return map_outputs(out, lambda t: t.index_select(0, packing.slot_inverse))
+            except PackedUnavailable as exc:
+                reason = str(exc)
+        say_once(type(self._template).__name__, reason, "pads packed points")
         slot_kwargs = {
-            k: v.index_select(0, positions) if isinstance(v, Tensor) else v
+            k: v.index_select(0, packing.positions) if isinstance(v, Tensor) else v
             for k, v in kwargs.items()
         }
         grouped = [x.index_select(0, packing.order) for x in inputs]
-        out = None
-        reason = self._packed_unavailable()
-        if reason is None:
-            counts = packing.counts.to(self.device)
-            point_kwargs = {
-                k: v.repeat_interleave(counts, dim=0) if isinstance(v, Tensor) else v
-                for k, v in slot_kwargs.items()
-            }
-            params = self._parameters_for(packing.slots)
-            try:
-                with self._swapped(params):
-                    out = self._template.packed_forward(packing.counts, *grouped, **point_kwargs)
-            except PackedUnavailable as exc:
-                reason = str(exc)
-        if out is None:
-            say_once(type(self._template).__name__, reason, "pads packed points")
-            index, valid = pad_index(packing.counts, self.device)
-            padded = [x[index] for x in grouped]
-            out = self._evaluate(padded, packing.slots, slot_kwargs, batched_kwargs=True)
-            out = map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:]).index_select(0, valid))
+        index, valid = pad_index(packing.counts, self.device)
+        padded = [x[index] for x in grouped]
+        out = self._evaluate(padded, packing.slots, slot_kwargs, batched_kwargs=True)
+        out = map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:]).index_select(0, valid))
         return map_outputs(out, lambda t: t.index_select(0, packing.inverse))
 
     def _packed_unavailable(self) -> str | None:

@@ -361,6 +361,30 @@ class _Call:
             "cosines": [bool(st.cosines) for st in self.stages],
         }
 
+    def forward(
+        self,
+        inputs: list[Tensor],
+        weights: list[Tensor],
+        biases: list[Tensor | None],
+        dirs: list[Tensor],
+        variances: list[Tensor | None],
+        save: bool,
+    ) -> list[Tensor]:
+        """The kernel's forward of this call: every layer's output (those not kept: empty)."""
+        return self.kernel.chain_forward(
+            inputs=inputs,
+            weights=weights,
+            biases=biases,
+            sources=self.sources,
+            activations=self.activations,
+            returned=self.returned,
+            save=save,
+            directions=dirs,
+            variances=variances,
+            counts=self.counts,
+            **self.stage_settings(),
+        )
+
 
 def _expanded_directions(stage: FourierStage, K: int) -> Tensor:
     d = stage.directions
@@ -377,19 +401,7 @@ class _Program(torch.autograd.Function):
         biases = [next(it).contiguous() if b else None for b in call.has_bias]
         dirs = [next(it) for _ in call.stages]  # [K, nd, D] each (expanded)
         variances = [next(it).contiguous() if d else None for d in call.damped()]
-        outs = call.kernel.chain_forward(
-            inputs=inputs,
-            weights=weights,
-            biases=biases,
-            sources=call.sources,
-            activations=call.activations,
-            returned=call.returned,
-            save=True,
-            directions=dirs,
-            variances=variances,
-            counts=call.counts,
-            **call.stage_settings(),
-        )
+        outs = call.forward(inputs, weights, biases, dirs, variances, save=True)
         # the backward reads a layer's output only through its activation or as another layer's
         # source: the rest (an identity head) is not saved, so it may be modified in place
         base = call.layer_base
@@ -545,18 +557,13 @@ def run_program(
     tensors += [layer.bias for layer in layers if layer.bias is not None]
     tensors += [st.directions for st in stages]
     if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
-        outs = kernel.chain_forward(
-            inputs=[t.contiguous() for t in inputs],
-            weights=[layer.weight.contiguous() for layer in layers],
-            biases=[None if layer.bias is None else layer.bias.contiguous() for layer in layers],
-            sources=call.sources,
-            activations=call.activations,
-            returned=call.returned,
+        outs = call.forward(
+            [t.contiguous() for t in inputs],
+            [layer.weight.contiguous() for layer in layers],
+            [None if layer.bias is None else layer.bias.contiguous() for layer in layers],
+            dirs,
+            variances,
             save=False,
-            directions=dirs,
-            variances=variances,
-            counts=counts,
-            **call.stage_settings(),
         )
         return tuple(outs[j] for j in outputs)
     if stages:  # the expanded [K, nd, D] views: their gradients flow back to the sources

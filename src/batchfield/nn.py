@@ -622,6 +622,23 @@ class OccupancyColourMLP(StackedModule):
         return self.program(trunk, colour, base=base)
 
 
+def _add_members(owner: nn.Module, modules: Sequence[nn.Module]) -> None:
+    """Register ``modules`` as ``owner``'s members ``"0"``, ``"1"``, …: each a
+    :class:`StackedModule` or free of parameters (it must then broadcast over a slot dimension)."""
+    kind = type(owner).__name__
+    if not modules:
+        raise ValueError(f"{kind} needs at least one module")
+    for i, m in enumerate(modules):
+        if not isinstance(m, nn.Module):
+            raise ValueError(f"{kind} member {i} is a {type(m).__name__}, not an nn.Module")
+        if not isinstance(m, StackedModule) and any(True for _ in m.parameters()):
+            raise ValueError(
+                f"{kind} member {i} ({type(m).__name__}) has parameters but is not a "
+                "batchfield StackedModule: build it from batchfield.nn layers"
+            )
+        owner.add_module(str(i), m)
+
+
 class Parallel(StackedModule):
     """Several inputs, each through its own module: ``Parallel(a, b)(x, d)`` is
     ``(*a(x, **kwargs), *b(d))``.
@@ -656,17 +673,7 @@ class Parallel(StackedModule):
 
     def __init__(self, *modules: nn.Module) -> None:
         super().__init__()
-        if not modules:
-            raise ValueError("Parallel needs at least one module")
-        for i, m in enumerate(modules):
-            if not isinstance(m, nn.Module):
-                raise ValueError(f"Parallel member {i} is a {type(m).__name__}, not an nn.Module")
-            if not isinstance(m, StackedModule) and any(True for _ in m.parameters()):
-                raise ValueError(
-                    f"Parallel member {i} ({type(m).__name__}) has parameters but is not a "
-                    "batchfield StackedModule: build it from batchfield.nn layers"
-                )
-            self.add_module(str(i), m)
+        _add_members(self, modules)
 
     def __len__(self) -> int:
         return len(self._modules)
@@ -735,17 +742,7 @@ class Chain(StackedModule):
 
     def __init__(self, *modules: nn.Module) -> None:
         super().__init__()
-        if not modules:
-            raise ValueError("Chain needs at least one module")
-        for i, m in enumerate(modules):
-            if not isinstance(m, nn.Module):
-                raise ValueError(f"Chain member {i} is a {type(m).__name__}, not an nn.Module")
-            if not isinstance(m, StackedModule) and any(True for _ in m.parameters()):
-                raise ValueError(
-                    f"Chain member {i} ({type(m).__name__}) has parameters but is not a "
-                    "batchfield StackedModule: build it from batchfield.nn layers"
-                )
-            self.add_module(str(i), m)
+        _add_members(self, modules)
 
     def __len__(self) -> int:
         return len(self._modules)

@@ -41,7 +41,7 @@ Example:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
 from typing import Any
 
 import torch
@@ -55,29 +55,54 @@ class PackedUnavailable(Exception):
     message says why, and the bank evaluates the padded batch instead."""
 
 
-@dataclass(frozen=True)
 class Packing:
     """Points grouped by model: the result of :func:`pack`.
 
     Attributes:
-        order: ``[P]`` the input rows, grouped by model (in the order of :attr:`slots`, each
-            model's points in their input order): grouped row ``r`` is input row ``order[r]``.
-        inverse: ``[P]`` where each input row went: ``grouped[inverse] == input``.
         slots: the slots that received points, in the order of the call's ``ids``.
         positions: ``[len(slots)]`` each slot's position in the call's ``ids`` (to gather
             per-slot keyword tensors).
         counts: ``[len(slots)]`` int64 on the CPU, how many points each slot received (> 0).
+        point_positions: ``[P]`` each input row's position in the call's ``ids``.
+        slot_order: ``[P]`` the input rows grouped by slot id (the whole stack's order, slot 0
+            first; each slot's points in their input order): grouped row ``r`` is input row
+            ``slot_order[r]``.
+        slot_inverse: ``[P]`` where each input row went: ``grouped[slot_inverse] == input``.
+        slot_counts: ``[capacity]`` int64 on the CPU, the points of every slot (0 for the
+            others): the segments of the whole stack.
+        order, inverse: as ``slot_order`` / ``slot_inverse``, grouped in the order of the
+            call's ``ids`` instead (computed when first asked for: the padded layout's order).
     """
 
-    order: Tensor
-    inverse: Tensor
-    slots: list[int]
-    positions: Tensor
-    counts: Tensor
+    def __init__(
+        self,
+        slots: list[int],
+        positions: Tensor,
+        counts: Tensor,
+        point_positions: Tensor,
+        slot_order: Tensor,
+        slot_inverse: Tensor,
+        slot_counts: Tensor,
+    ) -> None:
+        self.slots, self.positions, self.counts = slots, positions, counts
+        self.point_positions = point_positions
+        self.slot_order, self.slot_inverse, self.slot_counts = slot_order, slot_inverse, slot_counts
 
     @property
     def points(self) -> int:
-        return int(self.order.numel())
+        return int(self.slot_order.numel())
+
+    @functools.cached_property
+    def _by_position(self) -> tuple[Tensor, Tensor]:
+        return _grouping(self.point_positions)
+
+    @property
+    def order(self) -> Tensor:
+        return self._by_position[0]
+
+    @property
+    def inverse(self) -> Tensor:
+        return self._by_position[1]
 
 
 def pack(model_ids: Tensor, ids: list[int], capacity: int) -> Packing:
@@ -94,8 +119,8 @@ def pack(model_ids: Tensor, ids: list[int], capacity: int) -> Packing:
 
     Example:
         >>> p = pack(torch.tensor([3, 1, 3, 1, 1]), ids=[1, 2, 3], capacity=4)
-        >>> p.order.tolist(), p.slots, p.counts.tolist()
-        ([1, 3, 4, 0, 2], [1, 3], [3, 2])
+        >>> p.slot_order.tolist(), p.slots, p.counts.tolist(), p.slot_counts.tolist()
+        ([1, 3, 4, 0, 2], [1, 3], [3, 2], [0, 3, 0, 2])
     """
     if not isinstance(model_ids, Tensor):
         raise ValueError(f"model_ids must be a tensor of slot ids, got {type(model_ids).__name__}")
@@ -111,32 +136,37 @@ def pack(model_ids: Tensor, ids: list[int], capacity: int) -> Packing:
             f"and dtype {model_ids.dtype}"
         )
     device = model_ids.device
+    ids_t = torch.tensor(ids, dtype=torch.int64, device=device)
     lookup = torch.full((capacity + 1,), -1, dtype=torch.int64, device=device)
-    lookup[torch.tensor(ids, dtype=torch.int64, device=device)] = torch.arange(
-        len(ids), device=device
-    )
+    lookup[ids_t] = torch.arange(len(ids), device=device)
     mids = model_ids.to(torch.int64)
-    clamped = torch.where((mids >= 0) & (mids < capacity), mids, capacity)
-    position = lookup[clamped]
-    bad = torch.nonzero(position < 0)
-    if bad.numel():
-        p = int(bad[0, 0])
+    position = lookup[mids.clamp(-1, capacity)]  # -1 and capacity: the table's last entry, -1
+    if bool((position < 0).any()):
+        p = int(torch.nonzero(position < 0)[0, 0])
         raise ValueError(
             f"model_ids[{p}] = {int(mids[p])} is not one of the slots evaluated ({_short(ids)}): "
             "every point must name a live slot of ids (default: the bank's live slots)"
         )
-    order = torch.argsort(position, stable=True)
-    inverse = torch.empty_like(order)
-    inverse[order] = torch.arange(order.numel(), device=device)
-    counts_all = torch.bincount(position, minlength=len(ids)).cpu()
+    slot_order, slot_inverse = _grouping(mids)
+    counts_all = torch.bincount(position, minlength=len(ids))
     reached = torch.nonzero(counts_all).flatten()
     return Packing(
-        order=order,
-        inverse=inverse,
-        slots=[ids[int(i)] for i in reached],
-        positions=reached.to(device),
-        counts=counts_all[reached].contiguous(),
+        slots=ids_t[reached].tolist(),
+        positions=reached,
+        counts=counts_all[reached].cpu(),
+        point_positions=position,
+        slot_order=slot_order,
+        slot_inverse=slot_inverse,
+        slot_counts=torch.bincount(mids, minlength=capacity).cpu(),
     )
+
+
+def _grouping(keys: Tensor) -> tuple[Tensor, Tensor]:
+    """``(order, inverse)``: the rows sorted by ``keys`` (stable), and where each row went."""
+    order = torch.argsort(keys, stable=True)
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(order.numel(), device=keys.device)
+    return order, inverse
 
 
 def pad_index(counts: Tensor, device: torch.device) -> tuple[Tensor, Tensor]:
