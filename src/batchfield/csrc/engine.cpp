@@ -118,74 +118,146 @@ inline void for_each_block(int64_t M, int64_t W, const NvFor& nv_for, const Bloc
       block(m0, std::min(PANEL, M - m0), starts[q], widths[q], nvs[q]);
 }
 
+// The instruction sets the micro-kernel is written for, as traits: a vector of LANES floats, its
+// mask type, how many registers the tiles may use (the tile heights), and the column blocking.
 #if BATCHFIELD_AVX512
-// The first `count` of 16 lanes (all 16 when count >= 16).
-inline __mmask16 lanes(int64_t count) {
-  return count >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << count) - 1u);
+struct Avx512 {
+  using Vec = __m512;
+  using Mask = __mmask16;
+  static constexpr int64_t LANES = 16;
+  static constexpr bool kAlwaysMasked = true;  // masked loads cost nothing extra here
+  // accumulators within 32 registers
+  static constexpr int max_rows(int nv) { return nv == 1 ? 24 : nv == 2 ? 12 : 8; }
+  // column blocks of 3 vectors (48 columns) or 2, the last one masked: W = 87 runs as 48 + 39,
+  // W = 42 as one block, so each block's pass over A does as much work as it can
+  static int64_t vectors_per_block(int64_t vectors) {
+    return vectors == 4 ? int64_t(2) : std::min<int64_t>(3, vectors);
+  }
+  // the first `count` of 16 lanes (all 16 when count >= 16)
+  static Mask lanes(int64_t count) {
+    return count >= 16 ? Mask(0xFFFF) : Mask((1u << count) - 1u);
+  }
+  static Vec zero() { return _mm512_setzero_ps(); }
+  static Vec load(const float* p, Mask m) { return _mm512_maskz_loadu_ps(m, p); }
+  static Vec load(const float* p) { return _mm512_loadu_ps(p); }
+  static void store(float* p, Mask m, Vec x) { _mm512_mask_storeu_ps(p, m, x); }
+  static void store(float* p, Vec x) { _mm512_storeu_ps(p, x); }
+  static Vec broadcast(const float* p) { return _mm512_set1_ps(*p); }
+  static Vec fmadd(Vec a, Vec b, Vec c) { return _mm512_fmadd_ps(a, b, c); }
+  static Vec add(Vec a, Vec b) { return _mm512_add_ps(a, b); }
+  static Vec relu(Vec a) { return _mm512_max_ps(a, _mm512_setzero_ps()); }
+};
+#endif
+
+#if BATCHFIELD_AVX2
+struct Avx2 {
+  using Vec = __m256;
+  using Mask = __m256i;
+  static constexpr int64_t LANES = 8;
+  static constexpr bool kAlwaysMasked = false;  // vmaskmovps is slower than a plain load
+  // accumulators within 16 registers
+  static constexpr int max_rows(int nv) { return nv == 1 ? 12 : nv == 2 ? 6 : 4; }
+  // column blocks of 2 vectors (16 columns; the 6 x 16 tile fills the registers best), one of
+  // 3 or 1 for an odd count, the last one masked when W is not a multiple of 8
+  static int64_t vectors_per_block(int64_t vectors) {
+    return vectors == 3 ? int64_t(3) : std::min<int64_t>(2, vectors);
+  }
+  static Mask lanes(int64_t count) {
+    alignas(32) static const int32_t table[16] = {-1, -1, -1, -1, -1, -1, -1, -1,
+                                                  0,  0,  0,  0,  0,  0,  0,  0};
+    return _mm256_loadu_si256(
+        reinterpret_cast<const __m256i*>(table + 8 - std::min<int64_t>(8, count)));
+  }
+  static Vec zero() { return _mm256_setzero_ps(); }
+  static Vec load(const float* p, Mask m) { return _mm256_maskload_ps(p, m); }
+  static Vec load(const float* p) { return _mm256_loadu_ps(p); }
+  static void store(float* p, Mask m, Vec x) { _mm256_maskstore_ps(p, m, x); }
+  static void store(float* p, Vec x) { _mm256_storeu_ps(p, x); }
+  static Vec broadcast(const float* p) { return _mm256_broadcast_ss(p); }
+  static Vec fmadd(Vec a, Vec b, Vec c) { return _mm256_fmadd_ps(a, b, c); }
+  static Vec add(Vec a, Vec b) { return _mm256_add_ps(a, b); }
+  static Vec relu(Vec a) { return _mm256_max_ps(a, _mm256_setzero_ps()); }
+};
+#endif
+
+#if BATCHFIELD_OWN_GEMM
+// Vector v of a block of NV: the last one masked when MASKED.
+template <class ISA, int NV, bool MASKED>
+inline typename ISA::Vec load_vec(const float* p, int v, typename ISA::Mask last) {
+  if (MASKED && v == NV - 1) return ISA::load(p, last);
+  return ISA::load(p);
 }
 
-// One tile: MR rows of C by NV vectors of 16 columns (the last one masked), kept in registers
-// over the whole k loop.
-template <int MR, int NV>
+template <class ISA, int NV, bool MASKED>
+inline void store_vec(float* p, int v, typename ISA::Mask last, typename ISA::Vec x) {
+  if (MASKED && v == NV - 1) {
+    ISA::store(p, last, x);
+  } else {
+    ISA::store(p, x);
+  }
+}
+
+// One tile: MR rows of C by NV vectors of LANES columns (the last one masked when MASKED), kept
+// in registers over the whole k loop.
+template <class ISA, int MR, int NV, bool MASKED>
 inline void tile_f32(int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
-                     int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
-                     const float* bias, bool relu) {
-  __m512 acc[MR][NV];
+                     int64_t ldb, float* C, int64_t ldc, bool accumulate,
+                     typename ISA::Mask last, const float* bias, bool relu) {
+  using Vec = typename ISA::Vec;
+  constexpr int64_t L = ISA::LANES;
+  Vec acc[MR][NV];
 #pragma GCC unroll 16
   for (int r = 0; r < MR; ++r) {
 #pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) {
-      const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
-      acc[r][v] = accumulate ? _mm512_maskz_loadu_ps(m, C + r * ldc + 16 * v) : _mm512_setzero_ps();
-    }
+    for (int v = 0; v < NV; ++v)
+      acc[r][v] =
+          accumulate ? load_vec<ISA, NV, MASKED>(C + r * ldc + L * v, v, last) : ISA::zero();
   }
   for (int64_t k = 0; k < K; ++k) {
-    __m512 b[NV];
+    Vec b[NV];
 #pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) {
-      const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
-      b[v] = _mm512_maskz_loadu_ps(m, B + k * ldb + 16 * v);
-    }
+    for (int v = 0; v < NV; ++v) b[v] = load_vec<ISA, NV, MASKED>(B + k * ldb + L * v, v, last);
     const float* a = A + k * sak;
 #pragma GCC unroll 16
     for (int r = 0; r < MR; ++r) {
-      const __m512 ar = _mm512_set1_ps(a[r * sam]);
+      const Vec ar = ISA::broadcast(a + r * sam);
 #pragma GCC unroll 4
-      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(ar, b[v], acc[r][v]);
+      for (int v = 0; v < NV; ++v) acc[r][v] = ISA::fmadd(ar, b[v], acc[r][v]);
     }
   }
 #pragma GCC unroll 4
   for (int v = 0; v < NV; ++v) {
-    const __mmask16 m = v == NV - 1 ? last : __mmask16(0xFFFF);
-    const __m512 bv = bias ? _mm512_maskz_loadu_ps(m, bias + 16 * v) : _mm512_setzero_ps();
+    const Vec bv = bias ? load_vec<ISA, NV, MASKED>(bias + L * v, v, last) : ISA::zero();
 #pragma GCC unroll 16
     for (int r = 0; r < MR; ++r) {
-      __m512 o = bias ? _mm512_add_ps(acc[r][v], bv) : acc[r][v];
-      if (relu) o = _mm512_max_ps(o, _mm512_setzero_ps());
-      _mm512_mask_storeu_ps(C + r * ldc + 16 * v, m, o);
+      Vec o = bias ? ISA::add(acc[r][v], bv) : acc[r][v];
+      if (relu) o = ISA::relu(o);
+      store_vec<ISA, NV, MASKED>(C + r * ldc + L * v, v, last, o);
     }
   }
 }
 
-// All rows for one block of up to 16 * NV columns: tiles of MAXR rows, then one of the remainder.
-template <int NV>
+// All rows for one block of up to LANES * NV columns: tiles of the ISA's tallest height for NV,
+// then one of the remainder.
+template <class ISA, int NV, bool MASKED>
 void rows_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
-              int64_t ldb, float* C, int64_t ldc, bool accumulate, __mmask16 last,
+              int64_t ldb, float* C, int64_t ldc, bool accumulate, typename ISA::Mask last,
               const float* bias, bool relu) {
-  constexpr int MAXR = NV == 1 ? 24 : NV == 2 ? 12 : 8;  // accumulators within 32 registers
+  constexpr int MAXR = ISA::max_rows(NV);
   int64_t m = 0;
   for (; m + MAXR <= M; m += MAXR)
-    tile_f32<MAXR, NV>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc, accumulate, last, bias,
-                       relu);
+    tile_f32<ISA, MAXR, NV, MASKED>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc,
+                                    accumulate, last, bias, relu);
   const int64_t rest = M - m;
   if (rest == 0) return;
   A += m * sam;
   C += m * ldc;
   switch (rest) {
-#define BATCHFIELD_TILE(R)                                                                   \
-  case R:                                                                                    \
-    if constexpr (R < MAXR)                                                                  \
-      tile_f32<R, NV>(K, A, sam, sak, B, ldb, C, ldc, accumulate, last, bias, relu);         \
+#define BATCHFIELD_TILE(R)                                                                      \
+  case R:                                                                                       \
+    if constexpr (R < MAXR)                                                                     \
+      tile_f32<ISA, R, NV, MASKED>(K, A, sam, sak, B, ldb, C, ldc, accumulate, last, bias,      \
+                                   relu);                                                       \
     break;
     BATCHFIELD_TILE(1) BATCHFIELD_TILE(2) BATCHFIELD_TILE(3) BATCHFIELD_TILE(4)
     BATCHFIELD_TILE(5) BATCHFIELD_TILE(6) BATCHFIELD_TILE(7) BATCHFIELD_TILE(8)
@@ -199,139 +271,25 @@ void rows_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, co
   }
 }
 
-void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
+// The product through the micro-kernel of ISA: column blocks of the ISA's width, each with its
+// own instantiation (vectors per block, last vector masked or not).
+template <class ISA>
+void gemm_isa(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
               const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
               const float* bias, bool relu) {
-  // column blocks of 3 vectors (48 columns) or 2, the last one masked: W = 87 runs as 48 + 39,
-  // W = 42 as one block, so each block's pass over A does as much work as it can
-  const auto nv_for = [](int64_t vectors) {
-    return vectors == 4 ? int64_t(2) : std::min<int64_t>(3, vectors);
-  };
-  for_each_block<16>(M, W, nv_for, [&](int64_t m0, int64_t rows, int64_t w0, int64_t width,
-                                       int64_t nv) {
+  constexpr int64_t L = ISA::LANES;
+  for_each_block<L>(M, W, ISA::vectors_per_block, [&](int64_t m0, int64_t rows, int64_t w0,
+                                                      int64_t width, int64_t nv) {
     const float *Am = A + m0 * sam, *Bw = B + w0, *bw = bias ? bias + w0 : nullptr;
     float* Cm = C + m0 * ldc + w0;
-    const __mmask16 last = lanes(width - 16 * (nv - 1));
-    if (nv == 3) {
-      rows_f32<3>(rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
-    } else if (nv == 2) {
-      rows_f32<2>(rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
-    } else {
-      rows_f32<1>(rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
-    }
-  });
-}
-#endif
-
-#if BATCHFIELD_AVX2
-// The same product with AVX2 + FMA (8 float32 lanes, 16 vector registers): tiles of MR rows by
-// NV vectors of 8 columns, the last vector masked when MASKED.
-inline __m256i lanes8(int64_t count) {
-  alignas(32) static const int32_t table[16] = {-1, -1, -1, -1, -1, -1, -1, -1,
-                                                0,  0,  0,  0,  0,  0,  0,  0};
-  return _mm256_loadu_si256(
-      reinterpret_cast<const __m256i*>(table + 8 - std::min<int64_t>(8, count)));
-}
-
-template <int NV, bool MASKED>
-inline __m256 load8(const float* p, int v, __m256i last) {
-  if (MASKED && v == NV - 1) return _mm256_maskload_ps(p, last);
-  return _mm256_loadu_ps(p);
-}
-
-template <int NV, bool MASKED>
-inline void store8(float* p, int v, __m256i last, __m256 x) {
-  if (MASKED && v == NV - 1) {
-    _mm256_maskstore_ps(p, last, x);
-  } else {
-    _mm256_storeu_ps(p, x);
-  }
-}
-
-template <int MR, int NV, bool MASKED>
-inline void tile8_f32(int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
-                      int64_t ldb, float* C, int64_t ldc, bool accumulate, __m256i last,
-                      const float* bias, bool relu) {
-  __m256 acc[MR][NV];
-#pragma GCC unroll 16
-  for (int r = 0; r < MR; ++r) {
-#pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v)
-      acc[r][v] = accumulate ? load8<NV, MASKED>(C + r * ldc + 8 * v, v, last) : _mm256_setzero_ps();
-  }
-  for (int64_t k = 0; k < K; ++k) {
-    __m256 b[NV];
-#pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) b[v] = load8<NV, MASKED>(B + k * ldb + 8 * v, v, last);
-    const float* a = A + k * sak;
-#pragma GCC unroll 16
-    for (int r = 0; r < MR; ++r) {
-      const __m256 ar = _mm256_broadcast_ss(a + r * sam);
-#pragma GCC unroll 4
-      for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_fmadd_ps(ar, b[v], acc[r][v]);
-    }
-  }
-#pragma GCC unroll 4
-  for (int v = 0; v < NV; ++v) {
-    const __m256 bv = bias ? load8<NV, MASKED>(bias + 8 * v, v, last) : _mm256_setzero_ps();
-#pragma GCC unroll 16
-    for (int r = 0; r < MR; ++r) {
-      __m256 o = bias ? _mm256_add_ps(acc[r][v], bv) : acc[r][v];
-      if (relu) o = _mm256_max_ps(o, _mm256_setzero_ps());
-      store8<NV, MASKED>(C + r * ldc + 8 * v, v, last, o);
-    }
-  }
-}
-
-// All rows for one block of up to 8 * NV columns: tiles of MAXR rows, then one of the remainder.
-template <int NV, bool MASKED>
-void rows8_f32(int64_t M, int64_t K, const float* A, int64_t sam, int64_t sak, const float* B,
-               int64_t ldb, float* C, int64_t ldc, bool accumulate, __m256i last,
-               const float* bias, bool relu) {
-  constexpr int MAXR = NV == 1 ? 12 : NV == 2 ? 6 : 4;  // accumulators within 16 registers
-  int64_t m = 0;
-  for (; m + MAXR <= M; m += MAXR)
-    tile8_f32<MAXR, NV, MASKED>(K, A + m * sam, sam, sak, B, ldb, C + m * ldc, ldc, accumulate,
-                                last, bias, relu);
-  const int64_t rest = M - m;
-  if (rest == 0) return;
-  A += m * sam;
-  C += m * ldc;
-  switch (rest) {
-#define BATCHFIELD_TILE(R)                                                                     \
-  case R:                                                                                      \
-    if constexpr (R < MAXR)                                                                    \
-      tile8_f32<R, NV, MASKED>(K, A, sam, sak, B, ldb, C, ldc, accumulate, last, bias, relu);  \
-    break;
-    BATCHFIELD_TILE(1) BATCHFIELD_TILE(2) BATCHFIELD_TILE(3) BATCHFIELD_TILE(4)
-    BATCHFIELD_TILE(5) BATCHFIELD_TILE(6) BATCHFIELD_TILE(7) BATCHFIELD_TILE(8)
-    BATCHFIELD_TILE(9) BATCHFIELD_TILE(10) BATCHFIELD_TILE(11)
-#undef BATCHFIELD_TILE
-    default:
-      break;
-  }
-}
-
-void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
-              const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
-              const float* bias, bool relu) {
-  // column blocks of 2 vectors (16 columns; the 6 x 16 tile fills the registers best), one of
-  // 3 or 1 for an odd count, the last one masked when W is not a multiple of 8
-  const auto nv_for = [](int64_t vectors) {
-    return vectors == 3 ? int64_t(3) : std::min<int64_t>(2, vectors);
-  };
-  for_each_block<8>(M, W, nv_for, [&](int64_t m0, int64_t rows, int64_t w0, int64_t width,
-                                      int64_t nv) {
-    const float *Am = A + m0 * sam, *Bw = B + w0, *bw = bias ? bias + w0 : nullptr;
-    float* Cm = C + m0 * ldc + w0;
-    const int64_t tail = width - 8 * (nv - 1);
-    const __m256i last = lanes8(tail);
+    const int64_t tail = width - L * (nv - 1);
+    const typename ISA::Mask last = ISA::lanes(tail);
     const auto run = [&](auto nv_c, auto masked_c) {
-      rows8_f32<decltype(nv_c)::value, decltype(masked_c)::value>(
+      rows_f32<ISA, decltype(nv_c)::value, decltype(masked_c)::value>(
           rows, K, Am, sam, sak, Bw, ldb, Cm, ldc, accumulate, last, bw, relu);
     };
     const auto with_mask = [&](auto nv_c) {
-      if (tail < 8) {
+      if (ISA::kAlwaysMasked || tail < L) {
         run(nv_c, std::true_type{});
       } else {
         run(nv_c, std::false_type{});
@@ -345,6 +303,16 @@ void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int6
       with_mask(std::integral_constant<int, 1>{});
     }
   });
+}
+
+void gemm_f32(int64_t M, int64_t W, int64_t K, const float* A, int64_t sam, int64_t sak,
+              const float* B, int64_t ldb, float* C, int64_t ldc, bool accumulate,
+              const float* bias, bool relu) {
+#if BATCHFIELD_AVX512
+  gemm_isa<Avx512>(M, W, K, A, sam, sak, B, ldb, C, ldc, accumulate, bias, relu);
+#else
+  gemm_isa<Avx2>(M, W, K, A, sam, sak, B, ldb, C, ldc, accumulate, bias, relu);
+#endif
 }
 #endif
 
