@@ -227,3 +227,18 @@ def test_packed_runs_in_the_engine_without_padding(monkeypatch):
             out = bank(*xs, model_ids=torch.randint(0, 4, (50,)))
         sum(o.sum() for o in _flatten(out)).backward()
     assert not entered
+
+
+def test_the_vmap_backend_maps_per_model_keyword_tensors():
+    """``bank(x, centre=c)`` means the same on both backends: a ``[K, 3]`` centre is one row per
+    model under torch.vmap too, while a shared ``[3]`` one stays shared."""
+    bank = bf.ModelBank(PlainField, seed=0, dtype=torch.float64)
+    bank.add(4)
+    x = torch.rand(4, 10, 3, dtype=torch.float64)
+    per_model, shared = torch.rand(4, 3, dtype=torch.float64), torch.rand(3, dtype=torch.float64)
+    assert bank.backend == "vmap"
+    y, z = bank(x, centre=per_model), bank(x, centre=shared)
+    for k in range(4):
+        model = bank.export(k)
+        torch.testing.assert_close(y[k], model(x[k], centre=per_model[k]))
+        torch.testing.assert_close(z[k], model(x[k], centre=shared))

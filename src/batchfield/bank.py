@@ -85,6 +85,17 @@ def _refuse_autocast(device: torch.device) -> None:
             )
 
 
+def _per_model_keyword(value: Any, models: int) -> bool:
+    """Whether a keyword argument is one value per model for the vmap backend: a tensor of at
+    least two dimensions, ``[models, *]`` (a shared ``[3]`` centre stays shared)."""
+    return isinstance(value, Tensor) and value.dim() >= 2 and value.shape[0] == models
+
+
+def _tensor_keywords(kwargs: Mapping[str, Any]) -> set[str]:
+    """The keyword tensors of a packed call: all of them are per slot."""
+    return {k for k, v in kwargs.items() if isinstance(v, Tensor)}
+
+
 def _views(*tensors: Tensor) -> tuple[Tensor, ...]:
     return tuple(t.view_as(t) for t in tensors)
 
@@ -580,8 +591,12 @@ class ModelBank:
     ) -> Any:
         """Evaluate the selected live models; every input is ``[len(ids), *]``.
 
-        Keyword arguments other than ``ids`` are passed to the model's forward unchanged (not
-        batched). When gradients are enabled and a backward pass later reaches this call's
+        Keyword arguments other than ``ids`` are passed to the model's forward. With the stacked
+        backend they are passed unchanged (a stacked module reads ``[len(ids), *]`` keyword
+        tensors as one per model, e.g. an encoding's ``centre=``); with the ``vmap`` backend
+        keyword tensors of at least two dimensions whose first is ``len(ids)`` are mapped over
+        with the inputs, one row per model, so that the same call means the same on both
+        backends, and the others are passed unchanged. When gradients are enabled and a backward pass later reaches this call's
         parameters, the selected slots have a gradient and take part in the next :meth:`step`
         (a forward alone, or a backward that does not go through this call, does not count).
 
@@ -603,7 +618,8 @@ class ModelBank:
         self._check_inputs(
             inputs, len(ids), "first (slot) dimension", "the number of selected models"
         )
-        return self._evaluate(inputs, ids, kwargs, batched_kwargs=False)
+        mapped = {k for k, v in kwargs.items() if _per_model_keyword(v, len(ids))}
+        return self._evaluate(inputs, ids, kwargs, mapped)
 
     def _check_inputs(self, inputs: Sequence[Any], lead: int, what: str, meaning: str) -> None:
         for j, x in enumerate(inputs):
@@ -639,27 +655,21 @@ class ModelBank:
         return params
 
     def _evaluate(
-        self, inputs: Sequence[Tensor], ids: list[int], kwargs: dict, *, batched_kwargs: bool
+        self, inputs: Sequence[Tensor], ids: list[int], kwargs: dict, mapped: set[str]
     ) -> Any:
-        """The models ``ids`` on inputs ``[len(ids), *]``; with ``batched_kwargs`` the keyword
-        tensors are per slot too (the vmap backend maps over them)."""
+        """The models ``ids`` on inputs ``[len(ids), *]``; the vmap backend maps over the
+        keyword tensors named in ``mapped`` (one row per model) too."""
         params = self._parameters_for(ids)
         if self.backend == "stacked":
             with self._swapped(params):
                 return self._template(*inputs, **kwargs)
-        if batched_kwargs:
-            mapped = {k: v for k, v in kwargs.items() if isinstance(v, Tensor)}
-            fixed = {k: v for k, v in kwargs.items() if not isinstance(v, Tensor)}
+        per_model = {k: v for k, v in kwargs.items() if k in mapped}
+        fixed = {k: v for k, v in kwargs.items() if k not in mapped}
 
-            def each(p: dict[str, Tensor], kw: dict[str, Tensor], *xs: Tensor) -> Any:
-                return torch.func.functional_call(self._template, p, xs, {**fixed, **kw})
+        def each(p: dict[str, Tensor], kw: dict[str, Tensor], *xs: Tensor) -> Any:
+            return torch.func.functional_call(self._template, p, xs, {**fixed, **kw})
 
-            return torch.vmap(each)(params, mapped, *inputs)
-
-        def one(p: dict[str, Tensor], *xs: Tensor) -> Any:
-            return torch.func.functional_call(self._template, p, xs, kwargs)
-
-        return torch.vmap(one)(params, *inputs)
+        return torch.vmap(each)(params, per_model, *inputs)
 
     def _forward_packed(
         self, inputs: Sequence[Tensor], model_ids: Tensor, ids: SlotIds | None, kwargs: dict
@@ -689,7 +699,7 @@ class ModelBank:
             with torch.no_grad():  # empty outputs of the right shapes, from one padded row
                 probe = [x.new_zeros((1, 1, *x.shape[1:])) for x in inputs]
                 kw = {k: v[:1] if isinstance(v, Tensor) else v for k, v in kwargs.items()}
-                out = self._evaluate(probe, ids[:1], kw, batched_kwargs=True)
+                out = self._evaluate(probe, ids[:1], kw, _tensor_keywords(kw))
             return map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:])[:0])
         reason = self._packed_unavailable()
         if reason is None:
@@ -721,7 +731,7 @@ class ModelBank:
         grouped = [x.index_select(0, packing.order) for x in inputs]
         index, valid = pad_index(packing.counts, self.device)
         padded = [x[index] for x in grouped]
-        out = self._evaluate(padded, packing.slots, slot_kwargs, batched_kwargs=True)
+        out = self._evaluate(padded, packing.slots, slot_kwargs, _tensor_keywords(slot_kwargs))
         out = map_outputs(out, lambda t: t.reshape(-1, *t.shape[2:]).index_select(0, valid))
         return map_outputs(out, lambda t: t.index_select(0, packing.inverse))
 
