@@ -105,6 +105,29 @@ class BankMachine(RuleBasedStateMachine):
                 self.faulty.add(i)
 
     @precondition(lambda self: self.ref)
+    @rule(data=st.data(), backward=st.booleans())
+    def evaluate_packed(self, data, backward):
+        """A packed call: points routed to live slots (frozen ones included) in random order,
+        any number per slot, some none; only the slots that got points have a gradient."""
+        live = self.live()
+        owners = data.draw(st.lists(st.sampled_from(live), min_size=0, max_size=12), label="owners")
+        model_ids = torch.tensor(owners, dtype=torch.long)
+        x = torch.randn(len(owners), IN, generator=self.rng, dtype=torch.float64)
+        target = torch.randn(len(owners), OUT, generator=self.rng, dtype=torch.float64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the vmap backend pads, and says so
+            out = self.bank(x, model_ids=model_ids)
+        assert out.shape == (len(owners), OUT)
+        if not backward or not owners:
+            return
+        ((out - target) ** 2).sum().backward()
+        for i in set(owners):
+            mask = model_ids == i
+            module, _ = self.ref[i]
+            ((module(x[mask]) - target[mask]) ** 2).sum().backward()
+            self.has_grad.add(i)
+
+    @precondition(lambda self: self.ref)
     @rule(data=st.data())
     def step(self, data):
         """step() or step(ids) with any live slots: evaluated or not, frozen or not."""
@@ -192,12 +215,13 @@ class BankMachine(RuleBasedStateMachine):
                 state = opt.state.get(p)
                 row = self.bank.optimizer.names.index(name)
                 if state:
-                    torch.testing.assert_close(
-                        self.bank.optimizer.exp_avg[name][i],
-                        state["exp_avg"],
-                        rtol=1e-9,
-                        atol=1e-12,
-                    )
+                    for moment in ("exp_avg", "exp_avg_sq"):
+                        torch.testing.assert_close(
+                            getattr(self.bank.optimizer, moment)[name][i],
+                            state[moment],
+                            rtol=1e-9,
+                            atol=1e-12,
+                        )
                     assert self.bank.optimizer.steps[row, i].item() == int(state["step"].item())
                 else:
                     assert self.bank.optimizer.steps[row, i].item() == 0
