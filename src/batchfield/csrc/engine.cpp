@@ -354,8 +354,37 @@ void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak,
 // dst[c * rows + r] = scale * src[r * ld + c]: a matrix [rows, cols] (row stride ld) transposed.
 template <typename T>
 void transpose(const T* src, int64_t rows, int64_t cols, int64_t ld, T* dst, T scale = T(1)) {
-  for (int64_t r = 0; r < rows; ++r)
-    for (int64_t c = 0; c < cols; ++c) dst[c * rows + r] = scale * src[r * ld + c];
+  int64_t r_done = 0, c_done = 0;  // rows and columns the vector tiles covered
+#if BATCHFIELD_AVX512 || BATCHFIELD_AVX2
+  if constexpr (std::is_same_v<T, float>) {
+    // 8 x 8 tiles in AVX registers (a model's weights are transposed once per task: with few
+    // points per model, as in packed evaluation, that was a third of the engine's time)
+    r_done = rows - rows % 8, c_done = cols - cols % 8;
+    const __m256 k = _mm256_set1_ps(scale);
+    for (int64_t r0 = 0; r0 < r_done; r0 += 8)
+      for (int64_t c0 = 0; c0 < c_done; c0 += 8) {
+        __m256 v[8];
+        for (int i = 0; i < 8; ++i) v[i] = _mm256_mul_ps(k, _mm256_loadu_ps(src + (r0 + i) * ld + c0));
+        const __m256 t0 = _mm256_unpacklo_ps(v[0], v[1]), t1 = _mm256_unpackhi_ps(v[0], v[1]);
+        const __m256 t2 = _mm256_unpacklo_ps(v[2], v[3]), t3 = _mm256_unpackhi_ps(v[2], v[3]);
+        const __m256 t4 = _mm256_unpacklo_ps(v[4], v[5]), t5 = _mm256_unpackhi_ps(v[4], v[5]);
+        const __m256 t6 = _mm256_unpacklo_ps(v[6], v[7]), t7 = _mm256_unpackhi_ps(v[6], v[7]);
+        const __m256 u0 = _mm256_shuffle_ps(t0, t2, 0x44), u1 = _mm256_shuffle_ps(t0, t2, 0xEE);
+        const __m256 u2 = _mm256_shuffle_ps(t1, t3, 0x44), u3 = _mm256_shuffle_ps(t1, t3, 0xEE);
+        const __m256 u4 = _mm256_shuffle_ps(t4, t6, 0x44), u5 = _mm256_shuffle_ps(t4, t6, 0xEE);
+        const __m256 u6 = _mm256_shuffle_ps(t5, t7, 0x44), u7 = _mm256_shuffle_ps(t5, t7, 0xEE);
+        const __m256 out[8] = {
+            _mm256_permute2f128_ps(u0, u4, 0x20), _mm256_permute2f128_ps(u1, u5, 0x20),
+            _mm256_permute2f128_ps(u2, u6, 0x20), _mm256_permute2f128_ps(u3, u7, 0x20),
+            _mm256_permute2f128_ps(u0, u4, 0x31), _mm256_permute2f128_ps(u1, u5, 0x31),
+            _mm256_permute2f128_ps(u2, u6, 0x31), _mm256_permute2f128_ps(u3, u7, 0x31)};
+        for (int i = 0; i < 8; ++i) _mm256_storeu_ps(dst + (c0 + i) * rows + r0, out[i]);
+      }
+  }
+#endif
+  for (int64_t r = 0; r < rows; ++r)  // what the tiles left: the last rows, the last columns
+    for (int64_t c = (r < r_done ? c_done : 0); c < cols; ++c)
+      dst[c * rows + r] = scale * src[r * ld + c];
 }
 
 // ----------------------------------------------------------------------------------------------
