@@ -145,7 +145,8 @@ struct Avx512 {
   static Vec broadcast(const float* p) { return _mm512_set1_ps(*p); }
   static Vec fmadd(Vec a, Vec b, Vec c) { return _mm512_fmadd_ps(a, b, c); }
   static Vec add(Vec a, Vec b) { return _mm512_add_ps(a, b); }
-  static Vec relu(Vec a) { return _mm512_max_ps(a, _mm512_setzero_ps()); }
+  // max(0, a), in this order: max returns its second operand when one is NaN, so a NaN stays NaN
+  static Vec relu(Vec a) { return _mm512_max_ps(_mm512_setzero_ps(), a); }
 };
 #endif
 
@@ -176,7 +177,7 @@ struct Avx2 {
   static Vec broadcast(const float* p) { return _mm256_broadcast_ss(p); }
   static Vec fmadd(Vec a, Vec b, Vec c) { return _mm256_fmadd_ps(a, b, c); }
   static Vec add(Vec a, Vec b) { return _mm256_add_ps(a, b); }
-  static Vec relu(Vec a) { return _mm256_max_ps(a, _mm256_setzero_ps()); }
+  static Vec relu(Vec a) { return _mm256_max_ps(_mm256_setzero_ps(), a); }  // NaN stays NaN
 };
 #endif
 
@@ -345,7 +346,7 @@ void gemm(int64_t M, int64_t W, int64_t K, const T* A, int64_t sam, int64_t sak,
       T* row = C + m * ldc;
       for (int64_t w = 0; w < W; ++w) {
         T v = bias ? row[w] + bias[w] : row[w];
-        row[w] = relu && !(v > T(0)) ? T(0) : v;
+        row[w] = relu && v <= T(0) ? T(0) : v;  // (a NaN stays NaN, as in torch.relu)
       }
     }
   }
@@ -1033,7 +1034,7 @@ void activation_backward(T* __restrict g, const T* __restrict y, T* __restrict s
     if (act == kRelu) {
 #pragma omp simd
       for (int64_t c = 0; c < cols; ++c) {
-        const T v = yr[c] > T(0) ? gr[c] : T(0);
+        const T v = yr[c] <= T(0) ? T(0) : gr[c];  // torch: a NaN output passes the gradient
         gr[c] = v;
         sum[c] += v;
       }
