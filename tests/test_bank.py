@@ -535,3 +535,25 @@ def test_optimizer_state_reads_a_slots_moments_like_torch():
     assert not torch.equal(bank.optimizer_state(i)[name]["exp_avg"], state[name]["exp_avg"])
     with pytest.raises(ValueError):
         bank.optimizer_state(5)
+
+
+@pytest.mark.parametrize("backend", ["stacked", "vmap"])
+def test_growth_between_forward_and_backward_keeps_the_gradients(backend):
+    """A forward, then an add() that grows the capacity, then the backward: the evaluated slots
+    get their gradients and are stepped exactly as one torch optimiser per model would."""
+    bank = ModelBank(lambda: StackedMLP(3, 8, 2, 1), capacity=2, seed=0, backend=backend)
+    bank.add(2)
+    modules = [bank.export(k) for k in range(2)]
+    opts = [torch.optim.AdamW(m.parameters(), lr=1e-3) for m in modules]
+    x = torch.rand(2, 5, 3)
+    loss = bank(x).square().sum()
+    bank.add(3)  # capacity 2 -> 5: every parameter stack is replaced
+    assert bank.capacity >= 5
+    loss.backward()
+    assert bank.step() == [0, 1]
+    for k, (m, opt) in enumerate(zip(modules, opts)):
+        m(x[k]).square().sum().backward()
+        opt.step()
+        for name, p in m.named_parameters():
+            torch.testing.assert_close(bank.leaves[name][k], p.detach())
+    assert all(not bank.leaves[n].grad[2:].any() for n in bank.leaves)

@@ -105,6 +105,21 @@ class BankMachine(RuleBasedStateMachine):
                 self.faulty.add(i)
 
     @precondition(lambda self: self.ref)
+    @rule(data=st.data(), extra=st.integers(1, 3))
+    def evaluate_across_growth(self, data, extra):
+        """A forward, the capacity grown (every parameter stack replaced), then the backward:
+        the evaluated slots still get their gradients."""
+        ids = data.draw(st.lists(st.sampled_from(self.live()), min_size=1, unique=True))
+        x = torch.randn(len(ids), 3, IN, generator=self.rng, dtype=torch.float64)
+        out = self.bank(x, ids=ids)
+        self.bank.grow(self.bank.capacity + extra)
+        out.square().mean(dim=(1, 2)).sum().backward()
+        for j, i in enumerate(ids):
+            module, _ = self.ref[i]
+            module(x[j]).square().mean().backward()
+            self.has_grad.add(i)
+
+    @precondition(lambda self: self.ref)
     @rule(data=st.data(), backward=st.booleans())
     def evaluate_packed(self, data, backward):
         """A packed call: points routed to live slots (frozen ones included) in random order,

@@ -91,6 +91,23 @@ def _per_model_keyword(value: Any, models: int) -> bool:
     return isinstance(value, Tensor) and value.dim() >= 2 and value.shape[0] == models
 
 
+def _forward_gradient_to(new: Tensor) -> Callable[[Tensor], None]:
+    """A hook for a parameter stack that growth replaced by ``new``: the gradient a later
+    backward accumulates into the old stack is added to ``new``'s first rows, and the old one
+    dropped."""
+
+    def hook(old: Tensor) -> None:
+        if old.grad is None:
+            return
+        with torch.no_grad():
+            if new.grad is None:
+                new.grad = torch.zeros_like(new)
+            new.grad[: old.shape[0]] += old.grad
+        old.grad = None
+
+    return hook
+
+
 def _tensor_keywords(kwargs: Mapping[str, Any]) -> set[str]:
     """The keyword tensors of a packed call: all of them are per slot."""
     return {k for k, v in kwargs.items() if isinstance(v, Tensor)}
@@ -359,7 +376,11 @@ class ModelBank:
                     g = torch.zeros_like(q)
                     g[:old] = p.grad
                     q.grad = g
+                    p.grad = None  # (what it held moved: a later backward adds only its own)
                 new_params[name] = q
+                # a graph built before the growth still ends in the old tensor: a backward
+                # through it hands its gradient on to the same rows of the new one
+                p.register_post_accumulate_grad_hook(_forward_gradient_to(q))
         self._params = new_params
         self.optimizer.rebind(new_params)
 
