@@ -1,1 +1,1 @@
-"""shape_fields: a dataset of per-shape neural fields fitted with batchfield (issue 17, first part)."""
+"""shape_fields: a dataset of per-shape neural fields fitted with batchfield."""

@@ -36,8 +36,8 @@ __all__ = ["FitConfig", "fit", "make_field", "occupancy_iou", "open_shape_set", 
 
 @dataclass
 class FitConfig:
-    """Settings of ``shape-fields fit`` (HyperDiffusion's overfitting settings where they apply:
-    ``../shared/REFERENCE.md``)."""
+    """Settings of ``shape-fields fit`` (HyperDiffusion's released overfitting settings where they
+    apply: hidden 3 × 128, 4 frequencies, batches of 2,048 points)."""
 
     hidden: int = 128  #: width of every hidden layer (HyperDiffusion: 3 × 128)
     layers: int = 3  #: hidden layers
