@@ -22,6 +22,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from .engine import FourierStage
 from .nn import StackedModule
 
 __all__ = [
@@ -362,8 +363,6 @@ class FrequencyEncoding(nn.Module):
 
 
 def _frequency_stage(enc: FrequencyEncoding, dtype: torch.dtype) -> tuple:
-    from .engine import FourierStage
-
     eye = enc._eye.get(dtype)
     if eye is None:
         eye = enc._eye[dtype] = torch.eye(enc.in_features, dtype=dtype)
@@ -538,8 +537,6 @@ class IcosahedralEncoding(StackedModule):
         """This encoding as the fused engine's stage: ``(FourierStage, arguments)``, the arguments
         ``((x, trunk bands), (colour bands,))`` as pieces (see
         :class:`~batchfield.engine.FourierStage`)."""
-        from .engine import FourierStage
-
         if self.directions.dtype != dtype:
             return None
         T, F = self.trunk_frequencies, self.num_frequencies

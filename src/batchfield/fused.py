@@ -30,7 +30,9 @@ from torch import Tensor
 
 from ._backend import fused_kernel, fused_kernel_error
 from .encoding import IcosahedralEncoding, normalize
-from .nn import InitSpec, OccupancyColourMLP, StackedModule
+from .engine import engine_unavailable, run_program, say_once
+from .nn import InitSpec, OccupancyColourMLP, StackedModule, normalize_points, run_packed
+from .packed import PackedUnavailable
 
 __all__ = ["OccupancyColourField", "fused_kernel", "fused_kernel_error"]
 
@@ -183,9 +185,6 @@ class OccupancyColourField(StackedModule):
         """The field on packed points ``x [rows, 3]`` grouped by model (``counts[k]`` rows of
         model ``k``; ``centre`` / ``scale`` per point), in the engine: what
         ``ModelBank(..., model_ids=...)`` calls (:mod:`batchfield.packed`)."""
-        from .nn import normalize_points, run_packed
-        from .packed import PackedUnavailable
-
         if self.fused is False:
             raise PackedUnavailable("OccupancyColourField(fused=False)")
         if x.dim() != 2:
@@ -206,8 +205,6 @@ class OccupancyColourField(StackedModule):
             x = normalize(x, centre, scale)  # a centre / scale with a gradient makes x need one
         weight = self.decoder.colour_out.weight
         if self.fused is not False and weight.dim() == 3 and x.dim() >= 2:
-            from .engine import engine_unavailable, run_program, say_once
-
             lead = x.shape[:-1]
             flat = x.reshape(x.shape[0], -1, x.shape[-1])
             stage, layers, outputs = self._program(x)

@@ -22,6 +22,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .engine import (
+    Layer,
+    activation_code,
+    as_stages,
+    engine_unavailable,
+    run_program,
+    say_once,
+)
+from .packed import PackedUnavailable
+
 __all__ = [
     "ACTIVATIONS",
     "INITS",
@@ -256,8 +266,6 @@ def _run_fused(
     parameters are not stacked or the engine does not apply (the reason is logged once)."""
     if layers[0].weight.dim() != 3:
         return None
-    from .engine import engine_unavailable, run_program, say_once
-
     reason = engine_unavailable(inputs, layers)
     if reason is not None:
         say_once(type(module).__name__, reason)
@@ -275,9 +283,6 @@ def run_packed(
     """A program on packed inputs ``[rows, *]`` (``counts[k]`` rows of model ``k``, grouped by
     model) in the engine; raises :class:`~batchfield.packed.PackedUnavailable` with the reason
     when the engine does not apply (the bank then pads)."""
-    from .engine import engine_unavailable, run_program
-    from .packed import PackedUnavailable
-
     if layers[0].weight.dim() != 3:
         raise PackedUnavailable("parameters without a slot dimension")
     reason = engine_unavailable(inputs, layers, stage, counts)  # type: ignore[arg-type]
@@ -416,8 +421,6 @@ class StackedMLP(StackedModule):
         """The MLP on packed input pieces ``[rows, width_i]`` grouped by model (``counts[k]``
         rows of model ``k``), in the engine; what ``ModelBank(..., model_ids=...)`` calls
         (:mod:`batchfield.packed`)."""
-        from .packed import PackedUnavailable
-
         if not inputs or any(x.dim() != 2 for x in inputs):
             raise PackedUnavailable("the engine takes packed pieces [rows, width]")
         (out,) = run_packed(inputs, *self.program(range(len(inputs))), counts)
@@ -440,8 +443,6 @@ class StackedMLP(StackedModule):
         and, with ``return_hidden``, the last hidden layer. An activation the engine does not run
         gets the code ``-1`` (the layer path runs).
         """
-        from .engine import Layer, activation_code
-
         inputs = tuple(inputs)
         base = max(inputs) + 1 if base is None else base
         act = activation_code(self.activation)
@@ -580,8 +581,6 @@ class OccupancyColourMLP(StackedModule):
         (an int ``c`` means the ``c`` sources after the trunk's), then ``colour_out`` with a
         sigmoid. ``base`` is the source number of the first layer's output (default: one past the
         last piece). Returns ``(layers, [occupancy head, colour output])``."""
-        from .engine import Layer, activation_code
-
         if isinstance(trunk_pieces, int):
             trunk = tuple(range(trunk_pieces))
         else:
@@ -696,8 +695,6 @@ class Parallel(StackedModule):
         """One stage per member, and the members' arguments, each a tuple of program pieces
         (stage after stage: a member's pieces follow the previous members'); ``None`` when a
         member is not an engine encoding."""
-        from .engine import as_stages
-
         stages: list = []
         arguments: list[tuple[int, ...]] = []
         for m in self._modules.values():
@@ -756,20 +753,12 @@ class Chain(StackedModule):
         ``packed_forward``, or an engine encoding (frequency, icosahedral) and an MLP with
         ``centre`` / ``scale`` keywords. What ``ModelBank(..., model_ids=...)`` calls; anything
         else raises :class:`~batchfield.packed.PackedUnavailable` (the bank pads)."""
-        from .packed import PackedUnavailable
-
         members = list(self._modules.values())
         if len(members) == 1 and callable(getattr(members[0], "packed_forward", None)):
             return members[0].packed_forward(counts, *inputs, **kwargs)
         if len(members) != 2:
             raise PackedUnavailable(f"a Chain of {len(members)} members")
         encoding, decoder = members
-        make_stage = getattr(encoding, "engine_stage", None)
-        make_program = getattr(decoder, "engine_program", None)
-        if make_stage is None or make_program is None:
-            raise PackedUnavailable(
-                f"{type(encoding).__name__} → {type(decoder).__name__} is not an engine program"
-            )
         if getattr(encoding, "engine_inputs", None) is not None:
             raise PackedUnavailable(f"{type(encoding).__name__} takes covariances")
         if (
@@ -778,17 +767,16 @@ class Chain(StackedModule):
             or not set(kwargs) <= {"centre", "scale"}
         ):
             raise PackedUnavailable("the engine takes packed points [rows, D] and centre / scale")
-        from .engine import as_stages
-
-        stage_args = make_stage(inputs[0].dtype)
-        if stage_args is None:
-            raise PackedUnavailable(f"the encoding's directions are not {inputs[0].dtype}")
-        stage, arguments = stage_args
-        stages = as_stages(stage)
+        program = _chain_program(encoding, decoder, inputs[0].dtype)
+        if program is None:
+            raise PackedUnavailable(
+                f"{type(encoding).__name__} → {type(decoder).__name__} is not an engine program "
+                f"in {inputs[0].dtype}"
+            )
+        stages, layers, outputs = program
         if len(stages) != len(inputs):
             raise PackedUnavailable(f"{len(inputs)} inputs for {len(stages)} encodings")
         points = [normalize_points(inputs[0], kwargs), *inputs[1:]]
-        layers, outputs = make_program(arguments, base=sum(len(st.groups) for st in stages))
         outs = run_packed(points, layers, outputs, counts, stages)
         return outs[0] if len(outs) == 1 else outs
 
@@ -815,6 +803,25 @@ class Chain(StackedModule):
         return out
 
 
+def _chain_program(
+    encoding: nn.Module, decoder: nn.Module, dtype: torch.dtype
+) -> tuple[tuple, list, list[int]] | None:
+    """``(stages, layers, outputs)``: an engine encoding (or a :class:`Parallel` of them) and a
+    decoder with ``engine_program`` as one program of the engine; ``None`` when they are not one
+    (or the encoding's directions are not ``dtype``)."""
+    make_stage = getattr(encoding, "engine_stage", None)
+    make_program = getattr(decoder, "engine_program", None)
+    if make_stage is None or make_program is None:
+        return None
+    stage_args = make_stage(dtype)
+    if stage_args is None:
+        return None
+    stage, arguments = stage_args
+    stages = as_stages(stage)
+    layers, outputs = make_program(arguments, base=sum(len(st.groups) for st in stages))
+    return stages, layers, outputs
+
+
 def _run_stage_fused(
     owner: nn.Module,
     encoding: nn.Module,
@@ -829,29 +836,22 @@ def _run_stage_fused(
     its arguments into the stage's points and variances; any other takes one tensor of points per
     stage (:class:`Parallel`: one per member) and the keywords ``centre`` and ``scale``, which
     normalise the first input."""
-    make_stage = getattr(encoding, "engine_stage", None)
-    make_program = getattr(decoder, "engine_program", None)
     prepare = getattr(encoding, "engine_inputs", None)
-    if make_stage is None or make_program is None or not inputs:
-        return None
-    if prepare is None and not set(kwargs) <= {"centre", "scale"}:
+    if not inputs or (prepare is None and not set(kwargs) <= {"centre", "scale"}):
         return None
     x = inputs[0]
     if not isinstance(x, Tensor) or x.dim() < 3:
         return None
     from .encoding import normalize
-    from .engine import as_stages, engine_unavailable, run_program, say_once
 
-    stage_args = make_stage(x.dtype)
-    if stage_args is None:
+    program = _chain_program(encoding, decoder, x.dtype)
+    if program is None:
         return None
-    stage, arguments = stage_args
-    stages = as_stages(stage)
+    stages, layers, outputs = program
     if prepare is None and len(inputs) != len(stages):
         return None
     if any(not isinstance(t, Tensor) or t.shape[:-1] != x.shape[:-1] for t in inputs[1:]):
         return None  # (the layer path names the mismatch)
-    layers, outputs = make_program(arguments, base=sum(len(st.groups) for st in stages))
     if layers[0].weight.dim() != 3:
         return None
     points = list(inputs)
