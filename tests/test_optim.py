@@ -18,9 +18,9 @@ wds = st.one_of(st.just(0.0), st.floats(1e-4, 0.5))
 @st.composite
 def optim_case(draw):
     K = draw(st.integers(1, 6))
-    shapes = draw(
-        st.lists(st.lists(st.integers(1, 4), min_size=0, max_size=2), min_size=1, max_size=3)
-    )
+    # a row of 129 x 130 elements is longer than the engine's block of 16384: it is cut in pieces
+    shape = st.one_of(st.lists(st.integers(1, 4), min_size=0, max_size=2), st.just([129, 130]))
+    shapes = draw(st.lists(shape, min_size=1, max_size=3))
     steps = draw(st.lists(st.lists(st.booleans(), min_size=K, max_size=K), min_size=1, max_size=12))
     return {
         "K": K,
@@ -34,6 +34,12 @@ def optim_case(draw):
         "seed": draw(st.integers(0, 2**31 - 1)),
         "betas": draw(st.sampled_from([(0.9, 0.999), (0.8, 0.95), (0.0, 0.5)])),
         "eps": draw(st.sampled_from([1e-8, 1e-15, 1e-3])),
+        # share of gradient entries that are exactly zero (dead units, cells without points: zero
+        # second moments, which the engine's square root treats apart)
+        "zeros": draw(st.sampled_from([0.0, 0.5, 1.0])),
+        # weights and gradients so small that the gradients' squares underflow to zero while the
+        # first moment does not (and the update is still seen in the weights)
+        "scale": draw(st.sampled_from([1.0, 1e-25, 1e-170])),
     }
 
 
@@ -58,7 +64,7 @@ def check_against_torch(case, dtype, decoupled):
     K, shapes = case["K"], case["shapes"]
     g = torch.Generator().manual_seed(case["seed"])
     stacked = {
-        f"p{j}": torch.randn(K, *s, generator=g, dtype=dtype).requires_grad_(True)
+        f"p{j}": (torch.randn(K, *s, generator=g, dtype=dtype) * case["scale"]).requires_grad_(True)
         for j, s in enumerate(shapes)
     }
     cls = BatchedAdamW if decoupled else BatchedAdam
@@ -82,7 +88,9 @@ def check_against_torch(case, dtype, decoupled):
         ids = [k for k in range(K) if mask[k]]
         dropped = {case["drop"][t % len(case["drop"])]} if case["drop"] and t % 3 == 1 else set()
         for j, p in enumerate(stacked.values()):
-            p.grad = None if j in dropped else torch.randn(p.shape, generator=g, dtype=dtype)
+            grad = torch.randn(p.shape, generator=g, dtype=dtype) * case["scale"]
+            grad[torch.rand(p.shape, generator=g) < case["zeros"]] = 0
+            p.grad = None if j in dropped else grad
         opt.step(ids)
         for k in ids:
             for j, (r, p) in enumerate(zip(refs[k], stacked.values())):

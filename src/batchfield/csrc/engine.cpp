@@ -1390,10 +1390,14 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
 namespace {
 
 // Pass 1 over one slot's row: p *= f0 (AdamW) or g' = g + p wd (Adam), m = lerp(m, g', w),
-// v = v b2 + c2 g' g'.
+// v = v b2 + c2 g' g', and r = v with every zero replaced by one: the input of torch's sqrt.
+// torch's CPU sqrt is several times slower on zeros than on other values (a tenth to a third of
+// the second moments are zero in a typical step: dead units, cells without points), and the
+// square root of zero is zero in every implementation, so zeros are given a value that is quick
+// to take the root of and put back in pass 2.
 template <typename T>
 void adam_moments(T* __restrict p, const T* __restrict g, T* __restrict m, T* __restrict v,
-                  int64_t n, T f0, T wd, T w, T b2, T c2, bool decoupled) {
+                  T* __restrict r, int64_t n, T f0, T wd, T w, T b2, T c2, bool decoupled) {
   const bool small = std::abs(w) < T(0.5);
   const T one_minus_w = T(1) - w;
   for (int64_t i = 0; i < n; ++i) {
@@ -1407,17 +1411,20 @@ void adam_moments(T* __restrict p, const T* __restrict g, T* __restrict m, T* __
     const T d = gi - m[i];
     m[i] = small ? std::fma(w, d, m[i]) : std::fma(-d, one_minus_w, gi);  // torch's lerp
     const T vi = v[i] * b2;
-    v[i] = std::fma(c2 * gi, gi, vi);  // torch's addcmul(v, g, g, c2): fma(c2 g, g, v)
+    const T vn = std::fma(c2 * gi, gi, vi);  // torch's addcmul(v, g, g, c2): fma(c2 g, g, v)
+    v[i] = vn;
+    r[i] = vn == T(0) ? T(1) : vn;
   }
 }
 
-// Pass 2 over one slot's row, given s = sqrt(v) (torch's own sqrt, see adam_step):
-// p += (m f1) / (s / f2 + eps).
+// Pass 2 over one slot's row, given s = sqrt(r) (torch's own sqrt, see adam_step), and sqrt(v) =
+// 0 where v = 0: p += (m f1) / (sqrt(v) / f2 + eps).
 template <typename T>
-void adam_apply(T* __restrict p, const T* __restrict m, const T* __restrict s, int64_t n, T f1,
-                T f2, T eps) {
+void adam_apply(T* __restrict p, const T* __restrict m, const T* __restrict v,
+                const T* __restrict s, int64_t n, T f1, T f2, T eps) {
   for (int64_t i = 0; i < n; ++i) {
-    T denom = s[i] / f2;
+    const T root = v[i] == T(0) ? v[i] : s[i];  // sqrt(+-0) = +-0
+    T denom = root / f2;
     denom = denom + eps;
     const T update = (m[i] * f1) / denom;
     p[i] = p[i] + update;
@@ -1452,26 +1459,38 @@ void adam_step(const std::vector<Tensor>& params, const std::vector<Tensor>& gra
       TORCH_CHECK(s >= 0 && s < params[j].size(0), "adam_step: slot ", s, " out of range");
   }
   if (ns == 0 || np == 0) return;
-  bool window = true;  // the slots are consecutive: their rows are one contiguous span
-  for (int64_t q = 1; q < ns; ++q) window = window && slots[q] == slots[0] + q;
-  // Work items: pieces of at most kBlock elements of one parameter, each inside the span of
-  // consecutive selected rows, so that both passes and torch's sqrt between them run on data in
-  // cache (one read and one write of each tensor per step), with one sqrt call per piece.
+  // Work items: pieces of at most kBlock elements of one parameter, made of the selected rows
+  // (runs of consecutive selected slots merged, long runs cut), so that both passes and torch's
+  // sqrt between them run on data in cache (one read and one write of each tensor per step), with
+  // one sqrt call per piece however small the rows are (a bias row is a few elements; one call per
+  // row cost more than the arithmetic).
   constexpr int64_t kBlock = 16384;
+  struct Segment {
+    int64_t begin, n, q;  // first element, length (inside slot q's row), position of the slot
+  };
   struct Piece {
-    int64_t j, begin, end, q0;  // parameter, element range, position of its first row's slot
+    int64_t j;
+    std::vector<Segment> segments;
+    int64_t size;
   };
   std::vector<Piece> pieces;
   for (size_t j = 0; j < np; ++j) {
     const int64_t row = params[j].numel() / params[j].size(0);
     if (row == 0) continue;
-    const int64_t spans = window ? 1 : ns;
-    for (int64_t sp = 0; sp < spans; ++sp) {
-      const int64_t q0 = window ? 0 : sp;
-      const int64_t begin = slots[q0] * row, end = begin + (window ? ns : 1) * row;
-      for (int64_t b = begin; b < end; b += kBlock)
-        pieces.push_back({static_cast<int64_t>(j), b, std::min(end, b + kBlock), q0});
+    Piece piece{static_cast<int64_t>(j), {}, 0};
+    for (int64_t q = 0; q < ns; ++q) {
+      for (int64_t a = slots[q] * row, stop = a + row; a < stop;) {
+        const int64_t n = std::min(stop - a, kBlock - piece.size);
+        piece.segments.push_back({a, n, q});
+        piece.size += n;
+        a += n;
+        if (piece.size == kBlock) {
+          pieces.push_back(std::move(piece));
+          piece = Piece{static_cast<int64_t>(j), {}, 0};
+        }
+      }
     }
+    if (piece.size > 0) pieces.push_back(std::move(piece));
   }
   AT_DISPATCH_FLOATING_TYPES(factors.scalar_type(), "adam_step", [&] {
     using T = scalar_t;
@@ -1484,30 +1503,25 @@ void adam_step(const std::vector<Tensor>& params, const std::vector<Tensor>& gra
       T* root = scratch<T>(kAdamRoots, kBlock);
       for (int64_t t = t0; t < t1; ++t) {
         const Piece& pc = pieces[t];
-        const int64_t j = pc.j, row = params[j].numel() / params[j].size(0);
-        const int64_t slot0 = slots[pc.q0] * row;  // first element of the piece's first row
+        const int64_t j = pc.j;
         T* P = params[j].data_ptr<T>();
         const T* G = grads[j].data_ptr<T>();
         T* M = exp_avg[j].data_ptr<T>();
         T* V = exp_avg_sq[j].data_ptr<T>();
-        auto each_row = [&](auto&& body) {  // the piece's segments, one per slot row
-          for (int64_t a = pc.begin; a < pc.end;) {
-            const int64_t q = pc.q0 + (a - slot0) / row;
-            const int64_t stop = std::min(pc.end, slot0 + (q - pc.q0 + 1) * row);
-            body(q, a, stop - a);
-            a = stop;
-          }
-        };
-        each_row([&](int64_t q, int64_t a, int64_t n) {
-          adam_moments<T>(P + a, G + a, M + a, V + a, n, f[q], f[3 * ns + q], w, b2, c2,
-                          decoupled);
-        });
-        const int64_t n = pc.end - pc.begin;
-        Tensor rt = at::from_blob(root, {n}, opts);
-        at::sqrt_out(rt, at::from_blob(V + pc.begin, {n}, opts));
-        each_row([&](int64_t q, int64_t a, int64_t n) {
-          adam_apply<T>(P + a, M + a, root + (a - pc.begin), n, f[ns + q], f[2 * ns + q], e);
-        });
+        int64_t o = 0;
+        for (const Segment& sg : pc.segments) {
+          adam_moments<T>(P + sg.begin, G + sg.begin, M + sg.begin, V + sg.begin, root + o, sg.n,
+                          f[sg.q], f[3 * ns + sg.q], w, b2, c2, decoupled);
+          o += sg.n;
+        }
+        Tensor rt = at::from_blob(root, {pc.size}, opts);
+        at::sqrt_out(rt, rt);
+        o = 0;
+        for (const Segment& sg : pc.segments) {
+          adam_apply<T>(P + sg.begin, M + sg.begin, V + sg.begin, root + o, sg.n, f[ns + sg.q],
+                        f[2 * ns + sg.q], e);
+          o += sg.n;
+        }
       }
     });
   });
