@@ -105,7 +105,7 @@ def test_write_is_atomic(tmp_path, monkeypatch):
         raise RuntimeError("disk died mid-write")
 
     monkeypatch.setattr(torch, "save", crash)
-    with pytest.raises(RuntimeError, match="disk died"):
+    with pytest.raises(OSError, match=r"cannot write .*ckpt.pt: disk died"):
         _save_state({"v": torch.tensor(2)}, target)
     monkeypatch.undo()
     assert load_state(target)["v"].item() == 1  # the old checkpoint survives intact

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import vmap_slam.runner as runner
 from vmap_slam.cli import main
 from vmap_slam.data import generate
+from vmap_slam.run_folder import LOCK
 
 FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "1", "--log-level", "warning"]
 
@@ -47,11 +48,12 @@ def done(tiny, tmp_path_factory):
 
 
 def folder_hash(folder: Path) -> dict[str, str]:
-    """Every file under ``folder`` (relative path → SHA-256), the staging folder excepted."""
+    """Every file under ``folder`` (relative path → SHA-256), the staging folder and the lock
+    file (which names its last holder) excepted."""
     return {
         str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted(folder.rglob("*"))
-        if p.is_file() and runner.PARTIAL not in p.parts
+        if p.is_file() and runner.PARTIAL not in p.parts and p.name != LOCK
     }
 
 

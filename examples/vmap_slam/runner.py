@@ -8,13 +8,15 @@
    the optional refinement.
 3. **write** (:func:`write_outputs`): meshes, banks, renders, boxes, config, timings, association
    counts and the summary (:func:`summarise`).
-4. **commit** (:meth:`RunFolder.commit`): move the outputs into place.
+4. **commit** (:meth:`~vmap_slam.run_folder.RunFolder.commit`): move the outputs into place.
 
-Until the commit, everything a run writes — its checkpoints included — lives in the run folder's
-``.vmap-partial/`` staging folder, so an error, a crash or a ``kill -9`` at any frame leaves the
-folder's previous contents byte-identical. An interrupted run continues with
-``vmap-slam run --resume OUT`` from the staged checkpoint; a run that failed before its first
-checkpoint leaves nothing behind.
+The run holds its folder's lock from the plan to the commit. Until the commit, everything a run
+writes — its checkpoints included — lives in the run folder's ``.vmap-partial/`` staging folder,
+so an error, a crash or a ``kill -9`` at any frame leaves the folder's previous contents
+byte-identical. An interrupted run continues with ``vmap-slam run --resume OUT`` from the staged
+checkpoint; a run that failed before its first checkpoint leaves nothing behind. The commit is
+journaled (:mod:`vmap_slam.run_folder`): a crash during it leaves a folder that ``--resume``
+completes and every other command refuses.
 """
 
 from __future__ import annotations
@@ -22,8 +24,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -52,6 +52,14 @@ from .data import (
 )
 from .evaluate import evaluate, load_ground_truth, meshes_by_ground_truth_id
 from .mapper import FRAME_LOG_COLUMNS, Mapper, Recompose
+from .run_folder import (
+    PARTIAL,
+    RUN_OUTPUTS,
+    RunFolder,
+    _move_into_place,
+    _remove,
+    check_committed,
+)
 
 if TYPE_CHECKING:
     from .cli import DataArgs, RunArgs
@@ -66,22 +74,6 @@ READERS = {
     "tum": TumReader,
 }
 
-#: the staging folder inside a run folder (see the module docstring)
-PARTIAL = ".vmap-partial"
-#: what a run writes into its folder (``--overwrite`` replaces exactly these)
-RUN_OUTPUTS = (
-    "checkpoint.pt",
-    "objects.pt",
-    "background.pt",
-    "meshes",
-    "renders",
-    "boxes.json",
-    "config.json",
-    "timings.csv",
-    "association.json",
-    "trajectory.json",
-    "summary.json",
-)
 #: the value a setting had in effect before it existed, for checkpoints written without it
 LEGACY_SETTINGS = {
     "normalisation": "box",
@@ -162,6 +154,8 @@ def load_run(
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise NotADirectoryError(f"{folder} is a file, not a vmap-slam run folder")
+    if checkpoint is None:
+        check_committed(folder)
     path = Path(checkpoint) if checkpoint is not None else folder / "checkpoint.pt"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: is {folder} a vmap-slam run folder?")
@@ -196,105 +190,6 @@ def data_from(run: dict) -> DataArgs:
     for key in ("path", "poses", "masks"):
         data[key] = Path(data[key]) if data[key] is not None else None
     return DataArgs(**data)
-
-
-class RunFolder:
-    """A run folder whose outputs are staged in ``OUT/.vmap-partial`` and moved into place only by
-    :meth:`commit` (see the module docstring).
-
-    Args:
-        out: the run folder.
-        resume: whether this run continues the one in ``out`` (its staging folder is kept).
-        overwrite: a fresh run may replace the outputs of a non-empty ``out``.
-
-    Raises:
-        ValueError: a fresh run without ``overwrite`` into a folder that holds files.
-        NotADirectoryError: ``out`` is a file or lies under one.
-    """
-
-    def __init__(self, out: Path, *, resume: bool = False, overwrite: bool = False) -> None:
-        self.out = Path(out).expanduser()
-        self.stage = self.out / PARTIAL
-        self.resume = resume
-        for parent in [self.out, *self.out.parents]:
-            if parent.exists():
-                if not parent.is_dir():
-                    where = "is a file" if parent == self.out else f"lies under the file {parent}"
-                    raise NotADirectoryError(f"--out {self.out} {where}")
-                break
-        if not resume and not overwrite and self.out.is_dir() and any(self.out.iterdir()):
-            raise ValueError(
-                f"--out {self.out} already holds files (an earlier run?): give --overwrite to "
-                f"replace its outputs, or --resume {self.out} to continue it"
-            )
-        self._created: list[Path] = []
-
-    def prepare(self) -> None:
-        """Create the folder and its staging folder, and prove they can be written."""
-        missing = [p for p in [self.out, *self.out.parents] if not p.exists()]
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            self._created = missing
-            if not self.resume and self.stage.exists():  # a fresh run: an old partial run goes
-                shutil.rmtree(self.stage)
-            self.stage.mkdir(exist_ok=True)
-            probe = self.stage / ".write-test"
-            probe.write_bytes(b"ok")
-            probe.unlink()
-        except OSError as err:
-            self.abandon()
-            raise OSError(f"--out {self.out} cannot be written: {err.strerror or err}") from None
-
-    def commit(self) -> None:
-        """Move every staged output into place (each entry atomically: files with
-        :func:`os.replace`, folders by renaming the old one away first); outputs of an earlier run
-        that this run did not write are removed, anything else in the folder is left alone."""
-        staged = {p.name for p in self.stage.iterdir()}
-        for name in RUN_OUTPUTS:
-            target, new = self.out / name, self.stage / name
-            if name not in staged:
-                if not self.resume:
-                    _remove(target)
-                continue
-            _move_into_place(new, target)
-        shutil.rmtree(self.stage, ignore_errors=True)
-
-    def abandon(self) -> None:
-        """After a failure: keep a staging folder that holds a checkpoint (the run can be resumed
-        from it); otherwise remove what this run created, leaving the folder as it was."""
-        if (self.stage / "checkpoint.pt").exists():
-            log.error(
-                "the run stopped; its checkpoint is kept: continue with vmap-slam run --resume %s",
-                self.out,
-            )
-            return
-        shutil.rmtree(self.stage, ignore_errors=True)
-        for p in self._created:  # (deepest first)
-            try:
-                p.rmdir()
-            except OSError:
-                break
-
-
-def _move_into_place(new: Path, target: Path) -> None:
-    """Rename ``new`` over ``target``: a file atomically; a folder by renaming the old one away
-    first (``os.replace`` cannot replace a non-empty folder), then removing it."""
-    if not new.is_dir():
-        os.replace(new, target)
-        return
-    old = target.with_name(f".{target.name}.old")
-    _remove(old)
-    if target.exists():
-        os.replace(target, old)
-    os.replace(new, target)
-    _remove(old)
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
 
 
 # ---------------------------------------------------------------------------------------- plan
@@ -349,7 +244,26 @@ def plan_run(args: RunArgs) -> RunPlan:
     folder, after every other check passed."""
     device = parse_device(args.device)
     if args.resume is not None:
-        folder = RunFolder(args.resume, resume=True)
+        resume = Path(args.resume).expanduser()
+        if not resume.is_dir():
+            raise FileNotFoundError(
+                f"--resume {resume} "
+                + ("is a file, not a run folder" if resume.exists() else "does not exist")
+            )
+        folder = RunFolder(resume, resume=True)
+        folder.lock()  # (and completes an interrupted commit)
+    else:
+        folder = RunFolder(args.out, overwrite=args.overwrite)
+    try:
+        return _plan(args, device, folder)
+    except BaseException:
+        folder.abandon()
+        raise
+
+
+def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
+    mapped: dict | None = None  # what a resumed run's checkpoint says about its sequence
+    if args.resume is not None:
         ignored = ignored_on_resume(args)
         if ignored:
             log.warning("--resume uses the run's saved settings: ignoring %s", ", ".join(ignored))
@@ -358,13 +272,15 @@ def plan_run(args: RunArgs) -> RunPlan:
         data = data_from(saved_run)
         checkpoint_every, views = saved_run["checkpoint_every"], saved_run["views"]
         progress_state = saved_run.pop("progress", None) or {}
+        mapped = {"sequence": saved_run.get("sequence"), "poses": progress_state.get("poses")}
         log.info("resuming %s after frame %d (%s)", folder.out, mapper.frames_seen, checkpoint)
     else:
-        folder = RunFolder(args.out, overwrite=args.overwrite)
         data, checkpoint_every, views = args.data, args.checkpoint_every, args.views
         mapper = Mapper(dataclasses.replace(args.config), device)
         progress_state = {"depth_frames": 0}
     reader, root = open_reader(data)
+    if mapped is not None:
+        check_same_sequence(reader, root, mapper.frames_seen, mapped)
     n = len(reader) if data.frames is None else min(data.frames, len(reader))
     synthetic = data.format == "synthetic"
     saved_run = {
@@ -377,6 +293,7 @@ def plan_run(args: RunArgs) -> RunPlan:
         },
         "root": str(root),
         "frames": n,
+        "sequence": {"length": len(reader)},
         "checkpoint_every": checkpoint_every,
         "views": views,
     }
@@ -407,6 +324,34 @@ def plan_run(args: RunArgs) -> RunPlan:
         poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
         viewer=open_viewer(args.viewer, args.overwrite),
     )
+
+
+def check_same_sequence(
+    reader: Sequence[Frame], root: Path, frames_seen: int, mapped: dict
+) -> None:
+    """Refuse to resume a run on a sequence that is not the one it mapped: fewer frames than it
+    mapped, another length than it had, or another first or last mapped frame (index or pose).
+
+    Raises:
+        ValueError: naming the sequence and the difference.
+    """
+    start = f"--resume: the sequence {root} changed since the run's checkpoint"
+    if len(reader) < frames_seen:
+        raise ValueError(f"{start}: it holds {len(reader)} frames, the run mapped {frames_seen}")
+    length = (mapped.get("sequence") or {}).get("length")
+    if length is not None and length != len(reader):
+        raise ValueError(f"{start}: it held {length} frames, it holds {len(reader)} now")
+    poses = mapped.get("poses") or []
+    if frames_seen == 0 or len(poses) != frames_seen:
+        return  # (a checkpoint of an older version: nothing to compare)
+    for k in sorted({0, frames_seen - 1}):
+        frame = reader[k]
+        index, pose = int(poses[k][0]), np.asarray(poses[k][1], np.float64)
+        if int(frame.index) != index or not np.array_equal(np.asarray(frame.pose), pose):
+            raise ValueError(
+                f"{start}: its frame {k} is now frame {int(frame.index)} with another pose than "
+                f"the mapped frame {index}"
+            )
 
 
 def open_viewer(args: ViewerArgs, overwrite: bool = False) -> Any:
@@ -446,7 +391,8 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
     then the optional refinement.
 
     Raises:
-        ValueError: when no frame of the sequence had valid depth (nothing can be mapped).
+        ValueError: when no frame of the sequence had valid depth, or (vMAP mode) when no object
+            was mapped: nothing would be written but an empty map.
     """
     mapper, n = plan.mapper, plan.frames
     cam = plan.reader.camera  # type: ignore[attr-defined]
@@ -494,6 +440,12 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
         raise ValueError(
             f"{plan.root}: none of the {n} frames has valid depth (every depth image is empty or "
             f"at most --min-depth {mapper.cfg.min_depth}): nothing can be mapped"
+        )
+    if mapper.cfg.mode == "vmap" and not mapper.objects:
+        raise ValueError(
+            f"{plan.root}: no object was mapped in {n} frames (no instance mask covered "
+            f"{mapper.cfg.min_points} pixels of valid depth, or every object's box was too small "
+            "to train on): check the masks, the depth images and their scale, and the poses"
         )
     refinement = None
     if mapper.cfg.refine_steps > 0 and not mapper.refined:
@@ -787,6 +739,7 @@ __all__ = [
     "RunPlan",
     "data_from",
     "find_checkpoint",
+    "check_same_sequence",
     "fused_kernel_status",
     "gt_instance",
     "ignored_on_resume",

@@ -9,14 +9,26 @@ Every file carries a SHA-256 of each tensor (its dtype, shape and bytes, hashed 
 contiguous CPU tensors) and one of everything else (keys, numbers, strings, nesting). Loading
 recomputes them and names the file and the first entry that differs, so a flipped byte on disk
 is an error, never a silently different state. (Files of format version 1, written before the
-checksums, are still read, unverified.)
+checksums, are still read, unverified.) A hostile file is bounded before it is walked: at most
+:data:`MAX_DEPTH` levels of nesting and :data:`MAX_NODES` entries, a container counted each time
+it is reached (a small file of shared references that would unfold into billions of entries is
+refused after its first :data:`MAX_NODES`, not walked for hours).
+
+:class:`FolderLock` is the exclusive lock of an output folder (a run folder, a dataset folder):
+a second process that asks for it fails at once, naming the folder and the holder, and the
+operating system releases it when its holder dies in any way.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import json
 import os
+import socket
+import sys
 import tempfile
+import time
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -27,7 +39,21 @@ from torch import nn
 
 from .bank import ModelBank
 
-__all__ = ["load_bank", "load_state", "save_bank", "save_state"]
+__all__ = [
+    "MAX_DEPTH",
+    "MAX_NODES",
+    "FolderInUseError",
+    "FolderLock",
+    "load_bank",
+    "load_state",
+    "save_bank",
+    "save_state",
+]
+
+#: the deepest nesting of dicts and lists a checkpoint may hold
+MAX_DEPTH = 64
+#: the most entries (tensors, values, containers) a checkpoint may hold
+MAX_NODES = 2_000_000
 
 _FORMAT = "batchfield-checkpoint"
 _FORMAT_VERSION = 2
@@ -35,18 +61,24 @@ _READS = (1, 2)
 _PLAIN = (str, int, float, bool, type(None))
 
 
-def _check_plain(obj: Any, where: str) -> None:
+class _Unbounded(ValueError):
+    """A state beyond the bounds a checkpoint may have (:data:`MAX_DEPTH`, :data:`MAX_NODES`)."""
+
+
+def _check_plain(obj: Any, where: str, depth: int = 0) -> None:
     if isinstance(obj, torch.Tensor) or isinstance(obj, _PLAIN):
         return
+    if isinstance(obj, (Mapping, list, tuple)) and depth >= MAX_DEPTH:
+        raise ValueError(f"{where[:200]}: nested more than {MAX_DEPTH} deep")
     if isinstance(obj, Mapping):
         for k, v in obj.items():
             if not isinstance(k, (str, int)):
                 raise ValueError(f"{where}: keys must be str or int, got {k!r}")
-            _check_plain(v, f"{where}[{k!r}]")
+            _check_plain(v, f"{where}[{k!r}]", depth + 1)
         return
     if isinstance(obj, (list, tuple)):
         for i, v in enumerate(obj):
-            _check_plain(v, f"{where}[{i}]")
+            _check_plain(v, f"{where}[{i}]", depth + 1)
         return
     raise ValueError(
         f"{where} is a {type(obj).__name__}: checkpoints hold only tensors, numbers, strings, "
@@ -69,19 +101,27 @@ def _checksums(state: Any) -> dict[str, Any]:
     entry is the path of keys and indices, e.g. ``state/'bank'/'params'/'head.weight'``."""
     tensors: dict[str, str] = {}
     structure = hashlib.sha256()
+    nodes = 0  # visits: a container reached twice (a shared reference) counts twice
 
-    def walk(obj: Any, where: str) -> None:
+    def walk(obj: Any, where: str, depth: int = 0) -> None:
+        nonlocal nodes
+        nodes += 1
+        if nodes > MAX_NODES:
+            raise _Unbounded(f"it holds more than {MAX_NODES} entries")
+        if isinstance(obj, (Mapping, list, tuple)):
+            if depth >= MAX_DEPTH:
+                raise _Unbounded(f"entry {where[:200]} is nested more than {MAX_DEPTH} deep")
         if isinstance(obj, torch.Tensor):
             tensors[where] = _tensor_digest(obj)
             structure.update(f"{where}=tensor;".encode())
         elif isinstance(obj, Mapping):
             structure.update(f"{where}=dict{len(obj)};".encode())
             for k, v in obj.items():
-                walk(v, f"{where}/{k!r}")
+                walk(v, f"{where}/{k!r}", depth + 1)
         elif isinstance(obj, (list, tuple)):
             structure.update(f"{where}=seq{len(obj)};".encode())
             for i, v in enumerate(obj):
-                walk(v, f"{where}/{i}")
+                walk(v, f"{where}/{i}", depth + 1)
         else:
             structure.update(f"{where}={type(obj).__name__}:{obj!r};".encode())
 
@@ -98,7 +138,10 @@ def _verify(path: Path, payload: Mapping[str, Any]) -> None:
     ):
         raise ValueError(f"checkpoint {path} is corrupt: its checksums are missing or damaged")
     state = payload.get("state")
-    now = _checksums(state)
+    try:
+        now = _checksums(state)
+    except _Unbounded as err:
+        raise ValueError(f"checkpoint {path} is corrupt or hostile: {err}") from None
     for where, digest in now["tensors"].items():
         if saved["tensors"].get(where) != digest:
             raise ValueError(
@@ -112,6 +155,23 @@ def _verify(path: Path, payload: Mapping[str, Any]) -> None:
             f"checkpoint {path} is corrupt: its keys, numbers or strings do not match their "
             "checksum"
         )
+
+
+def _write_error(path: Path, err: BaseException) -> OSError:
+    """An ``OSError`` naming ``path`` for a failed write: torch's writer reports a full disk as
+    ``RuntimeError: [enforce fail at inline_container.cc] unexpected pos``, which names neither
+    the file nor the cause; the free space of the folder tells which it was."""
+    code = getattr(err, "errno", None)
+    if code is None:
+        try:
+            st = os.statvfs(path.parent)
+            if st.f_bavail * st.f_frsize < (1 << 20):
+                code = errno.ENOSPC
+        except (OSError, AttributeError):
+            pass
+    if code is None:
+        return OSError(f"cannot write {path}: {' '.join(str(err).split())[:300]}")
+    return OSError(code, f"cannot write {path}: {os.strerror(code)}")
 
 
 def _umask() -> int:
@@ -144,13 +204,22 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = dict(state)
+    try:
+        checksums = _checksums(state)
+    except _Unbounded as err:
+        raise ValueError(
+            f"state for {path} cannot be saved: {err}"
+        ) from None
     payload = {
         "format": _FORMAT,
         "format_version": _FORMAT_VERSION,
         "state": state,
-        "checksums": _checksums(state),
+        "checksums": checksums,
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise _write_error(path, err) from None
     try:
         # mkstemp makes the file 0600; give it the mode open() would (0666 less the umask)
         os.chmod(tmp, 0o666 & ~_umask())
@@ -159,9 +228,11 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, (OSError, RuntimeError)):
+            raise _write_error(path, err) from None
         raise
     try:  # make the rename itself durable
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -277,7 +348,21 @@ def load_bank(
     )
     capacity = 1
     if isinstance(saved, Mapping) and isinstance(saved.get("slots"), Mapping):
-        capacity = int(saved["slots"].get("capacity", 1))
+        declared = saved["slots"].get("capacity", 1)
+        params = saved.get("params")
+        rows = {
+            int(t.shape[0]) if t.dim() > 0 else -1
+            for t in (params.values() if isinstance(params, Mapping) else ())
+            if isinstance(t, torch.Tensor)
+        }
+        if type(declared) is not int or declared < 1 or (rows and rows != {declared}):
+            # (a declared size is checked against the stored tensors before anything is
+            # allocated for it: a slot table claiming 10^13 slots is an error, not a MemoryError)
+            raise ValueError(
+                f"checkpoint {path} is corrupt: its slot table declares capacity {declared!r} but "
+                f"its parameters hold {sorted(rows) if rows else 'no'} rows"
+            )
+        capacity = declared
     bank = ModelBank(
         factory, capacity=max(capacity, 1), device=device, dtype=dtype, seed=0, **bank_kwargs
     )
@@ -286,3 +371,134 @@ def load_bank(
     except ValueError as err:
         raise ValueError(f"checkpoint {path}: {err}") from None
     return bank
+
+
+class FolderInUseError(OSError):
+    """Another process holds the :class:`FolderLock` of a folder (``errno`` is ``EBUSY``)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+class FolderLock:
+    """The exclusive lock of an output folder, held from :meth:`acquire` to :meth:`release`.
+
+    The lock is an ``fcntl.flock`` on a small file in the folder, which the operating system
+    releases when its holder exits in any way (a ``kill -9`` included): a crashed process never
+    blocks the next one. A second process (or a second ``FolderLock`` in this one) that asks for
+    a held lock fails at once with :class:`FolderInUseError`, whose message names the folder and
+    the holder (its process id, host, start time and command line, written into the lock file).
+    The lock file stays in the folder after :meth:`release` (removing it would let two processes
+    lock two different files); tools that check whether a folder is empty should ignore it
+    (:attr:`name`). Where ``fcntl`` does not exist (Windows), the lock is advisory only: it
+    records its holder but cannot exclude another process.
+
+    Args:
+        folder: the folder to lock; it is created if needed.
+        what: what the folder is, for the error message (e.g. ``"vmap-slam run folder"``).
+        name: the lock file's name.
+
+    Example:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> with FolderLock(folder, what="run folder"):
+        ...     FolderLock(folder, what="run folder").acquire()
+        Traceback (most recent call last):
+        ...
+        batchfield.io.FolderInUseError: ... is in use by another process ...
+    """
+
+    name = ".batchfield-lock"
+
+    def __init__(
+        self, folder: str | os.PathLike, *, what: str = "folder", name: str | None = None
+    ) -> None:
+        self.folder = Path(folder)
+        self.what = what
+        if name is not None:
+            self.name = name
+        self._handle: Any = None
+
+    @property
+    def path(self) -> Path:
+        return self.folder / self.name
+
+    @property
+    def held(self) -> bool:
+        return self._handle is not None
+
+    def holder(self) -> str:
+        """Who holds (or last held) the lock, as written in its file (``"unknown"`` if unsaid)."""
+        try:
+            info = json.loads(self.path.read_text())
+            return (
+                f"pid {info['pid']} on {info['host']} since "
+                f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(info['since']))}: "
+                f"{info['command'][:200]}"
+            )
+        except (OSError, ValueError, KeyError, TypeError):
+            return "holder unknown"
+
+    def acquire(self) -> FolderLock:
+        """Take the lock (creating the folder if needed); returns ``self``.
+
+        Raises:
+            FolderInUseError: another holder has it (the message names the folder and holder).
+            OSError: the folder cannot be created or written (naming it).
+        """
+        if self._handle is not None:
+            raise FolderInUseError(errno.EBUSY, f"{self.what} {self.folder} is already locked")
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            handle = open(self.path, "a+")  # noqa: SIM115 - held until release()
+        except OSError as err:
+            raise OSError(
+                err.errno, f"{self.what} {self.folder} cannot be written: {err.strerror or err}"
+            ) from None
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows: advisory only
+            fcntl = None
+        if fcntl is not None:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.close()
+                raise FolderInUseError(
+                    errno.EBUSY,
+                    f"{self.what} {self.folder} is in use by another process ({self.holder()}): "
+                    "wait for it to finish, or stop it",
+                ) from None
+        try:
+            handle.seek(0)
+            handle.truncate()
+            handle.write(
+                json.dumps(
+                    {
+                        "pid": os.getpid(),
+                        "host": socket.gethostname(),
+                        "since": time.time(),
+                        "command": " ".join(sys.argv),
+                    }
+                )
+            )
+            handle.flush()
+        except OSError:
+            pass  # (a full disk: the lock holds, only its note of the holder is missing)
+        self._handle = handle
+        return self
+
+    def release(self) -> None:
+        """Give the lock back (no-op if not held)."""
+        if self._handle is not None:
+            handle, self._handle = self._handle, None
+            handle.close()  # (closing the file releases the flock)
+
+    def __enter__(self) -> FolderLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        self.release()
