@@ -450,7 +450,7 @@ class FolderLock:
             raise FolderInUseError(errno.EBUSY, f"{self.what} {self.folder} is already locked")
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            handle = open(self.path, "a+")  # noqa: SIM115 - held until release()
+            handle = open(self.path, "a+")
         except OSError as err:
             raise OSError(
                 err.errno, f"{self.what} {self.folder} cannot be written: {err.strerror or err}"
