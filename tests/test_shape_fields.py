@@ -76,8 +76,9 @@ def test_a_restart_never_refits_a_finished_shape(tmp_path, monkeypatch):
         return original(self, shape, bank, slot, metrics)
 
     monkeypatch.setattr(fit_module.DatasetWriter, "add", crash_after_three)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as stop:
         main(["fit", "--shapes", "7", "--out", str(tmp_path), *SMALL])
+    assert stop.value.code == 130
     before = json.loads((tmp_path / "rank-0" / "manifest.json").read_text())["shapes"]
     monkeypatch.setattr(fit_module.DatasetWriter, "add", original)
     main(["fit", "--shapes", "7", "--out", str(tmp_path), *SMALL])

@@ -562,8 +562,9 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
         return original(self, frame)
 
     monkeypatch.setattr(Mapper, "add_frame", crash_after_four)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as stop:
         main([*common, "--out", str(part)])
+    assert stop.value.code == 130
     monkeypatch.setattr(Mapper, "add_frame", original)
     resumed = main(["run", "--resume", str(part), "--no-progress"])
     assert resumed["steps"] == full["steps"] == 24 + 2  # 8 frames × 3, then the refinement

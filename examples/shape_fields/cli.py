@@ -202,7 +202,11 @@ def evaluate(args: ShapeEvalArgs) -> dict:
 
 
 def main(argv: list[str] | None = None):
-    """Entry point of ``shape-fields`` and ``python -m shape_fields``."""
+    """Entry point of ``shape-fields`` and ``python -m shape_fields``.
+
+    Raises:
+        SystemExit: code 2 for bad input, after one line on the log; code 130 after Ctrl-C.
+    """
     args = tyro.cli(Command, args=argv, prog="shape-fields", description=__doc__.splitlines()[0])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     try:
@@ -220,6 +224,12 @@ def main(argv: list[str] | None = None):
     except (ValueError, OSError) as err:
         log.error("%s", " ".join(str(err).split()))
         raise SystemExit(2) from err
+    except KeyboardInterrupt:  # Ctrl-C: one line, exit 130 (finished shapes are kept)
+        log.error(
+            "interrupted: the shapes finished so far are kept; the same command continues"
+            + (f" into {args.out}" if isinstance(args, ShapeFitArgs) else "")
+        )
+        raise SystemExit(130) from None
 
 
 def entry() -> None:

@@ -303,7 +303,8 @@ def main(argv: list[str] | None = None):
     """Entry point of ``vmap-slam`` and ``python -m vmap_slam``; returns the command's result.
 
     Raises:
-        SystemExit: code 2 for bad input (:data:`BAD_INPUT`), after one line on the log.
+        SystemExit: code 2 for bad input (:data:`BAD_INPUT`), after one line on the log; code
+            130 after Ctrl-C (SIGINT), after one line saying what was kept and how to go on.
     """
     argv = expand_aliases(list(sys.argv[1:] if argv is None else argv))
     args = tyro.cli(Command, args=argv, prog="vmap-slam", description=__doc__.splitlines()[0])
@@ -313,6 +314,9 @@ def main(argv: list[str] | None = None):
     except BAD_INPUT as err:
         log.error("%s", " ".join(str(err).split()) or type(err).__name__)
         raise SystemExit(2) from err
+    except KeyboardInterrupt as err:  # Ctrl-C: one line (what was kept, how to go on), exit 130
+        log.error("%s", str(err) or "interrupted")
+        raise SystemExit(130) from None
 
 
 def entry() -> None:

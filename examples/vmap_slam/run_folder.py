@@ -107,11 +107,7 @@ class RunFolder:
             interrupted = (self.stage / JOURNAL).exists()
             raise ValueError(
                 f"--out {self.out} already holds files "
-                + (
-                    "(a run whose commit was interrupted)"
-                    if interrupted
-                    else "(an earlier run?)"
-                )
+                + ("(a run whose commit was interrupted)" if interrupted else "(an earlier run?)")
                 + f": give --overwrite to replace its outputs, or --resume {self.out} to "
                 + ("complete it" if interrupted else "continue it")
             )
@@ -134,7 +130,7 @@ class RunFolder:
                 self._complete()
                 log.warning("completed the interrupted commit of %s", self.out)
         except BaseException:
-            self.abandon()
+            self.abandon(say=False)
             raise
 
     def prepare(self) -> None:
@@ -149,7 +145,7 @@ class RunFolder:
             probe.write_bytes(b"ok")
             probe.unlink()
         except OSError as err:
-            self.abandon()
+            self.abandon(say=False)
             raise OSError(f"--out {self.out} cannot be written: {err.strerror or err}") from None
 
     def commit(self) -> None:
@@ -191,35 +187,38 @@ class RunFolder:
         path.unlink()
         shutil.rmtree(self.stage, ignore_errors=True)
 
-    def abandon(self) -> None:
+    def abandon(self, *, say: bool = True) -> str:
         """After a failure: keep a staging folder that holds a checkpoint or a commit journal (the
         run can be resumed or its commit completed); otherwise remove what this run created,
-        leaving the folder as it was. Releases the lock."""
+        leaving the folder as it was. Releases the lock. Returns one line saying what was kept
+        and how to go on (logged as an error unless ``say`` is false)."""
         try:
             if (self.stage / JOURNAL).exists():
-                log.error(
-                    "the run stopped during its commit: complete it with vmap-slam run --resume %s",
-                    self.out,
+                line = (
+                    "the run stopped during its commit: complete it with "
+                    f"vmap-slam run --resume {self.out}"
                 )
-                return
-            if (self.stage / "checkpoint.pt").exists():
-                log.error(
-                    "the run stopped; its checkpoint is kept: continue with vmap-slam run "
-                    "--resume %s",
-                    self.out,
+            elif (self.stage / "checkpoint.pt").exists():
+                line = (
+                    "the run stopped; its checkpoint is kept: continue with "
+                    f"vmap-slam run --resume {self.out}"
                 )
-                return
-            if self._lock.held:
-                shutil.rmtree(self.stage, ignore_errors=True)
-                if self._created:
-                    (self.out / LOCK).unlink(missing_ok=True)
-                for p in self._created:  # (deepest first)
-                    try:
-                        p.rmdir()
-                    except OSError:
-                        break
+            else:
+                line = f"the run stopped before its first checkpoint: {self.out} is as it was"
+                if self._lock.held:
+                    shutil.rmtree(self.stage, ignore_errors=True)
+                    if self._created:
+                        (self.out / LOCK).unlink(missing_ok=True)
+                    for p in self._created:  # (deepest first)
+                        try:
+                            p.rmdir()
+                        except OSError:
+                            break
         finally:
             self._lock.release()
+        if say:
+            log.error("%s", line)
+        return line
 
 
 def _fsync_folder(folder: Path) -> None:

@@ -257,7 +257,7 @@ def plan_run(args: RunArgs) -> RunPlan:
     try:
         return _plan(args, device, folder)
     except BaseException:
-        folder.abandon()
+        folder.abandon(say=False)
         raise
 
 
@@ -712,6 +712,11 @@ def log_summary(summary: dict, out: Path) -> None:
     log.info("wrote %s", out)
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C (SIGINT); its one-line message says what was kept and how to go
+    on (``vmap-slam`` prints it and exits 130)."""
+
+
 def run(args: RunArgs) -> dict:
     """Plan, map, write and commit a run (see the module docstring); returns the summary."""
     plan = plan_run(args)
@@ -721,6 +726,11 @@ def run(args: RunArgs) -> dict:
         plan.folder.commit()
         if plan.viewer is not None:
             plan.viewer.finish(plan.mapper)
+    except KeyboardInterrupt:
+        line = plan.folder.abandon(say=False)
+        if plan.viewer is not None:
+            plan.viewer.close()
+        raise RunInterrupted(f"interrupted: {line}") from None
     except BaseException:
         plan.folder.abandon()
         if plan.viewer is not None:
@@ -736,6 +746,7 @@ __all__ = [
     "RUN_OUTPUTS",
     "MapOutcome",
     "RunFolder",
+    "RunInterrupted",
     "RunPlan",
     "check_same_sequence",
     "data_from",

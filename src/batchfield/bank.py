@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
+import threading
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Literal
@@ -134,6 +136,17 @@ class _Reached(torch.autograd.Function):
         return (None, *grads)
 
 
+def _serialised(method: Callable) -> Callable:
+    """Run a :class:`ModelBank` method holding the bank's lock (see "Threads" in its docstring)."""
+
+    @functools.wraps(method)
+    def locked(self: ModelBank, *args: Any, **kwargs: Any) -> Any:
+        with self._mutex:
+            return method(self, *args, **kwargs)
+
+    return locked
+
+
 class ModelBank:
     """Many models of one architecture in stacked slots, with per-slot AdamW state.
 
@@ -164,6 +177,16 @@ class ModelBank:
             as they were, updates the others, counts the skip in :attr:`skipped` and warns once per
             model; ``"raise"`` raises :class:`FloatingPointError` naming the slots, before any
             slot is updated.
+
+    Threads:
+        Every call that reads or changes the slots, the parameters or the optimiser state
+        (``add``, ``remove``, ``grow``, ``freeze``, ``unfreeze``, ``set_hparams``, the forward,
+        ``step``, ``zero_grad``, ``select``, ``export``, ``load``, ``to``, ``state_dict``,
+        ``load_state_dict``) holds the bank's re-entrant lock, so calls from several threads are
+        serialised: each sees the bank whole, as one call left it. (A backward pass runs outside
+        the lock; an ``add`` that grows the bank between a forward and its backward keeps that
+        graph's gradients flowing to the right slots.) A copy (:func:`copy.deepcopy`, pickling)
+        gets a lock of its own.
 
     Shapes:
         ``bank(*inputs, ids=ids)``: every input is ``[len(ids), *]`` (slot dimension first, in the
@@ -272,6 +295,7 @@ class ModelBank:
             decoupled_weight_decay=optimizer == "adamw",
         )
         self._touched: set[int] = set()
+        self._mutex = threading.RLock()
         #: live slot -> how many of its steps were skipped for a non-finite gradient.
         self.skipped: dict[int, int] = {}
         #: the slots the last :meth:`step` skipped for a non-finite gradient.
@@ -356,6 +380,7 @@ class ModelBank:
         return {"params": params, "optimizer": opt, "total": params + opt}
 
     # ------------------------------------------------------------------ slots
+    @_serialised
     def grow(self, capacity: int) -> None:
         """Raise the capacity to ``capacity`` slots (existing models and their state are kept).
 
@@ -384,6 +409,7 @@ class ModelBank:
         self._params = new_params
         self.optimizer.rebind(new_params)
 
+    @_serialised
     def add(
         self,
         n: int = 1,
@@ -494,6 +520,7 @@ class ModelBank:
             if p.grad is not None:
                 p.grad.index_fill_(0, index, 0.0)
 
+    @_serialised
     def remove(self, ids: SlotIds) -> None:
         """Remove models; their slots are freed (and reused by later adds). Others are untouched."""
         ids = self.slots.check_live(ids)
@@ -506,10 +533,12 @@ class ModelBank:
         for i in ids:
             self.skipped.pop(i, None)
 
+    @_serialised
     def freeze(self, ids: SlotIds) -> None:
         """Freeze models: they are still evaluated but :meth:`step` never updates them."""
         self.slots.set_frozen(self.slots.check_live(ids), True)
 
+    @_serialised
     def unfreeze(self, ids: SlotIds) -> None:
         """Let frozen models train again (their optimiser state was kept while frozen)."""
         self.slots.set_frozen(self.slots.check_live(ids), False)
@@ -518,6 +547,7 @@ class ModelBank:
         """Whether live slot ``i`` is frozen."""
         return self.slots.is_frozen(i)
 
+    @_serialised
     def set_hparams(
         self,
         ids: SlotIds,
@@ -529,6 +559,7 @@ class ModelBank:
         ids = self.slots.check_live(ids)
         self.optimizer.set_hparams(ids, lr=lr, weight_decay=weight_decay)
 
+    @_serialised
     def hparams(self, ids: SlotIds | None = None) -> dict[str, list[float]]:
         """Per-slot learning rate and weight decay of live models (all live ones by default)."""
         ids = self.live_ids if ids is None else self.slots.check_live(ids)
@@ -544,6 +575,7 @@ class ModelBank:
             return self.live_ids
         return self.slots.check_live(ids)
 
+    @_serialised
     def optimizer_state(self, i: int) -> dict[str, dict[str, Tensor | int]]:
         """Slot ``i``'s AdamW state per parameter, as ``torch.optim`` keeps it per tensor:
         ``{name: {"step": int, "exp_avg": Tensor, "exp_avg_sq": Tensor}}`` (copies; the moments
@@ -571,6 +603,7 @@ class ModelBank:
             for row, name in enumerate(opt.names)
         }
 
+    @_serialised
     def select(self, ids: SlotIds | None = None) -> dict[str, Tensor]:
         """Stacked parameters of the given live slots, ``{name: [len(ids), *shape]}``, differentiable.
 
@@ -603,6 +636,7 @@ class ModelBank:
     ) -> Any:
         return self.forward(*inputs, ids=ids, model_ids=model_ids, **kwargs)
 
+    @_serialised
     def forward(
         self,
         *inputs: Tensor,
@@ -789,6 +823,7 @@ class ModelBank:
                 module._parameters[name] = original
 
     # ------------------------------------------------------------------ training
+    @_serialised
     def step(self, ids: SlotIds | None = None) -> list[int]:
         """One optimiser step; returns exactly the slots it updated, in ascending order.
 
@@ -838,6 +873,7 @@ class ModelBank:
             candidates = [i for i in candidates if i not in set(bad)]
         return self.optimizer.step(candidates)
 
+    @_serialised
     def zero_grad(self) -> None:
         """Drop all gradients (``set_to_none`` semantics) and forget which slots were evaluated."""
         for p in self._params.values():
@@ -845,6 +881,7 @@ class ModelBank:
         self._touched.clear()
 
     # ------------------------------------------------------------------ export / import
+    @_serialised
     def export(self, i: int) -> nn.Module:
         """Model ``i`` as an independent plain :class:`torch.nn.Module` with the same outputs.
 
@@ -862,6 +899,7 @@ class ModelBank:
         module.requires_grad_(True)
         return module
 
+    @_serialised
     def load(self, i: int, module: nn.Module | TensorDict, *, reset_optimizer: bool = True) -> None:
         """Overwrite model ``i`` with the weights of ``module`` (or a TensorDict of one model).
 
@@ -890,6 +928,7 @@ class ModelBank:
             self.optimizer.reset([i])
 
     # ------------------------------------------------------------------ devices
+    @_serialised
     def to(
         self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
     ) -> ModelBank:
@@ -912,6 +951,7 @@ class ModelBank:
         return self
 
     # ------------------------------------------------------------------ state
+    @_serialised
     def state_dict(self) -> dict:
         """Everything needed to continue training bit-for-bit: parameters, optimiser state, slot
         table and the bank's random stream. Tensors and plain Python values only."""
@@ -927,6 +967,7 @@ class ModelBank:
             "skipped": dict(self.skipped),
         }
 
+    @_serialised
     def load_state_dict(self, state: Mapping) -> None:
         """Restore from :meth:`state_dict` (the bank's factory must build the same architecture).
 
@@ -983,6 +1024,16 @@ class ModelBank:
         skipped = state.get("skipped", {})  # (absent in files written before it was kept)
         self.skipped = {int(i): int(n) for i, n in skipped.items() if slots.is_live(int(i))}
         self.last_skipped = []
+
+    def __getstate__(self) -> dict[str, Any]:
+        with self._mutex:
+            state = dict(self.__dict__)
+        del state["_mutex"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._mutex = threading.RLock()
 
     def __repr__(self) -> str:
         return (

@@ -207,9 +207,7 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     try:
         checksums = _checksums(state)
     except _Unbounded as err:
-        raise ValueError(
-            f"state for {path} cannot be saved: {err}"
-        ) from None
+        raise ValueError(f"state for {path} cannot be saved: {err}") from None
     payload = {
         "format": _FORMAT,
         "format_version": _FORMAT_VERSION,
