@@ -183,9 +183,12 @@ class ModelBank:
         (``add``, ``remove``, ``grow``, ``freeze``, ``unfreeze``, ``set_hparams``, the forward,
         ``step``, ``zero_grad``, ``select``, ``export``, ``load``, ``to``, ``state_dict``,
         ``load_state_dict``) holds the bank's re-entrant lock, so calls from several threads are
-        serialised: each sees the bank whole, as one call left it. (A backward pass runs outside
-        the lock; an ``add`` that grows the bank between a forward and its backward keeps that
-        graph's gradients flowing to the right slots.) A copy (:func:`copy.deepcopy`, pickling)
+        serialised: each sees the bank whole, as one call left it. A training step is several
+        calls (forward, backward, ``step``): a thread that trains while others use the bank holds
+        :attr:`lock` across them (``with bank.lock: ...``), or another thread's ``step`` or
+        ``remove`` may change the weights under its open graph (torch then refuses the
+        backward). An ``add`` that grows the bank between a forward and its backward keeps that
+        graph's gradients flowing to the right slots. A copy (:func:`copy.deepcopy`, pickling)
         gets a lock of its own.
 
     Shapes:
@@ -322,6 +325,12 @@ class ModelBank:
             model = self.factory()
             self._generator.set_state(torch.random.get_rng_state())
         return model
+
+    @property
+    def lock(self) -> contextlib.AbstractContextManager[Any]:
+        """The bank's re-entrant lock, which every call holds (see "Threads" above): hold it to
+        make several calls one unit, e.g. a forward, its backward and the step."""
+        return self._mutex
 
     @property
     def capacity(self) -> int:

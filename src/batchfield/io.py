@@ -245,6 +245,16 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     return path
 
 
+def _gist(err: BaseException) -> str:
+    """The line of a torch.load error that says what was wrong (its messages run to a page of
+    advice), at most 200 characters."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    for line in lines:
+        if "WeightsUnpickler error" in line or "Unsupported" in line:
+            return line[:200]
+    return (lines[0] if lines else type(err).__name__)[:200]
+
+
 def load_state(
     path: str | os.PathLike, map_location: torch.device | str | None = "cpu"
 ) -> dict[str, Any]:
@@ -264,11 +274,11 @@ def load_state(
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
-        raise ValueError(f"checkpoint {path} is truncated or corrupt: {err}") from None
+        raise ValueError(f"checkpoint {path} is truncated or corrupt: {_gist(err)}") from None
     except Exception as err:  # unpickling errors of weights_only mode, damaged pickles
         raise ValueError(
             f"checkpoint {path} is corrupt or holds objects other than tensors and plain "
-            f"values: {type(err).__name__}: {err}"
+            f"values: {type(err).__name__}: {_gist(err)}"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
         raise ValueError(f"{path} is not a batchfield checkpoint")
