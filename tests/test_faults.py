@@ -427,7 +427,7 @@ def contents(out: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(out)): p.read_bytes()
         for p in sorted(out.rglob("*"))
-        if p.is_file() and PARTIAL not in p.parts and p.name != LOCK
+        if p.is_file() and PARTIAL not in p.parts and p.name not in (LOCK, FolderLock.name)
     }
 
 
@@ -780,6 +780,25 @@ def test_cli_a_second_run_into_a_busy_folder_fails_at_once(tmp_path, monkeypatch
         proc.wait()
 
 
+def test_cli_mesh_into_a_run_folder_held_by_a_run_fails(tmp_path, monkeypatch, tiny, caplog):
+    out = tmp_path / "run"
+    argv = ["run", "--data.preset", "tiny", "--data.frames", "2", *FAST, "--out", str(out)]
+    assert run_cli(argv, monkeypatch, tiny) == 0
+    meshes = {p.name: digest(p) for p in (out / "meshes").iterdir()}
+    proc = hold_in_subprocess(out, LOCK)  # (as a resumed run would)
+    try:
+        for command in (["mesh", str(out)], ["render", str(out)]):
+            caplog.clear()
+            assert run_cli(command, monkeypatch, tiny) == 2
+            assert f"run folder {out} is in use" in caplog.text
+    finally:
+        proc.kill()
+        proc.wait()
+    assert {p.name: digest(p) for p in (out / "meshes").iterdir()} == meshes
+    assert not (out / "renders_custom").exists()
+    assert run_cli(["mesh", str(out)], monkeypatch, tiny) == 0  # the holder gone: it runs
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_cli_sigint_exits_130_with_one_line_and_the_resume_command(tmp_path, tiny):
     out = tmp_path / "run"
@@ -802,6 +821,114 @@ def test_cli_sigint_exits_130_with_one_line_and_the_resume_command(tmp_path, tin
     assert len(lines) == 1 and f"vmap-slam run --resume {out}" in lines[0], err
 
 
+# ------------------------------------------------------------------------------ weight datasets
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    pytest.importorskip("safetensors")
+    from shape_fields.cli import main as shape_main
+
+    folder = tmp_path_factory.mktemp("shapes") / "ds"
+    small = ["--points", "2000", "--batch", "256", "--max-steps", "20", "--slots", "2"]
+    shape_main(["fit", "--shapes", "3", "--out", str(folder), *small, "--no-progress"])
+    return folder
+
+
+def manifest_edit(edit):
+    def damage(folder: Path) -> None:
+        path = folder / "manifest.json"
+        manifest = json.loads(path.read_text())
+        edit(manifest)
+        path.write_text(json.dumps(manifest))
+
+    return damage
+
+
+def flip_shard(folder: Path) -> None:
+    shard = sorted(folder.glob("rank-0/shard-*.safetensors"))[0]
+    data = bytearray(shard.read_bytes())
+    for i in range(len(data) - 256, len(data)):
+        data[i] ^= 0x5A
+    shard.write_bytes(bytes(data))
+
+
+def garbage_shard(folder: Path) -> None:
+    shard = sorted(folder.glob("rank-0/shard-*.safetensors"))[0]
+    shard.write_bytes(b"garbage")
+    for p in (folder / "manifest.json", folder / "rank-0" / "manifest.json"):
+        m = json.loads(p.read_text())
+        for r in m["shapes"]:
+            r.pop("shard_sha256", None)  # (an older dataset: no checksum to catch it first)
+        p.write_text(json.dumps(m))
+
+
+DATASET_CASES = [
+    ("shard-256-flipped-bytes", flip_shard, ("shard-00000.safetensors", "checksum")),
+    ("shard-garbage-unchecked", garbage_shard, ("shard-00000.safetensors", "not a readable")),
+    ("no-shapes", manifest_edit(lambda m: m.pop("shapes")), ("manifest.json", "no list")),
+    (
+        "shape-twice",
+        manifest_edit(lambda m: m["shapes"].append(dict(m["shapes"][0]))),
+        ("manifest.json", "listed twice"),
+    ),
+    (
+        "row-99",
+        manifest_edit(lambda m: m["shapes"][0].update(row=99)),
+        ("manifest.json", "row 99"),
+    ),
+    (
+        "missing-shard",
+        manifest_edit(lambda m: m["shapes"][0].update(shard="rank-0/shard-00099.safetensors")),
+        ("shard-00099.safetensors", "does not exist"),
+    ),
+    (
+        "other-width",
+        manifest_edit(lambda m: m.update(parameters_per_shape=7)),
+        ("manifest.json", "7 per shape"),
+    ),
+]
+
+
+@pytest.mark.parametrize("name,damage,words", DATASET_CASES, ids=[c[0] for c in DATASET_CASES])
+def test_a_damaged_weight_dataset_is_one_line_naming_the_file(
+    name, damage, words, dataset, tmp_path, caplog
+):
+    import shutil
+
+    from shape_fields.cli import main as shape_main
+
+    folder = tmp_path / "ds"
+    shutil.copytree(dataset, folder)
+    damage(folder)
+    with pytest.raises(SystemExit) as stop:
+        shape_main(["eval", str(folder), "--points", "2000", "--resolution", "16"])
+    assert stop.value.code == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1, errors
+    for word in words:
+        assert word in errors[0], (word, errors[0])
+    assert not (folder / "eval.json").exists()
+
+
+def test_a_second_fit_into_a_busy_rank_folder_fails_at_once(dataset, tmp_path, caplog):
+    import shutil
+
+    from shape_fields.cli import main as shape_main
+
+    folder = tmp_path / "ds"
+    shutil.copytree(dataset, folder)
+    before = contents(folder)
+    proc = hold_in_subprocess(folder / "rank-0", ".batchfield-lock")
+    try:
+        with pytest.raises(SystemExit) as stop:
+            shape_main(["fit", "--shapes", "4", "--out", str(folder), "--no-progress"])
+        assert stop.value.code == 2
+        assert f"shape-fields rank folder {folder / 'rank-0'} is in use" in caplog.text
+    finally:
+        proc.kill()
+        proc.wait()
+    assert contents(folder) == before
+
+
 def test_there_are_at_least_150_fault_cases():
     cli = [name for name in globals() if name.startswith("test_cli_")] + ["(two changes)"]
     others = [
@@ -812,6 +939,8 @@ def test_there_are_at_least_150_fault_cases():
     ]
     total = (
         len(others)
+        + len(DATASET_CASES)
+        + 1
         + len(JOURNAL_CASES)
         + len(FILE_CASES)
         + len(DISK_CASES)

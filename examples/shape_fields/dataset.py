@@ -18,6 +18,7 @@ file.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -107,10 +108,11 @@ class DatasetWriter:
                 str(tmp),
                 metadata={"architecture": json.dumps(self.arch)},
             )
+            digest = _sha256(tmp)
             os.replace(tmp, self.dir / name)
             self.shards.append(self.dir / name)
             for row, r in enumerate(records):
-                r["shard"], r["row"] = f"{self.dir.name}/{name}", row
+                r["shard"], r["row"], r["shard_sha256"] = f"{self.dir.name}/{name}", row, digest
             self.records.extend(records)
             _write_json(self.dir / "manifest.json", {"rank": self.rank, "shapes": self.records})
 
@@ -143,19 +145,62 @@ def merge_manifests(out: Path, world: int, cfg: Any, count: int, shape_set: dict
     return out / "manifest.json"
 
 
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def load_dataset(folder: Path) -> tuple[torch.Tensor, dict]:
-    """All weight rows ``[S, P]`` (in manifest order) and the manifest of a fit folder."""
+    """All weight rows ``[S, P]`` (in manifest order) and the manifest of a fit folder.
+
+    Every shard is checked against the SHA-256 its manifest rows record (shards written before
+    the checksums existed are read unchecked).
+
+    Raises:
+        ValueError: naming the file (and the row) at fault — a manifest without ``shapes``, a
+            shape listed twice, a shard that is missing, damaged or does not match its checksum,
+            a row beyond its shard, or rows of another width than the manifest's architecture.
+    """
     folder = Path(folder)
-    manifest = _read_json(folder / "manifest.json")
+    path = folder / "manifest.json"
+    manifest = _read_json(path)
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("shapes"), list):
+        raise ValueError(f"{path}: not a shape-fields manifest (no list of shapes)")
     cache: dict[str, dict] = {}
-    rows = []
-    for r in manifest["shapes"]:
-        if r["shard"] not in cache:
-            cache[r["shard"]] = load_file(str(folder / r["shard"]))
-        rows.append(cache[r["shard"]]["weights"][r["row"]])
-    return (
-        torch.stack(rows) if rows else torch.empty(0, manifest["parameters_per_shape"])
-    ), manifest
+    rows, seen = [], set()
+    for k, r in enumerate(manifest["shapes"]):
+        try:
+            index, shard, row = r["index"], r["shard"], int(r["row"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{path}: shape entry {k} lacks its index, shard or row") from None
+        if index in seen:
+            raise ValueError(f"{path}: shape {index} is listed twice (entry {k})")
+        seen.add(index)
+        file = folder / shard
+        if shard not in cache:
+            if not file.is_file():
+                raise ValueError(f"{path}: entry {k} names the shard {file}, which does not exist")
+            expected = r.get("shard_sha256")
+            if expected is not None and _sha256(file) != expected:
+                raise ValueError(f"{file} does not match its checksum in {path}: it is damaged")
+            try:
+                cache[shard] = load_file(str(file))
+            except Exception as err:  # safetensors' errors on damaged files
+                raise ValueError(f"{file}: not a readable shard ({err})") from None
+        weights = cache[shard].get("weights")
+        if weights is None or not 0 <= row < len(weights):
+            raise ValueError(f"{path}: entry {k} names row {row} of {file}, which has no such row")
+        rows.append(weights[row])
+    width = manifest.get("parameters_per_shape")
+    for k, w in enumerate(rows):
+        if width is not None and w.numel() != width:
+            raise ValueError(
+                f"{path}: entry {k} has {w.numel()} weights, the manifest says {width} per shape"
+            )
+    return (torch.stack(rows) if rows else torch.empty(0, width or 0)), manifest
 
 
 def field_from_row(row: torch.Tensor, arch: list, factory) -> torch.nn.Module:

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 import batchfield as bf
 from batchfield.encoding import FrequencyEncoding
+from batchfield.io import FolderLock
 
 from .dataset import DatasetWriter, finished_indices, merge_manifests
 from .shapes import ProceduralShapes, Shape, training_points
@@ -136,6 +137,18 @@ def fit(shapes, out: Path, cfg: FitConfig, progress: bool = False) -> dict:
     out = Path(out)
     rank_dir = out / f"rank-{rank}"
     rank_dir.mkdir(parents=True, exist_ok=True)
+    # one process per rank folder: a second `shape-fields fit` into it fails at once, naming it
+    lock = FolderLock(rank_dir, what="shape-fields rank folder").acquire()
+    try:
+        return _fit_rank(shapes, out, cfg, progress, rank, world, rank_dir)
+    finally:
+        lock.release()
+
+
+def _fit_rank(
+    shapes, out: Path, cfg: FitConfig, progress: bool, rank: int, world: int, rank_dir: Path
+) -> dict:
+    distributed = world > 1
     factory = lambda: make_field(cfg)  # noqa: E731
     bank = bf.ModelBank(factory, capacity=cfg.slots, lr=cfg.lr, seed=cfg.seed + rank)
     writer = DatasetWriter(rank_dir, rank, cfg.shard_size, bank)

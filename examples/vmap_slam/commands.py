@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from batchfield.io import FolderLock
+
 from .data import ReplicaReader
 from .evaluate import (
     evaluate,
@@ -21,6 +23,7 @@ from .evaluate import (
     novel_view_metrics,
 )
 from .recompose import load_edit
+from .run_folder import LOCK
 from .runner import (
     data_from,
     ground_truth_ids,
@@ -42,7 +45,8 @@ log = logging.getLogger("vmap_slam")
 def mesh(args: MeshArgs) -> dict:
     """Write meshes of a run's map (optionally recomposed); returns ``{object id: vertices}``.
 
-    The default folder (``RUN/meshes``) is replaced only once every mesh is written."""
+    The default folder (``RUN/meshes``) is replaced only once every mesh is written, holding the
+    run folder's lock (a run in progress there makes this fail at once, naming it)."""
     mapper, _ = load_run(args.run, parse_device(args.device))
     if args.voxel is not None:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_voxel=args.voxel)
@@ -53,9 +57,10 @@ def mesh(args: MeshArgs) -> dict:
     if args.keep_near is not None:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=args.keep_near)
     edit = load_edit(args.transforms, mapper)
-    if args.out is None:
+    if args.out is None:  # into the run folder: not while a run holds it
         out = Path(args.run) / "meshes"
-        meshes = replace_folder(out, lambda tmp: write_meshes(mapper, tmp, edit))
+        with FolderLock(args.run, what="run folder", name=LOCK):
+            meshes = replace_folder(out, lambda tmp: write_meshes(mapper, tmp, edit))
     else:
         out = Path(args.out)
         meshes = write_meshes(mapper, out, edit)
@@ -90,7 +95,11 @@ def render(args: RenderArgs) -> list[Path]:
             written.append(out / f"{name}.png")
         return written
 
-    written = replace_folder(out, fill) if args.out is None else fill(out)
+    if args.out is None:  # into the run folder: not while a run holds it
+        with FolderLock(args.run, what="run folder", name=LOCK):
+            written = replace_folder(out, fill)
+    else:
+        written = fill(out)
     log.info("wrote %d views to %s", len(written), out)
     return written
 
