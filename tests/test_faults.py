@@ -799,6 +799,43 @@ def test_cli_mesh_into_a_run_folder_held_by_a_run_fails(tmp_path, monkeypatch, t
     assert run_cli(["mesh", str(out)], monkeypatch, tiny) == 0  # the holder gone: it runs
 
 
+VIEW_CASES = [
+    ("missing-folder", lambda out: None, "does not exist"),
+    ("a-file", lambda out: out.write_text("x"), "is a file, not a run folder"),
+    ("no-boxes", lambda out: out.mkdir(), "no boxes.json"),
+    (
+        "boxes-not-json",
+        lambda out: (out.mkdir(), (out / "boxes.json").write_text("{not json")),
+        "boxes.json: not a vmap-slam boxes file",
+    ),
+    (
+        "boxes-a-list",
+        lambda out: (out.mkdir(), (out / "boxes.json").write_text("[1, 2]")),
+        "boxes.json: not a vmap-slam boxes file",
+    ),
+    (
+        "half-committed",
+        lambda out: (
+            out.mkdir(),
+            (out / PARTIAL).mkdir(),
+            (out / PARTIAL / JOURNAL).write_text("{}"),
+        ),
+        "commit was interrupted",
+    ),
+]
+
+
+@pytest.mark.parametrize("name,make,words", VIEW_CASES, ids=[c[0] for c in VIEW_CASES])
+def test_cli_view_names_the_folder_whether_or_not_rerun_is_installed(
+    name, make, words, tmp_path, monkeypatch, tiny, caplog
+):
+    out = tmp_path / "run"
+    make(out)
+    assert run_cli(["view", str(out)], monkeypatch, tiny) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and words in errors[0] and str(out) in errors[0], errors
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_cli_sigint_exits_130_with_one_line_and_the_resume_command(tmp_path, tiny):
     out = tmp_path / "run"
@@ -940,6 +977,7 @@ def test_there_are_at_least_150_fault_cases():
     total = (
         len(others)
         + len(DATASET_CASES)
+        + len(VIEW_CASES)
         + 1
         + len(JOURNAL_CASES)
         + len(FILE_CASES)

@@ -92,6 +92,7 @@ class RunFolder:
         self.overwrite = overwrite
         self._lock = FolderLock(self.out, what="run folder", name=LOCK)
         self._created: list[Path] = []
+        self.committed = False  #: whether :meth:`commit` finished
         for parent in [self.out, *self.out.parents]:
             if parent.exists():
                 if not parent.is_dir():
@@ -162,6 +163,7 @@ class RunFolder:
         os.replace(tmp, self.stage / JOURNAL)
         _fsync_folder(self.stage)
         self._complete()
+        self.committed = True
         self._lock.release()
 
     def _complete(self) -> None:
@@ -191,7 +193,10 @@ class RunFolder:
         """After a failure: keep a staging folder that holds a checkpoint or a commit journal (the
         run can be resumed or its commit completed); otherwise remove what this run created,
         leaving the folder as it was. Releases the lock. Returns one line saying what was kept
-        and how to go on (logged as an error unless ``say`` is false)."""
+        and how to go on (logged as an error unless ``say`` is false; nothing is said after a
+        finished commit, whose run is whole whatever failed after it)."""
+        if self.committed:
+            return f"the run was committed to {self.out}"
         try:
             if (self.stage / JOURNAL).exists():
                 line = (

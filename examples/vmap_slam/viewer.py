@@ -368,19 +368,33 @@ def mesh_archetype(rr: Any, mesh: Any, colour: list[int]) -> Any:
 def view_run(run: Path, args: ViewerArgs, overwrite: bool = False) -> dict:
     """Replay a finished run folder: its meshes, boxes, trajectory and renders, in the viewer
     ``args`` asks for (default: the native one). Returns what was logged (entity counts)."""
-    rr = rerun_module()
+    import json
+
+    from .run_folder import check_committed
+
     run = Path(run)
+    # the folder first (a wrong path is named whether or not Rerun is installed), then Rerun
+    if not run.is_dir():
+        raise FileNotFoundError(
+            f"{run} " + ("is a file, not a run folder" if run.exists() else "does not exist")
+        )
+    check_committed(run)
     boxes_path = run / "boxes.json"
     if not boxes_path.is_file():
         raise FileNotFoundError(f"{run}: not a finished vmap-slam run folder (no boxes.json)")
-    import json
+    try:
+        box_map = json.loads(boxes_path.read_text())
+        if not isinstance(box_map, dict):
+            raise ValueError(f"expected an object of boxes, got {type(box_map).__name__}")
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{boxes_path}: not a vmap-slam boxes file ({err})") from None
+    rr = rerun_module()
 
     from batchfield.mesh import Mesh
 
     if not args.enabled:
         args = ViewerArgs(live=True, mesh_every=args.mesh_every)
     rec = open_stream(args, overwrite=overwrite)
-    box_map = json.loads(boxes_path.read_text())
     from .runner import palette
 
     colours = palette(1022)
