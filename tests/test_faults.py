@@ -757,7 +757,7 @@ def test_cli_commands_refuse_a_half_committed_folder(tmp_path, monkeypatch, tiny
     with pytest.raises(Crash):
         run_cli([*argv, "--overwrite"], monkeypatch, tiny)
     monkeypatch.setattr(RunFolder, "_complete", real)
-    for command in (["mesh", str(out)], ["render", str(out)]):
+    for command in (["mesh", str(out)], ["render", str(out)], ["eval", str(out)]):
         caplog.clear()
         assert run_cli(command, monkeypatch, tiny) == 2
         assert "commit was interrupted" in caplog.text and f"--resume {out}" in caplog.text

@@ -23,7 +23,7 @@ from .evaluate import (
     novel_view_metrics,
 )
 from .recompose import load_edit
-from .run_folder import LOCK
+from .run_folder import LOCK, check_committed
 from .runner import (
     data_from,
     ground_truth_ids,
@@ -129,6 +129,8 @@ def evaluate_command(args: EvalArgs) -> dict:
     folder = Path(args.meshes)
     if not folder.exists():
         raise FileNotFoundError(f"{folder} does not exist")
+    if folder.is_dir():
+        check_committed(folder)
     gt_root = args.gt
     if gt_root is None:
         config = folder / "config.json"
