@@ -90,7 +90,7 @@ def run_loop(shapes, cfg):
     t0 = time.perf_counter()
     for p, lab in data:
         m = Plain(cfg)
-        opt = torch.optim.AdamW(m.parameters(), lr=cfg.lr, weight_decay=0.01)
+        opt = torch.optim.AdamW(m.parameters(), lr=cfg.learning_rate, weight_decay=0.01)
         for _ in range(cfg.max_steps):
             pick = torch.randint(len(p), (cfg.batch,), generator=gen)
             loss = F.binary_cross_entropy_with_logits(m(p[pick]), lab[pick, None])
@@ -106,7 +106,7 @@ def run_func(shapes, cfg):
     models = [Plain(cfg) for _ in shapes]
     params, buffers = torch.func.stack_module_state(models)
     base = Plain(cfg).to("meta")
-    opt = torch.optim.AdamW(list(params.values()), lr=cfg.lr, weight_decay=0.01)
+    opt = torch.optim.AdamW(list(params.values()), lr=cfg.learning_rate, weight_decay=0.01)
     f = torch.vmap(lambda p, b, x: torch.func.functional_call(base, (p, b), (x,)))
     gen = torch.Generator().manual_seed(1)
     t0 = time.perf_counter()

@@ -115,8 +115,9 @@ def test_bad_settings_are_one_line_exit_2(tmp_path):
         assert err.value.code == 2
 
 
-def test_first_weights_starts_later_shapes_from_the_first_fit(tmp_path, monkeypatch):
-    """HyperDiffusion's first_weights: with one slot, shape 1 starts from shape 0's fitted weights."""
+def test_first_weights_starts_every_later_shape_from_shape_0(tmp_path, monkeypatch):
+    """HyperDiffusion's first_weights: shape 0 starts from its own initialisation, every other shape
+    — those in the first slots too — from shape 0's fitted weights."""
     starts = []
     original = fit_module.bf.ModelBank.add
 
@@ -125,15 +126,18 @@ def test_first_weights_starts_later_shapes_from_the_first_fit(tmp_path, monkeypa
         return original(self, n, **kwargs)
 
     monkeypatch.setattr(fit_module.bf.ModelBank, "add", record)
-    args = [*SMALL, "--slots", "1", "--first-weights"]
-    main(["fit", "--shapes", "3", "--out", str(tmp_path), *args])
+    args = [*SMALL, "--slots", "3", "--first-weights"]
+    main(["fit", "--shapes", "4", "--out", str(tmp_path), *args])
     rows, manifest = load_dataset(tmp_path)
-    assert starts[0] is None and starts[1] is not None and len(rows) == 3
+    assert len(starts) == 4 and len(rows) == 4
     cfg = FitConfig(**manifest["config"])
     first = field_from_row(rows[0], manifest["architecture"], lambda: make_field(cfg))
-    (given,) = starts[1]
-    for (name, p), q in zip(first.named_parameters(), given.parameters()):
+    own = fit_module.initial_field(cfg, 0)
+    for (name, p), q in zip(own.named_parameters(), starts[0][0].parameters()):
         torch.testing.assert_close(p, q, msg=name)
+    for (given,) in starts[1:]:
+        for (name, p), q in zip(first.named_parameters(), given.parameters()):
+            torch.testing.assert_close(p, q, msg=name)
 
 
 def _mesh_folder(tmp_path):

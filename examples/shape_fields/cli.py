@@ -89,23 +89,26 @@ Command = (
 
 
 def _stored_fields(folder: Path):
-    """``(manifest, shape set, a bank holding every stored field)``."""
+    """``(manifest, config, shape set, a bank holding every stored field)``."""
     from .dataset import field_from_row, load_dataset
     from .fit import open_shape_set
 
     rows, manifest = load_dataset(folder)
     if not manifest["shapes"]:
         raise ValueError(f"{folder}/manifest.json lists no shapes")
-    cfg = FitConfig(**manifest["config"])
+    try:
+        cfg = FitConfig(**manifest["config"])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{folder}/manifest.json: unreadable fit settings ({err})") from None
     factory = lambda: make_field(cfg)  # noqa: E731
     modules = [field_from_row(row, manifest["architecture"], factory) for row in rows]
     bank = bf.ModelBank(factory, capacity=len(modules), seed=0)
     bank.add(len(modules), init=modules)
-    return manifest, open_shape_set(manifest["shape_set"]), bank
+    return manifest, cfg, open_shape_set(manifest["shape_set"]), bank
 
 
-def _surfaces(bank: bf.ModelBank, resolution: int) -> list:
-    """Marching cubes (occupancy ½) of every field in the bank, in its normalised box."""
+def _surfaces(bank: bf.ModelBank, resolution: int, half: float) -> list:
+    """Marching cubes (occupancy ½) of every field in the bank, in its box ``[-half, half]³``."""
     K = len(bank)
 
     @torch.no_grad()
@@ -113,40 +116,25 @@ def _surfaces(bank: bf.ModelBank, resolution: int) -> list:
         return torch.sigmoid(bank(points)).squeeze(-1)
 
     return bf.mesh.mesh_fields(
-        fn, torch.eye(4).repeat(K, 1, 1), torch.ones(K, 3), resolution=resolution, colour=False
-    )
+        fn, torch.eye(4).repeat(K, 1, 1), torch.full((K, 3), half), resolution=resolution,
+        colour=False,
+    )  # fmt: skip
 
 
 def mesh(args: ShapeMeshArgs) -> list[Path]:
     """Write ``<id>.ply`` for every stored field; returns the paths."""
-    manifest, _, bank = _stored_fields(args.folder)
+    manifest, cfg, _, bank = _stored_fields(args.folder)
     out = args.out or Path(args.folder) / "meshes"
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for record, surface in zip(manifest["shapes"], _surfaces(bank, args.resolution)):
+    half = field_view_half(cfg)
+    for record, surface in zip(manifest["shapes"], _surfaces(bank, args.resolution, half)):
         norm = record["normalisation"]
         v = surface.vertices * norm["scale"] + np.asarray(norm["centre"])
         bf.mesh.Mesh(v.astype(np.float32), surface.faces).write_ply(out / f"{record['id']}.ply")
         written.append(out / f"{record['id']}.ply")
     log.info("wrote %d meshes to %s", len(written), out)
     return written
-
-
-def _surface_samples(mesh, count: int, g: np.random.Generator) -> np.ndarray:
-    """``count`` points uniformly on a triangle mesh (area-weighted)."""
-    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
-    if len(f) == 0:
-        return np.zeros((0, 3))
-    tri = v[f]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    pick = g.choice(len(f), count, p=area / area.sum())
-    r1, r2 = np.sqrt(g.random(count)), g.random(count)
-    t = tri[pick]
-    return (
-        (1 - r1)[:, None] * t[:, 0]
-        + (r1 * (1 - r2))[:, None] * t[:, 1]
-        + (r1 * r2)[:, None] * t[:, 2]
-    )
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -158,45 +146,61 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return 0.5 * float(cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
 
 
+def field_view_half(cfg: FitConfig) -> float:
+    """Half the side of the fields' box (1 for the batchfield recipe, 0.5 for hyperdiffusion)."""
+    from .recipes import HYPERDIFFUSION
+
+    return 1.0 if cfg.field == "batchfield" else HYPERDIFFUSION["box"]
+
+
 def evaluate(args: ShapeEvalArgs) -> dict:
-    """IoU (uniform points, exact occupancy) and Chamfer distance (in the normalised box, between
-    the field's surface and the shape's: the mesh itself, or for procedural shapes marching cubes
-    of the exact occupancy at the same resolution) per shape; writes ``eval.json``, ``eval.md``."""
-    manifest, shapes, bank = _stored_fields(args.folder)
-    predicted = _surfaces(bank, args.resolution)
+    """IoU (uniform points in the field's box, exact occupancy) and Chamfer distance (in the
+    field's box, between the field's surface and the shape's: the mesh itself, or for procedural
+    shapes marching cubes of the exact occupancy at the same resolution) per shape; writes
+    ``eval.json``, ``eval.md``."""
+    from .meshes import surface_samples
+    from .recipes import field_view
+
+    manifest, cfg, shapes, bank = _stored_fields(args.folder)
+    half = field_view_half(cfg)
+    predicted = _surfaces(bank, args.resolution, half)
     g = torch.Generator().manual_seed(0)
-    rng = np.random.default_rng(0)
     rows = {}
     for k, record in enumerate(manifest["shapes"]):
-        shape = shapes[record["index"]]
-        pts = torch.rand(args.points, 3, generator=g) * 2 - 1
+        view = field_view(shapes[record["index"]], cfg.field)
+        if view.digest != record.get("hash", view.digest):
+            raise ValueError(
+                f"{args.folder}/manifest.json: shape {record['index']} was fitted on another "
+                f"shape than {view.source} is now"
+            )
+        pts = (torch.rand(args.points, 3, generator=g) * 2 - 1) * half
         with torch.no_grad():
             inside = bank(pts[None], ids=[k])[0].squeeze(-1) > 0
-        truth = getattr(shape, "vertices", None)
-        if truth is None:  # procedural: the exact occupancy's surface
+        if view.vertices is not None:  # (hyperdiffusion: its surface in field coordinates)
+            gt = bf.mesh.Mesh(view.vertices, view.faces)
+        elif getattr(view.shape, "vertices", None) is None:  # procedural: the exact surface
             (gt,) = bf.mesh.mesh_fields(
-                lambda p, s=shape: s.occupancy(p[0]).float()[None],
+                lambda p, s=view: s.occupancy(p[0]).float()[None],
                 torch.eye(4)[None],
-                torch.ones(1, 3),
+                torch.full((1, 3), half),
                 resolution=args.resolution,
                 colour=False,
             )
         else:
-            gt = bf.mesh.Mesh(shape.vertices.numpy(), shape.faces.numpy())
+            gt = bf.mesh.Mesh(view.shape.vertices.numpy(), view.shape.faces.numpy())
+        ours = surface_samples(predicted[k].vertices, predicted[k].faces, args.surface_points, g)
+        theirs = surface_samples(gt.vertices, gt.faces, args.surface_points, g)
         rows[record["id"]] = {
-            "iou": occupancy_iou(inside, shape.occupancy(pts)),
-            "chamfer": chamfer(
-                _surface_samples(predicted[k], args.surface_points, rng),
-                _surface_samples(gt, args.surface_points, rng),
-            ),
+            "iou": occupancy_iou(inside, view.occupancy(pts)),
+            "chamfer": chamfer(ours.numpy(), theirs.numpy()),
         }
     mean = {m: float(np.mean([r[m] for r in rows.values()])) for m in ("iou", "chamfer")}
-    lines = ["| shape | IoU | Chamfer (normalised box) |", "|---|---|---|"]
+    lines = ["| shape | IoU | Chamfer (field's box) |", "|---|---|---|"]
     lines += [f"| {n} | {r['iou']:.3f} | {r['chamfer']:.4f} |" for n, r in rows.items()]
     lines.append(f"| **mean of {len(rows)}** | **{mean['iou']:.3f}** | **{mean['chamfer']:.4f}** |")
     folder = Path(args.folder)
-    (folder / "eval.json").write_text(json.dumps({"shapes": rows, "mean": mean}, indent=1))
-    (folder / "eval.md").write_text("\n".join(lines) + "\n")
+    bf.io.write_atomic(folder / "eval.json", json.dumps({"shapes": rows, "mean": mean}, indent=1))
+    bf.io.write_atomic(folder / "eval.md", "\n".join(lines) + "\n")
     log.info("%d shapes: mean IoU %.3f, mean Chamfer %.4f", len(rows), mean["iou"], mean["chamfer"])
     return {"shapes": rows, "mean": mean}
 

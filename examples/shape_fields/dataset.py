@@ -2,17 +2,22 @@
 
 Layout of a ``shape-fields fit`` folder::
 
-    manifest.json                 every shape: id, source and hash, normalisation, shard and row,
-                                  training metrics; the architecture (parameter names, shapes and
-                                  their order in a flat row) and the fit settings
+    manifest.json                 every shape: id, source and hash, normalisation, shard, row and
+                                  the shard's SHA-256, training metrics; the architecture
+                                  (parameter names, shapes and their order in a flat row), the
+                                  decoder (encoding, base, bands, box, activation, what the output
+                                  means; HyperDiffusion's MLP3D keys for that recipe) and the fit
+                                  settings
     rank-<r>/shard-00000.safetensors   {"weights": [n, P] float32, "shape_index": [n] int64}
-    rank-<r>/manifest.json        that rank's shapes (what a restart reads to skip them)
+    rank-<r>/manifest.json        that rank's shapes and the settings they were fitted with (what
+                                  a restart reads to skip them, in any rank, and to refuse other
+                                  settings)
     rank-<r>/state.pt             that rank's bank and in-flight shapes (a checkpoint)
 
 A generative model over weights reads ``weights`` rows directly; :func:`load_dataset` gives them
 back with the manifest, and :func:`field_from_row` turns a row into a plain ``nn.Module``.
 Shards and manifests are written to a temporary name and renamed, so a crash never leaves half a
-file.
+file; a shard is written before the manifest that lists it.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -31,13 +37,20 @@ import batchfield as bf
 
 from .shapes import Shape  # (or a meshes.MeshShape: the same attributes)
 
-__all__ = ["DatasetWriter", "field_from_row", "finished_indices", "load_dataset", "merge_manifests"]
+__all__ = [
+    "DatasetWriter",
+    "field_from_row",
+    "finished_records",
+    "load_dataset",
+    "merge_manifests",
+    "read_row",
+]
+
+log = logging.getLogger("shape_fields")
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    bf.io.write_atomic(path, json.dumps(obj, indent=1))
 
 
 def _read_json(path: Path) -> Any:
@@ -59,19 +72,24 @@ def flat_row(bank: bf.ModelBank, slot: int) -> torch.Tensor:
     ).float()
 
 
-def finished_indices(rank_dir: Path) -> set[int]:
-    """The shapes a rank has already written (from its manifest)."""
-    path = Path(rank_dir) / "manifest.json"
-    if not path.exists():
-        return set()
-    return {int(r["index"]) for r in _read_json(path)["shapes"]}
+def finished_records(out: Path) -> dict[int, tuple[Path, dict]]:
+    """Every shape written into ``out`` by any rank of any run: ``{index: (rank manifest,
+    record)}`` (the first rank folder that lists it)."""
+    found: dict[int, tuple[Path, dict]] = {}
+    for path in sorted(Path(out).glob("rank-*/manifest.json")):
+        for r in _read_json(path).get("shapes", []):
+            found.setdefault(int(r["index"]), (path, r))
+    return found
 
 
 class DatasetWriter:
     """One rank's shards and manifest (see the module docstring)."""
 
-    def __init__(self, rank_dir: Path, rank: int, shard_size: int, bank: bf.ModelBank) -> None:
+    def __init__(
+        self, rank_dir: Path, rank: int, shard_size: int, bank: bf.ModelBank, settings: dict
+    ) -> None:
         self.dir, self.rank, self.shard_size = Path(rank_dir), rank, shard_size
+        self.settings = settings
         self.arch = architecture(bank)
         path = self.dir / "manifest.json"
         self.records: list[dict] = _read_json(path)["shapes"] if path.exists() else []
@@ -100,12 +118,12 @@ class DatasetWriter:
             records, self.pending = self.pending[: len(rows)], self.pending[len(rows) :]
             name = f"shard-{len(self.shards):05d}.safetensors"
             tmp = self.dir / f".{name}.tmp"
-            save_file(
+            _save_shard(
                 {
                     "weights": torch.stack(rows).contiguous(),
                     "shape_index": torch.tensor([r["index"] for r in records], dtype=torch.int64),
                 },
-                str(tmp),
+                tmp,
                 metadata={"architecture": json.dumps(self.arch)},
             )
             digest = _sha256(tmp)
@@ -114,35 +132,80 @@ class DatasetWriter:
             for row, r in enumerate(records):
                 r["shard"], r["row"], r["shard_sha256"] = f"{self.dir.name}/{name}", row, digest
             self.records.extend(records)
-            _write_json(self.dir / "manifest.json", {"rank": self.rank, "shapes": self.records})
+            _write_json(
+                self.dir / "manifest.json",
+                {"rank": self.rank, "settings": self.settings, "shapes": self.records},
+            )
 
 
-def merge_manifests(out: Path, world: int, cfg: Any, count: int, shape_set: dict) -> Path:
-    """Gather every rank's manifest into ``out/manifest.json`` (shapes sorted by index)."""
-    out = Path(out)
-    shapes, arch = [], None
-    for r in range(world):
-        path = out / f"rank-{r}" / "manifest.json"
+def _save_shard(tensors: dict, path: Path, metadata: dict) -> None:
+    try:
+        save_file(tensors, str(path), metadata=metadata)
+    except Exception as err:  # safetensors reports a full disk without the file
         if path.exists():
-            shapes += _read_json(path)["shapes"]
-        shard = next(iter(sorted((out / f"rank-{r}").glob("shard-*.safetensors"))), None)
-        if shard is not None and arch is None:
-            from safetensors import safe_open
+            path.unlink()
+        raise bf.io._write_error(path, err) from None
 
-            with safe_open(str(shard), "pt") as f:
-                arch = json.loads(f.metadata()["architecture"])
-    shapes.sort(key=lambda r: r["index"])
+
+def merge_manifests(out: Path, cfg: Any, shapes: Any, settings: dict) -> Path:
+    """Gather every rank folder's manifest into ``out/manifest.json`` (shapes sorted by index,
+    each once: a shape listed by two rank folders — runs with other numbers of processes over one
+    folder — is kept from the first)."""
+    from .recipes import decoder_spec
+
+    out = Path(out)
+    records = finished_records(out)
+    arch = None
+    for path in sorted(out.glob("rank-*/shard-*.safetensors")):
+        from safetensors import safe_open
+
+        with safe_open(str(path), "pt") as f:
+            arch = json.loads(f.metadata()["architecture"])
+        break
+    rows = [records[i][1] for i in sorted(records)]
     manifest = {
         "format": "batchfield-shape-fields/1",
-        "shapes_in_set": count,
-        "shape_set": shape_set,
-        "shapes": shapes,
+        "shapes_in_set": len(shapes),
+        "shape_set": settings["shape_set"],
+        "shapes": rows,
         "architecture": arch,
         "parameters_per_shape": sum(int(torch.tensor(s).prod()) for _, s in arch) if arch else 0,
+        "decoder": decoder_spec(cfg, arch or []),
         "config": dataclasses.asdict(cfg),
+        "settings": settings,
     }
+    missing = len(shapes) - len(rows)
+    if missing:
+        log.warning(
+            "%s lists %d of %d shapes (%d not fitted yet)",
+            out / "manifest.json",
+            len(rows),
+            len(shapes),
+            missing,
+        )
     _write_json(out / "manifest.json", manifest)
     return out / "manifest.json"
+
+
+def read_row(out: Path, index: int, factory) -> torch.nn.Module:
+    """Shape ``index``'s fitted field, from whichever rank folder of ``out`` holds it (its shard
+    checked against the recorded SHA-256)."""
+    found = finished_records(out).get(index)
+    if found is None:
+        raise ValueError(f"{out}: shape {index} is not in any rank manifest")
+    path, r = found
+    file = Path(out) / r["shard"]
+    if r.get("shard_sha256") is not None and _sha256(file) != r["shard_sha256"]:
+        raise ValueError(f"{file} does not match its checksum in {path}: it is damaged")
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(file), "pt") as f:
+            arch = json.loads(f.metadata()["architecture"])
+            weights = f.get_tensor("weights")[int(r["row"])]
+    except Exception as err:  # safetensors' errors on damaged files
+        raise ValueError(f"{file}: not a readable shard ({err})") from None
+    return field_from_row(weights, arch, factory)
 
 
 def _sha256(path: Path) -> str:

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["MESH_SUFFIXES", "MeshShape", "MeshShapes", "winding_number"]
+__all__ = ["MESH_SUFFIXES", "MeshShape", "MeshShapes", "surface_samples", "winding_number"]
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".glb")
 
@@ -55,6 +55,38 @@ def winding_number(points: Tensor, vertices: Tensor, faces: Tensor, chunk: int =
         den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
         out[s : s + step] = torch.atan2(det, den).sum(-1) / (2 * math.pi)
     return out
+
+
+def surface_samples(
+    vertices: np.ndarray | Tensor,
+    faces: np.ndarray | Tensor,
+    count: int,
+    generator: torch.Generator,
+) -> Tensor:
+    """``count`` points drawn uniformly on a triangle mesh (area-weighted) → ``[count, 3]``
+    float64; none for a mesh without faces.
+
+    Example:
+        >>> v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+        >>> p = surface_samples(v, np.array([[0, 1, 2]]), 5, torch.Generator().manual_seed(0))
+        >>> p.shape, bool((p[:, 2] == 0).all() and (p[:, :2].sum(1) <= 1).all())
+        (torch.Size([5, 3]), True)
+    """
+    v = torch.as_tensor(np.asarray(vertices, dtype=np.float64))
+    f = torch.as_tensor(np.asarray(faces, dtype=np.int64))
+    if len(f) == 0:
+        return torch.zeros(0, 3, dtype=torch.float64)
+    tri = v[f]  # [F, 3, 3]
+    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=1)
+    pick = torch.multinomial(area, count, replacement=True, generator=generator)
+    r1 = torch.rand(count, generator=generator, dtype=torch.float64).sqrt()
+    r2 = torch.rand(count, generator=generator, dtype=torch.float64)
+    t = tri[pick]
+    return (
+        (1 - r1)[:, None] * t[:, 0]
+        + (r1 * (1 - r2))[:, None] * t[:, 1]
+        + (r1 * r2)[:, None] * t[:, 2]
+    )
 
 
 @dataclass

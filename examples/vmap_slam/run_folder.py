@@ -27,6 +27,7 @@ import os
 import shutil
 from pathlib import Path
 
+import batchfield as bf
 from batchfield.io import FolderLock
 
 log = logging.getLogger("vmap_slam")
@@ -155,13 +156,7 @@ class RunFolder:
         else in the folder is left alone. Releases the lock."""
         staged = sorted(p.name for p in self.stage.iterdir() if p.name in RUN_OUTPUTS)
         journal = {"replace": staged, "remove": [n for n in RUN_OUTPUTS if n not in staged]}
-        tmp = self.stage / f".{JOURNAL}.tmp"
-        with open(tmp, "w") as fh:
-            json.dump(journal, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.stage / JOURNAL)
-        _fsync_folder(self.stage)
+        bf.io.write_atomic(self.stage / JOURNAL, json.dumps(journal))
         self._complete()
         self.committed = True
         self._lock.release()
@@ -185,7 +180,7 @@ class RunFolder:
             _remove(target.with_name(f".{name}.old"))  # (left by a crash inside the move)
         for name in remove:
             _remove(self.out / name)
-        _fsync_folder(self.out)
+        bf.io.fsync_folder(self.out)
         path.unlink()
         shutil.rmtree(self.stage, ignore_errors=True)
 
@@ -224,20 +219,6 @@ class RunFolder:
         if say:
             log.error("%s", line)
         return line
-
-
-def _fsync_folder(folder: Path) -> None:
-    """Make the renames in ``folder`` durable (where the platform allows it)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _move_into_place(new: Path, target: Path) -> None:

@@ -44,10 +44,12 @@ __all__ = [
     "MAX_NODES",
     "FolderInUseError",
     "FolderLock",
+    "fsync_folder",
     "load_bank",
     "load_state",
     "save_bank",
     "save_state",
+    "write_atomic",
 ]
 
 #: the deepest nesting of dicts and lists a checkpoint may hold
@@ -180,6 +182,67 @@ def _umask() -> int:
     return mask
 
 
+def fsync_folder(folder: str | os.PathLike) -> None:
+    """Make the renames in ``folder`` durable, where the platform allows it (a no-op where a
+    folder cannot be opened or synced)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
+    """Write ``data`` to ``path`` so that a crash leaves either the old file or the new one whole:
+    a temporary file in the same folder, flushed to disk, renamed over ``path``, the rename made
+    durable.
+
+    Args:
+        path: the file; its folder must exist.
+        data: text (written as UTF-8) or bytes.
+
+    Returns:
+        The path written.
+
+    Raises:
+        OSError: naming ``path`` and the cause (a full disk says ``No space left on device``, a
+            read-only folder ``Permission denied`` or ``Read-only file system``); the old file,
+            if any, is left as it was.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "summary.json"
+        >>> write_atomic(target, '{"frames": 20}').read_text()
+        '{"frames": 20}'
+    """
+    path = Path(path)
+    blob = data.encode() if isinstance(data, str) else bytes(data)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise _write_error(path, err) from None
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(blob)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise _write_error(path, err) from None
+        raise
+    fsync_folder(path.parent)
+    return path
+
+
 def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
     """Atomically write a tensors-only nested dict to ``path``.
 
@@ -232,16 +295,7 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
         if isinstance(err, (OSError, RuntimeError)):
             raise _write_error(path, err) from None
         raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return path
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
+    fsync_folder(path.parent)  # make the rename itself durable
     return path
 
 
