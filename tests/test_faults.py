@@ -966,6 +966,178 @@ def test_a_second_fit_into_a_busy_rank_folder_fails_at_once(dataset, tmp_path, c
     assert contents(folder) == before
 
 
+# a full disk while the outputs are written: each write names its file, and the run can resume
+def full_disk_for(name: str, monkeypatch) -> None:
+    """Every atomic write of a file called ``name`` hits a full disk (its bytes go to /dev/full)."""
+    import tempfile
+
+    real = tempfile.mkstemp
+
+    def mkstemp(suffix=None, prefix=None, dir=None, text=False):
+        fd, path = real(suffix=suffix, prefix=prefix, dir=dir, text=text)
+        if prefix == f".{name}.":
+            os.close(fd)
+            fd = os.open("/dev/full", os.O_WRONLY)
+        return fd, path
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+
+
+OUTPUT_WRITE_CASES = ["summary.json", "boxes.json", "config.json", "trajectory.json",
+                      "timings.csv", "object_1.ply", "view_00000.png", "view_00000.npz"]  # fmt: skip
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+@pytest.mark.parametrize("name", OUTPUT_WRITE_CASES)
+def test_a_full_disk_while_writing_an_output_names_it(name, tmp_path, monkeypatch, tiny, caplog):
+    out = tmp_path / "run"
+    full_disk_for(name, monkeypatch)
+    base = ["run", "--data.preset", "tiny", "--data.frames", "3", *FAST]
+    base[base.index("--views") + 1] = "1"
+    assert run_cli([*base, "--out", str(out)], monkeypatch, tiny) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert any(f"{name}: No space left on device" in e and "cannot write" in e for e in errors), (
+        errors
+    )
+    assert "--resume" in caplog.text  # the checkpoint is kept, the next command named
+    assert not any(p.name in RUN_OUTPUTS for p in out.iterdir())  # nothing committed
+    monkeypatch.undo()
+    assert run_cli([*base, "--resume", str(out)], monkeypatch, tiny) == 0
+    assert (out / "summary.json").is_file()
+
+
+# the viewer: what it needs is probed before mapping; Rerun's failures are one line, and a failure
+# once mapping has started stops the viewer, never the run
+def _held_port():
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen()
+    return sock, sock.getsockname()[1]
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def viewer_web_port_taken(tmp_path, monkeypatch, held):
+    sock, port = _held_port()
+    held.append(sock)
+    argv = ["--viewer.web", "--viewer.web-port", str(port), "--viewer.grpc-port", str(_free_port())]
+    return argv, f"--viewer.web-port {port} cannot be used"
+
+
+def viewer_grpc_port_taken(tmp_path, monkeypatch, held):
+    sock, port = _held_port()
+    held.append(sock)
+    argv = ["--viewer.web", "--viewer.web-port", str(_free_port()), "--viewer.grpc-port", str(port)]
+    return argv, f"--viewer.grpc-port {port} cannot be used"
+
+
+def viewer_save_under_a_file(tmp_path, monkeypatch, held):
+    (tmp_path / "notes.txt").write_text("x")
+    target = tmp_path / "notes.txt" / "run.rrd"
+    return ["--viewer.save", str(target)], f"--viewer.save {target} cannot be written"
+
+
+def viewer_save_is_a_folder(tmp_path, monkeypatch, held):
+    (tmp_path / "rec.rrd").mkdir()
+    return ["--viewer.save", str(tmp_path / "rec.rrd")], "it is a folder"
+
+
+def viewer_save_disk_full(tmp_path, monkeypatch, held):
+    class Vfs:
+        f_bavail, f_frsize = 10, 4096
+
+    monkeypatch.setattr(os, "statvfs", lambda p: Vfs())
+    target = tmp_path / "run.rrd"
+    return [
+        "--viewer.save",
+        str(target),
+    ], f"--viewer.save {target} cannot be written: No space left"
+
+
+def viewer_rerun_fails_to_serve(tmp_path, monkeypatch, held):
+    import vmap_slam.viewer as viewer
+
+    port = _free_port()
+
+    def fails(rr, args, application):  # (the port taken between the probe and Rerun)
+        raise RuntimeError(
+            f"Failed to create server: Address already in use (os error 98): (127.0.0.1:{port})"
+        )
+
+    monkeypatch.setattr(viewer, "_open_stream", fails)
+    argv = ["--viewer.web", "--viewer.web-port", str(port), "--viewer.grpc-port", str(_free_port())]
+    return argv, f"--viewer.web-port {port}: Rerun failed: Failed to create server"
+
+
+def viewer_fails_mid_run(tmp_path, monkeypatch, held):
+    import vmap_slam.viewer as viewer
+
+    real = viewer.MapViewer._frame
+
+    def second_frame_fails(self, frame, mapper, row):
+        if mapper.frames_seen >= 2:
+            raise RuntimeError("Failed to write: No space left on device (os error 28)")
+        return real(self, frame, mapper, row)
+
+    monkeypatch.setattr(viewer.MapViewer, "_frame", second_frame_fails)
+    return ["--viewer.save", str(tmp_path / "run.rrd")], "viewer stopped after frame"
+
+
+def viewer_fails_after_the_commit(tmp_path, monkeypatch, held):
+    import vmap_slam.viewer as viewer
+
+    def fails(self, mapper, meshes):
+        raise RuntimeError("Failed to flush: Broken pipe (os error 32)")
+
+    monkeypatch.setattr(viewer.MapViewer, "_finish", fails)
+    return ["--viewer.save", str(tmp_path / "run.rrd")], "viewer stopped after frame"
+
+
+VIEWER_CASES = [
+    # (case, setup, exit code: 2 refused before any folder, 0 the run goes on and commits)
+    ("web-port-taken", viewer_web_port_taken, 2),
+    ("grpc-port-taken", viewer_grpc_port_taken, 2),
+    ("save-under-a-file", viewer_save_under_a_file, 2),
+    ("save-is-a-folder", viewer_save_is_a_folder, 2),
+    ("save-disk-full", viewer_save_disk_full, 2),
+    ("rerun-fails-to-serve", viewer_rerun_fails_to_serve, 2),
+    ("rerun-fails-mid-run", viewer_fails_mid_run, 0),
+    ("rerun-fails-after-the-commit", viewer_fails_after_the_commit, 0),
+]
+
+
+@pytest.mark.parametrize("case, setup, code", VIEWER_CASES, ids=[c[0] for c in VIEWER_CASES])
+def test_viewer_faults_are_one_line_and_never_lose_the_run(
+    case, setup, code, tmp_path, monkeypatch, tiny, caplog
+):
+    pytest.importorskip("rerun")
+    held: list = []
+    out = tmp_path / "run"
+    try:
+        extra, message = setup(tmp_path, monkeypatch, held)
+        argv = ["run", "--data.preset", "tiny", "--data.frames", "3", *FAST, "--out", str(out)]
+        assert run_cli([*argv, *extra], monkeypatch, tiny) == code
+    finally:
+        for sock in held:
+            sock.close()
+    assert message in caplog.text, caplog.text
+    assert "Traceback" not in caplog.text
+    if code == 2:
+        assert not out.exists()  # refused before any folder was made, or the folder undone
+    else:
+        lines = [r for r in caplog.records if "viewer stopped" in r.getMessage()]
+        assert len(lines) == 1 and lines[0].levelname == "WARNING"  # said once
+        assert (out / "summary.json").is_file() and not (out / PARTIAL).exists()
+
+
 def test_there_are_at_least_150_fault_cases():
     cli = [name for name in globals() if name.startswith("test_cli_")] + ["(two changes)"]
     others = [
@@ -985,6 +1157,8 @@ def test_there_are_at_least_150_fault_cases():
         + len(COMMIT_CASES)
         + len(LOCK_CASES)
         + len(THREAD_CASES)
+        + len(OUTPUT_WRITE_CASES)
+        + len(VIEWER_CASES)
         + len(cli)
     )
     assert total >= 150, total

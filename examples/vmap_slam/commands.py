@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+import batchfield as bf
 from batchfield.io import FolderLock
 
 from .data import ReplicaReader
@@ -156,8 +157,8 @@ def evaluate_command(args: EvalArgs) -> dict:
     if args.novel and (folder / "checkpoint.pt").exists() and (Path(gt_root) / "novel").is_dir():
         result["novel_views"] = _novel_views(folder, Path(gt_root))
         table += "\n\nHeld-out views:\n\n" + format_view_table({folder.name: result["novel_views"]})
-    (out / "eval.json").write_text(json.dumps(result, indent=1))
-    (out / "eval.md").write_text(table + "\n")
+    bf.io.write_atomic(out / "eval.json", json.dumps(result, indent=1))
+    bf.io.write_atomic(out / "eval.md", table + "\n")
     log.info("evaluation against %s:\n%s", gt_root, table)
     if result["unobserved"]:
         log.info("objects never reconstructed: %s", result["unobserved"])

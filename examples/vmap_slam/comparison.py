@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import batchfield as bf
+
 from .commands import _novel_views
 from .data import PrefetchLoader
 from .evaluate import (
@@ -159,11 +161,12 @@ def compare(args: CompareArgs) -> dict:
         "methods": rows,
         "novel_views": novel,
     }
-    (out / "compare.json").write_text(json.dumps(result, indent=1))
-    (out / "compare.md").write_text(
+    bf.io.write_atomic(out / "compare.json", json.dumps(result, indent=1))
+    bf.io.write_atomic(
+        out / "compare.md",
         f"{n} frames of {root}; the last row is the paper's Replica result (different data).\n\n"
         + table
-        + "\n"
+        + "\n",
     )
     log.info("comparison on %d frames of %s:\n%s", n, root, table)
     return result

@@ -22,6 +22,7 @@ completes and every other command refuses.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import sys
@@ -301,12 +302,18 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
     if synthetic and mapper.cfg.association == "predicted":
         counts = progress_state.get("association")
         report = AssociationReport.from_counts(counts) if counts else AssociationReport()
-    if args.viewer.enabled:  # bad input found before any folder is made: no Rerun, or a
-        from .viewer import check_save, rerun_module  # recording that would replace a file
+    if args.viewer.enabled:  # bad input found before any folder is made: no Rerun, a
+        from .viewer import check_save, probe, rerun_module  # recording that would replace a
 
-        rerun_module()
+        rerun_module()  # file or cannot be written, a web port another program holds
         check_save(args.viewer, args.overwrite)
+        probe(args.viewer)
     folder.prepare()
+    try:
+        viewer = open_viewer(args.viewer, args.overwrite)
+    except BaseException:  # (Rerun failed after all: the folder is left as it was)
+        folder.abandon(say=False)
+        raise
     return RunPlan(
         folder=folder,
         device=device,
@@ -322,7 +329,7 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         depth_frames=progress_state.get("depth_frames"),
         progress=args.progress,
         poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
-        viewer=open_viewer(args.viewer, args.overwrite),
+        viewer=viewer,
     )
 
 
@@ -478,8 +485,11 @@ def save_view(view: dict[str, np.ndarray], path: Path, colours: np.ndarray) -> N
     grey = (255 * (1 - np.clip(depth / max(float(depth.max()), 1e-6), 0, 1))).astype(np.uint8)
     ids = colours[np.clip(view["instance"], 0, len(colours) - 1)]
     panel = np.concatenate([view["rgb"], np.stack([grey] * 3, -1), ids], axis=1)
-    Image.fromarray(panel).save(path.with_suffix(".png"))
-    np.savez_compressed(path.with_suffix(".npz"), depth=depth, instance=view["instance"])
+    png, npz = io.BytesIO(), io.BytesIO()  # (written whole or not at all, a failure named)
+    Image.fromarray(panel).save(png, format="PNG")
+    np.savez_compressed(npz, depth=depth, instance=view["instance"])
+    bf.io.write_atomic(path.with_suffix(".png"), png.getvalue())
+    bf.io.write_atomic(path.with_suffix(".npz"), npz.getvalue())
 
 
 def write_meshes(mapper: Mapper, folder: Path, edit: Recompose | None = None) -> dict:
@@ -575,10 +585,12 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
     """Every output into the staging folder; returns the summary (also written there)."""
     mapper, stage = plan.mapper, plan.folder.stage
     if plan.report is not None:
-        (stage / "association.json").write_text(
-            json.dumps({**plan.report.summary(), "counts": plan.report.counts()}, indent=1)
+        bf.io.write_atomic(
+            stage / "association.json",
+            json.dumps({**plan.report.summary(), "counts": plan.report.counts()}, indent=1),
         )
-    (stage / "config.json").write_text(
+    bf.io.write_atomic(
+        stage / "config.json",
         json.dumps(
             {
                 "batchfield": bf.__version__,
@@ -590,7 +602,7 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
                 "config": dataclasses.asdict(mapper.cfg),
             },
             indent=1,
-        )
+        ),
     )
     meshes = write_meshes(mapper, stage / "meshes")
     bf.save_bank(
@@ -609,30 +621,32 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
         save_view(
             mapper.render_view(f.pose, f.camera), stage / "renders" / f"view_{int(i):05d}", colours
         )
-    (stage / "boxes.json").write_text(
+    bf.io.write_atomic(
+        stage / "boxes.json",
         json.dumps(
             {
                 str(o.instance): {"class_id": o.class_id, "kind": mapper.cfg.box, **o.box.to_json()}
                 for o in mapper.objects.values()
             },
             indent=1,
-        )
+        ),
     )
-    (stage / "trajectory.json").write_text(
+    bf.io.write_atomic(
+        stage / "trajectory.json",
         json.dumps(
             {
                 "frames": [i for i, _ in plan.poses],
                 "poses": [p.tolist() for _, p in plan.poses],  # camera-to-world, OpenCV axes
             }
-        )
+        ),
     )
     if mapper.frame_log:
         lines = [",".join(FRAME_LOG_COLUMNS)] + [
             ",".join(f"{r.get(k, 0.0):.6g}" for k in FRAME_LOG_COLUMNS) for r in mapper.frame_log
         ]
-        (stage / "timings.csv").write_text("\n".join(lines) + "\n")
+        bf.io.write_atomic(stage / "timings.csv", "\n".join(lines) + "\n")
     summary = summarise(plan, outcome, meshes)
-    (stage / "summary.json").write_text(json.dumps(summary, indent=2))
+    bf.io.write_atomic(stage / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 

@@ -27,9 +27,13 @@ needed); ``vmap-slam view RUN_DIR`` replays a finished run folder. See ``docs/vm
 from __future__ import annotations
 
 import copy
+import errno
 import logging
 import os
 import queue
+import re
+import socket
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -44,6 +48,10 @@ log = logging.getLogger(__name__)
 MESH_NICE = 10
 #: what ``--viewer`` says when Rerun is not installed
 INSTALL_HINT = "the viewer needs Rerun: pip install -e 'examples[viewer]' (the rerun-sdk package)"
+
+
+class ViewerError(OSError):
+    """The viewer cannot do what was asked, in one line naming the recording file or the port."""
 
 
 def rerun_module() -> Any:
@@ -126,18 +134,98 @@ def blueprint(rr: Any) -> Any:
 
 
 def check_save(args: ViewerArgs, overwrite: bool = False) -> None:
-    """Refuse to record over an existing file unless ``overwrite`` (``--overwrite``)."""
+    """Refuse to record over an existing file unless ``overwrite`` (``--overwrite``), and over a
+    folder always."""
+    if args.save is not None and args.save.is_dir():
+        raise ViewerError(
+            errno.EISDIR, f"--viewer.save {args.save} cannot be written: it is a folder"
+        )
     if args.save is not None and args.save.exists() and not overwrite:
         raise FileExistsError(
             f"--viewer.save {args.save} exists: give another file, or --overwrite to replace it"
         )
 
 
+#: the free space a recording needs to start (a run's recording takes tens of MB)
+MIN_FREE_BYTES = 64 << 20
+
+
+def probe(args: ViewerArgs) -> None:
+    """Check, before any mapping, that what the viewer needs is there: the recording file can be
+    written (its folder made, a file created in it, space left) and the web viewer's ports are
+    free.
+
+    Raises:
+        ViewerError: naming the file or the port, and the cause.
+    """
+    if args.save is not None:
+        target = Path(args.save)
+        start = f"--viewer.save {target} cannot be written"
+        if target.is_dir():
+            raise ViewerError(errno.EISDIR, f"{start}: it is a folder")
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
+            os.close(fd)
+            os.unlink(tmp)
+        except OSError as err:
+            raise ViewerError(err.errno, f"{start}: {err.strerror or err}") from None
+        try:
+            st = os.statvfs(target.parent)
+            free = st.f_bavail * st.f_frsize
+        except (OSError, AttributeError):
+            free = None
+        if free is not None and free < MIN_FREE_BYTES:
+            raise ViewerError(
+                errno.ENOSPC,
+                f"{start}: {os.strerror(errno.ENOSPC)} ({free >> 20} MB free in {target.parent})",
+            )
+    if args.web:
+        for name, port in (("web-port", args.web_port), ("grpc-port", args.grpc_port)):
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+                try:
+                    sock.bind(("0.0.0.0", port))
+                except OSError as err:
+                    raise ViewerError(
+                        err.errno,
+                        f"--viewer.{name} {port} cannot be used: {err.strerror or err} "
+                        f"(another program holds it?); give another with --viewer.{name}",
+                    ) from None
+
+
+def _rerun_error(args: ViewerArgs, err: BaseException) -> ViewerError:
+    """One line for a Rerun failure, naming the option, file or port it concerns."""
+    text = " ".join(str(err).split())[:300]
+    port = re.search(r":(\d{2,5})\b", text)
+    if port is not None and args.web:
+        number = int(port.group(1))
+        name = {args.web_port: "web-port", args.grpc_port: "grpc-port"}.get(number)
+        if name is not None:
+            return ViewerError(f"--viewer.{name} {number}: Rerun failed: {text}")
+    if args.save is not None and str(args.save) in text:
+        return ViewerError(f"--viewer.save {args.save}: Rerun failed: {text}")
+    return ViewerError(f"viewer: Rerun failed: {text}")
+
+
 def open_stream(args: ViewerArgs, application: str = "vmap-slam", overwrite: bool = False) -> Any:
     """A Rerun recording stream with the sinks ``args`` ask for (file, native viewer, web); an
-    existing ``--viewer.save`` file is replaced only with ``overwrite``."""
+    existing ``--viewer.save`` file is replaced only with ``overwrite``.
+
+    Raises:
+        ViewerError: Rerun could not open a sink (one line naming the file or the port).
+    """
     rr = rerun_module()
     check_save(args, overwrite)
+    probe(args)
+    try:
+        return _open_stream(rr, args, application)
+    except (ImportError, ValueError, OSError):
+        raise
+    except Exception as err:  # Rerun's RuntimeErrors
+        raise _rerun_error(args, err) from None
+
+
+def _open_stream(rr: Any, args: ViewerArgs, application: str) -> Any:
     rec = rr.RecordingStream(application)
     layout = blueprint(rr)
     sinks: list[Any] = []
@@ -195,6 +283,20 @@ class MapViewer:
         self._worker = threading.Thread(target=self._mesh_worker, name="viewer-meshes", daemon=True)
         self._worker.start()
         self._error: BaseException | None = None
+        #: why the viewer stopped mid-run (it then logs nothing more; the run goes on)
+        self.failed: str | None = None
+
+    def _give_up(self, err: BaseException) -> None:
+        """A Rerun failure mid-run: say so once, in one line, and log nothing more."""
+        if self.failed is None:
+            self.failed = str(_rerun_error(self.args, err))
+            kept = f"; {self.args.save} holds what was logged before" if self.args.save else ""
+            log.warning(
+                "viewer stopped after frame %d, the run goes on without it: %s%s",
+                self.last_frame,
+                self.failed,
+                kept,
+            )
 
     # ------------------------------------------------------------------ per frame
     def colour(self, instance: int) -> list[int]:
@@ -202,7 +304,15 @@ class MapViewer:
 
     def frame(self, frame: Any, mapper: Any, row: dict) -> None:
         """Log one mapped frame: its images and camera, the boxes, timings, and every
-        ``mesh_every`` frames a mesh job."""
+        ``mesh_every`` frames a mesh job. A Rerun failure stops the viewer, never the run."""
+        if self.failed is not None:
+            return
+        try:
+            self._frame(frame, mapper, row)
+        except Exception as err:
+            self._give_up(err)
+
+    def _frame(self, frame: Any, mapper: Any, row: dict) -> None:
         rr, rec = self.rr, self.rec
         t0 = time.perf_counter()
         rec.set_time("frame", sequence=int(frame.index))
@@ -325,17 +435,44 @@ class MapViewer:
             self._worker.join()
 
     def close(self) -> None:
-        """Stop the mesh thread and close the stream (what was logged so far stays recorded)."""
+        """Stop the mesh thread and close the stream (what was logged so far stays recorded);
+        never raises."""
         self._stop_worker()
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        except Exception as err:
+            self._give_up(err)
 
     def finish(self, mapper: Any, meshes: dict | None = None) -> None:
         """Wait for the mesh thread, log the final object and background meshes, close the
-        stream (the .rrd file is complete after this)."""
+        stream (the .rrd file is complete after this). Never raises: it runs after the run's
+        commit, and a Rerun failure is one warning line."""
         self._stop_worker()
-        if self._error is not None:
+        if self._error is not None and self.failed is None:
             log.warning("viewer: a mesh update failed: %s", self._error)
+        if self.failed is not None:
+            self.close()
+            return
+        try:
+            self._finish(mapper, meshes)
+        except Exception as err:
+            self._give_up(err)
+            self.close()
+            return
+        if self.args.save is not None:
+            try:
+                st = os.statvfs(Path(self.args.save).parent)
+                if st.f_bavail * st.f_frsize < (1 << 20):
+                    log.warning(
+                        "viewer: the recording %s may be incomplete: %s",
+                        self.args.save,
+                        os.strerror(errno.ENOSPC),
+                    )
+            except (OSError, AttributeError):
+                pass
+
+    def _finish(self, mapper: Any, meshes: dict | None) -> None:
         self._log_boxes(mapper)
         self.log_meshes(meshes if meshes is not None else mapper.meshes(), self.last_frame)
         scene = mapper.scene_mesh()
@@ -389,12 +526,24 @@ def view_run(run: Path, args: ViewerArgs, overwrite: bool = False) -> dict:
     except (OSError, ValueError) as err:
         raise ValueError(f"{boxes_path}: not a vmap-slam boxes file ({err})") from None
     rr = rerun_module()
-
-    from batchfield.mesh import Mesh
-
     if not args.enabled:
         args = ViewerArgs(live=True, mesh_every=args.mesh_every)
     rec = open_stream(args, overwrite=overwrite)
+    try:
+        counts = _replay(rr, rec, run, box_map, args)
+    except (ValueError, OSError):
+        raise
+    except Exception as err:  # Rerun's RuntimeErrors: one line naming the file or the port
+        raise _rerun_error(args, err) from None
+    log.info("viewer: %s: %s", run, counts)
+    return counts
+
+
+def _replay(rr: Any, rec: Any, run: Path, box_map: dict, args: ViewerArgs) -> dict:
+    import json
+
+    from batchfield.mesh import Mesh
+
     from .runner import palette
 
     colours = palette(1022)
@@ -446,7 +595,6 @@ def view_run(run: Path, args: ViewerArgs, overwrite: bool = False) -> dict:
     rec.flush()
     if args.save is not None or not (args.live or args.web):
         rec.disconnect()
-    log.info("viewer: %s: %s", run, counts)
     return counts
 
 
@@ -454,9 +602,11 @@ __all__ = [
     "INSTALL_HINT",
     "MapViewer",
     "ViewerArgs",
+    "ViewerError",
     "check_save",
     "mesh_archetype",
     "open_stream",
+    "probe",
     "quaternion_xyzw",
     "rerun_module",
     "view_run",

@@ -109,13 +109,10 @@ class Mesh:
             verts = v
         faces = np.empty(len(f), np.dtype([("n", "u1"), ("i", "<i4", 3)]))
         faces["n"], faces["i"] = 3, f
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            fh.write(verts.tobytes())
-            fh.write(faces.tobytes())
-        os.replace(tmp, path)
-        return path
+        from .io import write_atomic  # (a failed write names the file; no half file is left)
+
+        blob = ("\n".join(header) + "\n").encode("ascii") + verts.tobytes() + faces.tobytes()
+        return write_atomic(path, blob)
 
 
 def keep_faces_near(mesh: Mesh, points: np.ndarray | Tensor, max_distance: float) -> Mesh:
