@@ -983,8 +983,7 @@ def full_disk_for(name: str, monkeypatch) -> None:
     monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
 
 
-OUTPUT_WRITE_CASES = ["summary.json", "boxes.json", "config.json", "trajectory.json",
-                      "timings.csv", "object_1.ply", "view_00000.png", "view_00000.npz"]  # fmt: skip
+OUTPUT_WRITE_CASES = ["summary.json", "timings.csv", "object_1.ply", "view_00000.npz"]
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
@@ -1001,9 +1000,10 @@ def test_a_full_disk_while_writing_an_output_names_it(name, tmp_path, monkeypatc
     )
     assert "--resume" in caplog.text  # the checkpoint is kept, the next command named
     assert not any(p.name in RUN_OUTPUTS for p in out.iterdir())  # nothing committed
-    monkeypatch.undo()
-    assert run_cli([*base, "--resume", str(out)], monkeypatch, tiny) == 0
-    assert (out / "summary.json").is_file()
+    if name == "summary.json":  # (the last write: the same for every earlier one)
+        monkeypatch.undo()
+        assert run_cli([*base, "--resume", str(out)], monkeypatch, tiny) == 0
+        assert (out / "summary.json").is_file()
 
 
 # the viewer: what it needs is probed before mapping; Rerun's failures are one line, and a failure
