@@ -147,7 +147,7 @@ def test_boxes_are_labelled_with_class_and_state_and_removed_objects_cleared(tmp
     import numpy as np
 
     from vmap_slam.bounds import Box3D
-    from vmap_slam.runner import palette
+    from vmap_slam.outputs import palette
     from vmap_slam.viewer import MapViewer
 
     def obj(instance, slot, class_id):

@@ -19,7 +19,8 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "examples"))
 
-from vmap_slam.runner import data_from, load_run, open_reader, palette  # noqa: E402
+from vmap_slam.outputs import palette  # noqa: E402
+from vmap_slam.runner import data_from, load_run, open_reader  # noqa: E402
 
 
 def main() -> None:

@@ -23,6 +23,7 @@ from .evaluate import (
     load_reconstruction,
     novel_view_metrics,
 )
+from .outputs import palette, save_view
 from .recompose import load_edit
 from .run_folder import LOCK, check_committed
 from .runner import (
@@ -30,15 +31,13 @@ from .runner import (
     ground_truth_ids,
     load_run,
     open_reader,
-    palette,
     parse_device,
     replace_folder,
-    save_view,
     write_meshes,
 )
 
 if TYPE_CHECKING:
-    from .cli import EvalArgs, MeshArgs, RenderArgs
+    from .args import EvalArgs, MeshArgs, RenderArgs
 
 log = logging.getLogger("vmap_slam")
 

@@ -35,7 +35,7 @@ from .runner import (
 )
 
 if TYPE_CHECKING:
-    from .cli import CompareArgs
+    from .args import CompareArgs
 
 log = logging.getLogger("vmap_slam")
 
@@ -83,8 +83,8 @@ def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
 
 def compare(args: CompareArgs) -> dict:
     """Map with each method, evaluate all against the same ground truth, write the table."""
+    from .args import RunArgs
     from .baselines import open3d_unavailable
-    from .cli import RunArgs
 
     if args.gt is None and args.data.format != "synthetic":
         raise ValueError("compare on recorded data needs its ground truth: --gt FOLDER")

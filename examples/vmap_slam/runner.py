@@ -22,7 +22,6 @@ completes and every other command refuses.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import logging
 import sys
@@ -53,6 +52,7 @@ from .data import (
 )
 from .evaluate import evaluate, load_ground_truth, meshes_by_ground_truth_id
 from .mapper import FRAME_LOG_COLUMNS, Mapper, Recompose
+from .outputs import palette, save_view
 from .run_folder import (
     PARTIAL,
     RUN_OUTPUTS,
@@ -63,7 +63,7 @@ from .run_folder import (
 )
 
 if TYPE_CHECKING:
-    from .cli import DataArgs, RunArgs
+    from .args import DataArgs, RunArgs
     from .viewer import ViewerArgs
 
 log = logging.getLogger("vmap_slam")
@@ -184,7 +184,7 @@ def load_run(
 
 def data_from(run: dict) -> DataArgs:
     """The ``DataArgs`` a run was started with (from its saved description)."""
-    from .cli import DataArgs
+    from .args import DataArgs
 
     data = dict(run["data"])
     data["realism"] = Realism(**data["realism"])
@@ -225,7 +225,7 @@ RESUMED_FROM_CHECKPOINT = ("data", "config", "out", "checkpoint_every", "views",
 
 def ignored_on_resume(args: RunArgs) -> list[str]:
     """The options given with ``--resume`` that the checkpoint's saved settings override."""
-    from .cli import RunArgs
+    from .args import RunArgs
 
     default = RunArgs()
     ignored = []
@@ -469,29 +469,6 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
 
 
 # ---------------------------------------------------------------------------------------- write
-def palette(n: int) -> np.ndarray:
-    """The colours of object ids ``0..n+1`` in rendered id images (0: the background)."""
-    colours = np.random.default_rng(7).integers(40, 255, size=(n + 2, 3)).astype(np.uint8)
-    colours[0] = 50
-    return colours
-
-
-def save_view(view: dict[str, np.ndarray], path: Path, colours: np.ndarray) -> None:
-    """A PNG panel ``RGB | depth (near = bright) | object ids`` and the raw depth/ids as ``.npz``."""
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    depth = view["depth"]
-    grey = (255 * (1 - np.clip(depth / max(float(depth.max()), 1e-6), 0, 1))).astype(np.uint8)
-    ids = colours[np.clip(view["instance"], 0, len(colours) - 1)]
-    panel = np.concatenate([view["rgb"], np.stack([grey] * 3, -1), ids], axis=1)
-    png, npz = io.BytesIO(), io.BytesIO()  # (written whole or not at all, a failure named)
-    Image.fromarray(panel).save(png, format="PNG")
-    np.savez_compressed(npz, depth=depth, instance=view["instance"])
-    bf.io.write_atomic(path.with_suffix(".png"), png.getvalue())
-    bf.io.write_atomic(path.with_suffix(".npz"), npz.getvalue())
-
-
 def write_meshes(mapper: Mapper, folder: Path, edit: Recompose | None = None) -> dict:
     """Per-object ``object_<id>.ply``, ``background.ply`` (iMAP mode: ``scene.ply``) and
     ``combined.ply`` into ``folder``; returns the object meshes."""
@@ -771,13 +748,11 @@ __all__ = [
     "load_run",
     "map_sequence",
     "open_reader",
-    "palette",
     "parse_device",
     "plan_run",
     "progress_bar",
     "replace_folder",
     "run",
-    "save_view",
     "summarise",
     "write_meshes",
     "write_outputs",

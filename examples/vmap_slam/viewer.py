@@ -544,7 +544,7 @@ def _replay(rr: Any, rec: Any, run: Path, box_map: dict, args: ViewerArgs) -> di
 
     from batchfield.mesh import Mesh
 
-    from .runner import palette
+    from .outputs import palette
 
     colours = palette(1022)
     counts = {"boxes": 0, "meshes": 0, "renders": 0, "poses": 0}

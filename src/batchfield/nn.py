@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ._frames import normalize
 from .engine import (
     Layer,
     activation_code,
@@ -294,8 +295,6 @@ def run_packed(
 def normalize_points(x: Tensor, kwargs: dict) -> Tensor:
     """``(x - centre) / scale`` of packed points ``x [rows, D]`` with per-point ``centre`` and
     ``scale`` (``[rows, *]``, or plain numbers): the same arithmetic as a per-model call."""
-    from .encoding import normalize
-
     centre, scale = kwargs.get("centre"), kwargs.get("scale")
     if centre is None and scale is None:
         return x
@@ -842,8 +841,6 @@ def _run_stage_fused(
     x = inputs[0]
     if not isinstance(x, Tensor) or x.dim() < 3:
         return None
-    from .encoding import normalize
-
     program = _chain_program(encoding, decoder, x.dtype)
     if program is None:
         return None
