@@ -43,6 +43,7 @@ class ShapeFitArgs:
     """the procedural set's seed."""
     config: Annotated[FitConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=FitConfig)
     progress: bool = True
+    """show a progress bar of finished shapes and their rate (on stderr)."""
 
     def __post_init__(self) -> None:
         if self.shapes < 1:

@@ -39,38 +39,45 @@ __all__ = ["FitConfig", "fit", "make_field", "occupancy_iou", "open_shape_set", 
 
 @dataclass
 class FitConfig:
-    """Settings of ``shape-fields fit``. ``field`` picks the recipe (:mod:`shape_fields.recipes`):
-    ``batchfield`` or ``hyperdiffusion`` (HyperDiffusion's MLP3D and overfitting loop as
-    released); the widths, ``points``, ``batch`` and ``lr`` are HyperDiffusion's by default
-    (3 × 128, 4 bands, 100 000, 2 048; ``lr`` 1e-2 for ``hyperdiffusion``, 5e-3 otherwise)."""
+    """Settings of shape-fields fit. --field picks the recipe: batchfield, or hyperdiffusion
+    (HyperDiffusion's MLP3D and its overfitting loop as released). The widths, --points and
+    --batch default to HyperDiffusion's (3 x 128, 4 bands, 100 000, 2 048)."""
 
-    #: the field and its fitting recipe (see :mod:`shape_fields.recipes`)
+    #: the field and its fitting recipe: batchfield (pi-based encoding on [-1, 1]^3, AdamW, a stop
+    #: when the loss stalls) or hyperdiffusion (MLP3D: 2^l encoding on [-0.5, 0.5]^3, Adam with a
+    #: plateau schedule, early stop after 50 stale epochs)
     field: Literal["batchfield", "hyperdiffusion"] = "batchfield"
-    hidden: int = 128  #: width of every hidden layer (HyperDiffusion: 3 × 128)
-    layers: int = 3  #: hidden layers
-    bands: int = 4  #: frequency-encoding bands (HyperDiffusion: multires 4)
-    #: batchfield: the pool of training points per shape (half uniform in the box, half within
-    #: 5 cm of the surface). hyperdiffusion: its ``n_points`` — as many jittered surface points
-    #: and as many uniform points, a pool of twice this (HyperDiffusion: 100 000 → 200 000)
+    hidden: int = 128  #: width of every hidden layer, in units
+    layers: int = 3  #: number of hidden layers
+    bands: int = 4  #: frequency bands of the position encoding (HyperDiffusion: multires 4)
+    #: batchfield: training points per shape (half uniform in the box, half within 5 cm of the
+    #: surface); hyperdiffusion: its n_points, that many jittered surface points plus as many
+    #: uniform points (a pool of twice this)
     points: int = 100_000
-    batch: int = 2048  #: points per shape per step (HyperDiffusion: 2,048)
-    #: learning rate (AdamW for batchfield; Adam with the plateau schedule for hyperdiffusion);
-    #: default 5e-3, or HyperDiffusion's 1e-2 for hyperdiffusion
+    batch: int = 2048  #: points per shape per step
+    #: learning rate; default 5e-3 (AdamW) for batchfield, 1e-2 (Adam) for hyperdiffusion
     lr: float | None = None
-    max_steps: int = 600  #: batchfield: a shape is finished after this many steps ...
-    #: ... or when its loss EMA has not improved by plateau_tol in this many
+    #: batchfield: a shape is finished after this many of its steps, or earlier when it stalls
+    max_steps: int = 600
+    #: batchfield: a shape stalls when its loss EMA has not improved by --plateau-tol in this many
+    #: of its steps
     plateau_steps: int = 150
-    plateau_tol: float = 0.02  #: relative improvement that counts
-    max_epochs: int = 5000  #: hyperdiffusion: a shape is finished after this many epochs at most
-    slots: int = 16  #: shapes trained at once per rank (does not change any shape's weights)
-    checkpoint_every: int = 100  #: steps between checkpoints (finished shapes are flushed then)
+    #: batchfield: the relative improvement of the loss EMA that counts (0.02 = 2 %)
+    plateau_tol: float = 0.02
+    #: hyperdiffusion: a shape is finished after this many of its epochs at most
+    max_epochs: int = 5000
+    slots: int = 16  #: shapes trained at once per process (changes no shape's weights)
+    checkpoint_every: int = (
+        100  #: bank steps between checkpoints (finished shapes are written then)
+    )
     shard_size: int = 64  #: shapes per safetensors shard
-    #: start every shape but shape 0 from shape 0's fitted weights (HyperDiffusion's
-    #: ``first_weights`` strategy: one aligned weight space), on any number of ranks
+    #: start every shape but shape 0 from shape 0's fitted weights (HyperDiffusion's first_weights:
+    #: one aligned weight space), on any number of processes
     first_weights: bool = False
-    #: batchfield: fraction of each batch drawn uniformly in the box afresh every step and labelled
-    #: exactly (shapes with cheap exact occupancy: the procedural set; mesh shapes use the pool)
+    #: batchfield: the fraction of each batch drawn uniformly in the box afresh every step and
+    #: labelled exactly (procedural shapes; mesh shapes always draw from their pool)
     fresh_uniform: float = 0.25
+    #: seed of every shape's initial weights, pool and batches (with the shape's index)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -468,7 +475,10 @@ def _fit_rank(
         summary["manifest"] = str(merge_manifests(out, cfg, shapes, settings))
     if distributed:
         torch.distributed.barrier()
-    log.info("rank %d: %d shapes in %.1f s of fitting (%d steps)", rank, fitted, fit_seconds, steps)
+    log.info(
+        "rank %d: %d shapes in %.1f s of fitting (%d bank steps of up to %d shapes)",
+        rank, fitted, fit_seconds, steps, cfg.slots,
+    )  # fmt: skip
     return summary
 
 
