@@ -26,12 +26,11 @@ import dataclasses
 import hashlib
 import json
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 import batchfield as bf
 
@@ -117,17 +116,15 @@ class DatasetWriter:
             rows, self.rows = self.rows[: self.shard_size], self.rows[self.shard_size :]
             records, self.pending = self.pending[: len(rows)], self.pending[len(rows) :]
             name = f"shard-{len(self.shards):05d}.safetensors"
-            tmp = self.dir / f".{name}.tmp"
-            _save_shard(
+            blob = save(
                 {
                     "weights": torch.stack(rows).contiguous(),
                     "shape_index": torch.tensor([r["index"] for r in records], dtype=torch.int64),
                 },
-                tmp,
                 metadata={"architecture": json.dumps(self.arch)},
             )
-            digest = _sha256(tmp)
-            os.replace(tmp, self.dir / name)
+            digest = hashlib.sha256(blob).hexdigest()
+            bf.io.write_atomic(self.dir / name, blob)  # (whole or not at all, failures named)
             self.shards.append(self.dir / name)
             for row, r in enumerate(records):
                 r["shard"], r["row"], r["shard_sha256"] = f"{self.dir.name}/{name}", row, digest
@@ -136,15 +133,6 @@ class DatasetWriter:
                 self.dir / "manifest.json",
                 {"rank": self.rank, "settings": self.settings, "shapes": self.records},
             )
-
-
-def _save_shard(tensors: dict, path: Path, metadata: dict) -> None:
-    try:
-        save_file(tensors, str(path), metadata=metadata)
-    except Exception as err:  # safetensors reports a full disk without the file
-        if path.exists():
-            path.unlink()
-        raise bf.io._write_error(path, err) from None
 
 
 def merge_manifests(out: Path, cfg: Any, shapes: Any, settings: dict) -> Path:

@@ -220,26 +220,35 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
         >>> write_atomic(target, '{"frames": 20}').read_text()
         '{"frames": 20}'
     """
-    path = Path(path)
     blob = data.encode() if isinstance(data, str) else bytes(data)
+    return _replace_atomically(Path(path), lambda fh: fh.write(blob), (OSError,))
+
+
+def _replace_atomically(
+    path: Path, write: Callable[[Any], Any], failures: tuple[type[BaseException], ...]
+) -> Path:
+    """``write(file)`` into a temporary file beside ``path``, flushed to disk, renamed over
+    ``path``, the rename made durable; a failure of one of ``failures`` becomes an ``OSError``
+    naming ``path`` (no temporary file is left)."""
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as err:
         raise _write_error(path, err) from None
     try:
+        # mkstemp makes the file 0600; give it the mode open() would (0666 less the umask)
         os.chmod(tmp, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
-            fh.write(blob)
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        if isinstance(err, OSError):
+        if isinstance(err, failures):
             raise _write_error(path, err) from None
         raise
-    fsync_folder(path.parent)
+    fsync_folder(path.parent)  # make the rename itself durable
     return path
 
 
@@ -277,26 +286,8 @@ def save_state(state: Mapping[str, Any], path: str | os.PathLike) -> Path:
         "state": state,
         "checksums": checksums,
     }
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise _write_error(path, err) from None
-    try:
-        # mkstemp makes the file 0600; give it the mode open() would (0666 less the umask)
-        os.chmod(tmp, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as err:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(err, (OSError, RuntimeError)):
-            raise _write_error(path, err) from None
-        raise
-    fsync_folder(path.parent)  # make the rename itself durable
-    return path
+    # (torch's writer reports a full disk as a RuntimeError)
+    return _replace_atomically(path, lambda fh: torch.save(payload, fh), (OSError, RuntimeError))
 
 
 def _gist(err: BaseException) -> str:
