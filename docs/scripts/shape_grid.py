@@ -17,12 +17,12 @@ import matplotlib.pyplot as plt
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "examples"))
 
-from shape_fields.cli import _stored_fields, _surfaces  # noqa: E402
+from shape_fields.cli import _stored_fields, _surfaces, field_view_half  # noqa: E402
 
 
 def main(folder: str, out: str = str(ROOT / "docs" / "images" / "shape_fields_grid.png")) -> None:
-    manifest, _, bank = _stored_fields(Path(folder))
-    meshes = _surfaces(bank, 64)
+    manifest, cfg, _, bank = _stored_fields(Path(folder))
+    meshes = _surfaces(bank, 64, field_view_half(cfg))
     n = len(meshes)
     cols = 4
     rows = (n + cols - 1) // cols

@@ -23,7 +23,7 @@ from typing import Annotated
 
 import tyro
 
-from .args import CompareArgs, DataArgs, EvalArgs, MeshArgs, RenderArgs, RunArgs, ViewArgs
+from .args import CompareArgs, EvalArgs, MeshArgs, RenderArgs, RunArgs, ViewArgs
 
 log = logging.getLogger("vmap_slam")
 
@@ -106,13 +106,6 @@ def entry() -> None:
 
 __all__ = [
     "BAD_INPUT",
-    "CompareArgs",
-    "DataArgs",
-    "EvalArgs",
-    "MeshArgs",
-    "RenderArgs",
-    "RunArgs",
-    "ViewArgs",
     "dispatch",
     "entry",
     "expand_aliases",
