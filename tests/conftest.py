@@ -33,3 +33,22 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 @pytest.fixture(params=DEVICES)
 def device(request):
     return torch.device(request.param)
+
+
+@pytest.fixture(scope="session")
+def script():
+    """``script("examples/fit_many_fields.py")``: the script as a module
+    (:func:`scripts.load_script`)."""
+    from scripts import load_script
+
+    return load_script
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory):
+    """The built-in ``tiny`` synthetic scene (seed 0), generated once per test session; tests
+    that change it copy it first."""
+    pytest.importorskip("PIL")
+    from vmap_slam.data import generate
+
+    return generate("tiny", seed=0, out=tmp_path_factory.mktemp("tiny"))

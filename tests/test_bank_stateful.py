@@ -250,3 +250,40 @@ TestStackedBankStateful = BankMachine.TestCase
 TestVmapBankStateful = VmapBankMachine.TestCase
 for case in (TestStackedBankStateful, TestVmapBankStateful):
     case.settings = settings(case.settings, max_examples=25, stateful_step_count=30, deadline=None)
+
+
+def reused_slot_matches_a_fresh_torch_optimizer() -> bool:
+    """Train a slot, remove it, add a model into the freed slot and step it once: does it equal
+    a fresh module with a fresh ``torch.optim.AdamW`` (float64, to rounding: the batched product
+    and the plain one round differently)?"""
+    g = torch.Generator().manual_seed(0)
+    bank = ModelBank(factory, capacity=2, seed=0, dtype=torch.float64, lr=1e-2)
+    bank.add(2)
+    for _ in range(3):
+        bank(torch.randn(2, 5, IN, generator=g, dtype=torch.float64)).square().sum().backward()
+        bank.step()
+        bank.zero_grad()
+    bank.remove([0])
+    (slot,) = bank.add(1)
+    assert slot == 0  # (the freed slot is reused)
+    module = bank.export(slot)
+    opt = torch.optim.AdamW(module.parameters(), lr=1e-2)
+    x = torch.randn(1, 5, IN, generator=g, dtype=torch.float64)
+    bank(x, ids=[slot]).square().sum().backward()
+    bank.step([slot])
+    module(x[0]).square().sum().backward()
+    opt.step()
+    return all(
+        torch.allclose(bank.leaves[name][slot].detach(), p.detach(), rtol=1e-9, atol=1e-12)
+        for name, p in module.named_parameters()
+    )
+
+
+def test_a_reused_slot_starts_with_fresh_optimiser_state(monkeypatch):
+    """A model added into a freed slot starts with zero moments and step count, as a fresh torch
+    optimiser; the mutant that keeps its predecessor's moments is caught by the same check."""
+    from batchfield.optim import BatchedAdamW
+
+    assert reused_slot_matches_a_fresh_torch_optimizer()
+    monkeypatch.setattr(BatchedAdamW, "reset", lambda self, ids: None)  # the mutant
+    assert not reused_slot_matches_a_fresh_torch_optimizer()

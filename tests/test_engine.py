@@ -476,6 +476,24 @@ def test_engine_flushes_denormals_only_inside_itself():
     assert (tiny * 1.0).item() != 0.0  # still IEEE after the engine's forward and backward
     for k in range(3):  # and the results are the per-model ones
         torch.testing.assert_close(out[k], bank.export(k)(x[k]), rtol=2e-4, atol=2e-5)
+    # inside the engine a denormal is zero: a field whose every activation is denormal gives 0
+    # there, and a few 1e-39 in torch (a mutant without the flush gives the torch values)
+    field = bf.StackedMLP(3, 16, 2, 1)
+    with torch.no_grad():
+        for p in field.parameters():
+            p.zero_()
+        field.layers[0].weight.fill_(1e-20)  # 1e-20 * 1e-20 * 3 = 3e-40: denormal
+        field.layers[1].weight.fill_(1 / 16)
+        field.head.weight.fill_(1.0)
+    flat = bf.ModelBank(lambda: bf.StackedMLP(3, 16, 2, 1), capacity=1, seed=0)
+    flat.add(1, init=[field])
+    points = torch.full((1, 4, 3), 1e-20)
+    with torch.no_grad():
+        ieee = flat.export(0)(points[0])
+        inside = flat(points)
+    assert (ieee > 0).all() and (ieee < 1.2e-38).all()  # torch keeps the denormals
+    assert (inside == 0).all(), inside  # the engine flushed them
+    assert (tiny * 1.0).item() != 0.0
 
 
 @needs_kernel

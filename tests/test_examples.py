@@ -11,12 +11,12 @@ import torch
 import batchfield as bf
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import fit_many_fields  # noqa: E402
-import render_fields  # noqa: E402
-import your_own_field  # noqa: E402
+from scripts import load_script  # noqa: E402
+
+fit_many_fields = load_script("examples/fit_many_fields.py")
+render_fields = load_script("examples/render_fields.py")
+your_own_field = load_script("examples/your_own_field.py")
 
 
 def test_fit_many_fields_learns_and_writes_outputs(tmp_path):

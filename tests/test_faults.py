@@ -29,8 +29,6 @@ import batchfield as bf
 from batchfield import io as bio
 from batchfield.io import FolderInUseError, FolderLock
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
@@ -666,14 +664,8 @@ pytest.importorskip("tyro")
 
 import vmap_slam.runner as runner  # noqa: E402
 from vmap_slam.cli import main  # noqa: E402
-from vmap_slam.data import generate  # noqa: E402
 
 FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "0", "--log-level", "warning"]
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return generate("tiny", seed=0, out=tmp_path_factory.mktemp("tiny"))
 
 
 def run_cli(argv, monkeypatch, tiny) -> int:

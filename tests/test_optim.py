@@ -51,7 +51,21 @@ def test_batched_adam_equals_torch_optimizers(case, dtype, decoupled, fused):
     """Bit for bit against one torch optimiser per slot, with the engine's one-pass update (where
     it is available and passed its check) and with the torch sequence."""
     if fused:
-        check_against_torch(case, dtype, decoupled)
+        if fused_kernel() is None:
+            pytest.skip("the engine is not built: its one-pass update cannot be compared")
+        taken = []  # (every grad there, the one-pass update used) per call
+        real = BatchedAdamW._fused
+
+        def spy(self, names, *args):
+            kernel = real(self, names, *args)
+            taken.append((all(self.params[k].grad is not None for k in names), kernel is not None))
+            return kernel
+
+        with mock.patch.object(BatchedAdamW, "_fused", spy):
+            check_against_torch(case, dtype, decoupled)
+        if fused_adam(dtype, case["betas"], case["eps"], decoupled) is not None:
+            # every step it applied to took it (not the torch sequence a second time)
+            assert all(used for ready, used in taken if ready), taken
     else:
         with (
             mock.patch.object(optim, "fused_adam", lambda *a: None),

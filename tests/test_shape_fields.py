@@ -15,7 +15,6 @@ pytest.importorskip("safetensors")
 pytest.importorskip("tyro")
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
 
 from shape_fields import fit as fit_module  # noqa: E402
 from shape_fields.cli import main  # noqa: E402

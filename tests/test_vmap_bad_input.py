@@ -22,19 +22,12 @@ pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 pytest.importorskip("tyro")
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 import vmap_slam.runner as runner
 from vmap_slam.cli import main
-from vmap_slam.data import generate
 from vmap_slam.run_folder import LOCK
 
 FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "1", "--log-level", "warning"]
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return generate("tiny", seed=0, out=tmp_path_factory.mktemp("tiny"))
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ in the reader's format), breaks it, opens it with its reader, takes ``len()`` an
 
 import json
 import shutil
-import sys
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,8 +18,6 @@ import pytest
 pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 from PIL import Image
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 from batchfield.rays import PinholeCamera
 from vmap_slam.data import (

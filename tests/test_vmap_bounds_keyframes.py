@@ -1,15 +1,10 @@
 """vMAP's object bounds and keyframe store: boxes, hysteresis, sharing, pruning, batched sampling."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 from batchfield.losses import OTHER, THIS, UNKNOWN
 from batchfield.rays import PinholeCamera

@@ -2,8 +2,6 @@
 
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +12,6 @@ from batchfield.mesh import Mesh
 pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 from vmap_slam.data import PRESETS, PrefetchLoader, ReplicaReader, generate
 from vmap_slam.data.frames import Frame
@@ -23,8 +20,9 @@ from vmap_slam.data.synthetic import load_scene, scene_room_sdf
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return generate("tiny", seed=3, out=tmp_path_factory.mktemp("tiny"))
+def tiny3(tmp_path_factory):
+    """The tiny preset at seed 3 (the session's ``tiny`` is seed 0)."""
+    return generate("tiny", seed=3, out=tmp_path_factory.mktemp("tiny3"))
 
 
 def world_points(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
@@ -38,9 +36,9 @@ def world_points(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     return p_cam @ frame.pose[:3, :3].T + frame.pose[:3, 3], frame.instance[valid]
 
 
-def test_depth_back_projects_onto_the_true_surfaces(tiny):
-    scene = load_scene(tiny)
-    reader = ReplicaReader(tiny)
+def test_depth_back_projects_onto_the_true_surfaces(tiny3):
+    scene = load_scene(tiny3)
+    reader = ReplicaReader(tiny3)
     assert len(reader) == 20
     room = scene_room_sdf(scene)
     errors, seen = [], set()
@@ -62,30 +60,30 @@ def test_depth_back_projects_onto_the_true_surfaces(tiny):
     assert seen, "objects are visible"
 
 
-def test_every_instance_has_a_mesh_on_its_surface(tiny):
-    meta = json.loads((tiny / "scene.json").read_text())
-    scene = load_scene(tiny)
+def test_every_instance_has_a_mesh_on_its_surface(tiny3):
+    meta = json.loads((tiny3 / "scene.json").read_text())
+    scene = load_scene(tiny3)
     ids_in_images = set()
-    for frame in ReplicaReader(tiny):
+    for frame in ReplicaReader(tiny3):
         ids_in_images |= set(np.unique(frame.instance).tolist())
     ids_in_images.discard(0)
     by_id = {o["instance"]: o for o in meta["objects"]}
     assert ids_in_images <= set(by_id)
     for obj in scene.objects:
-        path = tiny / by_id[obj.instance]["mesh"]
+        path = tiny3 / by_id[obj.instance]["mesh"]
         verts = Mesh.read_ply(path).vertices.astype(np.float64)
         n = len(verts)
         assert n > 50
         assert obj.sdf(torch.from_numpy(verts)).abs().max() < 0.005  # within half a 1 cm voxel
-    assert (tiny / "meshes" / "background.ply").exists()
+    assert (tiny3 / "meshes" / "background.ply").exists()
 
 
-def test_generation_is_cached_and_deterministic(tiny, tmp_path):
-    stamp = (tiny / "rgb" / "rgb_0.png").stat().st_mtime_ns
-    assert generate("tiny", seed=3, out=tiny) == tiny
-    assert (tiny / "rgb" / "rgb_0.png").stat().st_mtime_ns == stamp
+def test_generation_is_cached_and_deterministic(tiny3, tmp_path):
+    stamp = (tiny3 / "rgb" / "rgb_0.png").stat().st_mtime_ns
+    assert generate("tiny", seed=3, out=tiny3) == tiny3
+    assert (tiny3 / "rgb" / "rgb_0.png").stat().st_mtime_ns == stamp
     again = generate("tiny", seed=3, out=tmp_path / "again")
-    a, b = ReplicaReader(tiny)[5], ReplicaReader(again)[5]
+    a, b = ReplicaReader(tiny3)[5], ReplicaReader(again)[5]
     assert (
         np.array_equal(a.rgb, b.rgb)
         and np.array_equal(a.depth, b.depth)
@@ -93,9 +91,9 @@ def test_generation_is_cached_and_deterministic(tiny, tmp_path):
     )
 
 
-def test_reader_maps_unknown_and_background_classes(tmp_path, tiny):
+def test_reader_maps_unknown_and_background_classes(tmp_path, tiny3):
     seq = tmp_path / "seq"
-    shutil.copytree(tiny, seq)
+    shutil.copytree(tiny3, seq)
     frame = ReplicaReader(seq)[0]
     inst = frame.instance.copy()
     inst[:2, :2] = -1  # an unknown band
@@ -110,34 +108,34 @@ def test_reader_maps_unknown_and_background_classes(tmp_path, tiny):
     assert not (back.instance == obj).any()
 
 
-def test_prefetch_loader_keeps_order_and_reports_errors(tiny, tmp_path):
-    reader = ReplicaReader(tiny)
+def test_prefetch_loader_keeps_order_and_reports_errors(tiny3, tmp_path):
+    reader = ReplicaReader(tiny3)
     frames = list(PrefetchLoader(reader, indices=[4, 2, 9], depth=2))
     assert [f.index for f in frames] == [4, 2, 9]
     seq = tmp_path / "broken"
-    shutil.copytree(tiny, seq)
+    shutil.copytree(tiny3, seq)
     (seq / "depth" / "depth_1.png").write_bytes(b"not a png")
     with pytest.raises(ValueError, match=r"depth_1\.png"):
         list(PrefetchLoader(ReplicaReader(seq)))
 
 
-def test_reader_errors_name_the_file(tmp_path, tiny):
+def test_reader_errors_name_the_file(tmp_path, tiny3):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         ReplicaReader(tmp_path / "nowhere")
     seq = tmp_path / "seq"
-    shutil.copytree(tiny, seq)
+    shutil.copytree(tiny3, seq)
     (seq / "rgb" / "rgb_19.png").unlink()
     with pytest.raises(ValueError, match="19 images in rgb/ but 20 poses"):
         ReplicaReader(seq)
     shutil.rmtree(seq)
-    shutil.copytree(tiny, seq)
+    shutil.copytree(tiny3, seq)
     lines = (seq / "traj_w_c.txt").read_text().splitlines()
     lines[3] = " ".join(["2"] * 16)
     (seq / "traj_w_c.txt").write_text("\n".join(lines) + "\n")
     with pytest.raises(ValueError, match="line 4: pose is not a rigid"):
         ReplicaReader(seq)
     shutil.rmtree(seq)
-    shutil.copytree(tiny, seq)
+    shutil.copytree(tiny3, seq)
     from PIL import Image
 
     Image.fromarray(np.zeros((48, 64), np.uint8)).save(seq / "depth" / "depth_2.png")
@@ -151,8 +149,8 @@ def test_reader_errors_name_the_file(tmp_path, tiny):
         ReplicaReader(seq)
 
 
-def test_frame_validates_its_arrays(tiny):
-    f = ReplicaReader(tiny)[0]
+def test_frame_validates_its_arrays(tiny3):
+    f = ReplicaReader(tiny3)[0]
     with pytest.raises(ValueError, match="depth must be float32"):
         Frame(f.rgb, f.depth.astype(np.float64), f.instance, f.semantic, f.pose, f.camera, 0, 0.0)
     bad = f.pose.copy()
@@ -204,15 +202,15 @@ def test_realism_knobs(tmp_path):
     assert not (clean / "gt_instance").exists()
 
 
-def test_oriented_boxes_hold_their_objects(tiny):
-    meta = json.loads((tiny / "scene.json").read_text())
-    scene = load_scene(tiny)
+def test_oriented_boxes_hold_their_objects(tiny3):
+    meta = json.loads((tiny3 / "scene.json").read_text())
+    scene = load_scene(tiny3)
     assert len(scene.objects) == len(meta["objects"])
     for entry in meta["objects"]:
         rot = np.asarray(entry["box_rotation"])
         np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
         # sample points on the object's surface via its mesh and check they lie inside the box
-        verts = Mesh.read_ply(tiny / entry["mesh"]).vertices.astype(np.float64)
+        verts = Mesh.read_ply(tiny3 / entry["mesh"]).vertices.astype(np.float64)
         local = (verts - np.asarray(entry["box_centre"])) @ rot
         assert (np.abs(local) <= np.asarray(entry["box_half_extents"]) + 0.02).all()
 
@@ -228,9 +226,9 @@ def test_capsule_parts_render_exactly():
     assert part.sdf(o[:1] + t[:1, None] * d[:1]).abs().item() < 1e-6
 
 
-def test_generator_writes_held_out_views(tiny):
-    novel = ReplicaReader(tiny / "novel")
-    mapped = ReplicaReader(tiny)
+def test_generator_writes_held_out_views(tiny3):
+    novel = ReplicaReader(tiny3 / "novel")
+    mapped = ReplicaReader(tiny3)
     assert len(novel) == PRESETS["tiny"].novel_views and novel.camera == mapped.camera
     # a second trajectory: no held-out camera sits where a mapped one did
     gaps = np.linalg.norm(novel.poses[:, None, :3, 3] - mapped.poses[None, :, :3, 3], axis=-1)

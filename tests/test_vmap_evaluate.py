@@ -10,7 +10,6 @@ import pytest
 
 pytest.importorskip("scipy")
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 from batchfield.mesh import Mesh
 from vmap_slam.bounds import Box3D

@@ -15,7 +15,6 @@ pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 pytest.importorskip("tyro")
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 import vmap_slam.runner as runner
 from vmap_slam.association import AssociationReport
@@ -707,8 +706,9 @@ def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatc
     assert result["novel_views"]["vmap"]["mean"]["psnr"] > 5
     assert json.loads((tmp_path / "compare.json").read_text())["frames"] == 6
     # the results report: tables and pictures from this folder
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import results_report
+    from scripts import load_script
+
+    results_report = load_script("benchmarks/results_report.py")
 
     doc = results_report.main(
         [str(tmp_path), "--out", str(tmp_path / "docs" / "results.md"), "--objects", "2"]

@@ -2,8 +2,6 @@
 
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,8 +9,6 @@ import pytest
 pytest.importorskip("PIL")
 pytest.importorskip("skimage")
 from PIL import Image
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 from vmap_slam.data import (
     ExternalMasks,
