@@ -781,7 +781,7 @@ class ModelBank:
                 params = self._record_gradients(self._params, packing.slots)
             try:
                 with self._swapped(params):
-                    out = self._template.packed_forward(
+                    out = self._template.packed_forward(  # type: ignore[operator]
                         packing.slot_counts, *grouped, **point_kwargs
                     )
                 return map_outputs(out, lambda t: t.index_select(0, packing.slot_inverse))

@@ -17,7 +17,7 @@ Every encoding takes an optional per-model ``centre`` and ``scale`` mapping each
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from torch import Tensor, nn
@@ -485,8 +485,8 @@ class IcosahedralEncoding(StackedModule):
         return stage, ((0, 1), (2,) if F > T else ())
 
     def _sines(self, x: Tensor, bands: slice) -> Tensor:
-        d = self.directions  # [21, 3] or [K, 21, 3]
-        f = self.freqs[bands].to(x.dtype)
+        d: Tensor = self.directions  # [21, 3] or [K, 21, 3]
+        f = cast(Tensor, self.freqs)[bands].to(x.dtype)
         wf = (f.view(-1, 1, 1) * d.unsqueeze(-3)).flatten(-3, -2)  # [B·21, 3] or [K, B·21, 3]
         if d.dim() == 2:
             return torch.sin(x @ wf.transpose(-1, -2))

@@ -436,7 +436,8 @@ class _Program(torch.autograd.Function):
         grad_outs: list[Tensor | None] = [None] * L
         for j, g in zip(call.returned, grads):
             if g is not None:
-                grad_outs[j] = g.contiguous() if grad_outs[j] is None else grad_outs[j] + g
+                have = grad_outs[j]
+                grad_outs[j] = g.contiguous() if have is None else have + g
         needs = ctx.needs_input_grad[1:]
         need_dirs = [bool(needs[P + L + nb + i]) for i in range(S)]
         result = call.kernel.chain_backward(

@@ -223,7 +223,7 @@ class OccupancyColourField(StackedModule):
                 )
             unavailable = fused_kernel() is None
             if unavailable and not getattr(OccupancyColourField, "_warned", False):
-                OccupancyColourField._warned = True
+                OccupancyColourField._warned = True  # type: ignore[attr-defined]
                 warnings.warn(
                     f"batchfield's fused kernel is unavailable ({fused_kernel_error()}); "
                     "OccupancyColourField uses the (slower) layer path",

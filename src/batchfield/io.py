@@ -94,7 +94,7 @@ def _tensor_digest(t: torch.Tensor) -> str:
         raise ValueError(f"checkpoints hold dense tensors only, got layout {t.layout}")
     flat = t.to("cpu").contiguous().reshape(-1)  # (no copy for contiguous CPU tensors)
     h = hashlib.sha256(f"{t.dtype}{tuple(t.shape)}".encode())
-    h.update(memoryview(flat.view(torch.uint8).numpy()))
+    h.update(memoryview(flat.view(torch.uint8).numpy()))  # type: ignore[arg-type]
     return h.hexdigest()
 
 
@@ -511,7 +511,7 @@ class FolderLock:
         try:
             import fcntl
         except ImportError:  # pragma: no cover - Windows: advisory only
-            fcntl = None
+            fcntl = None  # type: ignore[assignment]
         if fcntl is not None:
             try:
                 fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)

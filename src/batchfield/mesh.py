@@ -206,7 +206,7 @@ def _grid_slice(res: Tensor, half: Tensor, start: int, stop: int) -> Tensor:
 
 def query_points(
     fn: FieldFn,
-    points: list[Tensor] | list[Callable[[int, int], Tensor]],
+    points: Sequence[Tensor] | Sequence[Callable[[int, int], Tensor]],
     sizes: list[int] | None = None,
     *,
     chunk_points: int = 65536,
@@ -231,9 +231,9 @@ def query_points(
     K = len(points)
     if sizes is None:
         sizes = [len(p) for p in points]  # type: ignore[arg-type]
-        getters = [lambda a, b, p=p: p[a:b] for p in points]
+        getters: list[Callable[..., Tensor]] = [lambda a, b, p=p: p[a:b] for p in points]
     else:
-        getters = list(points)
+        getters = list(points)  # type: ignore[arg-type]
     longest = max(sizes, default=0)
     occ = [torch.empty(n) for n in sizes]
     col = [torch.empty(n, 3) for n in sizes] if with_colour else None
@@ -364,7 +364,11 @@ def mesh_fields(
     if names is not None and len(names) != K:
         raise ValueError(f"names: {len(names)} names for {K} fields")
     sizes = [int(res[k].prod()) for k in range(K)]
-    getters = [lambda a, b, k=k: to_world(k, _grid_slice(res[k], half[k], a, b)) for k in range(K)]
+
+    def getter(k: int) -> Callable[[int, int], Tensor]:
+        return lambda a, b: to_world(k, _grid_slice(res[k], half[k], a, b))
+
+    getters = [getter(k) for k in range(K)]
     occupancy = query_points(fn, getters, sizes, chunk_points=chunk_points, dtype=dtype)
     closing = (
         query_points(closed_by, getters, sizes, chunk_points=chunk_points, dtype=dtype)

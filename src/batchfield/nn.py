@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -301,6 +302,11 @@ def normalize_points(x: Tensor, kwargs: dict) -> Tensor:
     return normalize(x[:, None], centre, scale)[:, 0]
 
 
+def _members(module: nn.Module) -> list[nn.Module]:
+    """A container's members in order (``_modules`` holds no ``None`` here)."""
+    return [m for m in module._modules.values() if m is not None]
+
+
 def _activate(activation: nn.Module, z: Tensor) -> Tensor:
     """Apply ``activation``; ReLU runs in place on a fresh (non-view) layer output, which saves one
     ``[S, N, hidden]`` tensor per layer (autograd keeps only the result)."""
@@ -395,7 +401,7 @@ class StackedMLP(StackedModule):
         """
         if not inputs:
             raise ValueError("StackedMLP needs an input")
-        inputs, lead = _flatten_stacked(inputs, self.layers[0].weight)
+        inputs, lead = _flatten_stacked(inputs, cast(StackedLinear, self.layers[0]).weight)
         fast = _run_fused(
             self, inputs, *self.program(range(len(inputs)), return_hidden=return_hidden)
         )
@@ -446,7 +452,7 @@ class StackedMLP(StackedModule):
         base = max(inputs) + 1 if base is None else base
         act = activation_code(self.activation)
         layers = []
-        for i, layer in enumerate(self.layers):
+        for i, layer in enumerate(cast("list[StackedLinear]", list(self.layers))):
             if i == 0:
                 sources = inputs
             elif i in self.skip_layers:
@@ -678,7 +684,7 @@ class Parallel(StackedModule):
 
     def forward(self, *inputs: Tensor, **kwargs: object) -> tuple[Tensor, ...]:
         """Apply member ``i`` to input ``i`` (keywords to the first); the outputs side by side."""
-        members = list(self._modules.values())
+        members = _members(self)
         if len(inputs) != len(members):
             raise ValueError(
                 f"Parallel of {len(members)} members takes {len(members)} inputs, one per "
@@ -744,7 +750,7 @@ class Chain(StackedModule):
         return len(self._modules)
 
     def __getitem__(self, i: int) -> nn.Module:
-        return list(self._modules.values())[i]
+        return _members(self)[i]
 
     def packed_forward(self, counts: Tensor, *inputs: Tensor, **kwargs: object) -> object:
         """The chain on packed inputs ``[rows, *]`` grouped by model (``counts[k]`` rows of model
@@ -752,9 +758,10 @@ class Chain(StackedModule):
         ``packed_forward``, or an engine encoding (frequency, icosahedral) and an MLP with
         ``centre`` / ``scale`` keywords. What ``ModelBank(..., model_ids=...)`` calls; anything
         else raises :class:`~batchfield.packed.PackedUnavailable` (the bank pads)."""
-        members = list(self._modules.values())
-        if len(members) == 1 and callable(getattr(members[0], "packed_forward", None)):
-            return members[0].packed_forward(counts, *inputs, **kwargs)
+        members = _members(self)
+        packed = getattr(members[0], "packed_forward", None) if len(members) == 1 else None
+        if callable(packed):
+            return packed(counts, *inputs, **kwargs)
         if len(members) != 2:
             raise PackedUnavailable(f"a Chain of {len(members)} members")
         encoding, decoder = members
@@ -790,7 +797,7 @@ class Chain(StackedModule):
         program of the fused engine — encoding included — wherever the engine applies (stacked
         CPU parameters, see :mod:`batchfield.engine`); the result is the same as member by member.
         """
-        members = list(self._modules.values())
+        members = _members(self)
         start, out = 0, None
         if len(members) >= 2:
             out = _run_stage_fused(self, members[0], members[1], inputs, kwargs)

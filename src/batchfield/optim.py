@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import warnings
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -333,8 +333,11 @@ class BatchedAdamW:
             flags = kernel.finite_slots(grads, ids)
             return [i for i, good in zip(ids, flags) if not good]
         window = contiguous_window(ids)
-        index = None if window is not None else torch.tensor(ids, device=grads[0].device)
-        rows = [g[window] if window is not None else g.index_select(0, index) for g in grads]
+        if window is not None:
+            rows = [g[window] for g in grads]
+        else:
+            index = torch.tensor(ids, device=grads[0].device)
+            rows = [g.index_select(0, index) for g in grads]
         # a NaN or inf anywhere makes the slot's sum non-finite: one pass over each gradient ...
         total = torch.stack([r.reshape(len(ids), -1).sum(dim=1) for r in rows]).sum(dim=0)
         suspects = [j for j, good in enumerate(torch.isfinite(total).tolist()) if not good]
@@ -367,9 +370,10 @@ class BatchedAdamW:
         names = [self.names[r] for r in rows]
         for name in names:
             p = self.params[name]
-            if p.grad.shape != p.shape:
+            grad = cast(Tensor, p.grad)
+            if grad.shape != p.shape:
                 raise ValueError(
-                    f"gradient of {name!r} has shape {tuple(p.grad.shape)}, expected {tuple(p.shape)}"
+                    f"gradient of {name!r} has shape {tuple(grad.shape)}, expected {tuple(p.shape)}"
                 )
         window = contiguous_window(ids)
         host_index = torch.tensor(ids, dtype=torch.long) if window is None else None
@@ -479,26 +483,29 @@ class BatchedAdamW:
                 views[p.dim()] = tuple(f.view(shape) for f in factors)
             return views[p.dim()]
 
+        full_grads = [cast(Tensor, self.params[k].grad) for k in names]
         if window is not None:
             params = [self.params[k].data[window] for k in names]
-            grads = [self.params[k].grad[window] for k in names]
+            grads = [g[window] for g in full_grads]
             m = [self.exp_avg[k][window] for k in names]
             v = [self.exp_avg_sq[k][window] for k in names]
         else:
-            params = [self.params[k].data.index_select(0, dev_index) for k in names]
-            grads = [self.params[k].grad.index_select(0, dev_index) for k in names]
-            m = [self.exp_avg[k].index_select(0, dev_index) for k in names]
-            v = [self.exp_avg_sq[k].index_select(0, dev_index) for k in names]
+            at = cast(Tensor, dev_index)  # (given whenever the slots are not one window)
+            params = [self.params[k].data.index_select(0, at) for k in names]
+            grads = [g.index_select(0, at) for g in full_grads]
+            m = [self.exp_avg[k].index_select(0, at) for k in names]
+            v = [self.exp_avg_sq[k].index_select(0, at) for k in names]
         scalars = [per_slot(p) for p in params]
         _torch_update(
             params, grads, m, v, scalars, beta1, beta2, self.eps, self.decoupled_weight_decay
         )
 
         if window is None:
+            at = cast(Tensor, dev_index)
             for k, p, mk, vk in zip(names, params, m, v):
-                self.params[k].data.index_copy_(0, dev_index, p)
-                self.exp_avg[k].index_copy_(0, dev_index, mk)
-                self.exp_avg_sq[k].index_copy_(0, dev_index, vk)
+                self.params[k].data.index_copy_(0, at, p)
+                self.exp_avg[k].index_copy_(0, at, mk)
+                self.exp_avg_sq[k].index_copy_(0, at, vk)
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:

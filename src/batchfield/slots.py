@@ -97,7 +97,7 @@ def per_slot_values(
         t = torch.full((n,), float(value), dtype=torch.float64)
     else:
         try:
-            t = torch.tensor([float(v) for v in value], dtype=torch.float64)
+            t = torch.tensor([float(v) for v in value], dtype=torch.float64)  # type: ignore[union-attr]
         except (TypeError, ValueError):
             raise ValueError(
                 f"{name} must be a number or a sequence of numbers, got {value!r}"
