@@ -347,10 +347,16 @@ def _fit_rank(
 
     fitted, steps, fit_seconds = 0, 0, 0.0
     bar = None
-    if progress:
+    if progress and rank == 0:  # (one bar: the ranks' bars would overwrite each other)
         from tqdm import tqdm
 
-        bar = tqdm(total=len(mine), initial=len(done & set(mine)), unit="shape", dynamic_ncols=True)
+        bar = tqdm(
+            total=len(mine),
+            initial=len(done & set(mine)),
+            unit="shape",
+            dynamic_ncols=True,
+            desc=f"rank 0 of {world}" if world > 1 else None,
+        )
     per_epoch = cfg.pool // cfg.batch
 
     def checkpoint() -> None:

@@ -84,6 +84,7 @@ class RunArgs:
     viewer: ViewerArgs = field(default_factory=ViewerArgs)
     """watch the map grow in Rerun: `--viewer` (native viewer), `--viewer.web`, `--viewer.save`."""
     log_level: LogLevel = "info"
+    """how much to log: debug, info, warning or error."""
 
     def __post_init__(self) -> None:
         _at_least(self.checkpoint_every, 1, "--checkpoint-every")
@@ -111,6 +112,7 @@ class MeshArgs:
     """a JSON of edits per object id (see `vmap-slam render --help`)."""
     device: str = "cpu"
     log_level: LogLevel = "info"
+    """how much to log: debug, info, warning or error."""
 
     def __post_init__(self) -> None:
         _positive(self.voxel, "--voxel")
@@ -150,6 +152,7 @@ class RenderArgs:
     """where to write the PNGs and depth/instance arrays (default: RUN/renders_custom)."""
     device: str = "cpu"
     log_level: LogLevel = "info"
+    """how much to log: debug, info, warning or error."""
 
     def __post_init__(self) -> None:
         _positive(self.scale, "--scale")
@@ -177,6 +180,7 @@ class EvalArgs:
     out: Path | None = None
     """where to write eval.json and eval.md (default: the meshes folder)."""
     log_level: LogLevel = "info"
+    """how much to log: debug, info, warning or error."""
 
     def __post_init__(self) -> None:
         _at_least(self.scene_samples, 0, "--scene-samples")
@@ -207,6 +211,7 @@ class CompareArgs:
     device: str = "cpu"
     progress: bool = True
     log_level: LogLevel = "info"
+    """how much to log: debug, info, warning or error."""
 
     def __post_init__(self) -> None:
         if not self.methods or len(set(self.methods)) != len(self.methods):
@@ -223,11 +228,13 @@ class ViewArgs:
 
     run: tyro.conf.Positional[Path]
     viewer: ViewerArgs = field(default_factory=ViewerArgs)
-    """where to show it (default: the native viewer; `--viewer.web` for a browser,
-    `--viewer.save FILE.rrd` for a recording)."""
+    """where to show it: with none of --viewer.live, --viewer.web and --viewer.save given, the
+    native viewer opens; `--viewer.web` serves it to a browser, `--viewer.save FILE.rrd` records
+    it (--viewer.mesh-every does not apply to a replay: it shows the run's final meshes)."""
     overwrite: bool = False
     """replace an existing --viewer.save file."""
     log_level: LogLevel = "info"
+    """how much to log: debug, info, warning or error."""
 
 
 __all__ = [

@@ -23,17 +23,15 @@ class VMapConfig:
     background_normalisation: Literal["box", "grow", "anchored", "sized"] = "box"
     """The background's (iMAP mode: the scene model's) frame, with the same choices; "box" keeps the scene-level results and held-out views of earlier versions (anchored at 5 m they were worse: scene completion 21.4 against 15.7 cm on default)."""
     object_scale: float = 1.0  # "anchored" frames: object coordinates / this (released obj_scale: 2.0; 1.0 measured better)
-    background_scale: float = (
-        5.0  # "anchored" frames: background coordinates / this (released bg_scale: 5.0)
-    )
+    background_scale: float = 5.0
+    """with "anchored" frames: background coordinates / this (released bg_scale: 5.0)"""
     frame_size_factor: float = 6.0  # "sized" frames: half size / the box's reach from the centre
     frame_growth: float = 2.5  # "grow" frames: the frame's half size / the box's (room to grow)
     box_margin: float = 1.1  # frames are this much larger than the box's largest half extent
     object_rays: int = 120  # rays per object per step (paper: 120)
     background_rays: int = 1200  # background rays per step (paper: 1200)
-    object_stratified: int = (
-        1  # free-space samples per object ray, see free_space (released config: 1)
-    )
+    object_stratified: int = 1
+    """free-space samples per object ray, see free_space (released config: 1)"""
     background_stratified: int = 5  # camera→surface samples per background ray (released config: 5)
     free_space: Literal["box", "ray"] = "box"
     """Where an object ray's stratified (free-space) samples go: "ray" - from the camera to just before the surface (the released code); "box" - only where the ray crosses the object's box (entry to the exit or the surface, whichever is first; rays with no depth: entry to exit), so the free space the object's field is meshed in is what they supervise."""
@@ -59,24 +57,21 @@ class VMapConfig:
     keyframe_buffer: int = 20  # keyframes kept per object, pruned at random but the latest two
     window: int = 5  # frames sampled per object step: its latest keyframes + the live frame
     iters_per_frame: int = 20  # vectorised training steps per incoming frame
-    refine_steps: int = (
-        0  # steps over all keyframes after the last frame (0: none; timed in the summary)
-    )
+    refine_steps: int = 0
+    """steps over all keyframes after the last frame (0: none; timed in the summary)"""
     freeze_after: int | None = None  # freeze objects unseen for this many frames (None: never)
     lr: float = 1e-3  # AdamW learning rate (released config: 1e-3)
     weight_decay: float = 0.013  # AdamW weight decay (released config: 0.013)
     colour_weight: float = 5.0  # λ1: weight of the colour loss
     occupancy_weight: float = 10.0  # λ2: weight of the occupancy loss
-    unknown_free_margin: float | None = (
-        0.05  # on object rays of unknown instance (mask borders), the opacity reached more than this many metres in front of the observed depth is penalised like the occupancy loss (the space in front of the first surface is free, whoever's surface it is); None: no loss on them but depth (the released code)
-    )
+    unknown_free_margin: float | None = 0.05
+    """on object rays of unknown instance (mask borders), the opacity reached more than this many metres in front of the observed depth is penalised like the occupancy loss (the space in front of the first surface is free, whoever's surface it is); None: no loss on them but depth (the released code)."""
     unknown_free_guard: int = 0  # pixels: end the free space in front of a pixel of unknown instance unknown_free_margin in front of the nearest depth within this many pixels (a 3 x 3 window at 1) instead of its own, so a thin object beside a mask border (a chair leg in front of the floor) is not carved; 0: the pixel's own depth (the default: the guard measured worse, docs/results.md)
     depth_on_unknown: bool = True  # apply the depth loss on pixels of unknown instance (mask borders) too, as the released code does; their depth may be another object's or the background's
     mesh_voxel: float = 0.02  # marching-cubes voxel for object meshes (m; background: 2×)
     mesh_box_scale: float = 1.05  # object meshes are extracted in the object's box scaled by this (room for the field beyond the observed points)
-    mesh_cavities: Literal["keep", "fill", "fill-scene"] = (
-        "keep"  # hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)
-    )
+    mesh_cavities: Literal["keep", "fill", "fill-scene"] = "keep"
+    """hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)."""
     mesh_keep_near: float = 0.075  # keep only the faces of an object's mesh whose centre lies within this many metres of a point observed on the object (its merged depth points, 1 cm voxels): surfaces the field puts farther from every observation are guesses about unseen space (7.5 cm: the default trades some completion of unseen parts for accuracy, docs/results.md); 0: keep every face
     seed: int = 0  # seeds model initialisation and all sampling
 
