@@ -139,7 +139,7 @@ def test_rendering_tutorial_script(tmp_path):
 
 
 def test_mapping_step_benchmark_quick(tmp_path):
-    import mapping_step
+    mapping_step = load_script("benchmarks/mapping_step.py")
 
     result = mapping_step.main(
         ["--preset", "tiny", "--frames", "4", "--iters", "1", "--out", str(tmp_path / "m.json")]
@@ -149,7 +149,7 @@ def test_mapping_step_benchmark_quick(tmp_path):
 
 
 def test_quality_table_compares_runs_on_their_common_objects(tmp_path):
-    import quality_table
+    quality_table = load_script("benchmarks/quality_table.py")
 
     def metrics(v):
         return dict.fromkeys(
