@@ -101,6 +101,7 @@ def test_mapping_benchmark_quick(tmp_path):
     assert rows["vmap"]["total_s"] > 0 and rows["vmap"]["median_ms_per_step"] > 0
 
 
+@pytest.mark.slow
 def test_performance_suite_quick(tmp_path):
     out = tmp_path / "suite.json"
     subprocess.run(

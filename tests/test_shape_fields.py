@@ -93,6 +93,7 @@ def test_a_restart_never_refits_a_finished_shape(tmp_path, monkeypatch):
         main(["fit", "--shapes", "7", "--out", str(tmp_path), *SMALL[:-1], "--lr", "0.01"])
 
 
+@pytest.mark.slow
 def test_torchrun_shards_the_shapes_over_two_processes(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT / "examples")}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
@@ -156,6 +157,7 @@ def _mesh_folder(tmp_path):
     return folder
 
 
+@pytest.mark.slow
 def test_a_folder_of_meshes_reads_skips_bad_files_and_fits(tmp_path):
     from shape_fields.meshes import MeshShapes, winding_number
 

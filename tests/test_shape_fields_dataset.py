@@ -178,6 +178,7 @@ def test_hyperdiffusion_training_is_a_plain_torch_adam_loop(tmp_path):
         assert (ours == (plain(x) > 0)).float().mean() > 0.999
 
 
+@pytest.mark.slow
 def test_one_and_two_processes_give_the_same_dataset(tmp_path):
     main(["fit", "--shapes", "6", "--out", str(tmp_path / "one"), *SMALL])
     done = _torchrun(tmp_path / "two", "--shapes", "6", *SMALL, port=29541)
@@ -194,6 +195,7 @@ def test_one_and_two_processes_give_the_same_dataset(tmp_path):
     assert torch.equal(load_dataset(tmp_path / "wide")[0], a)
 
 
+@pytest.mark.slow
 def test_first_weights_anchors_every_shape_on_shape_0_on_two_ranks(tmp_path):
     """With a vanishing learning rate every shape's weights stay where they started: on shape 0's
     fitted weights, on both ranks, from the first slot on."""
@@ -251,6 +253,7 @@ def test_fit_never_replaces_a_manifest_it_did_not_write(tmp_path, caplog):
     assert (tmp_path / "manifest.json").read_text() == '{"mine": true}'
 
 
+@pytest.mark.slow
 def test_two_ranks_over_a_finished_one_process_folder_refit_nothing(tmp_path):
     main(["fit", "--shapes", "4", "--out", str(tmp_path), *SMALL])
     rows, before = load_dataset(tmp_path)

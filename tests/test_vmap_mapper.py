@@ -209,6 +209,7 @@ def test_box_free_space_samples_stay_in_the_box(tiny):
     assert outside.float().mean() > 0.2
 
 
+@pytest.mark.slow
 def test_cli_run_writes_every_output(tiny_run):
     out, summary = tiny_run
     assert summary["objects"] >= 2 and summary["steps"] == 20 * 8
@@ -401,6 +402,7 @@ def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
         assert mapper.meshes()[target].is_empty
 
 
+@pytest.mark.slow
 def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
     root = generate("tiny", seed=0, out=tmp_path / "shuffled", realism=Realism(shuffle_ids=True))
     monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: root)
@@ -531,6 +533,7 @@ def test_edge_cases_no_depth_no_objects_only_unknown(tiny):
         mapper.add_frame(odd)
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
     common = [
@@ -663,6 +666,7 @@ def test_eval_subcommand_scores_the_run(tiny_run, tmp_path):
         main(["eval", str(tmp_path)])  # not a run folder and no --gt
 
 
+@pytest.mark.slow
 def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
     from vmap_slam.baselines import open3d_unavailable
@@ -719,6 +723,7 @@ def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatc
         assert (tmp_path / "docs" / "images" / "results" / name).stat().st_size > 1000, name
 
 
+@pytest.mark.slow
 def test_console_script_exit_codes_and_clean_errors(tmp_path):
     import shutil
     import subprocess

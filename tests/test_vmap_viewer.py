@@ -52,6 +52,7 @@ def recorded_run(tmp_path_factory):
     return tmp / "run", rrd
 
 
+@pytest.mark.slow
 def test_the_recording_of_a_tiny_run_holds_frames_boxes_meshes_and_trajectory(recorded_run):
     run, rrd = recorded_run
     rows = entity_rows(rrd)
@@ -73,6 +74,7 @@ def test_the_recording_of_a_tiny_run_holds_frames_boxes_meshes_and_trajectory(re
     assert rows[("/world/background/mesh", False)] == 1
 
 
+@pytest.mark.slow
 def test_view_replays_a_run_folder(recorded_run, tmp_path):
     run, _ = recorded_run
     out = tmp_path / "view.rrd"
@@ -91,6 +93,7 @@ def test_view_replays_a_run_folder(recorded_run, tmp_path):
     assert rows[("/world/trajectory", True)] == 1 and rows[("/world/camera", False)] == 20
 
 
+@pytest.mark.slow
 def test_the_live_web_viewer_runs_without_a_display_and_records_too(tmp_path, caplog):
     pytest.importorskip("rerun")
     web, grpc = free_port(), free_port()
@@ -187,6 +190,7 @@ def test_boxes_are_labelled_with_class_and_state_and_removed_objects_cleared(tmp
     assert any(path.startswith("/world/objects/2") for path in cleared)
 
 
+@pytest.mark.slow
 def test_a_recording_never_replaces_a_file_unless_asked(recorded_run, tmp_path, caplog):
     run, rrd = recorded_run
     before = rrd.read_bytes()

@@ -362,7 +362,7 @@ class KeyframeStore:
         state = torch.where(
             inst == target,
             THIS,
-            torch.where(inst < 0, UNKNOWN, OTHER),
+            torch.where(inst < 0, UNKNOWN, OTHER),  # (UNLABELLED pixels)
         )
         return RayBatch(
             origins=pose[..., :3, 3].contiguous(),

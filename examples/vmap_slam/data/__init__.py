@@ -1,6 +1,6 @@
 """Frames, the synthetic scene generator and dataset readers."""
 
-from .frames import BACKGROUND, UNKNOWN, Frame, PrefetchLoader
+from .frames import BACKGROUND, UNLABELLED, Frame, PrefetchLoader
 from .readers import (
     DroppedFramesWarning,
     ExternalMasks,
@@ -15,7 +15,7 @@ from .synthetic import PRESETS, Realism, generate
 __all__ = [
     "BACKGROUND",
     "PRESETS",
-    "UNKNOWN",
+    "UNLABELLED",
     "DroppedFramesWarning",
     "ExternalMasks",
     "ExternalPoses",

@@ -11,8 +11,10 @@ import numpy as np
 
 from batchfield.rays import PinholeCamera
 
-#: instance id of the background and of pixels whose instance is unknown (e.g. mask borders)
-BACKGROUND, UNKNOWN = 0, -1
+#: instance id of the background, and of pixels whose instance is not labelled (e.g. mask
+#: borders); not to be confused with :data:`batchfield.losses.UNKNOWN`, a pixel's *state* for
+#: one model (made from these ids: ``UNLABELLED`` pixels are ``UNKNOWN`` to every model)
+BACKGROUND, UNLABELLED = 0, -1
 
 
 @dataclass

@@ -22,7 +22,7 @@ from PIL import Image
 
 from batchfield.rays import PinholeCamera
 
-from .frames import UNKNOWN, Frame, check_pose
+from .frames import UNLABELLED, Frame, check_pose
 from .replica import (
     REPLICA_CAMERA,
     UNKNOWN_U16,
@@ -557,7 +557,7 @@ class ExternalMasks(Sequence[Frame]):
         ids = _read_png(png, 16, 1).astype(np.int64)
         _check_size(png, ids, f.camera)
         entries = _mask_labels(_require(meta_path, "mask labels"))
-        inst = np.where(ids == UNKNOWN_U16, UNKNOWN, ids)
+        inst = np.where(ids == UNKNOWN_U16, UNLABELLED, ids)
         sem = np.zeros_like(inst)
         for i in np.unique(inst):
             if i <= 0:

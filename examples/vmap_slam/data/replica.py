@@ -25,7 +25,7 @@ from PIL import Image
 
 from batchfield.rays import PinholeCamera
 
-from .frames import BACKGROUND, UNKNOWN, Frame, check_pose
+from .frames import BACKGROUND, UNLABELLED, Frame, check_pose
 
 #: Replica class ids merged into the background: beams, blinds, curtains, ceiling, floor, pillar,
 #: vent, wall, wall-plug, window, rug, switch (as in vMAP's released code)
@@ -324,7 +324,7 @@ class ReplicaReader(Sequence[Frame]):
                 )
         unknown = inst == UNKNOWN_U16
         inst = np.where(np.isin(cls, self.background_classes), BACKGROUND, inst)
-        inst = np.where(unknown, UNKNOWN, inst).astype(np.int32)
+        inst = np.where(unknown, UNLABELLED, inst).astype(np.int32)
         return Frame(
             np.ascontiguousarray(rgb),
             depth,
