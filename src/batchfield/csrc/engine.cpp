@@ -438,13 +438,10 @@ void sincos<float>(float* __restrict s, float* __restrict c, int64_t n) {
 
 // A task's rows in chunks of at most g_chunk_rows, split evenly (an object's 1200 rows: two of
 // 600; a block of the background's 8400: nine of 934), so that each chunk's matrices stay in
-// cache and the per-thread scratch stays bounded whatever the number of points. One model on
-// 2 threads, 16,800 points, forward + backward + AdamW, unchunked -> 1024-row chunks: hidden 128
-// 65 -> 52 ms, hidden 256 239 -> 168 ms (the layer path: 85 and 237 ms); 200 objects unchanged.
-// Wide layers take fewer rows, so that a layer's input and output matrices of a chunk fit in one
-// core's L2 together: on a Zen 2 core (512 KiB L2) hidden 128 runs in chunks of 512 rows, and the
-// background step (1 model, 16,800 points) went 100 -> 89 ms, a 16-shape step of hidden 128 at
-// 2,048 points 77 -> 68 ms; hidden 32 and 64 are unchanged (best of 6 rounds each).
+// cache and the per-thread scratch stays bounded whatever the number of points. Wide layers take
+// fewer rows, so that a layer's input and output matrices of a chunk fit in one core's L2
+// together (on a 512 KiB L2, hidden 128 runs in chunks of 512 rows). What each choice gained
+// when it was made is in docs/engine.md ("Chunks and task order").
 int64_t g_chunk_rows = 1024;
 
 // One core's L2 cache in bytes (Linux: sysconf), 1 MiB where unknown.
@@ -505,8 +502,8 @@ struct FlushDenormals {
 // Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its rows_of(k) points on the
 // intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
 // fewer of them instead of holding up the others. The backward hands them out last first
-// (`reverse`): the outputs the forward wrote last are the likeliest still in cache (a whole
-// training step of 16 or 64 models, hidden 32 or 64: 2-3 % faster, A/B in one process).
+// (`reverse`): the outputs the forward wrote last are the likeliest still in cache (measured in
+// docs/engine.md, "Chunks and task order").
 template <typename F, typename R>
 void for_each_task(int64_t K, const R& rows_of, int64_t blocks, const F& body,
                    bool reverse = false) {
