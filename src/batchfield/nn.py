@@ -16,6 +16,7 @@ the batched product reads the transposed view, which costs no copy.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Callable, Sequence
 from typing import cast
 
@@ -864,9 +865,10 @@ def _run_stage_fused(
             say_once(type(owner).__name__, f"inputs on {x.device} (the engine is CPU-only)")
             return None
         try:
-            x, variances = prepare(*inputs, **kwargs)
+            inspect.signature(prepare).bind(*inputs, **kwargs)
         except TypeError:  # wrong arguments: the encoding's forward says so in its own words
             return None
+        x, variances = prepare(*inputs, **kwargs)  # (an error inside it is raised, not hidden)
         lead = x.shape[:-1]
         points = [x]
         stages = (
