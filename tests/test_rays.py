@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from batchfield.rays import (
     PinholeCamera,
     camera_rays,
+    pinhole_directions,
     pixel_directions,
     ray_aabb_intersect,
     ray_obb_intersect,
@@ -200,3 +201,24 @@ def test_obb_example_value():
     assert (
         abs(near.item() - (5 - math.sqrt(2))) < 1e-5 and abs(far.item() - (5 + math.sqrt(2))) < 1e-5
     )
+
+
+@given(
+    n=st.integers(1, 40),
+    seed=st.integers(0, 2**16),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+)
+def test_pinhole_directions_per_ray_equal_one_camera_per_ray(n, seed, dtype):
+    """Per-ray intrinsics give, ray by ray, exactly what ``pixel_directions`` gives for that
+    ray's own camera (integer and fractional pixel coordinates)."""
+    g = torch.Generator().manual_seed(seed)
+    k = torch.rand(n, 4, generator=g, dtype=torch.float64) * torch.tensor([400.0, 400, 320, 240])
+    k[:, :2] += 10  # focal lengths > 0
+    k = k.to(dtype)
+    u = torch.randint(0, 640, (n,), generator=g)
+    v = torch.randint(0, 480, (n,), generator=g)
+    out = pinhole_directions(k, u, v)
+    for i in range(n):
+        cam = PinholeCamera(*(float(c) for c in k[i]), 640, 480)
+        one = pixel_directions(cam, u[i : i + 1].to(dtype), v[i : i + 1].to(dtype))[0]
+        assert torch.equal(out[i], one), i

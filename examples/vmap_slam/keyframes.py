@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from batchfield.losses import OTHER, THIS, UNKNOWN
+from batchfield.rays import pinhole_directions
 
 from .data.frames import Frame
 
@@ -346,15 +347,7 @@ class KeyframeStore:
         v = torch.minimum(y0 + (r[..., 0] * (y1 - y0)).long(), (y1 - 1).clamp_min(0))
         u = torch.minimum(x0 + (r[..., 1] * (x1 - x0)).long(), (x1 - 1).clamp_min(0))
         flat = (row * H + v) * W + u
-        intr = self.intrinsics[row]  # [K, n, 4]
-        d_cam = torch.stack(
-            [
-                (u - intr[..., 2]) / intr[..., 0],
-                (v - intr[..., 3]) / intr[..., 1],
-                torch.ones_like(intr[..., 0]),
-            ],
-            -1,
-        )
+        d_cam = pinhole_directions(self.intrinsics[row], u, v)  # [K, n, 3]
         pose = self.pose[row]  # [K, n, 4, 4]
         dirs = (pose[..., :3, :3] @ d_cam.unsqueeze(-1)).squeeze(-1)
         inst = self.instance.view(-1)[flat].long()

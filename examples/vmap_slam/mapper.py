@@ -879,10 +879,11 @@ class Mapper:
 
 def _back_project(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     cam = frame.camera
-    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
-    z = frame.depth.astype(np.float64)
-    pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], -1)
-    return pts, frame.depth > 0
+    v, u = torch.meshgrid(torch.arange(cam.height), torch.arange(cam.width), indexing="ij")
+    z = torch.from_numpy(frame.depth.astype(np.float64))
+    intrinsics = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float64)
+    pts = bf.rays.pinhole_directions(intrinsics, u, v) * z.unsqueeze(-1)
+    return pts.numpy(), frame.depth > 0
 
 
 __all__ = [

@@ -19,6 +19,7 @@ from torch import Tensor
 __all__ = [
     "PinholeCamera",
     "camera_rays",
+    "pinhole_directions",
     "pixel_directions",
     "ray_aabb_intersect",
     "ray_obb_intersect",
@@ -98,8 +99,26 @@ def pixel_directions(camera: PinholeCamera, u: Tensor, v: Tensor) -> Tensor:
             f"u and v must have the same shape, got {tuple(u.shape)} and {tuple(v.shape)}"
         )
     dtype = u.dtype if u.is_floating_point() else torch.float32
-    x = (u.to(dtype) - camera.cx) / camera.fx
-    y = (v.to(dtype) - camera.cy) / camera.fy
+    intrinsics = torch.tensor(
+        [camera.fx, camera.fy, camera.cx, camera.cy], dtype=dtype, device=u.device
+    )
+    return pinhole_directions(intrinsics, u, v)
+
+
+def pinhole_directions(intrinsics: Tensor, u: Tensor, v: Tensor) -> Tensor:
+    """:func:`pixel_directions` with intrinsics per ray: ``intrinsics [*, 4]`` as ``(fx, fy, cx,
+    cy)`` (or ``[4]`` for all), pixel coordinates ``u, v [*]`` (integers are converted to the
+    intrinsics' dtype). Returns ``[*, 3]``: ``((u − cx)/fx, (v − cy)/fy, 1)``.
+
+    Example:
+        >>> k = torch.tensor([[100.0, 100.0, 50.0, 40.0], [50.0, 50.0, 0.0, 0.0]])
+        >>> pinhole_directions(k, torch.tensor([150, 50]), torch.tensor([40, 25]))
+        tensor([[1.0000, 0.0000, 1.0000],
+                [1.0000, 0.5000, 1.0000]])
+    """
+    dtype = intrinsics.dtype
+    x = (u.to(dtype) - intrinsics[..., 2]) / intrinsics[..., 0]
+    y = (v.to(dtype) - intrinsics[..., 3]) / intrinsics[..., 1]
     return torch.stack([x, y, torch.ones_like(x)], dim=-1)
 
 
