@@ -92,6 +92,23 @@ class Box3D:
         }
 
 
+def box_tensors(
+    boxes: list[Box3D], dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The boxes as the library's batched calls take them: world-from-box transforms ``[K, 4, 4]``
+    and half extents ``[K, 3]``, in ``dtype`` on ``device``.
+
+    Example:
+        >>> b = Box3D(np.eye(3), np.zeros(3), np.ones(3))
+        >>> pose, half = box_tensors([b, b])
+        >>> pose.shape, half.shape
+        (torch.Size([2, 4, 4]), torch.Size([2, 3]))
+    """
+    pose = torch.tensor(np.stack([b.matrix() for b in boxes]), dtype=dtype, device=device)
+    half = torch.tensor(np.stack([b.half for b in boxes]), dtype=dtype, device=device)
+    return pose, half
+
+
 def fit_box(
     points: np.ndarray,
     kind: str = "obb",

@@ -26,7 +26,7 @@ from batchfield.render import render_rays, termination_weights_from_logits
 from batchfield.sampling import depth_guided_samples
 
 from .association import Track, associate, detections
-from .bounds import Box3D, ObjectBounds
+from .bounds import Box3D, ObjectBounds, box_tensors
 from .config import VMapConfig
 from .data.frames import Frame
 from .keyframes import KeyframeStore, RayBatch
@@ -484,12 +484,7 @@ class Mapper:
         or whose surface lies in front of it (an occluder: samples behind it would carve what it
         hides), keep the whole ray: ``0``, ``inf`` and ``far``."""
         dtype = batch.origins.dtype
-        pose = torch.tensor(
-            np.stack([o.box.matrix() for o in group.members]), dtype=dtype, device=self.device
-        )
-        half = torch.tensor(
-            np.stack([o.box.half for o in group.members]), dtype=dtype, device=self.device
-        )
+        pose, half = box_tensors([o.box for o in group.members], dtype, self.device)
         entry, exit_, hit = bf.rays.ray_obb_intersect(batch.origins, batch.dirs, pose, half * 1.05)
         cfg = self.cfg
         in_front = (batch.depth > cfg.min_depth) & (batch.depth + cfg.other_eps < entry)
@@ -728,15 +723,10 @@ class Mapper:
         prepared = []
         for group in groups:
             centre, scale = self._norm(group.members)
-            box_pose = torch.tensor(
-                np.stack([b.matrix() for b in group.boxes]), dtype=torch.float32
-            ).to(self.device)
+            box_pose, half = box_tensors(group.boxes)
             # boxes hug the observed surfaces; pad them so the occupied side of every surface is
             # sampled too (the background's walls and floor lie on its box's faces)
-            half = (
-                torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32)
-                + self.cfg.surface_eps
-            ).to(self.device)
+            box_pose, half = box_pose.to(self.device), (half + self.cfg.surface_eps).to(self.device)
             prepared.append((group, centre, scale, box_pose, half, self._field_from_world(group)))
         dirs = bf.rays.camera_rays(camera).reshape(-1, 3).to(self.device)
         origins, dirs = bf.rays.transform_rays(torch.from_numpy(pose).float().to(self.device), dirs)
@@ -842,8 +832,7 @@ class Mapper:
         if not groups:
             return {}
         (group,) = groups
-        pose = torch.tensor(np.stack([b.matrix() for b in group.boxes]), dtype=torch.float32)
-        half = torch.tensor(np.stack([b.half for b in group.boxes]), dtype=torch.float32)
+        pose, half = box_tensors(group.boxes)
         half = half * self.cfg.mesh_box_scale
         meshes = bf.mesh.mesh_fields(
             self.field_fn(group),
