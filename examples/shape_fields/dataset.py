@@ -52,7 +52,7 @@ def _write_json(path: Path, obj: Any) -> None:
     bf.io.write_atomic(path, json.dumps(obj, indent=1))
 
 
-def _read_json(path: Path) -> Any:
+def read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError) as err:
@@ -76,7 +76,7 @@ def finished_records(out: Path) -> dict[int, tuple[Path, dict]]:
     record)}`` (the first rank folder that lists it)."""
     found: dict[int, tuple[Path, dict]] = {}
     for path in sorted(Path(out).glob("rank-*/manifest.json")):
-        for r in _read_json(path).get("shapes", []):
+        for r in read_json(path).get("shapes", []):
             found.setdefault(int(r["index"]), (path, r))
     return found
 
@@ -91,7 +91,7 @@ class DatasetWriter:
         self.settings = settings
         self.arch = architecture(bank)
         path = self.dir / "manifest.json"
-        self.records: list[dict] = _read_json(path)["shapes"] if path.exists() else []
+        self.records: list[dict] = read_json(path)["shapes"] if path.exists() else []
         self.shards = sorted(self.dir.glob("shard-*.safetensors"))
         self.rows: list[torch.Tensor] = []
         self.pending: list[dict] = []
@@ -144,12 +144,12 @@ def merge_manifests(out: Path, cfg: Any, shapes: Any, settings: dict) -> Path:
     out = Path(out)
     records = finished_records(out)
     arch = None
-    for path in sorted(out.glob("rank-*/shard-*.safetensors")):
+    first = next(iter(sorted(out.glob("rank-*/shard-*.safetensors"))), None)
+    if first is not None:
         from safetensors import safe_open
 
-        with safe_open(str(path), "pt") as f:
+        with safe_open(str(first), "pt") as f:
             arch = json.loads(f.metadata()["architecture"])
-        break
     rows = [records[i][1] for i in sorted(records)]
     manifest = {
         "format": "batchfield-shape-fields/1",
@@ -217,7 +217,7 @@ def load_dataset(folder: Path) -> tuple[torch.Tensor, dict]:
     """
     folder = Path(folder)
     path = folder / "manifest.json"
-    manifest = _read_json(path)
+    manifest = read_json(path)
     if not isinstance(manifest, dict) or not isinstance(manifest.get("shapes"), list):
         raise ValueError(f"{path}: not a shape-fields manifest (no list of shapes)")
     cache: dict[str, dict] = {}

@@ -28,7 +28,7 @@ import batchfield as bf
 from batchfield.encoding import FrequencyEncoding
 from batchfield.io import FolderLock
 
-from .dataset import DatasetWriter, finished_records, merge_manifests, read_row
+from .dataset import DatasetWriter, finished_records, merge_manifests, read_json, read_row
 from .recipes import HYPERDIFFUSION, RECIPES, FieldView, Plateau, field_view, hyperdiffusion_pool
 from .shapes import ProceduralShapes, training_points
 
@@ -262,10 +262,7 @@ def _check_foreign(out: Path) -> None:
 def _check_settings(out: Path, settings: dict, shapes) -> None:
     """Refuse a folder whose stored shapes were fitted otherwise, naming the difference."""
     for path in sorted(out.glob("rank-*/manifest.json")):
-        try:
-            stored = json.loads(path.read_text())
-        except (OSError, ValueError) as err:
-            raise ValueError(f"{path}: cannot read the rank manifest ({err})") from None
+        stored = read_json(path)
         old = stored.get("settings") if isinstance(stored, dict) else None
         if old is not None and old != settings:
             diff = "; ".join(_differences(old, settings)[:6])
