@@ -86,7 +86,7 @@ def run(
     mapper = Mapper(VMapConfig(mode=mode, iters_per_frame=iters, **(settings or {})))
     viewer = None
     if viewer_file is not None:  # the example's viewer, recording to a file (no display)
-        from vmap_slam.runner import palette
+        from vmap_slam.outputs import palette
         from vmap_slam.viewer import MapViewer, ViewerArgs
 
         viewer = MapViewer(ViewerArgs(save=viewer_file), palette(1022))

@@ -34,7 +34,7 @@ from vmap_slam.evaluate import (  # noqa: E402
     read_any_ply,
     sample_surface,
 )
-from vmap_slam.runner import load_run  # noqa: E402
+from vmap_slam.resume import load_run  # noqa: E402
 
 LABELS = {"vmap": "vMAP", "imap": "iMAP*", "tsdf": "TSDF-Fusion"}
 

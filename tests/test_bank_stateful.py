@@ -249,7 +249,9 @@ class VmapBankMachine(BankMachine):
 TestStackedBankStateful = BankMachine.TestCase
 TestVmapBankStateful = VmapBankMachine.TestCase
 for _case in (TestStackedBankStateful, TestVmapBankStateful):
-    _case.settings = settings(_case.settings, max_examples=25, stateful_step_count=30, deadline=None)
+    _case.settings = settings(
+        _case.settings, max_examples=25, stateful_step_count=30, deadline=None
+    )
 del _case  # (a module-level TestCase name would be collected a second time)
 
 

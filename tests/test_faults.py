@@ -662,14 +662,15 @@ def test_threads_see_the_bank_whole(name, workers, live):
 pytest.importorskip("PIL")
 pytest.importorskip("tyro")
 
-import vmap_slam.runner as runner  # noqa: E402
+import vmap_slam.sources as sources  # noqa: E402
 from vmap_slam.cli import main  # noqa: E402
+from vmap_slam.mapper import Mapper  # noqa: E402
 
 FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "0", "--log-level", "warning"]
 
 
 def run_cli(argv, monkeypatch, tiny) -> int:
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     try:
         main(argv)
     except SystemExit as stop:
@@ -685,19 +686,19 @@ def test_cli_resume_on_a_changed_sequence_is_refused(change, tmp_path, monkeypat
     shutil.copytree(tiny, scene)
     out = tmp_path / "run"
     argv = ["run", "--data", "replica", "--data.path", str(scene), *FAST, "--out", str(out)]
-    original = runner.Mapper.add_frame
+    original = Mapper.add_frame
 
     def stop_after_four(self, frame):
         if self.frames_seen == 4:
             raise KeyboardInterrupt
         return original(self, frame)
 
-    monkeypatch.setattr(runner.Mapper, "add_frame", stop_after_four)
+    monkeypatch.setattr(Mapper, "add_frame", stop_after_four)
     assert (
         run_cli([*argv, "--data.frames", "6", "--checkpoint-every", "2"], monkeypatch, tiny) == 130
     )
     assert "--resume" in caplog.text
-    monkeypatch.setattr(runner.Mapper, "add_frame", original)
+    monkeypatch.setattr(Mapper, "add_frame", original)
     traj = scene / "traj_w_c.txt"
     lines = traj.read_text().splitlines()
     if change == "shorter":  # the sequence now has 3 frames: fewer than the 4 mapped

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given
@@ -14,6 +15,7 @@ from batchfield.rays import (
     pixel_directions,
     ray_aabb_intersect,
     ray_obb_intersect,
+    transform_points,
     transform_rays,
 )
 
@@ -153,6 +155,40 @@ def test_transform_rays_batched_over_frames():
     assert o.shape == d.shape == (5, 7, 3)
     assert torch.equal(o[3, 0], torch.tensor([9.0, 10.0, 11.0]))
     torch.testing.assert_close(d[2], dirs)
+
+
+@given(seeds, st.integers(1, 4), st.integers(1, 6))
+def test_transform_points_equals_one_transform_at_a_time(seed, k, n):
+    """Batched over transforms (torch) and for numpy arrays: each point moved by its own
+    transform, as a per-transform, per-point loop computes it."""
+    g = torch.Generator().manual_seed(seed)
+    m = torch.eye(4, dtype=torch.float64).repeat(k, 1, 1)
+    for i in range(k):
+        m[i, :3, :3] = random_rotation(g)
+    m[:, :3, 3] = torch.randn(k, 3, generator=g, dtype=torch.float64)
+    p = torch.randn(k, n, 3, generator=g, dtype=torch.float64)
+    out = transform_points(m, p)
+    for i in range(k):
+        for j in range(n):
+            torch.testing.assert_close(out[i, j], m[i, :3, :3] @ p[i, j] + m[i, :3, 3])
+    np.testing.assert_allclose(
+        transform_points(m.numpy(), p.numpy()), out.numpy(), rtol=1e-12, atol=1e-12
+    )
+    grid = torch.randn(2, 5, 3, generator=g, dtype=torch.float64)  # one transform, any shape
+    torch.testing.assert_close(
+        transform_points(m[0], grid)[1, 4], m[0, :3, :3] @ grid[1, 4] + m[0, :3, 3]
+    )
+
+
+def test_transform_points_refuses_mixed_kinds_and_shapes():
+    with pytest.raises(ValueError, match=r"\[\.\.\., 4, 4\]"):
+        transform_points(torch.eye(3), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="N, 3"):
+        transform_points(torch.eye(4), torch.zeros(2, 2))
+    with pytest.raises(TypeError, match="numpy"):
+        transform_points(torch.eye(4), np.zeros((2, 3)))
+    with pytest.raises(TypeError, match="tensor"):
+        transform_points(np.eye(4), torch.zeros(2, 3))
 
 
 def test_scaled_camera_keeps_pixel_centres():

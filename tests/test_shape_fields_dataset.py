@@ -1,4 +1,4 @@
-"""An honest weight dataset (issue 31, point 2): the ``hyperdiffusion`` recipe against an
+"""An honest weight dataset: the ``hyperdiffusion`` recipe against an
 independent plain-torch rebuild of MLP3D and its overfitting loop, rows decoded from the manifest
 alone, weights that depend on a shape and the seed only (1 and 2 processes give the same
 dataset), ``--first-weights`` on any number of ranks, restarts that refuse other settings and

@@ -23,9 +23,10 @@ pytest.importorskip("skimage")
 pytest.importorskip("tyro")
 
 
-import vmap_slam.runner as runner
+import vmap_slam.sources as sources
 from vmap_slam.cli import main
-from vmap_slam.run_folder import LOCK
+from vmap_slam.mapper import Mapper
+from vmap_slam.run_folder import LOCK, PARTIAL
 
 FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "1", "--log-level", "warning"]
 
@@ -35,7 +36,7 @@ def done(tiny, tmp_path_factory):
     """A finished run folder (3 frames) that every case tries to damage."""
     out = tmp_path_factory.mktemp("done") / "run"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+        mp.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
         main(["run", "--data.preset", "tiny", "--data.frames", "3", *FAST, "--out", str(out)])
     return out
 
@@ -46,7 +47,7 @@ def folder_hash(folder: Path) -> dict[str, str]:
     return {
         str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted(folder.rglob("*"))
-        if p.is_file() and runner.PARTIAL not in p.parts and p.name != LOCK
+        if p.is_file() and PARTIAL not in p.parts and p.name != LOCK
     }
 
 
@@ -418,7 +419,7 @@ CASES = [
 def test_bad_input_is_one_line_exit_2_and_the_run_folder_is_unchanged(
     argv, setup, names, done, tiny, tmp_path, monkeypatch, capsys, caplog
 ):
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     before = folder_hash(done)
     extra = {"done": done, "tmp": tmp_path, "tiny": tiny}
     if setup == "corrupt":
@@ -443,11 +444,11 @@ def test_bad_input_is_one_line_exit_2_and_the_run_folder_is_unchanged(
     for name in names:
         assert name.format(**extra) in text, (name, text)
     assert folder_hash(done) == before, "a failed command changed the finished run folder"
-    assert not (done / runner.PARTIAL).exists()
+    assert not (done / PARTIAL).exists()
 
 
 def test_overwrite_replaces_a_finished_run(done, tiny, tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     copy = tmp_path / "copy"
     shutil.copytree(done, copy)
     (copy / "notes.txt").write_text("mine")  # not a run output: left alone
@@ -456,11 +457,11 @@ def test_overwrite_replaces_a_finished_run(done, tiny, tmp_path, monkeypatch):
     assert summary["frames"] == 3
     assert (copy / "notes.txt").read_text() == "mine"
     assert not (copy / "renders" / "view_00009.png").exists()
-    assert not (copy / runner.PARTIAL).exists()
+    assert not (copy / PARTIAL).exists()
 
 
 def test_resume_warns_which_options_it_ignores(done, tiny, tmp_path, monkeypatch, caplog):
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     copy = tmp_path / "copy"
     shutil.copytree(done, copy)
     caplog.set_level(logging.WARNING)
@@ -472,18 +473,18 @@ def test_resume_warns_which_options_it_ignores(done, tiny, tmp_path, monkeypatch
 def test_a_crash_at_any_frame_leaves_the_folder_byte_identical(done, tiny, tmp_path, monkeypatch):
     """A failure mid-run (here: a frame that cannot be read) never touches the old outputs; the
     interrupted run's checkpoint is kept in the staging folder and --resume continues from it."""
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     copy = tmp_path / "copy"
     shutil.copytree(done, copy)
     before = folder_hash(copy)
-    original = runner.Mapper.add_frame
+    original = Mapper.add_frame
 
     def fail_at_frame_3(self, frame):
         if self.frames_seen == 3:
             raise OSError(f"cannot read frame {frame.index}")
         return original(self, frame)
 
-    monkeypatch.setattr(runner.Mapper, "add_frame", fail_at_frame_3)
+    monkeypatch.setattr(Mapper, "add_frame", fail_at_frame_3)
     args = [
         *RUN,
         "--data.frames",
@@ -498,11 +499,11 @@ def test_a_crash_at_any_frame_leaves_the_folder_byte_identical(done, tiny, tmp_p
         main(args)
     assert exit_.value.code == 2
     assert folder_hash(copy) == before
-    assert (copy / runner.PARTIAL / "checkpoint.pt").exists()
-    monkeypatch.setattr(runner.Mapper, "add_frame", original)
+    assert (copy / PARTIAL / "checkpoint.pt").exists()
+    monkeypatch.setattr(Mapper, "add_frame", original)
     resumed = main(["run", "--resume", str(copy), "--no-progress"])
     assert resumed["frames"] == 5 and resumed["steps"] == 5
-    assert not (copy / runner.PARTIAL).exists()
+    assert not (copy / PARTIAL).exists()
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
@@ -515,7 +516,7 @@ def test_kill_9_mid_run_leaves_the_folder_byte_identical(done, tmp_path):
     argv = [sys.executable, "-m", "vmap_slam", *RUN[:3], "--data.frames", "20", *FAST]
     argv += ["--checkpoint-every", "1", "--overwrite", "--out", str(copy)]
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    staged = copy / runner.PARTIAL / "checkpoint.pt"
+    staged = copy / PARTIAL / "checkpoint.pt"
     deadline = time.monotonic() + 240
     while not staged.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)

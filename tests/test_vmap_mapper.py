@@ -16,13 +16,15 @@ pytest.importorskip("skimage")
 pytest.importorskip("tyro")
 
 
-import vmap_slam.runner as runner
+import vmap_slam.sources as sources
 from vmap_slam.association import AssociationReport
 from vmap_slam.cli import main
 from vmap_slam.config import VMapConfig
 from vmap_slam.data import Realism, ReplicaReader, generate
-from vmap_slam.mapper import FieldGroup, Mapper, Recompose
+from vmap_slam.fields import FieldGroup, Recompose, field_frames
+from vmap_slam.mapper import Mapper
 from vmap_slam.recompose import load_edit
+from vmap_slam.resume import load_run
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +37,7 @@ def tiny_run(tiny, tmp_path_factory):
     """One CLI run on the tiny scene (20 frames, 8 steps each), shared by the output tests."""
     out = tmp_path_factory.mktemp("run")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+        mp.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
         summary = main(
             [
                 "run",
@@ -136,7 +138,7 @@ def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
     assert default.background.scale == pytest.approx(
         default.background.box.half.max() * default.cfg.box_margin
     )
-    centre, scale = mapper._norm(list(mapper.objects.values()))
+    centre, scale = field_frames(list(mapper.objects.values()), mapper.device)
     assert centre.shape == (len(mapper.objects), 3) and scale.shape == (len(mapper.objects), 1)
 
 
@@ -230,7 +232,7 @@ def test_cli_run_writes_every_output(tiny_run):
         assert (out / name).exists(), name
     meshes = list((out / "meshes").glob("object_*.ply"))
     assert len(meshes) >= 0.75 * summary["objects"], "most objects have a non-empty mesh"
-    # a short run, but the shapes are in place (the issue's loose bound)
+    # a short run, but the shapes are in place (loose bounds)
     assert summary["object_completion_ratio_5cm"] > 0.5
     assert summary["object_accuracy"] < 0.1
     rows = (out / "timings.csv").read_text().splitlines()
@@ -314,7 +316,7 @@ def test_mesh_and_render_subcommands(tiny_run, tmp_path):
 
 def test_recomposition_removes_and_moves_objects(tiny_run):
     out, _ = tiny_run
-    mapper, run = runner.load_run(out, torch.device("cpu"))
+    mapper, run = load_run(out, torch.device("cpu"))
     reader = ReplicaReader(run["root"])
     camera = reader.camera.scaled(2.0)
     frame = reader[6]
@@ -357,7 +359,7 @@ def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
     from scipy.spatial import cKDTree
 
     out, _ = tiny_run
-    mapper, _ = runner.load_run(out, torch.device("cpu"))
+    mapper, _ = load_run(out, torch.device("cpu"))
     assert mapper.cfg.mesh_keep_near == VMapConfig().mesh_keep_near > 0  # on by default
     mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=0.0)
     full = mapper.meshes()
@@ -405,7 +407,7 @@ def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
 @pytest.mark.slow
 def test_association_recovers_objects_from_shuffled_ids(tmp_path, monkeypatch):
     root = generate("tiny", seed=0, out=tmp_path / "shuffled", realism=Realism(shuffle_ids=True))
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: root)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: root)
     summary = main(
         [
             "run",
@@ -535,7 +537,7 @@ def test_edge_cases_no_depth_no_objects_only_unknown(tiny):
 
 @pytest.mark.slow
 def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     common = [
         "run",
         "--data.preset",
@@ -585,7 +587,7 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
 
 def test_rendered_view_matches_the_scene(tiny_run):
     out, _ = tiny_run
-    mapper, run = runner.load_run(out, torch.device("cpu"))
+    mapper, run = load_run(out, torch.device("cpu"))
     frame = ReplicaReader(run["root"])[6]
     view = mapper.render_view(frame.pose, frame.camera)
     assert view["rgb"].shape == frame.rgb.shape and view["instance"].shape == frame.instance.shape
@@ -668,7 +670,7 @@ def test_eval_subcommand_scores_the_run(tiny_run, tmp_path):
 
 @pytest.mark.slow
 def test_compare_runs_every_method_on_the_same_frames(tiny, tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "generate", lambda preset, seed, realism=None: tiny)
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: tiny)
     from vmap_slam.baselines import open3d_unavailable
 
     # TSDF-Fusion needs the optional Open3D (and its system library)
@@ -862,7 +864,7 @@ def test_unknown_free_margin_acts_only_on_pixels_of_unknown_instance(tiny):
             if not inside.any():
                 continue
             with torch.no_grad():
-                field = mapper.field_fn(FieldGroup(mapper.objects_bank, [obj]))
+                field = mapper.field_fn(FieldGroup(mapper.object_fields, [obj]))
                 occ, _ = field(pts.reshape(1, -1, 3))
             total += float(occ.reshape(-1)[inside].sum())
             count += int(inside.sum())

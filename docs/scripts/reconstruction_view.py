@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "examples"))
 
 from vmap_slam.outputs import palette  # noqa: E402
-from vmap_slam.runner import data_from, load_run, open_reader  # noqa: E402
+from vmap_slam.resume import data_from, load_run  # noqa: E402
+from vmap_slam.sources import open_reader  # noqa: E402
 
 
 def main() -> None:

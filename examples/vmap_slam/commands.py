@@ -25,16 +25,10 @@ from .evaluate import (
 )
 from .outputs import palette, save_view
 from .recompose import load_edit
+from .resume import data_from, load_run
 from .run_folder import LOCK, check_committed
-from .runner import (
-    data_from,
-    ground_truth_ids,
-    load_run,
-    open_reader,
-    parse_device,
-    replace_folder,
-    write_meshes,
-)
+from .sources import open_reader, parse_device
+from .writers import ground_truth_ids, replace_folder, write_meshes
 
 if TYPE_CHECKING:
     from .args import EvalArgs, MeshArgs, RenderArgs

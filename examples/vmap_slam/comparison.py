@@ -24,15 +24,11 @@ from .evaluate import (
     relabel_to_exact_ids,
     visible_objects,
 )
-from .runner import (
-    RunFolder,
-    ground_truth_ids,
-    gt_instance,
-    open_reader,
-    progress_bar,
-    replace_folder,
-    run,
-)
+from .outputs import progress_bar
+from .run_folder import RunFolder
+from .runner import run
+from .sources import gt_instance, open_reader
+from .writers import ground_truth_ids, replace_folder
 
 if TYPE_CHECKING:
     from .args import CompareArgs

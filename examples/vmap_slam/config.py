@@ -7,6 +7,30 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 
+@dataclass(frozen=True)
+class FieldConfig:
+    """The settings of one group of fields — the objects, or the background (in iMAP mode the one
+    scene model) — gathered from :class:`VMapConfig`'s options by :meth:`VMapConfig.field_config`.
+    The mapper reads every policy that differs between the groups from here."""
+
+    name: Literal["objects", "background"]
+    hidden: int  #: hidden width of each field
+    capacity: int  #: the bank's first capacity (it grows)
+    seed: int  #: the bank's initialisation seed
+    rays: int  #: rays per member per training step
+    stratified: int  #: free-space samples per ray (the others lie near the surface)
+    whole_image: bool  #: draw rays from the whole image (else from the member's 2-D box)
+    free_space: Literal["box", "ray"]  #: where the free-space samples go (see ``free_space``)
+    unknown_free_margin: float | None  #: free space in front of unknown pixels (None: off)
+    normalisation: Literal["anchored", "sized", "grow", "box"]  #: the field's coordinate frame
+    scale: float  #: an "anchored" frame's scale, a "sized" frame's largest (m)
+    box: Literal["obb", "aabb"]  #: the members' boxes
+    voxel_size: float  #: point-cloud voxel of the members' bounds (m)
+    keyframe_every: int  #: frames between a member's keyframes
+    mesh_voxel: float  #: marching-cubes voxel (m)
+    mesh_resolution: int  #: at most this many voxels along a box's longest side
+
+
 @dataclass
 class VMapConfig:
     """Every setting of the mapping loop; defaults from the paper / vMAP's released Replica config."""
@@ -168,3 +192,47 @@ class VMapConfig:
             raise bad(
                 "colour_weight" if self.colour_weight < 0 else "occupancy_weight", "must be >= 0"
             )
+
+    def field_config(self, group: Literal["objects", "background"]) -> FieldConfig:
+        """The settings of the objects' fields or of the background's (iMAP mode: the scene
+        model's), from the options of that group; the background's free space is always the
+        whole ray and it has no free-space loss on unknown pixels (both are object policies)."""
+        if group == "objects":
+            return FieldConfig(
+                name="objects",
+                hidden=self.object_hidden,
+                capacity=8,
+                seed=self.seed,
+                rays=self.object_rays,
+                stratified=self.object_stratified,
+                whole_image=False,
+                free_space=self.free_space,
+                unknown_free_margin=self.unknown_free_margin,
+                normalisation=self.normalisation,
+                scale=self.object_scale,
+                box=self.box,
+                voxel_size=self.voxel_size,
+                keyframe_every=self.object_keyframe_every,
+                mesh_voxel=self.mesh_voxel,
+                mesh_resolution=128,
+            )
+        if group == "background":
+            return FieldConfig(
+                name="background",
+                hidden=self.imap_hidden if self.mode == "imap" else self.background_hidden,
+                capacity=1,
+                seed=self.seed + 1,
+                rays=self.background_rays,
+                stratified=self.background_stratified,
+                whole_image=True,
+                free_space="ray",
+                unknown_free_margin=None,
+                normalisation=self.background_normalisation,
+                scale=self.background_scale,
+                box=self.background_box,
+                voxel_size=self.voxel_size * 5,
+                keyframe_every=self.background_keyframe_every,
+                mesh_voxel=self.mesh_voxel * 2,
+                mesh_resolution=160,
+            )
+        raise ValueError(f"no field group {group!r} (objects or background)")

@@ -1,17 +1,18 @@
-"""The image outputs of a run: the colours of object ids, and a rendered view as a PNG panel plus
-its raw depth and ids. Used by ``vmap-slam run`` and ``render`` and by the viewer; it depends on
-numpy, Pillow and :mod:`batchfield.io` only."""
+"""What a run shows: the colours of object ids, a rendered view as a PNG panel plus its raw depth
+and ids, and the progress bar. Used by ``vmap-slam run``, ``render`` and ``compare`` and by the
+viewer; it depends on numpy, Pillow, tqdm and :mod:`batchfield.io` only."""
 
 from __future__ import annotations
 
 import io
+import sys
 from pathlib import Path
 
 import numpy as np
 
 import batchfield as bf
 
-__all__ = ["palette", "save_view"]
+__all__ = ["palette", "progress_bar", "save_view"]
 
 
 def palette(n: int) -> np.ndarray:
@@ -35,3 +36,12 @@ def save_view(view: dict[str, np.ndarray], path: Path, colours: np.ndarray) -> N
     np.savez_compressed(npz, depth=depth, instance=view["instance"])
     bf.io.write_atomic(path.with_suffix(".png"), png.getvalue())
     bf.io.write_atomic(path.with_suffix(".npz"), npz.getvalue())
+
+
+def progress_bar(total: int, done: int, enabled: bool):
+    """A tqdm bar on stderr (``None`` when disabled)."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=done, unit="frame", dynamic_ncols=True, file=sys.stderr)

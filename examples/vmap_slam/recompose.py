@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .mapper import Mapper, Recompose
+from .data.frames import check_pose
+from .fields import Recompose
+from .mapper import Mapper
 
 __all__ = ["euler_xyz", "load_edit"]
 
@@ -52,10 +54,7 @@ def load_edit(path: Path | None, mapper: Mapper) -> Recompose | None:
             edit.remove.add(instance)
         elif isinstance(value, list):
             m = _numbers(value, (4, 4), f"{where}: the matrix")
-            if not np.allclose(m[3], [0, 0, 0, 1]) or not np.allclose(
-                m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-4
-            ):
-                raise ValueError(f"{where}: the matrix is not a rigid transform (rotation + shift)")
+            check_pose(m, where, what="the matrix")
             edit.move[instance] = m
         elif isinstance(value, dict):
             unknown = set(value) - {"rotation_deg", "translation"}

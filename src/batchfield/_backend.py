@@ -1,6 +1,7 @@
 """The build of batchfield's fused CPU engine: one module below everything that uses it.
 
-:func:`fused_kernel` compiles the engine's C++ source (``csrc/engine.cpp``) on first use with
+:func:`fused_kernel` compiles the engine's C++ source (``csrc/engine.cpp`` and the headers it
+includes, one part of the engine each) on first use with
 :func:`torch.utils.cpp_extension.load` (a C++ compiler and ``ninja``, a dependency of batchfield,
 are needed; the build takes about a minute once and is cached). When it cannot be built, the
 callers say why and use the layer path; ``BATCHFIELD_FUSED=0`` in the environment turns the engine
@@ -80,12 +81,18 @@ def _build_variant() -> tuple[str, list[str]]:
     return wanted, list(flags)
 
 
+def _source_files() -> list[Path]:
+    """The engine's C++ source: ``engine.cpp`` and the headers beside it (sorted)."""
+    return [_SOURCE, *sorted(_SOURCE.parent.glob("*.h"))]
+
+
 def build_key(isa: str, flags: list[str]) -> str:
-    """A 12-hex-digit key of everything the built engine depends on: the C++ source, the torch
-    and Python versions, the compiler flags (``isa`` and ``flags``) and the compiler named by
-    ``$CXX``. Equal keys may share a build; any change gives a new folder."""
+    """A 12-hex-digit key of everything the built engine depends on: the C++ source (every file
+    of it), the torch and Python versions, the compiler flags (``isa`` and ``flags``) and the
+    compiler named by ``$CXX``. Equal keys may share a build; any change gives a new folder."""
     digest = hashlib.sha256()
-    digest.update(_SOURCE.read_bytes())
+    for path in _source_files():
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
     for part in (
         torch.__version__,
         sys.version.split()[0],

@@ -12,7 +12,9 @@ Ray–box tests use the slab method (the paper cites Majercik et al. 2018), batc
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -23,8 +25,11 @@ __all__ = [
     "pixel_directions",
     "ray_aabb_intersect",
     "ray_obb_intersect",
+    "transform_points",
     "transform_rays",
 ]
+
+Array = TypeVar("Array", Tensor, np.ndarray)
 
 
 @dataclass(frozen=True)
@@ -170,6 +175,40 @@ def transform_rays(camera_to_world: Tensor, directions: Tensor) -> tuple[Tensor,
     world = directions @ rot.transpose(-1, -2)
     origins = trans.unsqueeze(-2).expand(world.shape)
     return origins, world
+
+
+def transform_points(transform: Array, points: Array) -> Array:
+    """Points moved by rigid (or any affine) ``[4, 4]`` transforms, batched: ``p @ R^T + t``.
+
+    One helper for torch tensors and numpy arrays (the result is of the points' kind; no dtype
+    conversion, so the arithmetic is that of the inputs).
+
+    Args:
+        transform: ``[*B, 4, 4]`` transforms.
+        points: ``[*B, N, 3]`` points, ``N`` per transform (one transform ``[4, 4]`` takes points
+            of any shape ``[..., 3]``).
+
+    Returns:
+        The moved points, shaped like ``points`` (broadcast against ``*B``).
+
+    Example:
+        >>> move = torch.eye(4)
+        >>> move[:3, 3] = torch.tensor([1.0, 0.0, 0.0])
+        >>> transform_points(move, torch.zeros(2, 3)).tolist()
+        [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    """
+    if tuple(transform.shape[-2:]) != (4, 4):
+        raise ValueError(f"transform must be [..., 4, 4], got {tuple(transform.shape)}")
+    if points.shape[-1] != 3:
+        raise ValueError(f"points must be [..., N, 3], got {tuple(points.shape)}")
+    rot, shift = transform[..., :3, :3], transform[..., None, :3, 3]
+    if isinstance(points, np.ndarray):
+        if not isinstance(transform, np.ndarray):
+            raise TypeError("points are a numpy array: give the transform as one too")
+        return points @ np.swapaxes(rot, -1, -2) + shift
+    if not isinstance(transform, Tensor):
+        raise TypeError("points are a tensor: give the transform as one too")
+    return points @ rot.transpose(-1, -2) + shift
 
 
 def _slab(

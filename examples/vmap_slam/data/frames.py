@@ -65,10 +65,11 @@ class Frame:
             raise ValueError(f"frame {self.index}: depth must be finite and non-negative")
 
 
-def check_pose(pose: np.ndarray, where: str, tol: float = 1e-4) -> None:
-    """Raise a ValueError naming ``where`` unless ``pose`` is a finite rigid 4×4 transform."""
+def check_pose(pose: np.ndarray, where: str, tol: float = 1e-4, what: str = "pose") -> None:
+    """Raise a ValueError naming ``where`` (and ``what``) unless ``pose`` is a finite rigid 4×4
+    transform: an orthonormal rotation of determinant 1, a last row ``0 0 0 1``."""
     if pose.shape != (4, 4) or not np.isfinite(pose).all():
-        raise ValueError(f"{where}: pose must be a finite 4x4 matrix")
+        raise ValueError(f"{where}: {what} must be a finite 4x4 matrix")
     rot = pose[:3, :3]
     if (
         np.abs(rot @ rot.T - np.eye(3)).max() > tol
@@ -76,7 +77,8 @@ def check_pose(pose: np.ndarray, where: str, tol: float = 1e-4) -> None:
         or np.abs(pose[3] - [0, 0, 0, 1]).max() > tol
     ):
         raise ValueError(
-            f"{where}: pose is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)"
+            f"{where}: {what} is not a rigid transform (rotation not orthonormal or last row not "
+            "0 0 0 1)"
         )
 
 

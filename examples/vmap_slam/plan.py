@@ -1,0 +1,164 @@
+"""A run's first phase: every argument, path and input resolved and checked before any work
+(:func:`plan_run`), into the :class:`RunPlan` the frame loop and the writers share."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from .association import AssociationReport
+from .data import Frame
+from .mapper import Mapper
+from .outputs import palette
+from .resume import check_same_sequence, data_from, find_checkpoint, ignored_on_resume, load_run
+from .run_folder import RunFolder
+from .sources import open_reader, parse_device
+
+if TYPE_CHECKING:
+    from .args import RunArgs
+    from .viewer import ViewerArgs
+
+log = logging.getLogger("vmap_slam")
+
+__all__ = ["MapOutcome", "RunPlan", "open_viewer", "plan_run"]
+
+
+@dataclass
+class RunPlan:
+    """Everything a run needs, resolved and checked (:func:`plan_run`)."""
+
+    folder: RunFolder
+    device: torch.device
+    mapper: Mapper
+    reader: Sequence[Frame]
+    root: Path
+    frames: int  #: frames to map (the sequence, cut to ``--data.frames``)
+    synthetic: bool
+    checkpoint_every: int
+    views: int
+    saved_run: dict  #: the run description stored in every checkpoint
+    report: AssociationReport | None  #: pixel-level association scoring (synthetic, predicted)
+    depth_frames: int | None  #: frames with valid depth mapped so far (None: unknown, old run)
+    progress: bool
+    poses: list = dataclasses.field(default_factory=list)  #: (frame index, [4, 4] pose) so far
+    viewer: Any = None  #: a :class:`~vmap_slam.viewer.MapViewer`, when one was asked for
+
+    @property
+    def out(self) -> Path:
+        return self.folder.out
+
+
+@dataclass
+class MapOutcome:
+    seconds: float  #: wall time of this process's frames and refinement
+    refinement: dict | None  #: ``Mapper.refine``'s report when it ran in this process
+
+
+def plan_run(args: RunArgs) -> RunPlan:
+    """Resolve and check everything before any work; creates (only) the output folder's staging
+    folder, after every other check passed."""
+    device = parse_device(args.device)
+    if args.resume is not None:
+        resume = Path(args.resume).expanduser()
+        if not resume.is_dir():
+            raise FileNotFoundError(
+                f"--resume {resume} "
+                + ("is a file, not a run folder" if resume.exists() else "does not exist")
+            )
+        folder = RunFolder(resume, resume=True)
+        folder.lock()  # (and completes an interrupted commit)
+    else:
+        folder = RunFolder(args.out, overwrite=args.overwrite)
+    try:
+        return _plan(args, device, folder)
+    except BaseException:
+        folder.abandon(say=False)
+        raise
+
+
+def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
+    mapped: dict | None = None  # what a resumed run's checkpoint says about its sequence
+    if args.resume is not None:
+        ignored = ignored_on_resume(args)
+        if ignored:
+            log.warning("--resume uses the run's saved settings: ignoring %s", ", ".join(ignored))
+        checkpoint = find_checkpoint(folder.out)
+        mapper, saved_run = load_run(folder.out, device, checkpoint)
+        data = data_from(saved_run)
+        checkpoint_every, views = saved_run["checkpoint_every"], saved_run["views"]
+        progress_state = saved_run.pop("progress", None) or {}
+        mapped = {"sequence": saved_run.get("sequence"), "poses": progress_state.get("poses")}
+        log.info("resuming %s after frame %d (%s)", folder.out, mapper.frames_seen, checkpoint)
+    else:
+        data, checkpoint_every, views = args.data, args.checkpoint_every, args.views
+        mapper = Mapper(dataclasses.replace(args.config), device)
+        progress_state = {"depth_frames": 0}
+    reader, root = open_reader(data)
+    if mapped is not None:
+        check_same_sequence(reader, root, mapper.frames_seen, mapped)
+    n = len(reader) if data.frames is None else min(data.frames, len(reader))
+    synthetic = data.format == "synthetic"
+    saved_run = {
+        "data": {
+            **dataclasses.asdict(data),
+            **{
+                k: str(v) if v is not None else None
+                for k, v in (("path", data.path), ("poses", data.poses), ("masks", data.masks))
+            },
+        },
+        "root": str(root),
+        "frames": n,
+        "sequence": {"length": len(reader)},
+        "checkpoint_every": checkpoint_every,
+        "views": views,
+    }
+    report = None
+    if synthetic and mapper.cfg.association == "predicted":
+        counts = progress_state.get("association")
+        report = AssociationReport.from_counts(counts) if counts else AssociationReport()
+    if args.viewer.enabled:  # bad input found before any folder is made: no Rerun, a
+        from .viewer import check_save, probe, rerun_module  # recording that would replace a
+
+        rerun_module()  # file or cannot be written, a web port another program holds
+        check_save(args.viewer, args.overwrite)
+        probe(args.viewer)
+    folder.prepare()
+    try:
+        viewer = open_viewer(args.viewer, args.overwrite)
+    except BaseException:  # (Rerun failed after all: the folder is left as it was)
+        folder.abandon(say=False)
+        raise
+    return RunPlan(
+        folder=folder,
+        device=device,
+        mapper=mapper,
+        reader=reader,
+        root=Path(root),
+        frames=n,
+        synthetic=synthetic,
+        checkpoint_every=checkpoint_every,
+        views=views,
+        saved_run=saved_run,
+        report=report,
+        depth_frames=progress_state.get("depth_frames"),
+        progress=args.progress,
+        poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
+        viewer=viewer,
+    )
+
+
+def open_viewer(args: ViewerArgs, overwrite: bool = False) -> Any:
+    """The run's :class:`~vmap_slam.viewer.MapViewer` (``None`` unless asked for); Rerun missing is
+    an :class:`ImportError` that says what to install."""
+    if not args.enabled:
+        return None
+    from .viewer import MapViewer
+
+    return MapViewer(args, palette(1022), overwrite=overwrite)

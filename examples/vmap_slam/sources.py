@@ -1,0 +1,96 @@
+"""Where a run reads from and runs on: ``--device`` checked, ``--data`` opened as a reader (the
+synthetic scene generated when needed; external poses and masks applied), a synthetic scene's exact
+instance ids, and whether the fields ran in batchfield's fused CPU kernel."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+import batchfield as bf
+
+from .data import (
+    ExternalMasks,
+    ExternalPoses,
+    Frame,
+    ImapReplicaReader,
+    ReplicaReader,
+    ScanNetReader,
+    TumReader,
+    generate,
+)
+
+if TYPE_CHECKING:
+    from .args import DataArgs
+
+__all__ = ["READERS", "fused_kernel_status", "gt_instance", "open_reader", "parse_device"]
+
+READERS = {
+    "replica": ReplicaReader,
+    "replica-imap": ImapReplicaReader,
+    "scannet": ScanNetReader,
+    "tum": TumReader,
+}
+
+
+def parse_device(name: str) -> torch.device:
+    """``--device`` as a torch device that exists here (``ValueError`` naming the flag if not)."""
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"--device {name!r} is not a device ({err})") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {name}: this torch build sees no CUDA device")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA devices")
+    elif device.type != "cpu":
+        raise ValueError(f"--device {name}: expected cpu, cuda or cuda:N")
+    return device
+
+
+def open_reader(data: DataArgs) -> tuple[Sequence[Frame], Path]:
+    """The reader for ``data`` (generating the synthetic scene if needed), with external poses and
+    masks applied. Returns ``(reader, root)``."""
+    if data.format == "synthetic":
+        if data.path is not None:
+            raise ValueError(
+                "--data.path is for recorded sequences; give --data replica|replica-imap|scannet|tum"
+            )
+        root = generate(data.preset, data.seed, realism=data.realism)
+        reader: Sequence[Frame] = ReplicaReader(root)
+    else:
+        if data.path is None:
+            raise ValueError(f"--data {data.format} needs --data.path (the sequence folder)")
+        root = Path(data.path).expanduser()
+        if not root.is_dir():
+            raise FileNotFoundError(f"--data.path {root} is not a folder")
+        reader = READERS[data.format](root)
+    if data.poses:
+        reader = ExternalPoses(reader, data.poses)
+    if data.masks:
+        reader = ExternalMasks(reader, data.masks)
+    if len(reader) == 0:
+        raise ValueError(f"{root}: the sequence holds no frames")
+    return reader, root
+
+
+def fused_kernel_status(device: torch.device) -> dict:
+    """Whether the fields ran in batchfield's fused CPU kernel, and if not, why."""
+    if torch.device(device).type != "cpu":
+        return {"used": False, "reason": f"device {device} (the kernel is CPU-only)"}
+    kernel = bf.fused.fused_kernel()
+    return {"used": kernel is not None, "reason": None if kernel else bf.fused.fused_kernel_error()}
+
+
+def gt_instance(folder: Path, index: int, fallback: np.ndarray) -> np.ndarray:
+    """The exact instance ids of frame ``index`` (a synthetic scene's ``gt_instance/``), or
+    ``fallback`` when the scene has none (ids not shuffled)."""
+    from PIL import Image
+
+    path = folder / f"gt_instance_{index}.png"
+    return np.asarray(Image.open(path)).astype(np.int64) if path.exists() else fallback
