@@ -23,12 +23,16 @@ def _module_name(path: Path, root: Path, package: str) -> str:
 
 def import_graph(package: str) -> dict[str, set[str]]:
     """``module → modules of the same package it imports`` (every import statement, at any
-    depth; a package's ``__init__`` is left out, so re-exports do not count as edges)."""
+    depth). The top package's ``__init__`` is left out (it re-exports everything, so its edges
+    would make every module that names it a circle); a subpackage's ``__init__`` is a module of
+    the graph like any other, so an import through its re-exports is an edge to the subpackage
+    and on to what it imports."""
     root = PACKAGES[package]
     files = {_module_name(p, root, package): p for p in root.rglob("*.py")}
     graph: dict[str, set[str]] = {}
     for name, path in files.items():
         is_package = path.name == "__init__.py"
+        is_top = path == root / "__init__.py"
         here = name if is_package else name.rsplit(".", 1)[0]
         deps: set[str] = set()
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
@@ -48,9 +52,9 @@ def import_graph(package: str) -> dict[str, set[str]]:
             for t in targets:
                 while t and t not in files:
                     t = t.rsplit(".", 1)[0] if "." in t else ""
-                if t and t != name and not files[t].name == "__init__.py":
+                if t and t != name and t != package:
                     deps.add(t)
-        if not is_package:
+        if not is_top:
             graph[name] = deps
     return graph
 
@@ -108,3 +112,14 @@ def test_the_library_never_imports_an_example():
             )  # fmt: skip
             for n in names:
                 assert n.split(".")[0] not in ("vmap_slam", "shape_fields"), (path, n)
+
+
+def test_imports_through_a_subpackage_are_edges():
+    graph = import_graph("batchfield")
+    assert "batchfield.nn" in graph["batchfield.bank"]  # (from .nn import StackedModule)
+    assert {"batchfield.nn.base", "batchfield.nn.compose", "batchfield.nn.mlp"} <= graph[
+        "batchfield.nn"
+    ]
+    assert "batchfield.engine" in graph["batchfield.nn.base"]  # (from ..engine import …)
+    app = import_graph("vmap_slam")
+    assert "vmap_slam.data" in app["vmap_slam.sources"]

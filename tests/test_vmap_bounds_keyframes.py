@@ -143,12 +143,12 @@ def test_store_shares_frames_and_memory_is_independent_of_objects():
         store.add_keyframe(0, k, every=10)
         store.release()
         assert all(len(v) <= 3 for v in store.keyframes.values())
-    referenced = {store.live}.union(*store.keyframes.values())
+    referenced = {store.live_frame}.union(*store.keyframes.values())
     assert set(store.frames) == set(store.rows) == referenced
     # memory: one row per distinct frame kept (every 5th frame + the live one), not one per
     # (object, keyframe) pair as in vMAP's released code (200 × 3 copies here)
     assert len(store) <= 40 // 5 + 1 and store.capacity <= 16
-    assert store.window(1, 3) == [*store.keyframes[1][-2:], store.live]
+    assert store.window(1, 3) == [*store.keyframes[1][-2:], store.live_frame]
     released = next(k for k in range(40) if k not in store)
     with pytest.raises(KeyError, match="not in the store"):
         store.add_keyframe(1, released, every=1)
@@ -259,7 +259,7 @@ def test_store_state_round_trip():
         store.release()
     again = KeyframeStore(buffer=3, guard=1)
     again.load_state_dict(store.state_dict())
-    assert again.keyframes == store.keyframes and again.live == store.live
+    assert again.keyframes == store.keyframes and again.live_frame == store.live_frame
     assert again.count == store.count and set(again.frames) == set(store.frames)
     a = store.sample([1], [store.window(1, 3)], 16, torch.Generator().manual_seed(1))
     b = again.sample([1], [again.window(1, 3)], 16, torch.Generator().manual_seed(1))

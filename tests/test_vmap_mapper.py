@@ -75,10 +75,10 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
         assert 1 <= len(kfs) <= 3 and kfs == sorted(kfs)
         # the final refinement draws from every keyframe (and the live frame), not a window
         (every,) = mapper._windows([obj.instance], every_keyframe=True)
-        assert every == list(dict.fromkeys([*kfs, mapper.live]))
+        assert every == list(dict.fromkeys([*kfs, mapper.live_frame]))
     assert mapper.frames_seen == 10
     # one shared store, each frame once, holding only what a keyframe list or the live slot uses
-    referenced = {mapper.live, *mapper.keyframes(0)}.union(
+    referenced = {mapper.live_frame, *mapper.keyframes(0)}.union(
         *(mapper.keyframes(o.instance) for o in mapper.objects.values())
     )
     assert set(mapper.frames) == referenced

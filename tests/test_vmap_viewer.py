@@ -168,7 +168,9 @@ def test_boxes_are_labelled_with_class_and_state_and_removed_objects_cleared(tmp
         objects_bank=SimpleNamespace(is_frozen=lambda slot: slot == 1),
         skipped_objects=lambda: {3: 2},
     )
-    viewer = MapViewer(ViewerArgs(save=tmp_path / "boxes.rrd", mesh_every=0), palette(16))
+    viewer = MapViewer(
+        ViewerArgs(save=tmp_path / "boxes.rrd", mesh_every=0), palette(16), class_names={7: "mug"}
+    )
     viewer.rec.set_time("frame", sequence=0)
     viewer._log_boxes(mapper)
     del mapper.objects[2]  # object 2 leaves the map
@@ -186,7 +188,7 @@ def test_boxes_are_labelled_with_class_and_state_and_removed_objects_cleared(tmp
                 labels.update(x for row in batch.column(name).to_pylist() if row for x in row)
             if "clear" in name.lower():
                 cleared.add(chunk.entity_path)
-    assert {"1 class 7", "2 class 8 (frozen)", "3 class 9 (skipped 2)"} <= labels
+    assert {"1 mug", "2 class 8 (frozen)", "3 class 9 (skipped 2)"} <= labels
     assert any(path.startswith("/world/objects/2") for path in cleared)
 
 

@@ -174,7 +174,7 @@ class MapState:
     objects: dict[int, MapObject]
     background: MapObject
     store: KeyframeStore
-    gen: torch.Generator
+    generator: torch.Generator
     steps: int
     refined: bool
 

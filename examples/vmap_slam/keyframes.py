@@ -23,6 +23,7 @@ from torch import Tensor
 
 from batchfield.losses import OTHER, THIS, UNKNOWN
 from batchfield.rays import pinhole_directions
+from batchfield.slots import SlotTable
 
 from .data.frames import Frame
 
@@ -194,7 +195,7 @@ class KeyframeStore:
         device: str | torch.device = "cpu",
         box_scale: float = 0.2,
         min_box_pixels: int | None = None,
-        rng: torch.Generator | None = None,
+        generator: torch.Generator | None = None,
         guard: int = 0,
     ) -> None:
         if buffer < 2:
@@ -203,15 +204,15 @@ class KeyframeStore:
             raise ValueError(f"guard must be >= 0 pixels, got {guard}")
         self.buffer, self.device, self.guard = buffer, torch.device(device), guard
         self.box_scale, self.min_box_pixels = box_scale, min_box_pixels
-        self.rng = rng if rng is not None else torch.Generator().manual_seed(0)
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.keyframes: dict[int, list[int]] = {}
-        self.live = -1
+        self.live_frame = -1  #: the number of the frame inserted last
         self.count = 0
         self.frames: dict[int, Frame] = {}  #: frame number → the frame (host copy, for outputs)
         self.rows: dict[int, int] = {}  #: frame number → row in the image tensors
         self.boxes: dict[int, dict[int, Box2D]] = {}  #: frame number → instance → 2-D box
         self.max_depth: dict[int, float] = {}  #: frame number → its largest depth (the far bound)
-        self._free: list[int] = []
+        self._slots: SlotTable | None = None  #: the image tensors' rows, live or free
         self._shape: tuple[int, int] | None = None
         self.rgb = self.depth = self.instance = self.pose = self.intrinsics = None
         self.near: Tensor | None = None  #: per row: :func:`near_depth` of its depth (guard > 0)
@@ -254,11 +255,13 @@ class KeyframeStore:
                 f"frame {frame.index}: image size {W}x{H} differs from the sequence's "
                 f"{self._shape[1]}x{self._shape[0]}"
             )
-        if not self._free:
-            old = self.capacity
-            self._allocate(max(8, 2 * old), H, W)
-            self._free = list(range(self.capacity - 1, old - 1, -1))
-        row = self._free.pop()
+        if self._slots is None:
+            self._slots = SlotTable(8)
+            self._allocate(8, H, W)
+        elif self._slots.num_live == self._slots.capacity:
+            self._allocate(2 * self.capacity, H, W)
+            self._slots.grow(self.capacity)
+        (row,) = self._slots.allocate(1)
         k = self.count
         self.count += 1
         cam = frame.camera
@@ -275,7 +278,7 @@ class KeyframeStore:
             frame.instance, self.box_scale, box_threshold(width, self.min_box_pixels)
         )
         self.max_depth[k] = float(frame.depth.max(initial=0.0))
-        self.live = k
+        self.live_frame = k
         return k
 
     def add_keyframe(self, owner: int, k: int, every: int) -> bool:
@@ -287,15 +290,16 @@ class KeyframeStore:
         if kfs and k - kfs[-1] < every:
             return False
         kfs.append(k)
-        prune(kfs, self.buffer, self.rng)
+        prune(kfs, self.buffer, self.generator)
         return True
 
     def release(self) -> list[int]:
         """Drop frames no keyframe list and not the live slot refers to; returns their numbers."""
-        referenced = {self.live}.union(*self.keyframes.values())
+        referenced = {self.live_frame}.union(*self.keyframes.values())
         gone = [k for k in self.rows if k not in referenced]
         for k in gone:
-            self._free.append(self.rows.pop(k))
+            assert self._slots is not None
+            self._slots.release([self.rows.pop(k)])
             del self.frames[k], self.boxes[k], self.max_depth[k]
         return gone
 
@@ -303,7 +307,7 @@ class KeyframeStore:
         """The owner's latest ``size − 1`` keyframes and the live frame (no repeats)."""
         kfs = self.keyframes.get(owner, [])
         recent = kfs[-(size - 1) :] if size > 1 else []
-        return list(dict.fromkeys([*recent, self.live]))
+        return list(dict.fromkeys([*recent, self.live_frame]))
 
     # ------------------------------------------------------------------ sampling
     def sample(
@@ -373,23 +377,28 @@ class KeyframeStore:
         """Numbers, lists, boxes and the host frames (tensors and plain values only)."""
         return {
             "count": self.count,
-            "live": self.live,
+            "live": self.live_frame,
             "keyframes": {str(o): list(v) for o, v in self.keyframes.items()},
             "frames": {str(k): _frame_state(f) for k, f in self.frames.items()},
-            "rng": self.rng.get_state(),
+            "rng": self.generator.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict` (the image tensors are rebuilt from the frames)."""
         self.__init__(
-            self.buffer, self.device, self.box_scale, self.min_box_pixels, self.rng, self.guard
+            self.buffer,
+            self.device,
+            self.box_scale,
+            self.min_box_pixels,
+            self.generator,
+            self.guard,
         )
         for k, f in sorted(state["frames"].items(), key=lambda kv: int(kv[0])):
             self.count = int(k)
             self.insert(_frame_from_state(f))
-        self.count, self.live = state["count"], state["live"]
+        self.count, self.live_frame = state["count"], state["live"]
         self.keyframes = {int(o): list(v) for o, v in state["keyframes"].items()}
-        self.rng.set_state(state["rng"])
+        self.generator.set_state(state["rng"])
 
 
 def _frame_state(f: Frame) -> dict:

@@ -72,15 +72,15 @@ class Mapper(MapTraining, MapQueries):
         self.background_bank.add()
         self.background = MapObject(BACKGROUND_ID, 0, self.background_fields.bounds(cfg))
         self.objects: dict[int, MapObject] = {}
-        #: CPU stream for keyframe pruning; device stream for pixels and samples
-        self.rng = torch.Generator().manual_seed(cfg.seed)
-        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
+        #: the random streams: keyframe pruning (CPU), and pixels and samples (the device)
+        self.prune_generator = torch.Generator().manual_seed(cfg.seed)
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
         self.store = KeyframeStore(
             cfg.keyframe_buffer,
             self.device,
             cfg.bbox_scale,
             cfg.min_box_pixels,
-            rng=self.rng,
+            generator=self.prune_generator,
             guard=cfg.unknown_free_guard if cfg.unknown_free_margin is not None else 0,
         )
         self._next_id = 1
@@ -94,8 +94,8 @@ class Mapper(MapTraining, MapQueries):
         return self.store.count
 
     @property
-    def live(self) -> int:
-        return self.store.live
+    def live_frame(self) -> int:
+        return self.store.live_frame
 
     @property
     def frames(self) -> dict[int, Frame]:
@@ -119,7 +119,7 @@ class Mapper(MapTraining, MapQueries):
         loss, skips_before = None, self._skips
         for _ in range(self.cfg.iters_per_frame):
             loss = self.train_step(timer)
-        timer.tick("train_s", t0)
+        timer.tick("steps_s", t0)
         row = {
             "frame": frame.index,
             "objects": len(self.objects),
@@ -127,7 +127,7 @@ class Mapper(MapTraining, MapQueries):
             "association_s": timer.get("association_s"),
             "bounds_s": timer.get("bounds_s"),
             "sampling_s": timer.get("sampling_s"),
-            "training_s": timer.get("train_s") - timer.get("sampling_s"),
+            "training_s": timer.get("steps_s") - timer.get("sampling_s"),
             "forward_s": timer.get("forward_s"),
             "backward_s": timer.get("backward_s"),
             "optimiser_s": timer.get("optimiser_s"),
@@ -276,8 +276,8 @@ class Mapper(MapTraining, MapQueries):
             "objects": [obj_state(o) for o in self.objects.values()],
             "background": obj_state(self.background),
             "store": self.store.state_dict(),
-            "rng": self.rng.get_state(),
-            "gen": self.gen.get_state(),
+            "rng": self.prune_generator.get_state(),
+            "gen": self.generator.get_state(),
             "next_id": self._next_id,
             "steps": self.steps,
             "refined": self.refined,
@@ -314,8 +314,8 @@ class Mapper(MapTraining, MapQueries):
         self.objects = {d["instance"]: obj(d, self.object_fields) for d in state["objects"]}
         self.background = obj(state["background"], self.background_fields)
         self.store.load_state_dict(state["store"])  # (the far bounds come back with the frames)
-        self.rng.set_state(state["rng"])
-        self.gen.set_state(state["gen"])
+        self.prune_generator.set_state(state["rng"])
+        self.generator.set_state(state["gen"])
         self._next_id, self.steps = state["next_id"], state["steps"]
         self.refined = bool(state.get("refined", False))
         self.frame_log = [dict(r) for r in state["frame_log"]]

@@ -19,7 +19,7 @@ from .mapper import Mapper
 from .outputs import palette
 from .resume import check_same_sequence, data_from, find_checkpoint, ignored_on_resume, load_run
 from .run_folder import RunFolder
-from .sources import open_reader, parse_device
+from .sources import class_names, open_reader, parse_device
 
 if TYPE_CHECKING:
     from .args import RunArgs
@@ -49,6 +49,7 @@ class RunPlan:
     progress: bool
     poses: list = dataclasses.field(default_factory=list)  #: (frame index, [4, 4] pose) so far
     viewer: Any = None  #: a :class:`~vmap_slam.viewer.MapViewer`, when one was asked for
+    class_names: dict[int, str] = dataclasses.field(default_factory=dict)  #: class id → name
 
     @property
     def out(self) -> Path:
@@ -129,9 +130,10 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         rerun_module()  # file or cannot be written, a web port another program holds
         check_save(args.viewer, args.overwrite)
         probe(args.viewer)
+    names = class_names(root)
     folder.prepare()
     try:
-        viewer = open_viewer(args.viewer, args.overwrite)
+        viewer = open_viewer(args.viewer, args.overwrite, names)
     except BaseException:  # (Rerun failed after all: the folder is left as it was)
         folder.abandon(say=False)
         raise
@@ -151,14 +153,17 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         progress=args.progress,
         poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
         viewer=viewer,
+        class_names=names,
     )
 
 
-def open_viewer(args: ViewerArgs, overwrite: bool = False) -> Any:
+def open_viewer(
+    args: ViewerArgs, overwrite: bool = False, class_names: dict[int, str] | None = None
+) -> Any:
     """The run's :class:`~vmap_slam.viewer.MapViewer` (``None`` unless asked for); Rerun missing is
     an :class:`ImportError` that says what to install."""
     if not args.enabled:
         return None
     from .viewer import MapViewer
 
-    return MapViewer(args, palette(1022), overwrite=overwrite)
+    return MapViewer(args, palette(1022), overwrite=overwrite, class_names=class_names)

@@ -98,7 +98,7 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
         if plan.report is not None:
             plan.report.update(
                 gt_instance(gt_folder, frame.index, frame.instance),
-                mapper.frames[mapper.live].instance,
+                mapper.frames[mapper.live_frame].instance,
             )
         if mapper.frames_seen % plan.checkpoint_every == 0 or mapper.frames_seen == n:
             _checkpoint(plan)

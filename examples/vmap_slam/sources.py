@@ -4,6 +4,7 @@ instance ids, and whether the fields ran in batchfield's fused CPU kernel."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -77,6 +78,18 @@ def open_reader(data: DataArgs) -> tuple[Sequence[Frame], Path]:
     if len(reader) == 0:
         raise ValueError(f"{root}: the sequence holds no frames")
     return reader, root
+
+
+def class_names(root: Path) -> dict[int, str]:
+    """The semantic class names of a sequence, ``{class id: name}``, where the sequence gives
+    them (a synthetic scene's ``scene.json``); empty where it does not (objects are then labelled
+    by their class id)."""
+    path = Path(root) / "scene.json"
+    try:
+        classes = json.loads(path.read_text()).get("classes", {}) if path.is_file() else {}
+        return {int(i): str(name) for name, i in classes.items()}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return {}
 
 
 def fused_kernel_status(device: torch.device) -> dict:

@@ -79,7 +79,7 @@ class MapTraining(MapState):
         cfg, sampling = self.cfg, group.config
         windows = self._windows(group.owners, every_keyframe)
         batch = self.store.sample(
-            group.owners, windows, sampling.rays, self.gen, whole_image=sampling.whole_image
+            group.owners, windows, sampling.rays, self.generator, whole_image=sampling.whole_image
         )
         kept = batch.kept.numpy()  # host-side: no device sync per step
         if not kept.any():
@@ -103,7 +103,7 @@ class MapTraining(MapState):
             surface_clip=cfg.surface_eps,
             other_eps=cfg.other_eps,
             other=batch.state == OTHER,
-            generator=self.gen,
+            generator=self.generator,
         )
         return group, batch, t
 

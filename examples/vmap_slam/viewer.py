@@ -11,7 +11,7 @@ What a run logs, on the timeline ``frame`` (the sequence's frame index):
 * ``world/camera`` — the camera pose (``Transform3D``) and intrinsics (``Pinhole``); under it
   ``image/rgb``, ``image/depth`` and ``image/instance`` (the input frame);
 * ``world/trajectory`` — the camera positions so far (one line strip);
-* ``world/objects/<id>/box`` — each object's oriented box, labelled ``"<id> class <c>"`` and a
+* ``world/objects/<id>/box`` — each object's oriented box, labelled ``"<id> <class name>"`` (``"<id> class <c>"`` where the sequence names no classes) and a
   state (``frozen``, ``skipped N`` when faulty gradients were skipped), in the object's colour
   (the same colours as the run's rendered id images); ``world/objects/<id>/mesh`` — its mesh,
   re-extracted every ``mesh_every`` frames by a background thread from a snapshot of the
@@ -255,12 +255,20 @@ def _open_stream(rr: Any, args: ViewerArgs, application: str) -> Any:
     return rec
 
 
+def object_label(instance: int, class_id: int, name: str | None = None) -> str:
+    """An object's box label: ``"<id> <class name>"``, or ``"<id> class <class id>"`` when the
+    sequence names no classes."""
+    return f"{instance} {name}" if name else f"{instance} class {class_id}"
+
+
 class MapViewer:
     """Streams a :class:`~vmap_slam.mapper.Mapper`'s frames and map to Rerun as it runs.
 
     Args:
         args: where the stream goes (:class:`ViewerArgs`).
         colours: ``[n, 3] uint8`` colours of object ids (the run's id-image palette).
+        overwrite: replace an existing ``args.save`` file.
+        class_names: ``{class id: name}`` for the boxes' labels (default: none, ids shown).
 
     Call :meth:`frame` after every ``mapper.add_frame`` and :meth:`finish` at the end. The meshes
     are extracted by one background thread from a snapshot (a copy of the objects' bank and
@@ -268,10 +276,17 @@ class MapViewer:
     snapshot itself, timed in :attr:`snapshot_s` (and the images' logging, :attr:`log_s`).
     """
 
-    def __init__(self, args: ViewerArgs, colours: np.ndarray, overwrite: bool = False) -> None:
+    def __init__(
+        self,
+        args: ViewerArgs,
+        colours: np.ndarray,
+        overwrite: bool = False,
+        class_names: dict[int, str] | None = None,
+    ) -> None:
         self.rr = rerun_module()
         self.args = args
         self.colours = colours
+        self.class_names = dict(class_names or {})
         self.rec = open_stream(args, overwrite=overwrite)
         self.trajectory: list[np.ndarray] = []
         self.shown: set[int] = set()
@@ -363,7 +378,7 @@ class MapViewer:
                 state.append("frozen")
             if skipped.get(obj.instance):
                 state.append(f"skipped {skipped[obj.instance]}")
-            label = f"{obj.instance} class {obj.class_id}" + (
+            label = object_label(obj.instance, obj.class_id, self.class_names.get(obj.class_id)) + (
                 f" ({', '.join(state)})" if state else ""
             )
             rec.log(
@@ -557,7 +572,7 @@ def _replay(rr: Any, rec: Any, run: Path, box_map: dict, args: ViewerArgs) -> di
                 half_sizes=[b["half_extents"]],
                 quaternions=[rr.Quaternion(xyzw=quaternion_xyzw(rot))],
                 colors=[[int(c) for c in colours[int(instance) % len(colours)]]],
-                labels=[f"{instance} class {b.get('class_id', 0)}"],
+                labels=[object_label(int(instance), b.get("class_id", 0), b.get("class_name"))],
             ),
             static=True,
         )

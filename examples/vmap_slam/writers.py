@@ -154,7 +154,16 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
         stage / "boxes.json",
         json.dumps(
             {
-                str(o.instance): {"class_id": o.class_id, "kind": mapper.cfg.box, **o.box.to_json()}
+                str(o.instance): {
+                    "class_id": o.class_id,
+                    **(
+                        {"class_name": plan.class_names[o.class_id]}
+                        if o.class_id in plan.class_names
+                        else {}
+                    ),
+                    "kind": mapper.cfg.box,
+                    **o.box.to_json(),
+                }
                 for o in mapper.objects.values()
             },
             indent=1,

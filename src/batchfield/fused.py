@@ -31,7 +31,8 @@ from torch import Tensor
 from ._backend import fused_kernel, fused_kernel_error
 from .encoding import IcosahedralEncoding, normalize
 from .engine import engine_unavailable, run_program, say_once
-from .nn import InitSpec, OccupancyColourMLP, StackedModule, normalize_points, run_packed
+from .nn import OccupancyColourMLP, StackedModule
+from .nn.base import InitSpec, normalize_points, run_packed
 from .packed import PackedUnavailable
 
 __all__ = ["OccupancyColourField", "fused_kernel", "fused_kernel_error"]
@@ -172,7 +173,7 @@ class OccupancyColourField(StackedModule):
         if stage_args is None:
             return None, None, None
         stage, arguments = stage_args
-        layers, outputs = self.decoder.engine_program(arguments, base=len(stage.groups))
+        layers, outputs = self.decoder.program_of_arguments(arguments, base=len(stage.groups))
         return stage, layers, outputs
 
     def packed_forward(
