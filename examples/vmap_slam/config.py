@@ -97,6 +97,10 @@ class VMapConfig:
     mesh_cavities: Literal["keep", "fill", "fill-scene"] = "keep"
     """hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)."""
     mesh_keep_near: float = 0.075  # keep only the faces of an object's mesh whose centre lies within this many metres of a point observed on the object (its merged depth points, 1 cm voxels): surfaces the field puts farther from every observation are guesses about unseen space (7.5 cm: the default trades some completion of unseen parts for accuracy, docs/results.md); 0: keep every face
+    tracking: Literal["none", "odometry"] = "none"
+    """where the camera poses come from: "none" - the sequence's own (ground truth or --data.poses); "odometry" - tracked from the RGB-D frames themselves (frame-to-keyframe RGB-D odometry on Open3D's tensor pipeline, vmap_slam.tracking), the first frame at the sequence's pose (or the identity when it has none)."""
+    tracking_keyframe_distance: float = 0.1  # --tracking odometry: metres the camera moves from its keyframe before the frame becomes the next one
+    tracking_keyframe_angle: float = 10.0  # --tracking odometry: degrees the camera turns from its keyframe before the frame becomes the next one
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -112,6 +116,7 @@ class VMapConfig:
             ("association", ("gt", "predicted")),
             ("free_space", ("ray", "box")),
             ("mesh_cavities", ("keep", "fill", "fill-scene")),
+            ("tracking", ("none", "odometry")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
             ("normalisation", ("anchored", "sized", "grow", "box")),
@@ -166,6 +171,8 @@ class VMapConfig:
             "min_extent",
             "lr",
             "mesh_voxel",
+            "tracking_keyframe_distance",
+            "tracking_keyframe_angle",
         ):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")

@@ -34,6 +34,7 @@ FRAME_LOG_COLUMNS = (
     "frame",
     "objects",
     "data_s",
+    "tracking_s",
     "association_s",
     "bounds_s",
     "sampling_s",
@@ -124,6 +125,7 @@ class Mapper(MapTraining, MapQueries):
             "frame": frame.index,
             "objects": len(self.objects),
             "data_s": 0.0,  # (waiting for the frame: filled in by whoever reads the frames)
+            "tracking_s": 0.0,  # (the frame's pose: filled in by whoever tracks the camera)
             "association_s": timer.get("association_s"),
             "bounds_s": timer.get("bounds_s"),
             "sampling_s": timer.get("sampling_s"),

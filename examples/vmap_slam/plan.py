@@ -19,7 +19,8 @@ from .mapper import Mapper
 from .outputs import palette
 from .resume import check_same_sequence, data_from, find_checkpoint, ignored_on_resume, load_run
 from .run_folder import RunFolder
-from .sources import class_names, open_reader, parse_device
+from .sources import class_names, exact_poses, open_reader, parse_device
+from .tracking import Tracker
 
 if TYPE_CHECKING:
     from .args import RunArgs
@@ -50,6 +51,11 @@ class RunPlan:
     poses: list = dataclasses.field(default_factory=list)  #: (frame index, [4, 4] pose) so far
     viewer: Any = None  #: a :class:`~vmap_slam.viewer.MapViewer`, when one was asked for
     class_names: dict[int, str] = dataclasses.field(default_factory=dict)  #: class id → name
+    tracker: Tracker | None = None  #: with ``--tracking odometry``
+    has_poses: bool = True  #: whether the sequence has camera poses of its own (the truth)
+    exact_poses: np.ndarray | None = None  #: a synthetic scene's exact poses, when noise was added
+    true_poses: list = dataclasses.field(default_factory=list)  #: tracked runs: true poses so far
+    read_poses: list = dataclasses.field(default_factory=list)  #: tracked runs: poses as read
 
     @property
     def out(self) -> Path:
@@ -96,6 +102,10 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         checkpoint_every, views = saved_run["checkpoint_every"], saved_run["views"]
         progress_state = saved_run.pop("progress", None) or {}
         mapped = {"sequence": saved_run.get("sequence"), "poses": progress_state.get("poses")}
+        if mapper.cfg.tracking != "none" and mapped["poses"]:
+            # a tracked run mapped its estimates: compare the poses the sequence gave
+            read = progress_state.get("read_poses") or []
+            mapped["poses"] = [[i, p] for (i, _), p in zip(mapped["poses"], read)]
         log.info("resuming %s after frame %d (%s)", folder.out, mapper.frames_seen, checkpoint)
     else:
         data, checkpoint_every, views = args.data, args.checkpoint_every, args.views
@@ -131,6 +141,24 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         check_save(args.viewer, args.overwrite)
         probe(args.viewer)
     names = class_names(root)
+    has_poses = bool(getattr(reader, "has_poses", True))
+    cfg = mapper.cfg
+    if not has_poses and cfg.tracking == "none":
+        raise ValueError(
+            f"{root}: the sequence has no camera poses: give --tracking odometry (track them "
+            "from the RGB-D frames) or --data.poses FILE (a TUM-format trajectory)"
+        )
+    tracker = None
+    if cfg.tracking == "odometry":
+        tracker = Tracker(
+            reader.camera,  # type: ignore[attr-defined]
+            cfg.min_depth,
+            cfg.max_depth,
+            cfg.tracking_keyframe_distance,
+            cfg.tracking_keyframe_angle,
+        )
+        if progress_state.get("tracking"):
+            tracker.load_state_dict(progress_state["tracking"], reader)
     folder.prepare()
     try:
         viewer = open_viewer(args.viewer, args.overwrite, names)
@@ -154,6 +182,11 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         poses=[(int(i), np.asarray(p)) for i, p in progress_state.get("poses", [])],
         viewer=viewer,
         class_names=names,
+        tracker=tracker,
+        has_poses=has_poses,
+        exact_poses=exact_poses(root) if has_poses else None,
+        true_poses=[np.asarray(p, np.float64) for p in progress_state.get("true_poses") or []],
+        read_poses=[np.asarray(p, np.float64) for p in progress_state.get("read_poses") or []],
     )
 
 

@@ -21,6 +21,7 @@ completes and every other command refuses.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import TYPE_CHECKING
@@ -29,7 +30,7 @@ import numpy as np
 
 import batchfield as bf
 
-from .data import PrefetchLoader
+from .data import Frame, PrefetchLoader
 from .outputs import progress_bar
 from .plan import MapOutcome, RunPlan, plan_run
 from .sources import gt_instance
@@ -52,10 +53,25 @@ def _checkpoint(plan: RunPlan) -> None:
                 "depth_frames": plan.depth_frames,
                 "association": plan.report.counts() if plan.report is not None else None,
                 "poses": [[i, p.tolist()] for i, p in plan.poses],
+                "true_poses": [p.tolist() for p in plan.true_poses],
+                "read_poses": [p.tolist() for p in plan.read_poses],
+                "tracking": plan.tracker.state_dict() if plan.tracker is not None else None,
             },
         },
         plan.folder.stage / "checkpoint.pt",
     )
+
+
+def track(plan: RunPlan, frame: Frame) -> tuple[Frame, np.ndarray | None, float]:
+    """The frame as the map takes it — with ``--tracking odometry`` at its tracked pose — with
+    its true pose (``None`` where the sequence has none) and the seconds tracking took."""
+    true = plan.exact_poses[int(frame.index)] if plan.exact_poses is not None else frame.pose
+    true = np.asarray(true, np.float64) if plan.has_poses else None
+    if plan.tracker is None:
+        return frame, true, 0.0
+    t0 = time.perf_counter()
+    pose = plan.tracker.track(frame, plan.mapper.frames_seen, first_pose=true)
+    return dataclasses.replace(frame, pose=pose), true, time.perf_counter() - t0
 
 
 def map_sequence(plan: RunPlan) -> MapOutcome:
@@ -87,12 +103,18 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
         if frame is None:
             break
         wait = time.perf_counter() - t0
+        if plan.tracker is not None:
+            plan.read_poses.append(np.asarray(frame.pose, np.float64))
+        frame, true_pose, tracking_s = track(plan, frame)
         row = mapper.add_frame(frame)
-        row["data_s"] = wait
-        row["total_s"] += wait
+        row["data_s"], row["tracking_s"] = wait, tracking_s
+        row["total_s"] += wait + tracking_s
         plan.poses.append((int(frame.index), np.asarray(frame.pose, np.float64)))
+        if true_pose is not None and plan.tracker is not None:
+            plan.true_poses.append(true_pose)
         if plan.viewer is not None:
-            plan.viewer.frame(frame, mapper, row)
+            tracked = plan.tracker is not None
+            plan.viewer.frame(frame, mapper, row, true_pose=true_pose if tracked else None)
         if plan.depth_frames is not None and bool((frame.depth > mapper.cfg.min_depth).any()):
             plan.depth_frames += 1
         if plan.report is not None:

@@ -92,6 +92,15 @@ def class_names(root: Path) -> dict[int, str]:
         return {}
 
 
+def exact_poses(root: Path) -> np.ndarray | None:
+    """A synthetic scene's exact camera poses ``[N, 4, 4]`` (its ``traj_gt.txt``, written when
+    pose noise was added to ``traj_w_c.txt``), or ``None``: the sequence's poses are the truth."""
+    path = Path(root) / "traj_gt.txt"
+    if not path.is_file():
+        return None
+    return np.loadtxt(path, dtype=np.float64).reshape(-1, 4, 4)
+
+
 def fused_kernel_status(device: torch.device) -> dict:
     """Whether the fields ran in batchfield's fused CPU kernel, and if not, why."""
     if torch.device(device).type != "cpu":

@@ -10,7 +10,8 @@ What a run logs, on the timeline ``frame`` (the sequence's frame index):
 
 * ``world/camera`` — the camera pose (``Transform3D``) and intrinsics (``Pinhole``); under it
   ``image/rgb``, ``image/depth`` and ``image/instance`` (the input frame);
-* ``world/trajectory`` — the camera positions so far (one line strip);
+* ``world/trajectory`` — the camera positions so far (one line strip); with ``--tracking
+  odometry``, ``world/trajectory_true`` — the sequence's own (true) positions, in green;
 * ``world/objects/<id>/box`` — each object's oriented box, labelled ``"<id> <class name>"`` (``"<id> class <c>"`` where the sequence names no classes) and a
   state (``frozen``, ``skipped N`` when faulty gradients were skipped), in the object's colour
   (the same colours as the run's rendered id images); ``world/objects/<id>/mesh`` — its mesh,
@@ -289,6 +290,7 @@ class MapViewer:
         self.class_names = dict(class_names or {})
         self.rec = open_stream(args, overwrite=overwrite)
         self.trajectory: list[np.ndarray] = []
+        self.true_trajectory: list[np.ndarray] = []  #: tracked runs: the sequence's own poses
         self.shown: set[int] = set()
         self.log_s = 0.0
         self.snapshot_s = 0.0
@@ -317,13 +319,23 @@ class MapViewer:
     def colour(self, instance: int) -> list[int]:
         return [int(c) for c in self.colours[instance % len(self.colours)]]
 
-    def frame(self, frame: Any, mapper: Any, row: dict) -> None:
+    def frame(
+        self, frame: Any, mapper: Any, row: dict, true_pose: np.ndarray | None = None
+    ) -> None:
         """Log one mapped frame: its images and camera, the boxes, timings, and every
-        ``mesh_every`` frames a mesh job. A Rerun failure stops the viewer, never the run."""
+        ``mesh_every`` frames a mesh job; with a tracked pose, ``true_pose`` (the sequence's own)
+        extends the true trajectory beside the estimated one. A Rerun failure stops the viewer,
+        never the run."""
         if self.failed is not None:
             return
         try:
             self._frame(frame, mapper, row)
+            if true_pose is not None:
+                self.true_trajectory.append(np.asarray(true_pose[:3, 3], np.float32))
+                self.rec.log(
+                    "world/trajectory_true",
+                    self.rr.LineStrips3D([np.stack(self.true_trajectory)], colors=[[90, 200, 90]]),
+                )
         except Exception as err:
             self._give_up(err)
 
@@ -406,7 +418,9 @@ class MapViewer:
         t0 = time.perf_counter()
         snapshot = copy.copy(mapper)
         snapshot.objects = copy.deepcopy(mapper.objects)
-        snapshot.objects_bank = copy.deepcopy(mapper.objects_bank)
+        fields = copy.copy(mapper.object_fields)  # (its bank copied, its settings shared)
+        fields.bank = copy.deepcopy(mapper.objects_bank)
+        snapshot.object_fields = fields
         self.snapshot_s += time.perf_counter() - t0
         self._jobs.put((frame_index, snapshot))
 
@@ -594,8 +608,16 @@ def _replay(rr: Any, rec: Any, run: Path, box_map: dict, args: ViewerArgs) -> di
         counts["meshes"] += 1
     poses_path = run / "trajectory.json"
     if poses_path.is_file():
-        poses = np.asarray(json.loads(poses_path.read_text())["poses"], np.float64)
+        saved = json.loads(poses_path.read_text())
+        poses = np.asarray(saved["poses"], np.float64)
         rec.log("world/trajectory", rr.LineStrips3D([poses[:, :3, 3]]), static=True)
+        if saved.get("true_poses"):  # a tracked run: the true trajectory beside the estimate
+            true = np.asarray(saved["true_poses"], np.float64)
+            rec.log(
+                "world/trajectory_true",
+                rr.LineStrips3D([true[:, :3, 3]], colors=[[90, 200, 90]]),
+                static=True,
+            )
         for i, pose in enumerate(poses):
             rec.set_time("frame", sequence=i)
             rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))

@@ -22,6 +22,7 @@ from .mapper import FRAME_LOG_COLUMNS, Mapper
 from .outputs import palette, save_view
 from .run_folder import _move_into_place, _remove
 from .sources import fused_kernel_status
+from .trajectory import trajectory_errors
 
 if TYPE_CHECKING:
     from .plan import MapOutcome, RunPlan
@@ -175,6 +176,11 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
             {
                 "frames": [i for i, _ in plan.poses],
                 "poses": [p.tolist() for _, p in plan.poses],  # camera-to-world, OpenCV axes
+                "tracking": mapper.cfg.tracking,
+                # with --tracking odometry, the sequence's own (true) poses where it has them
+                **(
+                    {"true_poses": [p.tolist() for p in plan.true_poses]} if plan.true_poses else {}
+                ),
             }
         ),
     )
@@ -213,6 +219,8 @@ def summarise(plan: RunPlan, outcome: MapOutcome, meshes: dict) -> dict:
         # fields whose steps were skipped for a NaN / inf gradient (weights kept): {id: steps}
         "skipped_objects": {str(i): k for i, k in mapper.skipped_objects().items()},
     }
+    if plan.tracker is not None:
+        summary["tracking"] = tracking_summary(plan)
     if outcome.refinement is not None:
         summary["refinement"] = outcome.refinement
     if plan.report is not None:
@@ -224,6 +232,30 @@ def summarise(plan: RunPlan, outcome: MapOutcome, meshes: dict) -> dict:
         for key, value in (result["object_mean"] or {}).items():
             summary[f"object_{key}"] = value
     return summary
+
+
+def tracking_summary(plan: RunPlan) -> dict:
+    """A tracked run's ``summary.json["tracking"]``: the mode, the median milliseconds per frame
+    of tracking (next to mapping's), the frames the odometry lost, and — where the sequence has
+    true poses — the trajectory errors (:func:`vmap_slam.trajectory.trajectory_errors`, metres and
+    degrees)."""
+    assert plan.tracker is not None
+    rows = plan.mapper.frame_log
+    out: dict[str, Any] = {
+        "mode": plan.mapper.cfg.tracking,
+        "ms_per_frame": 1000 * float(np.median([r.get("tracking_s", 0.0) for r in rows]))
+        if rows
+        else 0.0,
+        "mapping_ms_per_frame": 1000
+        * float(np.median([r["total_s"] - r.get("tracking_s", 0.0) - r["data_s"] for r in rows]))
+        if rows
+        else 0.0,
+        "lost_frames": plan.tracker.lost,
+    }
+    if plan.true_poses and len(plan.true_poses) == len(plan.poses):
+        estimated = np.stack([p for _, p in plan.poses])
+        out.update(trajectory_errors(estimated, np.stack(plan.true_poses)))
+    return out
 
 
 def log_summary(summary: dict, out: Path) -> None:
@@ -242,6 +274,18 @@ def log_summary(summary: dict, out: Path) -> None:
         log.warning(
             "steps skipped for a non-finite gradient (object id: steps): %s",
             summary["skipped_objects"],
+        )
+    if "tracking" in summary and "ate_rmse" in summary["tracking"]:
+        t = summary["tracking"]
+        log.info(
+            "tracking: ATE %.2f cm (RMSE, max %.2f), RPE %.2f cm / %.2f deg per frame, %.0f ms per "
+            "frame, %d frames lost",
+            100 * t["ate_rmse"],
+            100 * t["ate_max"],
+            100 * t["rpe_trans_rmse"],
+            t["rpe_rot_rmse_deg"],
+            t["ms_per_frame"],
+            t["lost_frames"],
         )
     if "object_accuracy" in summary:
         log.info(

@@ -35,6 +35,7 @@ from .replica import (
     _read_pose_lines,
     _read_text,
     _show,
+    read_camera_json,
 )
 
 #: TUM RGB-D cameras (640×480)
@@ -373,6 +374,13 @@ class TumReader(Sequence[Frame]):
     without a depth image or a pose within ``max_dt`` are dropped, with one
     :class:`DroppedFramesWarning` giving the counts (kept in :attr:`dropped`).
 
+    The intrinsics: ``camera`` if given, else the folder's ``camera.json`` (``fx fy cx cy width
+    height``, as the Replica layout's) if it has one, else the TUM preset the folder name names.
+
+    A folder without ``groundtruth.txt`` (your own capture) is a sequence with no poses:
+    :attr:`has_poses` is ``False``, every frame's pose is the identity (a placeholder), and
+    ``vmap-slam run`` needs ``--tracking odometry`` or ``--data.poses`` for it.
+
     Args:
         root: the sequence folder.
         camera: intrinsics or a preset name (``"fr1"``, ``"fr2"``, ``"fr3"``; default: guessed from
@@ -390,6 +398,8 @@ class TumReader(Sequence[Frame]):
         self, root: str | Path, camera: PinholeCamera | str | None = None, max_dt: float = 0.02
     ) -> None:
         self.root = _require_folder(Path(root), "TUM sequence folder")
+        if camera is None and (self.root / "camera.json").is_file():
+            camera = read_camera_json(self.root / "camera.json")
         if camera is None:
             camera = next((k for k in TUM_CAMERAS if k in self.root.name), "fr1")
         if isinstance(camera, str) and camera not in TUM_CAMERAS:
@@ -399,9 +409,15 @@ class TumReader(Sequence[Frame]):
         self.camera = TUM_CAMERAS[camera] if isinstance(camera, str) else camera
         rgb_t, self.rgb_files = _read_list(self.root / "rgb.txt")
         depth_t, depth_files = _read_list(self.root / "depth.txt")
-        pose_t, poses = read_tum_trajectory(self.root / "groundtruth.txt")
+        #: whether the sequence has poses of its own (a ``groundtruth.txt``)
+        self.has_poses = (self.root / "groundtruth.txt").exists()
         d_idx = associate(rgb_t, depth_t, max_dt)
-        p_idx = associate(rgb_t, pose_t, max_dt)
+        if self.has_poses:
+            pose_t, poses = read_tum_trajectory(self.root / "groundtruth.txt")
+            p_idx = associate(rgb_t, pose_t, max_dt)
+        else:
+            poses = np.eye(4)[None].repeat(len(rgb_t), 0)
+            p_idx = np.arange(len(rgb_t))
         keep = np.nonzero((d_idx >= 0) & (p_idx >= 0))[0]
         ms = f"{max_dt * 1000:.0f} ms"
         no_depth, no_pose = int((d_idx < 0).sum()), int((p_idx < 0).sum())
@@ -455,6 +471,7 @@ class ExternalPoses(Sequence[Frame]):
     ) -> None:
         self.reader = reader
         self.camera = getattr(reader, "camera", None)
+        self.has_poses = True
         times, self.poses = read_tum_trajectory(trajectory)
         if hasattr(reader, "timestamps"):
             frame_times = np.asarray(reader.timestamps, dtype=np.float64)
@@ -542,6 +559,7 @@ class ExternalMasks(Sequence[Frame]):
 
     def __init__(self, reader: Sequence[Frame], folder: str | Path, min_score: float = 0.0) -> None:
         self.camera = getattr(reader, "camera", None)
+        self.has_poses = bool(getattr(reader, "has_poses", True))
         self.reader, self.folder, self.min_score = (
             reader,
             _require_folder(Path(folder), "mask folder"),

@@ -61,6 +61,7 @@ class Parallel(StackedModule):
     Example (KiloNeRF's cell: position 10 bands, direction 4 bands, base 1, hidden 32):
         >>> from batchfield.encoding import FrequencyEncoding
         >>> from batchfield import ModelBank
+        >>> from batchfield.nn import OccupancyColourMLP
         >>> cell = lambda: Chain(
         ...     Parallel(FrequencyEncoding(10, base=1.0), FrequencyEncoding(4, base=1.0)),
         ...     OccupancyColourMLP(63, 27, 32, 4),
@@ -131,6 +132,7 @@ class Chain(StackedModule):
 
     Example:
         >>> from batchfield.encoding import FrequencyEncoding
+        >>> from batchfield.nn import StackedMLP
         >>> field = lambda: Chain(FrequencyEncoding(6), StackedMLP(39, 64, 4, 1, skip_layers=(2,)))
         >>> from batchfield import ModelBank
         >>> bank = ModelBank(field, seed=0)

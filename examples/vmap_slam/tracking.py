@@ -1,0 +1,161 @@
+"""Camera tracking for ``vmap-slam run --tracking odometry``: the pose of every frame from the
+RGB-D stream itself, so a sequence needs no poses from elsewhere.
+
+Each frame is registered to the current *keyframe* by Open3D's multi-scale RGB-D odometry on its
+tensor pipeline (``open3d.t.pipelines.odometry``, the hybrid photometric + geometric objective;
+three pyramid levels of 20, 10 and 5 iterations), starting from the previous frame's motion
+relative to that keyframe. The keyframe moves on to the current frame once the camera has moved
+more than ``tracking_keyframe_distance`` metres or turned more than ``tracking_keyframe_angle``
+degrees away from it, so the error grows only at keyframe changes, not at every frame. The first
+frame's pose is the sequence's own where it has one (the map is then in the dataset's world frame
+and comparable with its ground truth), else the identity.
+
+A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
+finds no correspondence) keeps the motion of the previous frame, is counted in
+:attr:`Tracker.lost` and becomes the keyframe the next frame is registered to.
+
+Open3D is an optional dependency (``pip install 'batchfield[baselines]'`` or ``open3d-cpu``);
+without it ``--tracking odometry`` stops before any work with a one-line message.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .data.frames import Frame
+
+__all__ = ["INSTALL_HINT", "Tracker", "open3d_module", "rotation_angle"]
+
+INSTALL_HINT = (
+    "--tracking odometry needs Open3D: pip install 'open3d-cpu>=0.18' "
+    "(or the baselines extra: pip install -e '.[baselines]')"
+)
+
+
+def open3d_module() -> Any:
+    """``import open3d``, or an :class:`ImportError` that says in one line what to install."""
+    try:
+        import open3d
+    except ImportError as err:
+        raise ImportError(f"{INSTALL_HINT} ({err})") from None
+    return open3d
+
+
+def rotation_angle(transform: np.ndarray) -> float:
+    """The rotation angle of a rigid ``[4, 4]`` transform, in degrees."""
+    cos = (float(np.trace(transform[:3, :3])) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+
+
+class Tracker:
+    """Frame-to-keyframe RGB-D odometry (see the module docstring).
+
+    Args:
+        camera: the sequence's :class:`~batchfield.rays.PinholeCamera`.
+        min_depth, max_depth: depth at or below ``min_depth`` is invalid; the odometry ignores
+            depth beyond ``max_depth`` (metres).
+        keyframe_distance: metres of motion from the keyframe after which the frame becomes the
+            next keyframe.
+        keyframe_angle: degrees of rotation from the keyframe, likewise.
+
+    Example::
+
+        tracker = Tracker(reader.camera, 0.0, 8.0, 0.1, 10.0)
+        for k in range(len(reader)):
+            pose = tracker.track(reader[k], k)  # camera-to-world, OpenCV axes
+    """
+
+    def __init__(
+        self,
+        camera: Any,
+        min_depth: float,
+        max_depth: float,
+        keyframe_distance: float = 0.1,
+        keyframe_angle: float = 10.0,
+    ) -> None:
+        o3d = open3d_module()
+        self._o3d = o3d
+        self.camera = camera
+        self.min_depth, self.max_depth = float(min_depth), float(max_depth)
+        self.keyframe_distance, self.keyframe_angle = keyframe_distance, keyframe_angle
+        self._intrinsics = o3d.core.Tensor(
+            np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]]),
+            o3d.core.float64,
+        )
+        odometry = o3d.t.pipelines.odometry
+        self._criteria = [odometry.OdometryConvergenceCriteria(i) for i in (20, 10, 5)]
+        self._method = odometry.Method.Hybrid
+        self.keyframe: int | None = None  #: the keyframe's position in the sequence
+        self.keyframe_pose = np.eye(4)  #: its camera-to-world pose (estimated)
+        self.relative = np.eye(4)  #: the last frame's pose in the keyframe's camera frame
+        self.lost = 0  #: frames the odometry could not register
+        self._keyframe_image: Any = None
+
+    def _image(self, frame: Frame) -> Any:
+        o3d = self._o3d
+        depth = np.where(frame.depth > self.min_depth, frame.depth, 0.0).astype(np.float32)
+        return o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(np.ascontiguousarray(frame.rgb)),
+            o3d.t.geometry.Image(np.ascontiguousarray(depth)),
+        )
+
+    def track(self, frame: Frame, k: int, first_pose: np.ndarray | None = None) -> np.ndarray:
+        """The camera-to-world pose of ``frame``, the ``k``-th of the sequence (``[4, 4]``,
+        float64). The first frame tracked takes ``first_pose`` (default: the identity)."""
+        image = self._image(frame)
+        if self.keyframe is None:
+            pose = np.eye(4) if first_pose is None else np.asarray(first_pose, np.float64)
+            self._set_keyframe(k, image, pose)
+            return pose.copy()
+        o3d = self._o3d
+        try:
+            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                image,
+                self._keyframe_image,
+                self._intrinsics,
+                o3d.core.Tensor(self.relative),
+                1.0,
+                self.max_depth,
+                self._criteria,
+                self._method,
+            )
+            relative = result.transformation.numpy().astype(np.float64)
+            ok = float(result.fitness) > 0.0 and bool(np.isfinite(relative).all())
+        except RuntimeError:  # (Open3D: no valid depth, no correspondence)
+            relative, ok = self.relative, False
+        if not ok:
+            self.lost += 1
+            relative = self.relative
+        self.relative = relative
+        pose = self.keyframe_pose @ relative
+        far = np.linalg.norm(relative[:3, 3]) > self.keyframe_distance
+        if far or rotation_angle(relative) > self.keyframe_angle or not ok:
+            self._set_keyframe(k, image, pose)
+        return pose
+
+    def _set_keyframe(self, k: int, image: Any, pose: np.ndarray) -> None:
+        self.keyframe, self._keyframe_image = k, image
+        self.keyframe_pose, self.relative = np.asarray(pose, np.float64).copy(), np.eye(4)
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Plain values: the keyframe's position and pose, the last relative pose, the counts."""
+        return {
+            "keyframe": self.keyframe,
+            "keyframe_pose": self.keyframe_pose.tolist(),
+            "relative": self.relative.tolist(),
+            "lost": self.lost,
+        }
+
+    def load_state_dict(self, state: dict, frames: Sequence[Frame]) -> None:
+        """Restore a :meth:`state_dict`; the keyframe's image is read again from ``frames`` (the
+        sequence, at the keyframe's position)."""
+        self.keyframe = state["keyframe"]
+        self.keyframe_pose = np.asarray(state["keyframe_pose"], np.float64)
+        self.relative = np.asarray(state["relative"], np.float64)
+        self.lost = int(state["lost"])
+        self._keyframe_image = None if self.keyframe is None else self._image(frames[self.keyframe])

@@ -1,0 +1,181 @@
+"""Camera tracking (``--tracking odometry``): the tracker against the synthetic scene's exact
+poses, its checkpoint, and runs on a sequence that has no poses at all."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("open3d")
+pytest.importorskip("PIL")
+pytest.importorskip("tyro")
+
+from PIL import Image
+
+import vmap_slam.sources as sources
+from vmap_slam.cli import main
+from vmap_slam.data import ReplicaReader, TumReader, generate
+from vmap_slam.mapper import Mapper
+from vmap_slam.tracking import Tracker, rotation_angle
+from vmap_slam.trajectory import ate
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    """A small scene the camera walks through slowly enough to track (the ``tiny`` preset turns
+    30-40 degrees per frame at 64 x 48): 160 x 90 pixels, about 7 cm and 3 degrees per frame."""
+    from vmap_slam.data.synthetic import PRESETS, Preset
+
+    tiny = PRESETS["tiny"]
+    preset = Preset(160, 90, 120, 4, tiny.room, tiny.kinds, novel_views=1)
+    return generate(preset, seed=3, out=tmp_path_factory.mktemp("walk"))
+
+
+FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "0", "--log-level", "warning"]
+
+
+def track_all(reader, n, tracker=None, start=0, poses=None):
+    tracker = tracker or Tracker(reader.camera, 0.0, 8.0)
+    poses = [] if poses is None else poses
+    for k in range(start, n):
+        f = reader[k]
+        poses.append(tracker.track(f, k, first_pose=f.pose))
+    return tracker, np.stack(poses)
+
+
+def test_odometry_follows_the_scene(walk):
+    reader = ReplicaReader(walk)
+    n = 40
+    tracker, poses = track_all(reader, n)
+    true = np.stack([reader[k].pose for k in range(n)])
+    err = ate(poses, true, align=False)
+    # measured: 0.43 cm RMSE (max 0.88) over 40 frames; a camera held still is off by metres
+    assert err["rmse"] < 0.01, err
+    assert ate(np.stack([true[0]] * n), true, align=False)["rmse"] > 0.1
+    assert tracker.lost == 0
+    assert np.array_equal(poses[0], true[0])  # the first frame is at the sequence's own pose
+    assert all(abs(np.linalg.det(p[:3, :3]) - 1) < 1e-6 for p in poses)
+
+
+def test_a_restored_tracker_continues_where_it_stopped(walk):
+    """Open3D's odometry is not bit-reproducible (two runs differ by ~1e-5 m, its parallel
+    reductions), so a restored tracker continues within that, not bit for bit."""
+    reader = ReplicaReader(walk)
+    _, whole = track_all(reader, 16)
+    first, part = track_all(reader, 9)
+    again = Tracker(reader.camera, 0.0, 8.0)
+    again.load_state_dict(json.loads(json.dumps(first.state_dict())), reader)
+    assert again.state_dict() == first.state_dict()
+    _, rest = track_all(reader, 16, tracker=again, start=9, poses=list(part))
+    np.testing.assert_allclose(rest, whole, atol=2e-4)
+
+
+def test_a_frame_without_depth_is_lost_and_tracking_goes_on(walk):
+    reader = ReplicaReader(walk)
+    tracker = Tracker(reader.camera, 0.0, 8.0)
+    tracker.track(reader[0], 0, first_pose=reader[0].pose)
+    blank = reader[1]
+    blank.depth = np.zeros_like(blank.depth)
+    pose = tracker.track(blank, 1)
+    assert tracker.lost == 1 and np.isfinite(pose).all()
+    assert tracker.keyframe == 1  # the next frame registers to it
+    assert rotation_angle(np.eye(4)) == 0.0
+
+
+def own_capture(root, out, n=12):
+    """A TUM-format folder of the synthetic scene's first ``n`` frames with no poses (no
+    ``groundtruth.txt``) and its instance masks as an offline segmenter would write them."""
+    reader = ReplicaReader(root)
+    (out / "rgb").mkdir(parents=True)
+    (out / "depth").mkdir()
+    masks = out / "masks"
+    masks.mkdir()
+    rgb, depth, times = ["# timestamp filename"], ["# timestamp filename"], []
+    for k in range(n):
+        f = reader[k]
+        t = 100.0 + k / 30
+        times.append(t)
+        Image.fromarray(f.rgb).save(out / "rgb" / f"{t:.6f}.png")
+        Image.fromarray(np.round(f.depth * 5000).astype(np.uint16)).save(
+            out / "depth" / f"{t:.6f}.png"
+        )
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        depth.append(f"{t:.6f} depth/{t:.6f}.png")
+        ids = np.where(f.instance < 0, 65535, f.instance).astype(np.uint16)
+        Image.fromarray(ids).save(masks / f"{k:06d}.png")
+        entries = [
+            {"id": int(i), "class_id": int(f.semantic[f.instance == i][0])}
+            for i in np.unique(f.instance)
+            if i > 0
+        ]
+        (masks / f"{k:06d}.json").write_text(json.dumps({"instances": entries}))
+    (out / "rgb.txt").write_text("\n".join(rgb) + "\n")
+    (out / "depth.txt").write_text("\n".join(depth) + "\n")
+    cam = reader.camera
+    keys = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+    (out / "camera.json").write_text(json.dumps({**keys, "width": cam.width, "height": cam.height}))
+    return np.array(times), np.stack([reader[k].pose for k in range(n)])
+
+
+@pytest.mark.slow
+def test_a_capture_with_no_poses_is_mapped_with_tracking(walk, tmp_path, caplog):
+    capture = tmp_path / "capture"
+    times, true = own_capture(walk, capture)
+    reader = TumReader(capture)
+    assert not reader.has_poses and np.array_equal(reader[3].pose, np.eye(4))
+    assert reader.camera == ReplicaReader(walk).camera  # (from the folder's camera.json)
+    data = ["--data", "tum", "--data.path", str(capture), "--data.masks", str(capture / "masks")]
+    with pytest.raises(SystemExit) as refused:  # no poses and no tracking: refused before work
+        main(["run", *data, *FAST, "--out", str(tmp_path / "refused")])
+    assert refused.value.code == 2
+    assert "has no camera poses" in caplog.text and "--tracking odometry" in caplog.text
+    assert not (tmp_path / "refused").exists()
+    out = tmp_path / "run"
+    summary = main(["run", *data, *FAST, "--tracking", "odometry", "--out", str(out)])
+    assert summary["objects"] >= 2 and summary["tracking"]["lost_frames"] == 0
+    assert "ate_rmse" not in summary["tracking"]  # (no truth to compare with)
+    saved = json.loads((out / "trajectory.json").read_text())
+    assert "true_poses" not in saved and len(saved["poses"]) == len(times)
+    # the map's frame is the first camera's: the tracked motion is the true motion relative to it
+    relative = np.linalg.inv(true[0]) @ true
+    assert ate(np.asarray(saved["poses"]), relative, align=False)["rmse"] < 0.01
+    assert list((out / "meshes").glob("object_*.ply"))
+
+
+@pytest.mark.slow
+def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch):
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: walk)
+    common = ["run", "--data.preset", "tiny", "--data.frames", "8", *FAST]
+    common += ["--tracking", "odometry", "--checkpoint-every", "4"]
+    full = main([*common, "--out", str(tmp_path / "full")])
+    t = full["tracking"]
+    assert t["mode"] == "odometry" and t["lost_frames"] == 0
+    assert t["ate_rmse"] < 0.01 and t["ms_per_frame"] > 0
+    saved = json.loads((tmp_path / "full" / "trajectory.json").read_text())
+    assert saved["tracking"] == "odometry" and len(saved["true_poses"]) == len(saved["poses"]) == 8
+    assert not np.array_equal(saved["poses"][5], saved["true_poses"][5])  # tracked, not copied
+    header = (tmp_path / "full" / "timings.csv").read_text().splitlines()[0].split(",")
+    assert "tracking_s" in header
+    part = tmp_path / "part"
+    original = Mapper.add_frame
+
+    def stop_after_five(self, frame):
+        if self.frames_seen == 5:
+            raise KeyboardInterrupt
+        return original(self, frame)
+
+    monkeypatch.setattr(Mapper, "add_frame", stop_after_five)
+    with pytest.raises(SystemExit):
+        main([*common, "--out", str(part)])
+    monkeypatch.setattr(Mapper, "add_frame", original)
+    resumed = main(["run", "--resume", str(part), "--no-progress", "--log-level", "warning"])
+    again = json.loads((part / "trajectory.json").read_text())
+    assert again["true_poses"] == saved["true_poses"] and len(again["poses"]) == 8
+    # (Open3D's odometry differs by ~1e-5 m from run to run: close, not bit-identical)
+    np.testing.assert_allclose(again["poses"], saved["poses"], atol=5e-4)
+    assert resumed["tracking"]["ate_rmse"] == pytest.approx(t["ate_rmse"], abs=5e-4)
+    assert resumed["object_accuracy"] == pytest.approx(full["object_accuracy"], rel=0.2)
+    shutil.rmtree(part)
