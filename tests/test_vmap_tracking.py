@@ -159,6 +159,9 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     assert not np.array_equal(saved["poses"][5], saved["true_poses"][5])  # tracked, not copied
     header = (tmp_path / "full" / "timings.csv").read_text().splitlines()[0].split(",")
     assert "tracking_s" in header
+    evaluated = main(["eval", str(tmp_path / "full"), "--no-novel", "--log-level", "warning"])
+    assert evaluated["tracking"]["ate_rmse"] == pytest.approx(t["ate_rmse"], rel=1e-9)
+    assert "Tracking (8 frames): ATE" in (tmp_path / "full" / "eval.md").read_text()
     part = tmp_path / "part"
     original = Mapper.add_frame
 

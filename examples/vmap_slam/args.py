@@ -172,8 +172,12 @@ class EvalArgs:
     gt: Path | None = None
     """the ground-truth folder (synthetic scene or Replica); default: the run's synthetic scene."""
     scene_samples: int = 200_000
+    """points sampled on the reconstructed and the true scene mesh for the scene-level metrics
+    (0: object level only)."""
     object_samples: int = 10_000
+    """points sampled on each object's reconstructed and true mesh."""
     seed: int = 0
+    """seed of the point sampling."""
     novel: bool = True
     """also render held-out views (the synthetic scene's novel/ folder) from a run's checkpoint and
     report depth L1, PSNR and SSIM."""

@@ -28,6 +28,7 @@ from .recompose import load_edit
 from .resume import data_from, load_run
 from .run_folder import LOCK, check_committed
 from .sources import open_reader, parse_device
+from .trajectory import trajectory_errors
 from .writers import ground_truth_ids, replace_folder, write_meshes
 
 if TYPE_CHECKING:
@@ -118,6 +119,18 @@ def _novel_views(run_folder: Path, gt_root: Path) -> dict:
     return novel_view_metrics(mapper.render_view, ReplicaReader(gt_root / "novel"))
 
 
+def tracking_errors(folder: Path) -> dict | None:
+    """A tracked run's trajectory errors (:func:`vmap_slam.trajectory.trajectory_errors`) from
+    its ``trajectory.json``; ``None`` for a run with given poses or a sequence without true ones."""
+    path = Path(folder) / "trajectory.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    if not saved.get("true_poses"):
+        return None
+    return trajectory_errors(np.asarray(saved["poses"]), np.asarray(saved["true_poses"]))
+
+
 def evaluate_command(args: EvalArgs) -> dict:
     """Evaluate meshes against ground truth; writes ``eval.json`` and ``eval.md``."""
     folder = Path(args.meshes)
@@ -150,6 +163,15 @@ def evaluate_command(args: EvalArgs) -> dict:
     if args.novel and (folder / "checkpoint.pt").exists() and (Path(gt_root) / "novel").is_dir():
         result["novel_views"] = _novel_views(folder, Path(gt_root))
         table += "\n\nHeld-out views:\n\n" + format_view_table({folder.name: result["novel_views"]})
+    tracked = tracking_errors(folder) if folder.is_dir() else None
+    if tracked is not None:
+        result["tracking"] = tracked
+        table += (
+            f"\n\nTracking ({len(json.loads((folder / 'trajectory.json').read_text())['poses'])}"
+            f" frames): ATE {100 * tracked['ate_rmse']:.2f} cm RMSE (max "
+            f"{100 * tracked['ate_max']:.2f}), RPE {100 * tracked['rpe_trans_rmse']:.2f} cm / "
+            f"{tracked['rpe_rot_rmse_deg']:.2f} deg per frame"
+        )
     bf.io.write_atomic(out / "eval.json", json.dumps(result, indent=1))
     bf.io.write_atomic(out / "eval.md", table + "\n")
     log.info("evaluation against %s:\n%s", gt_root, table)
@@ -158,4 +180,4 @@ def evaluate_command(args: EvalArgs) -> dict:
     return result
 
 
-__all__ = ["evaluate_command", "mesh", "read_pose", "render"]
+__all__ = ["evaluate_command", "mesh", "read_pose", "render", "tracking_errors"]

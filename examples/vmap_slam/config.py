@@ -101,6 +101,8 @@ class VMapConfig:
     """where the camera poses come from: "none" - the sequence's own (ground truth or --data.poses); "odometry" - tracked from the RGB-D frames themselves (frame-to-keyframe RGB-D odometry on Open3D's tensor pipeline, vmap_slam.tracking), the first frame at the sequence's pose (or the identity when it has none)."""
     tracking_keyframe_distance: float = 0.1  # --tracking odometry: metres the camera moves from its keyframe before the frame becomes the next one
     tracking_keyframe_angle: float = 10.0  # --tracking odometry: degrees the camera turns from its keyframe before the frame becomes the next one
+    tracking_method: Literal["hybrid", "point-to-plane", "intensity"] = "hybrid"
+    """--tracking odometry: Open3D's odometry objective - "hybrid" (photometric and geometric), "point-to-plane" (depth only), "intensity" (colour only)."""
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -117,6 +119,7 @@ class VMapConfig:
             ("free_space", ("ray", "box")),
             ("mesh_cavities", ("keep", "fill", "fill-scene")),
             ("tracking", ("none", "odometry")),
+            ("tracking_method", ("hybrid", "point-to-plane", "intensity")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
             ("normalisation", ("anchored", "sized", "grow", "box")),

@@ -156,6 +156,7 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
             cfg.max_depth,
             cfg.tracking_keyframe_distance,
             cfg.tracking_keyframe_angle,
+            cfg.tracking_method,
         )
         if progress_state.get("tracking"):
             tracker.load_state_dict(progress_state["tracking"], reader)

@@ -2,8 +2,8 @@
 RGB-D stream itself, so a sequence needs no poses from elsewhere.
 
 Each frame is registered to the current *keyframe* by Open3D's multi-scale RGB-D odometry on its
-tensor pipeline (``open3d.t.pipelines.odometry``, the hybrid photometric + geometric objective;
-three pyramid levels of 20, 10 and 5 iterations), starting from the previous frame's motion
+tensor pipeline (``open3d.t.pipelines.odometry``: by default the hybrid photometric + geometric
+objective, ``tracking_method``; three pyramid levels of 20, 10 and 5 iterations), starting from the previous frame's motion
 relative to that keyframe. The keyframe moves on to the current frame once the camera has moved
 more than ``tracking_keyframe_distance`` metres or turned more than ``tracking_keyframe_angle``
 degrees away from it, so the error grows only at keyframe changes, not at every frame. The first
@@ -61,6 +61,7 @@ class Tracker:
         keyframe_distance: metres of motion from the keyframe after which the frame becomes the
             next keyframe.
         keyframe_angle: degrees of rotation from the keyframe, likewise.
+        method: the odometry objective: ``"hybrid"``, ``"point-to-plane"`` or ``"intensity"``.
 
     Example::
 
@@ -76,6 +77,7 @@ class Tracker:
         max_depth: float,
         keyframe_distance: float = 0.1,
         keyframe_angle: float = 10.0,
+        method: str = "hybrid",
     ) -> None:
         o3d = open3d_module()
         self._o3d = o3d
@@ -88,7 +90,15 @@ class Tracker:
         )
         odometry = o3d.t.pipelines.odometry
         self._criteria = [odometry.OdometryConvergenceCriteria(i) for i in (20, 10, 5)]
-        self._method = odometry.Method.Hybrid
+        methods = {
+            "point-to-plane": odometry.Method.PointToPlane,
+            "hybrid": odometry.Method.Hybrid,
+            "intensity": odometry.Method.Intensity,
+        }
+        if method not in methods:
+            raise ValueError(f"tracking method must be one of {sorted(methods)}, got {method!r}")
+        self.method = method
+        self._method = methods[method]
         self.keyframe: int | None = None  #: the keyframe's position in the sequence
         self.keyframe_pose = np.eye(4)  #: its camera-to-world pose (estimated)
         self.relative = np.eye(4)  #: the last frame's pose in the keyframe's camera frame

@@ -1,0 +1,163 @@
+"""Benchmark: camera tracking (``vmap-slam run --tracking odometry``) on the synthetic scenes.
+
+Two tables, on scenes and seeds chosen for this benchmark (not the ones the mapping defaults were
+tuned on), clean and noisy (the project's noisy settings: depth noise 0.0015 (1 + z²) m, mask
+noise 0.2, an unknown band at mask borders, shuffled ids):
+
+1. **the tracker alone** over every frame of each sequence: ATE (RMSE and max, no alignment —
+   the first frame starts at the true pose — and after a rigid alignment), one-frame RPE, frames
+   lost, and the median milliseconds per frame;
+2. **mapping with tracked poses against ground-truth poses**: ``vmap-slam run`` on the first
+   ``--map-frames`` frames twice, once with each; object accuracy, completion and completion ratio
+   < 1 cm of both and their ratio (the target: completion and CR<1 within 10 %), and the tracking
+   time per frame next to mapping's.
+
+Run: ``python benchmarks/tracking.py`` (``--quick``: one scene, 40 frames). Prints the tables and
+writes ``benchmarks/results/tracking.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "examples"))
+
+from vmap_slam.data import Realism, ReplicaReader, generate  # noqa: E402
+from vmap_slam.sources import exact_poses  # noqa: E402
+from vmap_slam.tracking import Tracker  # noqa: E402
+from vmap_slam.trajectory import ate, rpe  # noqa: E402
+
+NOISY = Realism(depth_noise=0.0015, mask_noise=0.2, unknown_band=True, shuffle_ids=True)
+NOISY_FLAGS = [
+    "--data.realism.depth-noise", "0.0015", "--data.realism.mask-noise", "0.2",
+    "--data.realism.unknown-band", "--data.realism.shuffle-ids", "--association", "predicted",
+]  # fmt: skip
+
+
+def track_sequence(preset: str, seed: int, noisy: bool, frames: int | None, method: str) -> dict:
+    root = generate(preset, seed, realism=NOISY if noisy else None)
+    reader = ReplicaReader(root)
+    n = len(reader) if frames is None else min(frames, len(reader))
+    exact = exact_poses(root)
+    truth = np.stack([exact[k] if exact is not None else reader[k].pose for k in range(n)])
+    tracker = Tracker(reader.camera, 0.0, 8.0, method=method)
+    poses, seconds = [], []
+    for k in range(n):
+        frame = reader[k]
+        t0 = time.perf_counter()
+        poses.append(tracker.track(frame, k, first_pose=truth[0] if k == 0 else None))
+        seconds.append(time.perf_counter() - t0)
+    est = np.stack(poses)
+    raw, aligned, rel = ate(est, truth, align=False), ate(est, truth), rpe(est, truth)
+    return {
+        "scene": preset,
+        "seed": seed,
+        "noisy": noisy,
+        "method": method,
+        "frames": n,
+        "ate_rmse_cm": 100 * raw["rmse"],
+        "ate_max_cm": 100 * raw["max"],
+        "ate_aligned_rmse_cm": 100 * aligned["rmse"],
+        "rpe_trans_cm": 100 * rel["trans_rmse"],
+        "rpe_rot_deg": rel["rot_rmse_deg"],
+        "lost": tracker.lost,
+        "ms_per_frame": 1000 * float(np.median(seconds[1:])),
+    }
+
+
+def map_run(preset: str, seed: int, noisy: bool, frames: int, tracking: str, out: Path) -> dict:
+    argv = [sys.executable, "-m", "vmap_slam", "run", "--data.preset", preset, "--data.seed",
+            str(seed), "--data.frames", str(frames), "--views", "0", "--no-progress",
+            "--log-level", "warning", "--tracking", tracking, "--out", str(out), "--overwrite"]  # fmt: skip
+    subprocess.run(argv + (NOISY_FLAGS if noisy else []), check=True)
+    summary = json.loads((out / "summary.json").read_text())
+    row = {k: summary.get(f"object_{k}") for k in ("accuracy", "completion")}
+    row["cr1"] = summary.get("object_completion_ratio_1cm")
+    row["objects"] = summary["objects"]
+    row["ms_per_frame"] = summary["ms_per_frame"]
+    if "tracking" in summary:
+        row["tracking_ms_per_frame"] = summary["tracking"]["ms_per_frame"]
+        row["ate_rmse_cm"] = 100 * summary["tracking"].get("ate_rmse", float("nan"))
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", nargs="+", default=["default", "many"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[21, 22])
+    parser.add_argument("--frames", type=int, default=None, help="frames tracked (default: all)")
+    parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
+    parser.add_argument("--map-scenes", nargs="*", default=["default"])
+    parser.add_argument("--map-seeds", nargs="+", type=int, default=[21])
+    parser.add_argument("--map-frames", type=int, default=20)
+    parser.add_argument("--quick", action="store_true", help="one scene, 40 frames, no mapping")
+    parser.add_argument("--out", type=Path, default=HERE / "results" / "tracking.json")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.scenes, args.seeds, args.frames, args.map_scenes = ["default"], [21], 40, []
+    rows = [
+        track_sequence(scene, seed, noisy, args.frames, method)
+        for scene in args.scenes
+        for seed in args.seeds
+        for noisy in (False, True)
+        for method in args.methods
+    ]
+    print(
+        "| scene | seed | | method | frames | ATE RMSE cm | ATE max cm | aligned | RPE cm / deg "
+        "| lost | ms/frame |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
+            f"{r['method']} | {r['frames']} | "
+            f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
+            f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} |"
+        )
+    mapped = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in args.map_scenes:
+            for seed in args.map_seeds:
+                for noisy in (False, True):
+                    gt = map_run(scene, seed, noisy, args.map_frames, "none", Path(tmp) / "gt")
+                    tr = map_run(scene, seed, noisy, args.map_frames, "odometry", Path(tmp) / "tr")
+                    mapped.append({"scene": scene, "seed": seed, "noisy": noisy,
+                                   "frames": args.map_frames, "gt_poses": gt, "tracked": tr})  # fmt: skip
+    if mapped:
+        print("\n| scene | seed | | frames | GT poses acc / comp / CR<1 | tracked | comp ratio | "
+              "CR<1 ratio | tracking / mapping ms per frame |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|---|")
+        for m in mapped:
+            g, t = m["gt_poses"], m["tracked"]
+            print(
+                f"| {m['scene']} | {m['seed']} | {'noisy' if m['noisy'] else 'clean'} | "
+                f"{m['frames']} | {100 * g['accuracy']:.2f} / {100 * g['completion']:.2f} / "
+                f"{100 * g['cr1']:.1f} | {100 * t['accuracy']:.2f} / {100 * t['completion']:.2f} / "
+                f"{100 * t['cr1']:.1f} | {t['completion'] / g['completion']:.3f} | "
+                f"{t['cr1'] / g['cr1']:.3f} | {t['tracking_ms_per_frame']:.0f} / "
+                f"{t['ms_per_frame'] - t['tracking_ms_per_frame']:.0f} |"
+            )
+    result = {
+        "machine": platform.processor() or platform.machine(),
+        "command": " ".join(["python", "benchmarks/tracking.py", *(argv or sys.argv[1:])]),
+        "tracker": rows,
+        "mapping": mapped,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
