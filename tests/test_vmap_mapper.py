@@ -240,6 +240,7 @@ def test_cli_run_writes_every_output(tiny_run):
         "frame",
         "objects",
         "data_s",
+        "tracking_s",
         "association_s",
         "bounds_s",
         "sampling_s",
