@@ -3,15 +3,15 @@ RGB-D stream itself, so a sequence needs no poses from elsewhere.
 
 Each frame is registered to the current *keyframe* by Open3D's multi-scale RGB-D odometry on its
 tensor pipeline (``open3d.t.pipelines.odometry``: by default the hybrid photometric + geometric
-objective, ``tracking_method``; three pyramid levels of 20, 10 and 5 iterations), starting from the previous frame's motion
-relative to that keyframe. The keyframe moves on to the current frame once the camera has moved
+objective, ``tracking_method``; three pyramid levels of 20, 10 and 5 iterations), starting from
+the previous frame's pose relative to that keyframe. The keyframe moves on to the current frame once the camera has moved
 more than ``tracking_keyframe_distance`` metres or turned more than ``tracking_keyframe_angle``
 degrees away from it, so the error grows only at keyframe changes, not at every frame. The first
 frame's pose is the sequence's own where it has one (the map is then in the dataset's world frame
 and comparable with its ground truth), else the identity.
 
 A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
-finds no correspondence) keeps the motion of the previous frame, is counted in
+finds no correspondence) keeps the previous frame's pose, is counted in
 :attr:`Tracker.lost` and becomes the keyframe the next frame is registered to.
 
 Open3D is an optional dependency (``pip install 'batchfield[baselines]'`` or ``open3d-cpu``);
