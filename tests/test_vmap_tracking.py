@@ -9,13 +9,13 @@ import shutil
 import numpy as np
 import pytest
 
-pytest.importorskip("open3d")
 pytest.importorskip("PIL")
 pytest.importorskip("tyro")
 
 from PIL import Image
 
 import vmap_slam.sources as sources
+from vmap_slam.baselines import open3d_unavailable
 from vmap_slam.cli import main
 from vmap_slam.data import ReplicaReader, TumReader, generate
 from vmap_slam.mapper import Mapper
@@ -33,6 +33,9 @@ def walk(tmp_path_factory):
     preset = Preset(160, 90, 120, 4, tiny.room, tiny.kinds, novel_views=1)
     return generate(preset, seed=3, out=tmp_path_factory.mktemp("walk"))
 
+
+if open3d_unavailable("--tracking odometry"):  # (missing, or without its system library)
+    pytest.skip(open3d_unavailable("--tracking odometry"), allow_module_level=True)
 
 FAST = ["--iters-per-frame", "1", "--no-progress", "--views", "0", "--log-level", "warning"]
 

@@ -19,8 +19,8 @@ from batchfield.mesh import Mesh
 from .data.frames import Frame
 
 
-def open3d_unavailable() -> str | None:
-    """Why Open3D cannot be used here (one line), or ``None`` when it loads.
+def open3d_unavailable(what: str = "TSDF-Fusion") -> str | None:
+    """Why Open3D cannot be used here for ``what`` (one line), or ``None`` when it loads.
 
     Any failure counts, not only a missing package: a wheel whose system library is missing
     (Open3D needs ``libusb-1.0`` on Linux) raises ``ImportError`` or ``OSError`` on import.
@@ -29,14 +29,15 @@ def open3d_unavailable() -> str | None:
         import open3d  # noqa: F401
     except Exception as err:  # (any failure: the reason is reported, whatever it is)
         return (
-            "TSDF-Fusion needs Open3D: pip install open3d-cpu (or open3d); on Debian/Ubuntu "
+            f"{what} needs Open3D: pip install open3d-cpu (or open3d); on Debian/Ubuntu "
             f"it also needs the system library libusb-1.0-0 ({type(err).__name__}: {err})"
         )
     return None
 
 
-def _open3d():
-    reason = open3d_unavailable()
+def open3d_module(what: str = "TSDF-Fusion"):
+    """``import open3d``, or an :class:`ImportError` whose one line says what ``what`` needs."""
+    reason = open3d_unavailable(what)
     if reason is not None:
         raise ImportError(reason)
     import open3d as o3d
@@ -68,7 +69,7 @@ class TSDFFusion:
         max_depth: float = 8.0,
         objects: bool = True,
     ) -> None:
-        self.o3d = _open3d()
+        self.o3d = open3d_module()
         if voxel_size <= 0 or truncation <= 0:
             raise ValueError(
                 f"voxel_size and truncation must be > 0, got {voxel_size}, {truncation}"

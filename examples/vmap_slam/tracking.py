@@ -14,8 +14,9 @@ A frame the odometry cannot register (no valid depth, or too little overlap: Ope
 finds no correspondence) keeps the previous frame's pose, is counted in
 :attr:`Tracker.lost` and becomes the keyframe the next frame is registered to.
 
-Open3D is an optional dependency (``pip install 'batchfield[baselines]'`` or ``open3d-cpu``);
-without it ``--tracking odometry`` stops before any work with a one-line message.
+Open3D is an optional dependency (``pip install 'batchfield[baselines]'`` or ``open3d-cpu``),
+loaded as the TSDF-Fusion baseline loads it (:func:`vmap_slam.baselines.open3d_module`): without
+it ``--tracking odometry`` stops before any work with a one-line message.
 """
 
 from __future__ import annotations
@@ -26,23 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from .baselines import open3d_module
 from .data.frames import Frame
 
-__all__ = ["INSTALL_HINT", "Tracker", "open3d_module", "rotation_angle"]
-
-INSTALL_HINT = (
-    "--tracking odometry needs Open3D: pip install 'open3d-cpu>=0.18' "
-    "(or the baselines extra: pip install -e '.[baselines]')"
-)
-
-
-def open3d_module() -> Any:
-    """``import open3d``, or an :class:`ImportError` that says in one line what to install."""
-    try:
-        import open3d
-    except ImportError as err:
-        raise ImportError(f"{INSTALL_HINT} ({err})") from None
-    return open3d
+__all__ = ["Tracker", "rotation_angle"]
 
 
 def rotation_angle(transform: np.ndarray) -> float:
@@ -79,7 +67,7 @@ class Tracker:
         keyframe_angle: float = 10.0,
         method: str = "hybrid",
     ) -> None:
-        o3d = open3d_module()
+        o3d = open3d_module("--tracking odometry")
         self._o3d = o3d
         self.camera = camera
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
