@@ -19,7 +19,7 @@ from vmap_slam.baselines import open3d_unavailable
 from vmap_slam.cli import main
 from vmap_slam.data import ReplicaReader, TumReader, generate
 from vmap_slam.mapper import Mapper
-from vmap_slam.tracking import Tracker, rotation_angle
+from vmap_slam.tracking import LOST_PATIENCE, Tracker, rotation_angle
 from vmap_slam.trajectory import ate
 
 
@@ -84,8 +84,36 @@ def test_a_frame_without_depth_is_lost_and_tracking_goes_on(walk):
     blank.depth = np.zeros_like(blank.depth)
     pose = tracker.track(blank, 1)
     assert tracker.lost == 1 and np.isfinite(pose).all()
-    assert tracker.keyframe == 1  # the next frame registers to it
+    assert tracker.keyframe == 0  # a lost frame's image is no reference: the next one registers
+    pose = tracker.track(reader[2], 2)  # to the last keyframe, from the predicted pose
+    assert tracker.lost == 1 and np.linalg.norm(pose[:3, 3] - reader[2].pose[:3, 3]) < 0.01
+    keyframe = tracker.keyframe
+    for k in range(3, 4 + LOST_PATIENCE):  # lost again and again: the camera has moved away
+        blank = reader[k]
+        blank.depth = np.zeros_like(blank.depth)
+        tracker.track(blank, k)
+        # (after more than LOST_PATIENCE in a row, the keyframe moves on to the current frame)
+        assert tracker.keyframe == (k if k - 2 > LOST_PATIENCE else keyframe)
+    assert tracker.lost == 1 + 1 + LOST_PATIENCE
     assert rotation_angle(np.eye(4)) == 0.0
+
+
+def test_the_motion_model_tracks_a_camera_that_moves_fast(walk):
+    """Every third frame (about 20 cm and 9 degrees between frames): from the previous pose the
+    odometry's coarse-to-fine search does not converge; from the constant-velocity prediction
+    it does."""
+    reader = ReplicaReader(walk)
+    frames = [reader[k] for k in range(0, 60, 3)]
+    true = np.stack([f.pose for f in frames])
+    errors = {}
+    for motion in ("constant-velocity", "none"):
+        tracker = Tracker(reader.camera, 0.0, 8.0, motion=motion)
+        poses = np.stack([tracker.track(f, i, first_pose=f.pose) for i, f in enumerate(frames)])
+        errors[motion] = ate(poses, true, align=False)["rmse"]
+    # measured: 0.31 cm with the motion model, 82 cm without
+    assert errors["constant-velocity"] < 0.01 and errors["none"] > 0.1, errors
+    with pytest.raises(ValueError, match="tracking motion"):
+        Tracker(reader.camera, 0.0, 8.0, motion="fast")
 
 
 def own_capture(root, out, n=12):
@@ -185,3 +213,20 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     assert resumed["tracking"]["ate_rmse"] == pytest.approx(t["ate_rmse"], abs=5e-4)
     assert resumed["object_accuracy"] == pytest.approx(full["object_accuracy"], rel=0.2)
     shutil.rmtree(part)
+
+
+@pytest.mark.slow
+def test_compare_tracks_every_method_and_reports_its_errors(walk, tmp_path, monkeypatch):
+    monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: walk)
+    args = ["compare", "--data.preset", "tiny", "--data.frames", "6", "--iters-per-frame", "2"]
+    args += ["--methods", "vmap", "tsdf", "--scene-samples", "20000", "--object-samples", "2000"]
+    args += ["--tracking", "odometry", "--no-novel", "--no-progress", "--out", str(tmp_path)]
+    result = main(args)
+    tracking = result["tracking"]
+    assert set(tracking) == {"vmap", "tsdf"}
+    for method in ("vmap", "tsdf"):  # each tracked the frames itself, from the first true pose
+        assert 0 < tracking[method]["ate_rmse"] < 0.01, method
+    assert tracking["tsdf"]["ate_rmse"] == pytest.approx(tracking["vmap"]["ate_rmse"], abs=1e-3)
+    table = (tmp_path / "compare.md").read_text()
+    assert "Tracking (--tracking odometry" in table and "| tsdf | " in table
+    assert json.loads((tmp_path / "compare.json").read_text())["tracking"] == tracking

@@ -10,9 +10,11 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 import batchfield as bf
 
-from .commands import _novel_views
+from .commands import _novel_views, tracking_errors
 from .data import PrefetchLoader
 from .evaluate import (
     add_common_means,
@@ -27,7 +29,9 @@ from .evaluate import (
 from .outputs import progress_bar
 from .run_folder import RunFolder
 from .runner import run
-from .sources import gt_instance, open_reader
+from .sources import exact_poses, gt_instance, open_reader
+from .tracking import Tracker
+from .trajectory import trajectory_errors
 from .writers import ground_truth_ids, replace_folder
 
 if TYPE_CHECKING:
@@ -50,15 +54,32 @@ PAPER_REPLICA = {
 
 
 def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
+    """TSDF-Fusion on the first ``n`` frames: its objects and scene meshes, and with
+    ``--tracking odometry`` its trajectory errors (it tracks the frames as ``vmap-slam run``
+    does, with the same settings; ``None`` otherwise)."""
     from .baselines import TSDFFusion
 
     fusion = TSDFFusion(args.tsdf_voxel, args.tsdf_truncation, args.config.max_depth)
     bar = progress_bar(n, 0, args.progress)
     exact_ids = Path(root) / "gt_instance"
-    for frame in PrefetchLoader(reader, range(n)):
+    tracker = None
+    if args.config.tracking == "odometry":
+        tracker = Tracker.from_config(reader.camera, args.config)
+    has_poses = bool(getattr(reader, "has_poses", True))
+    exact = exact_poses(root) if has_poses else None
+    tracked, truth = [], []
+    for k, frame in enumerate(PrefetchLoader(reader, range(n))):
         if exact_ids.is_dir():  # shuffled ids: give the baseline perfect association
-            exact = gt_instance(exact_ids, frame.index, frame.instance)
-            frame = dataclasses.replace(frame, instance=relabel_to_exact_ids(frame.instance, exact))
+            exact_id = gt_instance(exact_ids, frame.index, frame.instance)
+            frame = dataclasses.replace(
+                frame, instance=relabel_to_exact_ids(frame.instance, exact_id)
+            )
+        if tracker is not None:
+            true = exact[int(frame.index)] if exact is not None else frame.pose
+            true = np.asarray(true, np.float64) if has_poses else None
+            frame = dataclasses.replace(frame, pose=tracker.track(frame, k, first_pose=true))
+            tracked.append(frame.pose)
+            truth.append(true)
         fusion.integrate(frame)
         if bar is not None:
             bar.update(1)
@@ -74,7 +95,10 @@ def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
                 m.write_ply(meshes / f"object_{i}.ply")
 
     replace_folder(folder / "meshes", fill)
-    return objects, scene
+    errors = None
+    if tracker is not None and has_poses:
+        errors = trajectory_errors(np.stack(tracked), np.stack(truth))
+    return objects, scene, errors
 
 
 def compare(args: CompareArgs) -> dict:
@@ -94,7 +118,7 @@ def compare(args: CompareArgs) -> dict:
     gt = load_ground_truth(args.gt or root)
     n = len(reader) if args.data.frames is None else min(args.data.frames, len(reader))
     out.mkdir(parents=True, exist_ok=True)
-    rows, timing, novel = {}, {}, {}
+    rows, timing, novel, tracking = {}, {}, {}, {}
     for method in args.methods:
         t0 = time.perf_counter()
         folder = out / method
@@ -115,8 +139,9 @@ def compare(args: CompareArgs) -> dict:
             objects = ground_truth_ids(objects, folder)  # predicted association: map ids
             if method == "imap":
                 objects = {}  # one scene model: objects are cropped from its mesh
+            tracking[method] = tracking_errors(folder)
         else:
-            objects, scene = _tsdf(args, reader, root, n, folder)
+            objects, scene, tracking[method] = _tsdf(args, reader, root, n, folder)
         views = None
         if args.novel and method in ("vmap", "imap") and (Path(root) / "novel").is_dir():
             views = _novel_views(folder, Path(root))
@@ -144,6 +169,18 @@ def compare(args: CompareArgs) -> dict:
         f"({', '.join(map(str, common)) or 'none'}):\n\n"
         + format_table(rows, mean="object_mean_common")
     )
+    if any(tracking.values()):
+        table += "\n\nTracking (--tracking odometry; each method tracked the frames itself):\n\n"
+        table += (
+            "| method | ATE RMSE cm | ATE max cm | RPE cm / deg per frame |\n|---|---|---|---|\n"
+        )
+        for method, e in tracking.items():
+            if e is not None:
+                table += (
+                    f"| {method} | {100 * e['ate_rmse']:.2f} | {100 * e['ate_max']:.2f} | "
+                    f"{100 * e['rpe_trans_rmse']:.2f} / {e['rpe_rot_rmse_deg']:.2f} |\n"
+                )
+        table = table.rstrip("\n")
     if any(novel.values()):
         table += "\n\nHeld-out views (TSDF-Fusion has no renderer here):\n\n" + format_view_table(
             novel
@@ -156,6 +193,7 @@ def compare(args: CompareArgs) -> dict:
         "seconds": timing,
         "methods": rows,
         "novel_views": novel,
+        "tracking": tracking if any(tracking.values()) else None,
     }
     bf.io.write_atomic(out / "compare.json", json.dumps(result, indent=1))
     bf.io.write_atomic(

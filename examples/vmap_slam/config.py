@@ -103,6 +103,8 @@ class VMapConfig:
     tracking_keyframe_angle: float = 10.0  # --tracking odometry: degrees the camera turns from its keyframe before the frame becomes the next one
     tracking_method: Literal["hybrid", "point-to-plane", "intensity"] = "hybrid"
     """--tracking odometry: Open3D's odometry objective - "hybrid" (photometric and geometric), "point-to-plane" (depth only), "intensity" (colour only)."""
+    tracking_motion: Literal["constant-velocity", "none"] = "constant-velocity"
+    """--tracking odometry: where the odometry starts from - "constant-velocity" (the previous frame's pose moved on by the last frame-to-frame motion), "none" (the previous frame's pose)."""
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -120,6 +122,7 @@ class VMapConfig:
             ("mesh_cavities", ("keep", "fill", "fill-scene")),
             ("tracking", ("none", "odometry")),
             ("tracking_method", ("hybrid", "point-to-plane", "intensity")),
+            ("tracking_motion", ("constant-velocity", "none")),
             ("box", ("obb", "aabb")),
             ("background_box", ("obb", "aabb")),
             ("normalisation", ("anchored", "sized", "grow", "box")),

@@ -150,14 +150,7 @@ def _plan(args: RunArgs, device: torch.device, folder: RunFolder) -> RunPlan:
         )
     tracker = None
     if cfg.tracking == "odometry":
-        tracker = Tracker(
-            reader.camera,  # type: ignore[attr-defined]
-            cfg.min_depth,
-            cfg.max_depth,
-            cfg.tracking_keyframe_distance,
-            cfg.tracking_keyframe_angle,
-            cfg.tracking_method,
-        )
+        tracker = Tracker.from_config(reader.camera, cfg)  # type: ignore[attr-defined]
         if progress_state.get("tracking"):
             tracker.load_state_dict(progress_state["tracking"], reader)
     folder.prepare()

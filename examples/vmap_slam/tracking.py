@@ -4,15 +4,20 @@ RGB-D stream itself, so a sequence needs no poses from elsewhere.
 Each frame is registered to the current *keyframe* by Open3D's multi-scale RGB-D odometry on its
 tensor pipeline (``open3d.t.pipelines.odometry``: by default the hybrid photometric + geometric
 objective, ``tracking_method``; three pyramid levels of 20, 10 and 5 iterations), starting from
-the previous frame's pose relative to that keyframe. The keyframe moves on to the current frame once the camera has moved
-more than ``tracking_keyframe_distance`` metres or turned more than ``tracking_keyframe_angle``
+a prediction of the frame's pose relative to that keyframe: with the default constant-velocity
+motion model (``tracking_motion``), the previous frame's pose moved on by the last frame-to-frame
+motion; with ``"none"``, the previous frame's pose itself. The odometry's coarse-to-fine search
+converges only from a start within a few centimetres of the answer, so a camera that moves a few
+centimetres per frame needs the prediction. The keyframe moves on to the current frame once the
+camera has moved more than ``tracking_keyframe_distance`` metres or turned more than ``tracking_keyframe_angle``
 degrees away from it, so the error grows only at keyframe changes, not at every frame. The first
 frame's pose is the sequence's own where it has one (the map is then in the dataset's world frame
 and comparable with its ground truth), else the identity.
 
 A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
-finds no correspondence) keeps the previous frame's pose, is counted in
-:attr:`Tracker.lost` and becomes the keyframe the next frame is registered to.
+finds no correspondence) takes the predicted pose, is counted in :attr:`Tracker.lost` and becomes
+the keyframe the next frame is registered to; the motion model then predicts no motion until a
+frame is registered again.
 
 Open3D is an optional dependency (``pip install 'batchfield[baselines]'`` or ``open3d-cpu``),
 loaded as the TSDF-Fusion baseline loads it (:func:`vmap_slam.baselines.open3d_module`): without
@@ -30,7 +35,11 @@ import numpy as np
 from .baselines import open3d_module
 from .data.frames import Frame
 
-__all__ = ["Tracker", "rotation_angle"]
+__all__ = ["LOST_PATIENCE", "Tracker", "rotation_angle"]
+
+#: lost frames in a row after which the current frame becomes the keyframe (the camera has moved
+#: too far from the last one for the odometry to find it again)
+LOST_PATIENCE = 3
 
 
 def rotation_angle(transform: np.ndarray) -> float:
@@ -50,6 +59,8 @@ class Tracker:
             next keyframe.
         keyframe_angle: degrees of rotation from the keyframe, likewise.
         method: the odometry objective: ``"hybrid"``, ``"point-to-plane"`` or ``"intensity"``.
+        motion: how the odometry's start is predicted: ``"constant-velocity"`` (the last
+            frame-to-frame motion repeated) or ``"none"`` (the previous frame's pose).
 
     Example::
 
@@ -66,6 +77,7 @@ class Tracker:
         keyframe_distance: float = 0.1,
         keyframe_angle: float = 10.0,
         method: str = "hybrid",
+        motion: str = "constant-velocity",
     ) -> None:
         o3d = open3d_module("--tracking odometry")
         self._o3d = o3d
@@ -87,11 +99,33 @@ class Tracker:
             raise ValueError(f"tracking method must be one of {sorted(methods)}, got {method!r}")
         self.method = method
         self._method = methods[method]
+        if motion not in ("constant-velocity", "none"):
+            raise ValueError(
+                f"tracking motion must be 'constant-velocity' or 'none', got {motion!r}"
+            )
+        self.motion = motion
         self.keyframe: int | None = None  #: the keyframe's position in the sequence
         self.keyframe_pose = np.eye(4)  #: its camera-to-world pose (estimated)
         self.relative = np.eye(4)  #: the last frame's pose in the keyframe's camera frame
+        self.velocity = np.eye(4)  #: the last frame-to-frame motion (in the earlier camera's frame)
         self.lost = 0  #: frames the odometry could not register
+        self.lost_run = 0  #: of them, those since the last frame it registered
+        self.lost_patience = LOST_PATIENCE
         self._keyframe_image: Any = None
+
+    @classmethod
+    def from_config(cls, camera: Any, cfg: Any) -> Tracker:
+        """The tracker ``vmap-slam run`` builds from a :class:`~vmap_slam.config.VMapConfig`'s
+        ``min_depth``, ``max_depth`` and ``tracking_*`` settings."""
+        return cls(
+            camera,
+            cfg.min_depth,
+            cfg.max_depth,
+            cfg.tracking_keyframe_distance,
+            cfg.tracking_keyframe_angle,
+            cfg.tracking_method,
+            cfg.tracking_motion,
+        )
 
     def _image(self, frame: Frame) -> Any:
         o3d = self._o3d
@@ -110,12 +144,14 @@ class Tracker:
             self._set_keyframe(k, image, pose)
             return pose.copy()
         o3d = self._o3d
+        previous = self.relative
+        predicted = previous @ self.velocity if self.motion == "constant-velocity" else previous
         try:
             result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
                 image,
                 self._keyframe_image,
                 self._intrinsics,
-                o3d.core.Tensor(self.relative),
+                o3d.core.Tensor(predicted),
                 1.0,
                 self.max_depth,
                 self._criteria,
@@ -124,29 +160,39 @@ class Tracker:
             relative = result.transformation.numpy().astype(np.float64)
             ok = float(result.fitness) > 0.0 and bool(np.isfinite(relative).all())
         except RuntimeError:  # (Open3D: no valid depth, no correspondence)
-            relative, ok = self.relative, False
-        if not ok:
+            relative, ok = predicted, False
+        if ok:
+            self.velocity = np.linalg.inv(previous) @ relative
+            self.lost_run = 0
+        else:
             self.lost += 1
-            relative = self.relative
+            self.lost_run += 1
+            relative, self.velocity = predicted, np.eye(4)
         self.relative = relative
         pose = self.keyframe_pose @ relative
         far = np.linalg.norm(relative[:3, 3]) > self.keyframe_distance
-        if far or rotation_angle(relative) > self.keyframe_angle or not ok:
+        moved = far or rotation_angle(relative) > self.keyframe_angle
+        if (ok and moved) or self.lost_run > self.lost_patience:
             self._set_keyframe(k, image, pose)
+            self.lost_run = 0
         return pose
 
     def _set_keyframe(self, k: int, image: Any, pose: np.ndarray) -> None:
+        # (the velocity is a motion between two cameras: it holds across the change of keyframe)
         self.keyframe, self._keyframe_image = k, image
         self.keyframe_pose, self.relative = np.asarray(pose, np.float64).copy(), np.eye(4)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
-        """Plain values: the keyframe's position and pose, the last relative pose, the counts."""
+        """Plain values: the keyframe's position and pose, the last relative pose and motion, the
+        counts."""
         return {
             "keyframe": self.keyframe,
             "keyframe_pose": self.keyframe_pose.tolist(),
             "relative": self.relative.tolist(),
+            "velocity": self.velocity.tolist(),
             "lost": self.lost,
+            "lost_run": self.lost_run,
         }
 
     def load_state_dict(self, state: dict, frames: Sequence[Frame]) -> None:
@@ -155,5 +201,7 @@ class Tracker:
         self.keyframe = state["keyframe"]
         self.keyframe_pose = np.asarray(state["keyframe_pose"], np.float64)
         self.relative = np.asarray(state["relative"], np.float64)
+        self.velocity = np.asarray(state.get("velocity", np.eye(4)), np.float64)
         self.lost = int(state["lost"])
+        self.lost_run = int(state.get("lost_run", 0))
         self._keyframe_image = None if self.keyframe is None else self._image(frames[self.keyframe])

@@ -313,6 +313,10 @@ class Preset:
     kinds: tuple[str, ...]
     radius: float = 0.55  # trajectory radius as a fraction of the room half size
     novel_views: int = 8  # held-out views on a second trajectory (novel/), for view synthesis
+    #: no object is placed nearer than this (m) to a camera position of the sequence (nor nearer
+    #: than 0.1 m, or this if less, to a held-out view's): the person holding the camera walks
+    #: around the furniture, not through it
+    clearance: float = 0.3
 
 
 PRESETS = {
@@ -358,9 +362,17 @@ class Scene:
 
 
 def build_scene(preset: Preset, seed: int) -> Scene:
-    """Place the preset's objects on the floor (no overlaps) and small ones on tables."""
+    """Place the preset's objects on the floor (no overlaps) and small ones on tables, none
+    nearer than ``preset.clearance`` to a camera position."""
     rng = np.random.default_rng(seed)
     X, Y, _ = preset.room
+    cameras = torch.as_tensor(trajectory(preset, seed)[:, :3, 3], dtype=torch.float32)
+    held_out = torch.as_tensor(
+        trajectory(preset, seed, held_out=True)[:, :3, 3]
+        if preset.novel_views
+        else np.zeros((0, 3)),
+        dtype=torch.float32,
+    )
     scene = Scene(preset.room)
     footprints: list[tuple[float, float, float]] = []
     tables: list[SceneObject] = []
@@ -368,7 +380,8 @@ def build_scene(preset: Preset, seed: int) -> Scene:
     while len(scene.objects) < preset.objects and tries < 5000:
         tries += 1
         kind = preset.kinds[int(rng.integers(len(preset.kinds)))]
-        if kind in ("mug", "ball", "ring", "box") and tables and rng.random() < 0.5:
+        on_table = kind in ("mug", "ball", "ring", "box") and bool(tables) and rng.random() < 0.5
+        if on_table:
             table = tables[int(rng.integers(len(tables)))]
             top = table.parts[0]
             m = top.matrix()
@@ -408,6 +421,11 @@ def build_scene(preset: Preset, seed: int) -> Scene:
                 continue
             if any(math.dist(centre, f[:2]) < radius + f[2] + 0.05 for f in footprints):
                 continue
+        if float(obj.sdf(cameras).min()) < preset.clearance or (
+            len(held_out) and float(obj.sdf(held_out).min()) < min(0.1, preset.clearance)
+        ):
+            continue
+        if not on_table:
             footprints.append((*centre, radius))
             if kind == "table":
                 tables.append(obj)
