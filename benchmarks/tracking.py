@@ -44,13 +44,15 @@ NOISY_FLAGS = [
 ]  # fmt: skip
 
 
-def track_sequence(preset: str, seed: int, noisy: bool, frames: int | None, method: str) -> dict:
+def track_sequence(
+    preset: str, seed: int, noisy: bool, frames: int | None, method: str, motion: str
+) -> dict:
     root = generate(preset, seed, realism=NOISY if noisy else None)
     reader = ReplicaReader(root)
     n = len(reader) if frames is None else min(frames, len(reader))
     exact = exact_poses(root)
     truth = np.stack([exact[k] if exact is not None else reader[k].pose for k in range(n)])
-    tracker = Tracker(reader.camera, 0.0, 8.0, method=method)
+    tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion)
     poses, seconds = [], []
     for k in range(n):
         frame = reader[k]
@@ -64,6 +66,7 @@ def track_sequence(preset: str, seed: int, noisy: bool, frames: int | None, meth
         "seed": seed,
         "noisy": noisy,
         "method": method,
+        "motion": motion,
         "frames": n,
         "ate_rmse_cm": 100 * raw["rmse"],
         "ate_max_cm": 100 * raw["max"],
@@ -97,6 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seeds", nargs="+", type=int, default=[21, 22])
     parser.add_argument("--frames", type=int, default=None, help="frames tracked (default: all)")
     parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
+    parser.add_argument("--motions", nargs="+", default=["constant-velocity", "none"])
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
     parser.add_argument("--map-seeds", nargs="+", type=int, default=[21])
     parser.add_argument("--map-frames", type=int, default=20)
@@ -106,21 +110,22 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.scenes, args.seeds, args.frames, args.map_scenes = ["default"], [21], 40, []
     rows = [
-        track_sequence(scene, seed, noisy, args.frames, method)
+        track_sequence(scene, seed, noisy, args.frames, method, motion)
         for scene in args.scenes
         for seed in args.seeds
         for noisy in (False, True)
         for method in args.methods
+        for motion in args.motions
     ]
     print(
-        "| scene | seed | | method | frames | ATE RMSE cm | ATE max cm | aligned | RPE cm / deg "
-        "| lost | ms/frame |"
+        "| scene | seed | | method | motion | frames | ATE RMSE cm | ATE max cm | aligned "
+        "| RPE cm / deg | lost | ms/frame |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
-            f"{r['method']} | {r['frames']} | "
+            f"{r['method']} | {r['motion']} | {r['frames']} | "
             f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
             f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} |"
         )
