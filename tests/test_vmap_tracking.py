@@ -73,7 +73,12 @@ def test_a_restored_tracker_continues_where_it_stopped(walk):
     again.load_state_dict(json.loads(json.dumps(first.state_dict())), reader)
     assert again.state_dict() == first.state_dict()
     _, rest = track_all(reader, 16, tracker=again, start=9, poses=list(part))
-    np.testing.assert_allclose(rest, whole, atol=2e-4)
+    # (within a millimetre: the run-to-run noise can flip a keyframe choice, which moves the rest
+    # by a fraction of a millimetre; a restore that lost the motion, keyframe or trail is off by cm)
+    np.testing.assert_allclose(rest, whole, atol=1e-3)
+    assert len(again.trail) == 16 and [t[:2] for t in again.trail[:9]] == [
+        t[:2] for t in first.trail
+    ]
 
 
 def test_a_frame_without_depth_is_lost_and_tracking_goes_on(walk):
@@ -96,6 +101,24 @@ def test_a_frame_without_depth_is_lost_and_tracking_goes_on(walk):
         assert tracker.keyframe == (k if k - 2 > LOST_PATIENCE else keyframe)
     assert tracker.lost == 1 + 1 + LOST_PATIENCE
     assert rotation_angle(np.eye(4)) == 0.0
+
+
+def test_the_pose_graph_closes_the_loop(walk):
+    """The walk is one orbit: its last frames see what its first did. The pose graph finds
+    those loop closures and spreads the drift over the loop."""
+    reader = ReplicaReader(walk)
+    n = len(reader)
+    tracker, online = track_all(reader, n)
+    true = np.stack([reader[k].pose for k in range(n)])
+    poses, stats = tracker.optimise(reader)
+    assert poses.shape == (n, 4, 4) and stats["keyframes"] == len(tracker.keyframes) > 10
+    assert stats["loop_closures"] >= 1 and stats["seconds"] > 0
+    before, after = ate(online, true, align=False)["rmse"], ate(poses, true, align=False)["rmse"]
+    assert after < 0.7 * before, (before, after)  # measured: 1.22 -> 0.69 cm
+    np.testing.assert_allclose(poses[0], true[0], atol=1e-9)  # the first keyframe is held
+    for k in range(n):  # every other frame keeps its pose relative to its keyframe
+        _, kf, relative = tracker.trail[k]
+        np.testing.assert_allclose(poses[k], poses[kf] @ relative, atol=1e-9)
 
 
 def test_the_motion_model_tracks_a_camera_that_moves_fast(walk):
@@ -185,7 +208,9 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     t = full["tracking"]
     assert t["mode"] == "odometry" and t["lost_frames"] == 0
     assert t["ate_rmse"] < 0.01 and t["ms_per_frame"] > 0
+    assert t["pose_graph"]["keyframes"] >= 1 and t["pose_graph"]["ate_rmse"] < 0.01
     saved = json.loads((tmp_path / "full" / "trajectory.json").read_text())
+    assert len(saved["optimised_poses"]) == 8
     assert saved["tracking"] == "odometry" and len(saved["true_poses"]) == len(saved["poses"]) == 8
     assert not np.array_equal(saved["poses"][5], saved["true_poses"][5])  # tracked, not copied
     header = (tmp_path / "full" / "timings.csv").read_text().splitlines()[0].split(",")
@@ -208,6 +233,8 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     resumed = main(["run", "--resume", str(part), "--no-progress", "--log-level", "warning"])
     again = json.loads((part / "trajectory.json").read_text())
     assert again["true_poses"] == saved["true_poses"] and len(again["poses"]) == 8
+    # the pose graph covers the frames tracked before the interruption too (from the checkpoint)
+    np.testing.assert_allclose(again["optimised_poses"], saved["optimised_poses"], atol=5e-4)
     # (Open3D's odometry differs by ~1e-5 m from run to run: close, not bit-identical)
     np.testing.assert_allclose(again["poses"], saved["poses"], atol=5e-4)
     assert resumed["tracking"]["ate_rmse"] == pytest.approx(t["ate_rmse"], abs=5e-4)

@@ -121,14 +121,19 @@ def _novel_views(run_folder: Path, gt_root: Path) -> dict:
 
 def tracking_errors(folder: Path) -> dict | None:
     """A tracked run's trajectory errors (:func:`vmap_slam.trajectory.trajectory_errors`) from
-    its ``trajectory.json``; ``None`` for a run with given poses or a sequence without true ones."""
+    its ``trajectory.json`` — with its pose graph's trajectory, those of that one under
+    ``"pose_graph"`` — ; ``None`` for a run with given poses or a sequence without true ones."""
     path = Path(folder) / "trajectory.json"
     if not path.is_file():
         return None
     saved = json.loads(path.read_text())
     if not saved.get("true_poses"):
         return None
-    return trajectory_errors(np.asarray(saved["poses"]), np.asarray(saved["true_poses"]))
+    truth = np.asarray(saved["true_poses"])
+    errors = trajectory_errors(np.asarray(saved["poses"]), truth)
+    if saved.get("optimised_poses") and len(saved["optimised_poses"]) == len(truth):
+        errors["pose_graph"] = trajectory_errors(np.asarray(saved["optimised_poses"]), truth)
+    return errors
 
 
 def evaluate_command(args: EvalArgs) -> dict:
@@ -171,6 +176,12 @@ def evaluate_command(args: EvalArgs) -> dict:
             f" frames): ATE {100 * tracked['ate_rmse']:.2f} cm RMSE (max "
             f"{100 * tracked['ate_max']:.2f}), RPE {100 * tracked['rpe_trans_rmse']:.2f} cm / "
             f"{tracked['rpe_rot_rmse_deg']:.2f} deg per frame"
+            + (
+                f"; after the pose graph ATE {100 * tracked['pose_graph']['ate_rmse']:.2f} cm RMSE"
+                f" (max {100 * tracked['pose_graph']['ate_max']:.2f})"
+                if "pose_graph" in tracked
+                else ""
+            )
         )
     bf.io.write_atomic(out / "eval.json", json.dumps(result, indent=1))
     bf.io.write_atomic(out / "eval.md", table + "\n")

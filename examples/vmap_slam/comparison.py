@@ -98,6 +98,9 @@ def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
     errors = None
     if tracker is not None and has_poses:
         errors = trajectory_errors(np.stack(tracked), np.stack(truth))
+        if args.config.tracking_pose_graph:
+            optimised, _ = tracker.optimise(reader)
+            errors["pose_graph"] = trajectory_errors(optimised, np.stack(truth))
     return objects, scene, errors
 
 
@@ -172,13 +175,15 @@ def compare(args: CompareArgs) -> dict:
     if any(tracking.values()):
         table += "\n\nTracking (--tracking odometry; each method tracked the frames itself):\n\n"
         table += (
-            "| method | ATE RMSE cm | ATE max cm | RPE cm / deg per frame |\n|---|---|---|---|\n"
+            "| method | ATE RMSE cm | ATE max cm | RPE cm / deg per frame "
+            "| after the pose graph: ATE RMSE cm |\n|---|---|---|---|---|\n"
         )
         for method, e in tracking.items():
             if e is not None:
+                graph = f"{100 * e['pose_graph']['ate_rmse']:.2f}" if "pose_graph" in e else "-"
                 table += (
                     f"| {method} | {100 * e['ate_rmse']:.2f} | {100 * e['ate_max']:.2f} | "
-                    f"{100 * e['rpe_trans_rmse']:.2f} / {e['rpe_rot_rmse_deg']:.2f} |\n"
+                    f"{100 * e['rpe_trans_rmse']:.2f} / {e['rpe_rot_rmse_deg']:.2f} | {graph} |\n"
                 )
         table = table.rstrip("\n")
     if any(novel.values()):

@@ -103,6 +103,8 @@ class VMapConfig:
     tracking_keyframe_angle: float = 10.0  # --tracking odometry: degrees the camera turns from its keyframe before the frame becomes the next one
     tracking_method: Literal["hybrid", "point-to-plane", "intensity"] = "hybrid"
     """--tracking odometry: Open3D's odometry objective - "hybrid" (photometric and geometric), "point-to-plane" (depth only), "intensity" (colour only)."""
+    tracking_pose_graph: bool = True
+    """--tracking odometry: at the end of the sequence, optimise a pose graph over the keyframes with loop closures (vmap_slam.tracking.Tracker.optimise); its trajectory is written next to the online one (trajectory.json optimised_poses, summary.json tracking.pose_graph). The map keeps the online poses it was built with."""
     tracking_motion: Literal["constant-velocity", "none"] = "constant-velocity"
     """--tracking odometry: where the odometry starts from - "constant-velocity" (the previous frame's pose moved on by the last frame-to-frame motion), "none" (the previous frame's pose)."""
     seed: int = 0  # seeds model initialisation and all sampling

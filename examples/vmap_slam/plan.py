@@ -66,6 +66,8 @@ class RunPlan:
 class MapOutcome:
     seconds: float  #: wall time of this process's frames and refinement
     refinement: dict | None  #: ``Mapper.refine``'s report when it ran in this process
+    #: with ``--tracking odometry`` and its pose graph: ``Tracker.optimise``'s poses and report
+    pose_graph: tuple[np.ndarray, dict] | None = None
 
 
 def plan_run(args: RunArgs) -> RunPlan:

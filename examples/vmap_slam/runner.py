@@ -152,7 +152,16 @@ def map_sequence(plan: RunPlan) -> MapOutcome:
         _checkpoint(plan)
     if not (plan.folder.stage / "checkpoint.pt").exists():  # (a resumed, finished run)
         _checkpoint(plan)
-    return MapOutcome(time.perf_counter() - t_start, refinement)
+    pose_graph = None
+    if plan.tracker is not None and mapper.cfg.tracking_pose_graph:
+        pose_graph = plan.tracker.optimise(plan.reader)  # type: ignore[arg-type]
+        log.info(
+            "pose graph: %d keyframes, %d loop closures, %.1f s",
+            pose_graph[1]["keyframes"],
+            pose_graph[1]["loop_closures"],
+            pose_graph[1]["seconds"],
+        )
+    return MapOutcome(time.perf_counter() - t_start, refinement, pose_graph)
 
 
 class RunInterrupted(KeyboardInterrupt):

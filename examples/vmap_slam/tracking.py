@@ -27,6 +27,7 @@ it ``--tracking odometry`` stops before any work with a one-line message.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,6 +41,9 @@ __all__ = ["LOST_PATIENCE", "Tracker", "rotation_angle"]
 #: lost frames in a row after which the current frame becomes the keyframe (the camera has moved
 #: too far from the last one for the odometry to find it again)
 LOST_PATIENCE = 3
+#: metres within which two registered pixels count as the same point (the pose graph's
+#: information matrices and its pruning of loop closures)
+LOOP_INLIER_DISTANCE = 0.03
 
 
 def rotation_angle(transform: np.ndarray) -> float:
@@ -112,6 +116,12 @@ class Tracker:
         self.lost_run = 0  #: of them, those since the last frame it registered
         self.lost_patience = LOST_PATIENCE
         self._keyframe_image: Any = None
+        #: every keyframe so far: ``[position, pose, parent keyframe's position or None, pose in
+        #: the parent's camera frame, whether the odometry registered it to the parent]``
+        self.keyframes: list[list] = []
+        #: every frame tracked: ``[position, its keyframe's position, its pose in that keyframe's
+        #: camera frame]`` (a keyframe's own entry: itself and the identity)
+        self.trail: list[list] = []
 
     @classmethod
     def from_config(cls, camera: Any, cfg: Any) -> Tracker:
@@ -141,7 +151,9 @@ class Tracker:
         image = self._image(frame)
         if self.keyframe is None:
             pose = np.eye(4) if first_pose is None else np.asarray(first_pose, np.float64)
+            self.keyframes.append([k, pose.copy(), None, np.eye(4), True])
             self._set_keyframe(k, image, pose)
+            self.trail.append([k, k, np.eye(4)])
             return pose.copy()
         o3d = self._o3d
         previous = self.relative
@@ -173,9 +185,112 @@ class Tracker:
         far = np.linalg.norm(relative[:3, 3]) > self.keyframe_distance
         moved = far or rotation_angle(relative) > self.keyframe_angle
         if (ok and moved) or self.lost_run > self.lost_patience:
+            self.keyframes.append([k, pose.copy(), self.keyframe, relative.copy(), ok])
             self._set_keyframe(k, image, pose)
             self.lost_run = 0
+        self.trail.append([k, self.keyframe, self.relative.copy()])
         return pose
+
+    # ------------------------------------------------------------------ the pose graph
+    def _register(self, source: Any, target: Any, init: np.ndarray) -> tuple[np.ndarray, float]:
+        """``(source's pose in target's camera frame, fitness)``; fitness 0 where it failed."""
+        o3d = self._o3d
+        try:
+            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                source, target, self._intrinsics, o3d.core.Tensor(init), 1.0, self.max_depth,
+                self._criteria, self._method,
+            )  # fmt: skip
+        except RuntimeError:
+            return init, 0.0
+        transform = result.transformation.numpy().astype(np.float64)
+        if not np.isfinite(transform).all():
+            return init, 0.0
+        return transform, float(result.fitness)
+
+    def _information(self, source: Any, target: Any, transform: np.ndarray) -> np.ndarray:
+        o3d = self._o3d
+        info = o3d.t.pipelines.odometry.compute_odometry_information_matrix(
+            source.depth, target.depth, self._intrinsics, o3d.core.Tensor(transform),
+            LOOP_INLIER_DISTANCE, 1.0, self.max_depth,
+        )  # fmt: skip
+        return info.numpy().astype(np.float64)
+
+    def optimise(
+        self,
+        frames: Sequence[Frame],
+        loop_distance: float = 0.3,
+        loop_angle: float = 20.0,
+        loop_fitness: float = 0.3,
+    ) -> tuple[np.ndarray, dict]:
+        """A pose graph over the keyframes: the optimised pose of every frame tracked, and what
+        the graph held.
+
+        Nodes are the keyframes at their tracked poses (the first one fixed); edges join each
+        keyframe to the one it was registered to (information from the odometry's
+        correspondences; a keyframe placed after lost frames gets a weak edge), and *loop
+        closures* join keyframes that are not neighbours but whose tracked poses are within
+        ``loop_distance`` metres and ``loop_angle`` degrees: the odometry registers the two
+        again, from their tracked relative pose, and an edge is added where at least
+        ``loop_fitness`` of the pixels correspond. Open3D's global optimisation (Levenberg-
+        Marquardt with a line process that prunes loop closures that disagree with the rest)
+        moves the keyframes; every other frame keeps its pose relative to its keyframe.
+
+        ``frames`` is the sequence (the keyframes' images are read again from it).
+
+        Returns:
+            ``(poses [len(trail), 4, 4], {"keyframes", "loop_closures", "seconds"})``.
+        """
+        t0 = time.perf_counter()
+        reg = self._o3d.pipelines.registration
+        if not self.keyframes:
+            return np.zeros((0, 4, 4)), {"keyframes": 0, "loop_closures": 0, "seconds": 0.0}
+        node = {kf[0]: i for i, kf in enumerate(self.keyframes)}
+        images = {kf[0]: self._image(frames[kf[0]]) for kf in self.keyframes}
+        graph = reg.PoseGraph()
+        for kf in self.keyframes:
+            graph.nodes.append(reg.PoseGraphNode(kf[1]))
+        for k, _, parent, relative, registered in self.keyframes[1:]:
+            info = (
+                self._information(images[k], images[parent], relative) if registered else np.eye(6)
+            )
+            graph.edges.append(reg.PoseGraphEdge(node[k], node[parent], relative, info, False))
+        loops = 0
+        for j, (kb, pose_b, *_) in enumerate(self.keyframes):
+            for i, (ka, pose_a, *_) in enumerate(self.keyframes[: max(j - 2, 0)]):
+                start = np.linalg.inv(pose_a) @ pose_b
+                if (
+                    np.linalg.norm(start[:3, 3]) > loop_distance
+                    or rotation_angle(start) > loop_angle
+                ):
+                    continue
+                transform, fitness = self._register(images[kb], images[ka], start)
+                if fitness < loop_fitness:
+                    continue
+                info = self._information(images[kb], images[ka], transform)
+                graph.edges.append(reg.PoseGraphEdge(j, i, transform, info, True))
+                loops += 1
+        if loops:
+            option = reg.GlobalOptimizationOption(
+                max_correspondence_distance=LOOP_INLIER_DISTANCE,
+                edge_prune_threshold=0.25,
+                preference_loop_closure=1.0,
+                reference_node=0,
+            )
+            with self._o3d.utility.VerbosityContextManager(self._o3d.utility.VerbosityLevel.Error):
+                reg.global_optimization(
+                    graph,
+                    reg.GlobalOptimizationLevenbergMarquardt(),
+                    reg.GlobalOptimizationConvergenceCriteria(),
+                    option,
+                )
+        optimised = {kf[0]: np.asarray(graph.nodes[i].pose) for i, kf in enumerate(self.keyframes)}
+        poses = np.stack([optimised[kf] @ relative for _, kf, relative in self.trail])
+        stats = {
+            "keyframes": len(self.keyframes),
+            "loop_closures": loops,
+            "seconds": time.perf_counter() - t0,
+        }
+        return poses, stats
 
     def _set_keyframe(self, k: int, image: Any, pose: np.ndarray) -> None:
         # (the velocity is a motion between two cameras: it holds across the change of keyframe)
@@ -193,6 +308,11 @@ class Tracker:
             "velocity": self.velocity.tolist(),
             "lost": self.lost,
             "lost_run": self.lost_run,
+            "keyframes": [
+                [k, pose.tolist(), parent, relative.tolist(), registered]
+                for k, pose, parent, relative, registered in self.keyframes
+            ],
+            "trail": [[k, kf, relative.tolist()] for k, kf, relative in self.trail],
         }
 
     def load_state_dict(self, state: dict, frames: Sequence[Frame]) -> None:
@@ -204,4 +324,11 @@ class Tracker:
         self.velocity = np.asarray(state.get("velocity", np.eye(4)), np.float64)
         self.lost = int(state["lost"])
         self.lost_run = int(state.get("lost_run", 0))
+        self.keyframes = [
+            [k, np.asarray(pose, np.float64), parent, np.asarray(relative, np.float64), registered]
+            for k, pose, parent, relative, registered in state.get("keyframes", [])
+        ]
+        self.trail = [
+            [k, kf, np.asarray(relative, np.float64)] for k, kf, relative in state.get("trail", [])
+        ]
         self._keyframe_image = None if self.keyframe is None else self._image(frames[self.keyframe])

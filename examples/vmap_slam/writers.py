@@ -181,6 +181,12 @@ def write_outputs(plan: RunPlan, outcome: MapOutcome) -> dict:
                 **(
                     {"true_poses": [p.tolist() for p in plan.true_poses]} if plan.true_poses else {}
                 ),
+                # with the pose graph (--tracking-pose-graph): the optimised trajectory
+                **(
+                    {"optimised_poses": outcome.pose_graph[0].tolist()}
+                    if outcome.pose_graph is not None
+                    else {}
+                ),
             }
         ),
     )
@@ -220,7 +226,7 @@ def summarise(plan: RunPlan, outcome: MapOutcome, meshes: dict) -> dict:
         "skipped_objects": {str(i): k for i, k in mapper.skipped_objects().items()},
     }
     if plan.tracker is not None:
-        summary["tracking"] = tracking_summary(plan)
+        summary["tracking"] = tracking_summary(plan, outcome)
     if outcome.refinement is not None:
         summary["refinement"] = outcome.refinement
     if plan.report is not None:
@@ -234,11 +240,12 @@ def summarise(plan: RunPlan, outcome: MapOutcome, meshes: dict) -> dict:
     return summary
 
 
-def tracking_summary(plan: RunPlan) -> dict:
+def tracking_summary(plan: RunPlan, outcome: MapOutcome) -> dict:
     """A tracked run's ``summary.json["tracking"]``: the mode, the median milliseconds per frame
     of tracking (next to mapping's), the frames the odometry lost, and — where the sequence has
     true poses — the trajectory errors (:func:`vmap_slam.trajectory.trajectory_errors`, metres and
-    degrees)."""
+    degrees) of the online poses; with the pose graph, ``pose_graph``: its keyframes, loop
+    closures, seconds and (with true poses) the optimised trajectory's errors."""
     assert plan.tracker is not None
     rows = plan.mapper.frame_log
     out: dict[str, Any] = {
@@ -252,9 +259,15 @@ def tracking_summary(plan: RunPlan) -> dict:
         else 0.0,
         "lost_frames": plan.tracker.lost,
     }
+    truth = None
     if plan.true_poses and len(plan.true_poses) == len(plan.poses):
-        estimated = np.stack([p for _, p in plan.poses])
-        out.update(trajectory_errors(estimated, np.stack(plan.true_poses)))
+        truth = np.stack(plan.true_poses)
+        out.update(trajectory_errors(np.stack([p for _, p in plan.poses]), truth))
+    if outcome.pose_graph is not None:
+        poses, stats = outcome.pose_graph
+        out["pose_graph"] = dict(stats)
+        if truth is not None and len(poses) == len(truth):
+            out["pose_graph"].update(trajectory_errors(poses, truth))
     return out
 
 
