@@ -6,7 +6,8 @@ noise 0.2, an unknown band at mask borders, shuffled ids):
 
 1. **the tracker alone** over every frame of each sequence: ATE (RMSE and max, no alignment —
    the first frame starts at the true pose — and after a rigid alignment), one-frame RPE, frames
-   lost, and the median milliseconds per frame;
+   lost, the median milliseconds per frame, for each odometry objective and motion model; and
+   the ATE of the pose graph's trajectory (``Tracker.optimise``), its loop closures and seconds;
 2. **mapping with tracked poses against ground-truth poses**: ``vmap-slam run`` on the first
    ``--map-frames`` frames twice, once with each; object accuracy, completion and completion ratio
    < 1 cm of both and their ratio (the target: completion and CR<1 within 10 %), and the tracking
@@ -61,6 +62,8 @@ def track_sequence(
         seconds.append(time.perf_counter() - t0)
     est = np.stack(poses)
     raw, aligned, rel = ate(est, truth, align=False), ate(est, truth), rpe(est, truth)
+    optimised, graph = tracker.optimise(reader)
+    after = ate(optimised, truth, align=False)
     return {
         "scene": preset,
         "seed": seed,
@@ -75,6 +78,10 @@ def track_sequence(
         "rpe_rot_deg": rel["rot_rmse_deg"],
         "lost": tracker.lost,
         "ms_per_frame": 1000 * float(np.median(seconds[1:])),
+        "pose_graph_ate_rmse_cm": 100 * after["rmse"],
+        "pose_graph_ate_max_cm": 100 * after["max"],
+        "pose_graph_loop_closures": graph["loop_closures"],
+        "pose_graph_seconds": graph["seconds"],
     }
 
 
@@ -97,12 +104,12 @@ def map_run(preset: str, seed: int, noisy: bool, frames: int, tracking: str, out
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", nargs="+", default=["default", "many"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[21, 22])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[21, 22, 25])
     parser.add_argument("--frames", type=int, default=None, help="frames tracked (default: all)")
     parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
     parser.add_argument("--motions", nargs="+", default=["constant-velocity", "none"])
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
-    parser.add_argument("--map-seeds", nargs="+", type=int, default=[21])
+    parser.add_argument("--map-seeds", nargs="+", type=int, default=[21, 25])
     parser.add_argument("--map-frames", type=int, default=20)
     parser.add_argument("--quick", action="store_true", help="one scene, 40 frames, no mapping")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "tracking.json")
@@ -119,15 +126,17 @@ def main(argv: list[str] | None = None) -> dict:
     ]
     print(
         "| scene | seed | | method | motion | frames | ATE RMSE cm | ATE max cm | aligned "
-        "| RPE cm / deg | lost | ms/frame |"
+        "| RPE cm / deg | lost | ms/frame | pose graph: ATE RMSE / max cm | loops | s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
             f"{r['method']} | {r['motion']} | {r['frames']} | "
             f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
-            f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} |"
+            f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} | "
+            f"{r['pose_graph_ate_rmse_cm']:.2f} / {r['pose_graph_ate_max_cm']:.2f} | "
+            f"{r['pose_graph_loop_closures']} | {r['pose_graph_seconds']:.1f} |"
         )
     mapped = []
     with tempfile.TemporaryDirectory() as tmp:
