@@ -356,7 +356,7 @@ CASES = [
         (TRAJ, "line 2", "non-finite"),
     ),
     Case("replica-traj-not-rigid", "replica", lambda r: not_rigid(r / "traj_w_c.txt", 7), ValueError, (TRAJ, "line 7", "rigid")),
-    Case("replica-traj-missing", "replica", lambda r: (r / "traj_w_c.txt").unlink(), FileNotFoundError, ("traj_w_c.txt",)),
+    Case("replica-no-traj-no-images", "replica", lambda r: [p.unlink() for p in [r / "traj_w_c.txt", *(r / "rgb").glob("*.png")]], FileNotFoundError, ("{root}", "rgb/rgb_*.png", "traj_w_c.txt")),
     Case("replica-depth-garbage", "replica", lambda r: garbage(r / "depth" / "depth_4.png"), ValueError, ("{root}/depth/depth_4.png",), frame=4),
     Case("replica-depth-truncated", "replica", lambda r: truncate(r / "depth" / "depth_4.png"), ValueError, ("{root}/depth/depth_4.png",), frame=4),
     Case(
@@ -551,3 +551,27 @@ def test_bad_input_gives_one_clear_message(valid, tmp_path, case):
     assert "\n" not in message, f"not one line: {message!r}"
     for part in case.names:
         assert _expected(part, root) in message, f"{part!r} not in {message!r}"
+
+
+@pytest.mark.parametrize("fmt, poses", [("replica", "traj_w_c.txt"), ("scannet", "pose")])
+def test_a_folder_without_poses_is_a_sequence_with_no_poses(valid, tmp_path, caplog, fmt, poses):
+    """Your own capture in the Replica or ScanNet layout, without its trajectory: every frame reads,
+    at the identity (a placeholder), and ``vmap-slam run`` asks for tracking before any work."""
+    from vmap_slam.cli import main
+
+    assert OPEN[fmt](valid[fmt]).has_poses
+    root = tmp_path / fmt
+    shutil.copytree(valid[fmt], root)
+    gone = root / poses
+    shutil.rmtree(gone) if gone.is_dir() else gone.unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        reader = OPEN[fmt](root)
+        frames = [reader[k] for k in range(len(reader))]
+    assert not reader.has_poses and len(frames) == 20
+    assert all(np.array_equal(f.pose, np.eye(4)) for f in frames)
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as refused:
+        main(["run", "--data", fmt, "--data.path", str(root), "--no-progress", "--out", str(out)])
+    assert refused.value.code == 2 and "has no camera poses" in caplog.text
+    assert str(root) in caplog.text and not out.exists()

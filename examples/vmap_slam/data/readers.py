@@ -247,6 +247,10 @@ class ScanNetReader(Sequence[Frame]):
     Frames whose pose is not finite (ScanNet marks lost tracking with ``-inf``) are dropped, with one
     :class:`DroppedFramesWarning` giving the count; the count is kept in :attr:`skipped`.
 
+    A folder without ``pose/`` is a sequence with no poses: :attr:`has_poses` is ``False``, every
+    frame's pose is the identity (a placeholder), and ``vmap-slam run`` needs ``--tracking
+    odometry`` or ``--data.poses`` for it.
+
     Raises:
         FileNotFoundError / ValueError: naming the missing folder or file, a depth image whose name
             is not a frame number, an intrinsics or pose file that does not parse (file and line),
@@ -259,7 +263,9 @@ class ScanNetReader(Sequence[Frame]):
         self, root: str | Path, background_classes: Sequence[int] = SCANNET_BACKGROUND_CLASSES
     ) -> None:
         self.root = _require_folder(Path(root), "ScanNet sequence folder")
-        for sub in ("color", "depth", "pose", "intrinsic"):
+        #: whether the sequence has poses of its own (a ``pose/`` folder)
+        self.has_poses = (self.root / "pose").is_dir()
+        for sub in ("color", "depth", "intrinsic") + (("pose",) if self.has_poses else ()):
             _require_folder(self.root / sub, f"{sub}/ folder")
         K = _read_scannet_intrinsics(self.root / "intrinsic" / "intrinsic_depth.txt")
         ids = []
@@ -276,6 +282,10 @@ class ScanNetReader(Sequence[Frame]):
         )
         self.ids, self.poses, self.skipped = [], [], 0
         for i in ids:
+            if not self.has_poses:
+                self.ids.append(i)
+                self.poses.append(np.eye(4))
+                continue
             path = _require(self.root / "pose" / f"{i}.txt", "pose")
             rows = _read_number_rows(path, "pose")
             if len(rows) != 4 or any(values.size != 4 for _, values in rows):

@@ -265,6 +265,10 @@ class ReplicaReader(Sequence[Frame]):
         FileNotFoundError / ValueError: naming the missing folder or file, a count mismatch between
             images and poses, a bad trajectory line (not 16 finite numbers, or not rigid), a bad
             ``camera.json`` (:func:`read_camera_json`), or an image of the wrong kind or size.
+
+    A folder without ``traj_w_c.txt`` is a sequence with no poses: :attr:`has_poses` is
+    ``False``, every frame's pose is the identity (a placeholder), and ``vmap-slam run`` needs
+    ``--tracking odometry`` or ``--data.poses`` for it.
     """
 
     def __init__(
@@ -280,10 +284,15 @@ class ReplicaReader(Sequence[Frame]):
             if not (self.root / sub).is_dir():
                 raise FileNotFoundError(f"{self.root}: missing folder {sub}/")
         traj = self.root / "traj_w_c.txt"
-        if not traj.is_file():
-            raise FileNotFoundError(f"{self.root}: missing trajectory traj_w_c.txt")
-        self.poses = _read_pose_lines(traj)
         n_rgb = len(list((self.root / "rgb").glob("rgb_*.png")))
+        #: whether the sequence has poses of its own (a ``traj_w_c.txt``)
+        self.has_poses = traj.is_file()
+        if self.has_poses:
+            self.poses = _read_pose_lines(traj)
+        elif n_rgb == 0:
+            raise FileNotFoundError(f"{self.root}: no images rgb/rgb_*.png (and no traj_w_c.txt)")
+        else:
+            self.poses = np.eye(4)[None].repeat(n_rgb, 0)
         if n_rgb != len(self.poses):
             raise ValueError(
                 f"{self.root}: {n_rgb} images in rgb/ but {len(self.poses)} poses in traj_w_c.txt"
