@@ -108,6 +108,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--frames", type=int, default=None, help="frames tracked (default: all)")
     parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
     parser.add_argument("--motions", nargs="+", default=["constant-velocity", "none"])
+    parser.add_argument(
+        "--conditions", nargs="+", choices=["clean", "noisy"], default=["clean", "noisy"]
+    )
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
     parser.add_argument("--map-seeds", nargs="+", type=int, default=[21, 25])
     parser.add_argument("--map-frames", type=int, default=20)
@@ -120,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
         track_sequence(scene, seed, noisy, args.frames, method, motion)
         for scene in args.scenes
         for seed in args.seeds
-        for noisy in (False, True)
+        for noisy in [c == "noisy" for c in args.conditions]
         for method in args.methods
         for motion in args.motions
     ]
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for scene in args.map_scenes:
             for seed in args.map_seeds:
-                for noisy in (False, True):
+                for noisy in [c == "noisy" for c in args.conditions]:
                     gt = map_run(scene, seed, noisy, args.map_frames, "none", Path(tmp) / "gt")
                     tr = map_run(scene, seed, noisy, args.map_frames, "odometry", Path(tmp) / "tr")
                     mapped.append({"scene": scene, "seed": seed, "noisy": noisy,
