@@ -835,7 +835,9 @@ def test_cli_sigint_exits_130_with_one_line_and_the_resume_command(tmp_path, tin
     env = {**os.environ, "PYTHONPATH": str(EXAMPLES)}
     argv = [sys.executable, "-m", "vmap_slam", "run", "--data", "replica"]
     argv += ["--data.path", str(tiny), "--data.frames", "30", "--checkpoint-every", "1"]
-    argv += [*FAST, "--out", str(out)]
+    # (20 steps a frame: the run lasts well past its first checkpoint, so the signal lands
+    # mid-run even when this process is starved of the CPU for a few seconds on a busy machine)
+    argv += [*FAST, "--iters-per-frame", "20", "--out", str(out)]
     proc = subprocess.Popen(
         argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
