@@ -838,8 +838,15 @@ def test_cli_sigint_exits_130_with_one_line_and_the_resume_command(tmp_path, tin
     # (20 steps a frame: the run lasts well past its first checkpoint, so the signal lands
     # mid-run even when this process is starved of the CPU for a few seconds on a busy machine)
     argv += [*FAST, "--iters-per-frame", "20", "--out", str(out)]
+    # the default SIGINT action in the child: a test run started in the background by a
+    # non-interactive shell (`pytest &`) ignores SIGINT, and a child inherits that and never stops
     proc = subprocess.Popen(
-        argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        argv,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     staged = out / PARTIAL / "checkpoint.pt"
     deadline = time.monotonic() + 240

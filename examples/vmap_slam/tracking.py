@@ -15,9 +15,13 @@ frame's pose is the sequence's own where it has one (the map is then in the data
 and comparable with its ground truth), else the identity.
 
 A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
-finds no correspondence) takes the predicted pose, is counted in :attr:`Tracker.lost` and becomes
-the keyframe the next frame is registered to; the motion model then predicts no motion until a
-frame is registered again.
+finds no correspondence) takes the predicted pose and is counted in :attr:`Tracker.lost`; the
+keyframe stays (the lost frame's image is no reference), the motion model predicts no motion until
+a frame is registered again, and after more than :data:`LOST_PATIENCE` lost frames in a row the
+current frame becomes the keyframe.
+
+At the end of a sequence, :meth:`Tracker.optimise` optimises a pose graph over the keyframes, with
+loop closures between keyframes that are near in space but not in time.
 
 Open3D is an optional dependency (``pip install 'batchfield[baselines]'`` or ``open3d-cpu``),
 loaded as the TSDF-Fusion baseline loads it (:func:`vmap_slam.baselines.open3d_module`): without
