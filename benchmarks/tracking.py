@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import tempfile
@@ -32,9 +31,11 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "examples"))
+sys.path.insert(0, str(HERE))
 
+from _results import write  # noqa: E402
 from vmap_slam.data import Realism, ReplicaReader, generate  # noqa: E402
-from vmap_slam.sources import exact_poses  # noqa: E402
+from vmap_slam.sources import exact_poses, true_pose  # noqa: E402
 from vmap_slam.tracking import Tracker  # noqa: E402
 from vmap_slam.trajectory import ate, rpe  # noqa: E402
 
@@ -52,7 +53,7 @@ def track_sequence(
     reader = ReplicaReader(root)
     n = len(reader) if frames is None else min(frames, len(reader))
     exact = exact_poses(root)
-    truth = np.stack([exact[k] if exact is not None else reader[k].pose for k in range(n)])
+    truth = np.stack([true_pose(reader[k], exact) for k in range(n)])
     tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion)
     poses, seconds = [], []
     for k in range(n):
@@ -164,16 +165,7 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{t['cr1'] / g['cr1']:.3f} | {t['tracking_ms_per_frame']:.0f} / "
                 f"{t['ms_per_frame'] - t['tracking_ms_per_frame']:.0f} |"
             )
-    result = {
-        "machine": platform.processor() or platform.machine(),
-        "command": " ".join(["python", "benchmarks/tracking.py", *(argv or sys.argv[1:])]),
-        "tracker": rows,
-        "mapping": mapped,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
-    return result
+    return write(args.out, "tracking.py", argv, tracker=rows, mapping=mapped)
 
 
 if __name__ == "__main__":

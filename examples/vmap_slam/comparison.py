@@ -29,7 +29,7 @@ from .evaluate import (
 from .outputs import progress_bar
 from .run_folder import RunFolder
 from .runner import run
-from .sources import exact_poses, gt_instance, open_reader
+from .sources import exact_poses, gt_instance, open_reader, true_pose
 from .tracking import Tracker
 from .trajectory import trajectory_errors
 from .writers import ground_truth_ids, replace_folder
@@ -75,8 +75,7 @@ def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
                 frame, instance=relabel_to_exact_ids(frame.instance, exact_id)
             )
         if tracker is not None:
-            true = exact[int(frame.index)] if exact is not None else frame.pose
-            true = np.asarray(true, np.float64) if has_poses else None
+            true = true_pose(frame, exact, has_poses)
             frame = dataclasses.replace(frame, pose=tracker.track(frame, k, first_pose=true))
             tracked.append(frame.pose)
             truth.append(true)

@@ -33,7 +33,7 @@ import batchfield as bf
 from .data import Frame, PrefetchLoader
 from .outputs import progress_bar
 from .plan import MapOutcome, RunPlan, plan_run
-from .sources import gt_instance
+from .sources import gt_instance, true_pose
 from .writers import log_summary, write_outputs
 
 if TYPE_CHECKING:
@@ -65,8 +65,7 @@ def _checkpoint(plan: RunPlan) -> None:
 def track(plan: RunPlan, frame: Frame) -> tuple[Frame, np.ndarray | None, float]:
     """The frame as the map takes it — with ``--tracking odometry`` at its tracked pose — with
     its true pose (``None`` where the sequence has none) and the seconds tracking took."""
-    true = plan.exact_poses[int(frame.index)] if plan.exact_poses is not None else frame.pose
-    true = np.asarray(true, np.float64) if plan.has_poses else None
+    true = true_pose(frame, plan.exact_poses, plan.has_poses)
     if plan.tracker is None:
         return frame, true, 0.0
     t0 = time.perf_counter()

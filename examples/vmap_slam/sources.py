@@ -101,6 +101,14 @@ def exact_poses(root: Path) -> np.ndarray | None:
     return np.loadtxt(path, dtype=np.float64).reshape(-1, 4, 4)
 
 
+def true_pose(frame: Frame, exact: np.ndarray | None, has_poses: bool = True) -> np.ndarray | None:
+    """The frame's true camera-to-world pose (float64): from ``exact`` (:func:`exact_poses`) where
+    the sequence has exact ones, else the frame's own; ``None`` for a sequence with no poses."""
+    if not has_poses:
+        return None
+    return np.asarray(exact[int(frame.index)] if exact is not None else frame.pose, np.float64)
+
+
 def fused_kernel_status(device: torch.device) -> dict:
     """Whether the fields ran in batchfield's fused CPU kernel, and if not, why."""
     if torch.device(device).type != "cpu":

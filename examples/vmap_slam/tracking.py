@@ -118,7 +118,6 @@ class Tracker:
         self.velocity = np.eye(4)  #: the last frame-to-frame motion (in the earlier camera's frame)
         self.lost = 0  #: frames the odometry could not register
         self.lost_run = 0  #: of them, those since the last frame it registered
-        self.lost_patience = LOST_PATIENCE
         self._keyframe_image: Any = None
         #: every keyframe so far: ``[position, pose, parent keyframe's position or None, pose in
         #: the parent's camera frame, whether the odometry registered it to the parent]``
@@ -188,7 +187,7 @@ class Tracker:
         pose = self.keyframe_pose @ relative
         far = np.linalg.norm(relative[:3, 3]) > self.keyframe_distance
         moved = far or rotation_angle(relative) > self.keyframe_angle
-        if (ok and moved) or self.lost_run > self.lost_patience:
+        if (ok and moved) or self.lost_run > LOST_PATIENCE:
             self.keyframes.append([k, pose.copy(), self.keyframe, relative.copy(), ok])
             self._set_keyframe(k, image, pose)
             self.lost_run = 0
