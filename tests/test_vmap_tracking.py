@@ -257,3 +257,14 @@ def test_compare_tracks_every_method_and_reports_its_errors(walk, tmp_path, monk
     table = (tmp_path / "compare.md").read_text()
     assert "Tracking (--tracking odometry" in table and "| tsdf | " in table
     assert json.loads((tmp_path / "compare.json").read_text())["tracking"] == tracking
+
+
+def test_an_edge_without_correspondences_is_weak_not_empty(walk):
+    reader = ReplicaReader(walk)
+    tracker = Tracker(reader.camera, 0.0, 8.0)
+    blank = reader[1]
+    blank.depth = np.zeros_like(blank.depth)
+    info = tracker._information(tracker._image(reader[0]), tracker._image(blank), np.eye(4))
+    assert np.array_equal(info, np.eye(6))  # (Open3D gives zeros: a node with no constraint)
+    info = tracker._information(tracker._image(reader[0]), tracker._image(reader[1]), np.eye(4))
+    assert np.isfinite(info).all() and info[3, 3] > 1

@@ -211,12 +211,19 @@ class Tracker:
         return transform, float(result.fitness)
 
     def _information(self, source: Any, target: Any, transform: np.ndarray) -> np.ndarray:
+        """The odometry's 6 x 6 information matrix of an edge; the identity (a weak edge) where
+        Open3D finds no correspondence (it raises, or gives zeros), so no node is left without a
+        constraint and the graph never stops a finished run."""
         o3d = self._o3d
-        info = o3d.t.pipelines.odometry.compute_odometry_information_matrix(
-            source.depth, target.depth, self._intrinsics, o3d.core.Tensor(transform),
-            LOOP_INLIER_DISTANCE, 1.0, self.max_depth,
-        )  # fmt: skip
-        return info.numpy().astype(np.float64)
+        try:
+            info = o3d.t.pipelines.odometry.compute_odometry_information_matrix(
+                source.depth, target.depth, self._intrinsics, o3d.core.Tensor(transform),
+                LOOP_INLIER_DISTANCE, 1.0, self.max_depth,
+            )  # fmt: skip
+        except RuntimeError:
+            return np.eye(6)
+        info = info.numpy().astype(np.float64)
+        return info if np.isfinite(info).all() and info.any() else np.eye(6)
 
     def optimise(
         self,
