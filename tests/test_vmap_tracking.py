@@ -3,6 +3,7 @@ poses, its checkpoint, and runs on a sequence that has no poses at all."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 
@@ -15,6 +16,7 @@ pytest.importorskip("tyro")
 from PIL import Image
 
 import vmap_slam.sources as sources
+from recordings import entity_rows
 from vmap_slam.baselines import open3d_unavailable
 from vmap_slam.cli import main
 from vmap_slam.data import ReplicaReader, TumReader, generate
@@ -204,7 +206,9 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     monkeypatch.setattr(sources, "generate", lambda preset, seed, realism=None: walk)
     common = ["run", "--data.preset", "tiny", "--data.frames", "8", *FAST]
     common += ["--tracking", "odometry", "--checkpoint-every", "4"]
-    full = main([*common, "--out", str(tmp_path / "full")])
+    viewer = importlib.util.find_spec("rerun") is not None
+    recording = ["--viewer.save", str(tmp_path / "full.rrd")] if viewer else []
+    full = main([*common, "--out", str(tmp_path / "full"), *recording])
     t = full["tracking"]
     assert t["mode"] == "odometry" and t["lost_frames"] == 0
     assert t["ate_rmse"] < 0.01 and t["ms_per_frame"] > 0
@@ -213,6 +217,14 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     assert len(saved["optimised_poses"]) == 8
     assert saved["tracking"] == "odometry" and len(saved["true_poses"]) == len(saved["poses"]) == 8
     assert not np.array_equal(saved["poses"][5], saved["true_poses"][5])  # tracked, not copied
+    if viewer:  # the viewer shows the estimated, the true and the pose graph's trajectory
+        rows = entity_rows(tmp_path / "full.rrd")
+        assert rows[("/world/trajectory", False)] == rows[("/world/trajectory_true", False)] == 8
+        assert rows[("/world/trajectory_optimised", False)] == 1
+        main(["view", str(tmp_path / "full"), "--viewer.save", str(tmp_path / "view.rrd")])
+        replay = entity_rows(tmp_path / "view.rrd")
+        for entity in ("trajectory", "trajectory_true", "trajectory_optimised"):
+            assert replay[(f"/world/{entity}", True)] == 1, entity
     header = (tmp_path / "full" / "timings.csv").read_text().splitlines()[0].split(",")
     assert "tracking_s" in header
     evaluated = main(["eval", str(tmp_path / "full"), "--no-novel", "--log-level", "warning"])

@@ -8,23 +8,13 @@ import logging
 import socket
 import sys
 import urllib.request
-from collections import Counter
 from pathlib import Path
 
 import pytest
 
+from recordings import entity_rows
 from vmap_slam import cli
 from vmap_slam.viewer import INSTALL_HINT, ViewerArgs
-
-
-def entity_rows(path: Path) -> Counter:
-    """Rows logged per (entity path, static) in an .rrd file."""
-    from rerun.chunk import RrdReader
-
-    rows: Counter = Counter()
-    for chunk in RrdReader(path).stream():
-        rows[(chunk.entity_path, chunk.is_static)] += chunk.num_rows
-    return rows
 
 
 def free_port() -> int:

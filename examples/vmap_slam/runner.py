@@ -176,7 +176,8 @@ def run(args: RunArgs) -> dict:
         summary = write_outputs(plan, outcome)
         plan.folder.commit()
         if plan.viewer is not None:
-            plan.viewer.finish(plan.mapper)
+            graph = outcome.pose_graph
+            plan.viewer.finish(plan.mapper, optimised=None if graph is None else graph[0])
     except KeyboardInterrupt:
         line = plan.folder.abandon(say=False)
         if plan.viewer is not None:

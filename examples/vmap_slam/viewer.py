@@ -11,7 +11,8 @@ What a run logs, on the timeline ``frame`` (the sequence's frame index):
 * ``world/camera`` — the camera pose (``Transform3D``) and intrinsics (``Pinhole``); under it
   ``image/rgb``, ``image/depth`` and ``image/instance`` (the input frame);
 * ``world/trajectory`` — the camera positions so far (one line strip); with ``--tracking
-  odometry``, ``world/trajectory_true`` — the sequence's own (true) positions, in green;
+  odometry``, ``world/trajectory_true`` — the sequence's own (true) positions, in green — and,
+  at the end, ``world/trajectory_optimised`` — the pose graph's trajectory, in orange;
 * ``world/objects/<id>/box`` — each object's oriented box, labelled ``"<id> <class name>"`` (``"<id> class <c>"`` where the sequence names no classes) and a
   state (``frozen``, ``skipped N`` when faulty gradients were skipped), in the object's colour
   (the same colours as the run's rendered id images); ``world/objects/<id>/mesh`` — its mesh,
@@ -473,10 +474,13 @@ class MapViewer:
         except Exception as err:
             self._give_up(err)
 
-    def finish(self, mapper: Any, meshes: dict | None = None) -> None:
-        """Wait for the mesh thread, log the final object and background meshes, close the
-        stream (the .rrd file is complete after this). Never raises: it runs after the run's
-        commit, and a Rerun failure is one warning line."""
+    def finish(
+        self, mapper: Any, meshes: dict | None = None, optimised: np.ndarray | None = None
+    ) -> None:
+        """Wait for the mesh thread, log the final object and background meshes (and
+        ``optimised``, the pose graph's ``[N, 4, 4]`` poses of a tracked run, as
+        ``world/trajectory_optimised``), close the stream (the .rrd file is complete after this).
+        Never raises: it runs after the run's commit, and a Rerun failure is one warning line."""
         self._stop_worker()
         if self._error is not None and self.failed is None:
             log.warning("viewer: a mesh update failed: %s", self._error)
@@ -484,7 +488,7 @@ class MapViewer:
             self.close()
             return
         try:
-            self._finish(mapper, meshes)
+            self._finish(mapper, meshes, optimised)
         except Exception as err:
             self._give_up(err)
             self.close()
@@ -501,8 +505,10 @@ class MapViewer:
             except (OSError, AttributeError):
                 pass
 
-    def _finish(self, mapper: Any, meshes: dict | None) -> None:
+    def _finish(self, mapper: Any, meshes: dict | None, optimised: np.ndarray | None) -> None:
         self._log_boxes(mapper)
+        if optimised is not None and len(optimised):
+            self.rec.log("world/trajectory_optimised", optimised_strip(self.rr, optimised))
         self.log_meshes(meshes if meshes is not None else mapper.meshes(), self.last_frame)
         scene = mapper.scene_mesh()
         if not scene.is_empty:
@@ -515,6 +521,14 @@ class MapViewer:
             1000 * self.log_s / max(1, mapper.frames_seen),
             1000 * self.snapshot_s / max(1, mapper.frames_seen),
         )
+
+
+OPTIMISED_COLOUR = [255, 150, 40]  #: the pose graph's trajectory (true: green; online: default)
+
+
+def optimised_strip(rr: Any, poses: np.ndarray) -> Any:
+    """The pose graph's trajectory ``[N, 4, 4]`` as one orange line strip."""
+    return rr.LineStrips3D([np.asarray(poses, np.float32)[:, :3, 3]], colors=[OPTIMISED_COLOUR])
 
 
 def mesh_archetype(rr: Any, mesh: Any, colour: list[int]) -> Any:
@@ -618,6 +632,9 @@ def _replay(rr: Any, rec: Any, run: Path, box_map: dict, args: ViewerArgs) -> di
                 rr.LineStrips3D([true[:, :3, 3]], colors=[[90, 200, 90]]),
                 static=True,
             )
+        if saved.get("optimised_poses"):  # and the pose graph's, at the end
+            optimised = np.asarray(saved["optimised_poses"], np.float64)
+            rec.log("world/trajectory_optimised", optimised_strip(rr, optimised), static=True)
         for i, pose in enumerate(poses):
             rec.set_time("frame", sequence=i)
             rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
