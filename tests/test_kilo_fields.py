@@ -21,7 +21,7 @@ pytest.importorskip("PIL")
 import batchfield as bf
 import kilo_fields.distil as distil_module
 from kilo_fields.cli import main
-from kilo_fields.distil import load_fields
+from kilo_fields.distil import DistilConfig, load_fields
 from kilo_fields.fields import FieldShape, RenderStats, make_cell, render_fields
 from kilo_fields.grid import build_grid, route
 from kilo_fields.teacher import AnalyticScene
@@ -306,3 +306,48 @@ def test_torchrun_shards_the_cells_and_gives_the_same_fields(tiny_run, tmp_path)
     )
     for name in ours:  # a cell's fields do not depend on the number of processes
         torch.testing.assert_close(ours[name], theirs[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_the_benchmark_runs_and_its_implementations_agree(tmp_path):
+    out = tmp_path / "bench.json"
+    subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "kilo_fields.py"), "--quick", "--out", str(out)],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["G"], r["phase"]) for r in rows] == [(4, "training"), (4, "rendering")]
+    for row in rows:  # the same function, and the same weights after a step
+        assert row["max render difference (first step, same weights)"] < 1e-5
+        assert row["max weight difference after one step"] < 1e-5
+        assert row["samples kept"] < row["samples drawn"]  # (empty space was skipped)
+        for name in ("bank, packed", "torch.func, padded", "loop"):
+            assert row[f"{name} [ms]"] > 0 and 0 < row[f"{name}: share of roofline"] < 1
+
+
+def test_the_merge_refuses_a_cell_missing_unfinished_or_distilled_twice(tmp_path):
+    cfg = DistilConfig(grid=4, distil_steps=2, distil_points=8)
+    cg = build_grid(AnalyticScene(), grid=4)
+    cells = cg.cells
+    half = cells.numel() // 2
+
+    def rank_folder(rank: int, mine: torch.Tensor, done: bool) -> None:
+        bank = distil_module._new_bank(cfg, mine.numel(), cfg.distil_lr)
+        bank.add(mine.numel())
+        (tmp_path / f"rank-{rank}").mkdir(exist_ok=True)
+        distil_module._save(bank, tmp_path / f"rank-{rank}" / "distil.pt", mine, 2, [], done=done)
+
+    rank_folder(0, cells[:half], done=True)
+    with pytest.raises(ValueError, match="occupied cells were not distilled"):
+        distil_module._merge(cfg, tmp_path, cg, 2)
+    rank_folder(1, cells[half:], done=False)
+    with pytest.raises(ValueError, match="did not finish"):
+        distil_module._merge(cfg, tmp_path, cg, 2)
+    rank_folder(1, cells[half - 1 :], done=True)
+    with pytest.raises(ValueError, match=f"cell {int(cells[half - 1])} was distilled twice"):
+        distil_module._merge(cfg, tmp_path, cg, 2)
+    rank_folder(1, cells[half:], done=True)
+    merged = distil_module._merge(cfg, tmp_path, cg, 2)
+    assert merged.num_live == cells.numel()

@@ -112,7 +112,10 @@ def test_the_library_never_imports_an_example():
                 else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             )  # fmt: skip
             for n in names:
-                assert n.split(".")[0] not in ("vmap_slam", "shape_fields", "kilo_fields"), (path, n)
+                assert n.split(".")[0] not in ("vmap_slam", "shape_fields", "kilo_fields"), (
+                    path,
+                    n,
+                )
 
 
 def test_imports_through_a_subpackage_are_edges():

@@ -64,7 +64,7 @@ class DistilConfig:
     distil_steps: int = 300  #: distillation steps
     distil_points: int = 128  #: points per cell per distillation step
     distil_lr: float = 2e-3  #: Adam's learning rate in the distillation
-    finetune_steps: int = 200  #: fine-tuning steps on rendered rays
+    finetune_steps: int = 600  #: fine-tuning steps on rendered rays
     rays: int = 1024  #: rays per fine-tuning step
     samples: int = 128  #: samples per ray (before empty-space skipping)
     finetune_lr: float = 5e-4  #: Adam's learning rate in the fine-tuning

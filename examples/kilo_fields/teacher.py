@@ -309,7 +309,7 @@ def render_teacher(
     return torch.cat(rgb_out), torch.cat(depth_out)
 
 
-def orbit_pose(azimuth: float, elevation: float, radius: float = 2.7) -> Tensor:
+def orbit_pose(azimuth: float, elevation: float, radius: float = 3.0) -> Tensor:
     """Camera-to-world ``[4, 4]`` (OpenCV: x right, y down, z forward) of a camera on a sphere
     around the origin looking at it; ``elevation`` above the slab (the scene's up is −y)."""
     az, el = math.radians(azimuth), math.radians(elevation)
