@@ -211,6 +211,10 @@ def distil_teacher(teacher: Teacher, cfg: DistilConfig, out: Path, progress: boo
         if world > 1:
             torch.distributed.destroy_process_group()
         return report
+    if world > 1:  # rank 0 fine-tunes alone: it takes the other ranks' threads too
+        threads = min(os.cpu_count() or 1, world * torch.get_num_threads())
+        log.info("rank 0 fine-tunes every cell on %d threads", threads)
+        torch.set_num_threads(threads)
     try:
         summary = _finetune(teacher, cfg, out, cg, world, progress, timing, report)
     finally:
