@@ -308,6 +308,7 @@ def test_torchrun_shards_the_cells_and_gives_the_same_fields(tiny_run, tmp_path)
         torch.testing.assert_close(ours[name], theirs[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
+@pytest.mark.slow
 def test_the_benchmark_runs_and_its_implementations_agree(tmp_path):
     out = tmp_path / "bench.json"
     subprocess.run(
