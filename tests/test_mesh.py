@@ -11,7 +11,14 @@ pytest.importorskip("skimage")
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from batchfield.mesh import Mesh, grid_resolution, keep_faces_near, mesh_fields, query_points
+from batchfield.mesh import (
+    Mesh,
+    cut_faces_seen_through,
+    grid_resolution,
+    keep_faces_near,
+    mesh_fields,
+    query_points,
+)
 
 
 def rotation_z(angle):
@@ -279,3 +286,96 @@ def test_keep_faces_near_on_a_meshed_sphere_and_its_errors():
     for bad in (0.0, -1.0, float("inf"), float("nan"), "1", True, None):
         with pytest.raises(ValueError, match="max_distance"):
             keep_faces_near(mesh, cap, bad)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """A camera-to-world pose at ``eye`` looking at ``target`` (x right, y down, z forward)."""
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
+    return pose
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n_faces=st.integers(0, 14),
+    n_views=st.integers(1, 3),
+    window=st.integers(0, 2),
+    margin=st.floats(0.01, 0.5),
+    holes=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_cut_faces_seen_through_matches_a_per_face_loop(
+    n_faces, n_views, window, margin, holes, seed
+):
+    rng = np.random.default_rng(seed)
+    verts = rng.uniform(-1, 1, (3 * max(n_faces, 1), 3)).astype(np.float32)
+    faces = rng.integers(0, len(verts), (n_faces, 3)).astype(np.int64)
+    H, W = 9, 12
+    poses = np.stack([look_at(rng.uniform(-3, 3, 3) + np.array([0.0, 0.0, 3.0]), rng.uniform(-0.3, 0.3, 3))
+                      for _ in range(n_views)])  # fmt: skip
+    K = np.tile([10.0, 10.0, (W - 1) / 2, (H - 1) / 2], (n_views, 1))
+    depths = rng.uniform(0.5, 6.0, (n_views, H, W)).astype(np.float32)
+    if holes:
+        depths[rng.uniform(size=depths.shape) < 0.2] = 0.0
+    out = cut_faces_seen_through(Mesh(verts, faces), depths, poses, K, margin, window=window)
+    kept = []
+    for f in faces:  # reference: one face and one view at a time
+        c = verts[f].astype(np.float64).mean(0)
+        free = False
+        for v in range(n_views):
+            p = np.linalg.inv(poses[v]) @ np.append(c, 1.0)
+            if p[2] <= 0:
+                continue
+            u = round(K[v, 0] * p[0] / p[2] + K[v, 2])
+            r = round(K[v, 1] * p[1] / p[2] + K[v, 3])
+            if not (0 <= u <= W - 1 and 0 <= r <= H - 1):
+                continue
+            patch = depths[
+                v, max(r - window, 0) : r + window + 1, max(u - window, 0) : u + window + 1
+            ]
+            if (patch > 0).all() and patch.min() > p[2] + margin:
+                free = True
+        if not free:
+            kept.append(f)
+    assert len(out.faces) == len(kept)
+    for f_out, f_ref in zip(out.faces, kept):
+        np.testing.assert_array_equal(out.vertices[f_out], verts[f_ref])
+
+
+def test_cut_faces_seen_through_keeps_the_unseen_back_of_a_sphere():
+    """A sphere meshed and seen from one side: the front is within the margin of the depth, the
+    back is behind it, and a spurious sheet in front of it is cut."""
+    from batchfield.rays import PinholeCamera, camera_rays
+
+    cam = PinholeCamera(40.0, 40.0, 31.5, 23.5, 64, 48)
+    pose = look_at(np.array([0.0, -2.0, 0.0]), np.zeros(3))
+    rays = camera_rays(cam, dtype=torch.float64).reshape(-1, 3).numpy()
+    o = pose[:3, 3]
+    world = rays @ pose[:3, :3].T  # z-unit directions: a ray's parameter is its z-depth
+    b = world @ o
+    c = o @ o - 0.25
+    disc = b * b - (world * world).sum(1) * c
+    t = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / (world * world).sum(1), 5.0)
+    depth = t.reshape(1, 48, 64)
+    sphere = mesh_fields(
+        lambda p: torch.sigmoid((0.5 - p.norm(dim=-1)) * 50),
+        torch.eye(4)[None], torch.full((1, 3), 0.6), voxel_size=0.03, colour=False,
+    )[0]  # fmt: skip
+    sheet_v = np.array([[-0.3, -1.2, -0.3], [0.3, -1.2, -0.3], [0.0, -1.2, 0.3]], np.float32)
+    both = Mesh(
+        np.concatenate([sphere.vertices, sheet_v]),
+        np.concatenate([sphere.faces, [[len(sphere.vertices) + i for i in range(3)]]]),
+    )
+    K = np.array([[cam.fx, cam.fy, cam.cx, cam.cy]])
+    kept = cut_faces_seen_through(both, depth, pose[None], K, margin=0.05)
+    assert len(kept.faces) == len(sphere.faces)  # every face of the sphere, not the sheet
+    assert not np.isclose(kept.vertices[:, 1], -1.2).any()
+    with pytest.raises(ValueError, match="margin"):
+        cut_faces_seen_through(both, depth, pose[None], K, margin=0)
+    with pytest.raises(ValueError, match="camera_to_world"):
+        cut_faces_seen_through(both, depth, pose, K, margin=0.05)

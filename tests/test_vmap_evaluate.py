@@ -255,3 +255,33 @@ def test_the_tsdf_test_skips_when_open3d_cannot_load(monkeypatch):
         skip_without_open3d()
     with pytest.raises(ImportError, match="pip install open3d-cpu"):
         TSDFFusion()
+
+
+def test_completion_over_the_observed_part_counts_only_what_a_frame_saw():
+    """A cube seen by one camera from below its bottom face: a reconstruction of that face alone
+    is complete over the observed part and incomplete over the whole."""
+    from vmap_slam.evaluate import format_observed, observed_points
+
+    box = cube([0, 0, 2.0], 0.2)
+    gt = GroundTruth({1: box}, {1: Box3D(np.eye(3), np.array([0, 0, 2.0]), np.full(3, 0.2))})
+    H = W = 64
+    f = 40.0
+    # z-depth of the bottom face (z = 1.8) seen from the origin looking along +z
+    depth = np.full((H, W), 0.0)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    x, y = (u - 31.5) / f * 1.8, (v - 31.5) / f * 1.8
+    depth[(np.abs(x) <= 0.2) & (np.abs(y) <= 0.2)] = 1.8
+    views = [(depth, np.eye(4), (f, f, 31.5, 31.5))]
+    bottom = quad(z=1.8, size=0.4, x0=-0.2)
+    bottom.vertices[:, 1] -= 0.2
+    r = evaluate({1: bottom}, Mesh(), gt, scene_samples=0, object_samples=6_000, views=views)
+    o = r["objects"][1]
+    assert 0.1 < o["observed_fraction"] < 0.25  # one face of six
+    assert o["completion_observed"] < 0.01 and o["completion_ratio_5cm_observed"] == 1.0
+    assert o["completion"] > 0.05
+    table = format_observed({"half": r})
+    assert table is not None and "| half |" in table
+    assert format_observed({"none": evaluate({1: bottom}, Mesh(), gt, scene_samples=0)}) is None
+    # points behind the observed surface, or outside the image, are not observed
+    pts = np.array([[0.0, 0.0, 1.8], [0.0, 0.0, 2.2], [5.0, 0.0, 1.8]])
+    assert observed_points(pts, views).tolist() == [True, False, False]

@@ -356,6 +356,33 @@ def test_recomposition_removes_and_moves_objects(tiny_run):
     assert np.allclose(m[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
 
 
+def test_meshes_lose_only_faces_the_kept_frames_see_through(tiny_run, tmp_path):
+    out, _ = tiny_run
+    mapper, _ = load_run(out, torch.device("cpu"))
+    mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=0.0, mesh_free_space=0.0)
+    full = mapper.meshes()
+    margin = 0.03
+    mapper.cfg = dataclasses.replace(mapper.cfg, mesh_free_space=margin)
+    carved = mapper.meshes()
+    depths, poses, intrinsics = mapper._kept_views()
+    assert len(depths) == len(mapper.store.rows) > 1
+    fewer = 0
+    for i, mesh in carved.items():
+        # exactly what the library's cut keeps of the full mesh, with every kept frame's depth
+        expected = bf.mesh.cut_faces_seen_through(full[i], depths, poses, intrinsics, margin)
+        np.testing.assert_array_equal(mesh.faces, expected.faces)
+        np.testing.assert_array_equal(mesh.vertices, expected.vertices)
+        fewer += len(mesh.faces) < len(full[i].faces)
+    assert fewer > 0  # the tiny run's fields do put surfaces where the frames saw through
+    counts = main(["mesh", str(out), "--out", str(tmp_path / "m"), "--keep-near", "0",
+                   "--free-space", str(margin)])  # fmt: skip
+    for i, n in counts.items():
+        assert n == len(carved[i].vertices)
+    with pytest.raises(SystemExit) as err:
+        main(["mesh", str(out), "--out", str(tmp_path / "m2"), "--free-space", "nan"])
+    assert err.value.code == 2
+
+
 def test_meshes_keep_only_faces_near_the_observed_points(tiny_run, tmp_path):
     from scipy.spatial import cKDTree
 

@@ -46,7 +46,9 @@ def main(folder: str, out: str = str(ROOT / "docs" / "images" / "kilo_fields_vie
             kwargs = {"vmin": 0, "vmax": 0.25} if title.startswith("|error|") else {}
             if cmap == "viridis":
                 kwargs = {"vmin": float(ref_depth.min()), "vmax": float(ref_depth.max())}
-            ax.imshow(image.clamp(0, 1).numpy() if cmap is None else image.numpy(), cmap=cmap, **kwargs)
+            ax.imshow(
+                image.clamp(0, 1).numpy() if cmap is None else image.numpy(), cmap=cmap, **kwargs
+            )
             ax.set_title(title, fontsize=10)
             ax.axis("off")
     fig.suptitle(f"kilo-fields, {cg.grid}^3 grid: two held-out views", fontsize=12)

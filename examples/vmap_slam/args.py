@@ -108,6 +108,10 @@ class MeshArgs:
     keep_near: float | None = None
     """keep only the faces of an object's mesh within this many metres of a point observed on it
     (see `vmap-slam run --help`, --mesh-keep-near; 0: every face; default: the run's setting)."""
+    free_space: float | None = None
+    """cut the faces of an object's mesh that the kept frames show to be free space, by this
+    margin in metres (see `vmap-slam run --help`, --mesh-free-space; 0: off; default: the run's
+    setting)."""
     transforms: Path | None = None
     """a JSON of edits per object id (see `vmap-slam render --help`)."""
     device: str = "cpu"
@@ -116,6 +120,13 @@ class MeshArgs:
 
     def __post_init__(self) -> None:
         _positive(self.voxel, "--voxel")
+        if self.free_space is not None and not (
+            math.isfinite(self.free_space) and self.free_space >= 0
+        ):
+            raise ValueError(
+                f"--free-space must be a finite number of metres >= 0 (0: off), "
+                f"got {self.free_space!r}"
+            )
         if self.keep_near is not None and not (
             math.isfinite(self.keep_near) and self.keep_near >= 0
         ):

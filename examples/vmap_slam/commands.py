@@ -17,8 +17,10 @@ from batchfield.io import FolderLock
 from .data import ReplicaReader
 from .evaluate import (
     evaluate,
+    format_observed,
     format_table,
     format_view_table,
+    frame_views,
     load_ground_truth,
     load_reconstruction,
     novel_view_metrics,
@@ -51,6 +53,8 @@ def mesh(args: MeshArgs) -> dict:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_cavities=args.cavities)
     if args.keep_near is not None:
         mapper.cfg = dataclasses.replace(mapper.cfg, mesh_keep_near=args.keep_near)
+    if args.free_space is not None:
+        mapper.cfg = dataclasses.replace(mapper.cfg, mesh_free_space=args.free_space)
     edit = load_edit(args.transforms, mapper)
     if args.out is None:  # into the run folder: not while a run holds it
         out = Path(args.run) / "meshes"
@@ -119,6 +123,24 @@ def _novel_views(run_folder: Path, gt_root: Path) -> dict:
     return novel_view_metrics(mapper.render_view, ReplicaReader(gt_root / "novel"))
 
 
+def run_views(folder: Path) -> list | None:
+    """The frames a run folder was mapped from, as :func:`vmap_slam.evaluate.frame_views` (the
+    sequence's own depth and poses), for the completion over the observed part; ``None`` where
+    the sequence cannot be read or has no true poses."""
+    try:
+        saved = json.loads((Path(folder) / "config.json").read_text())["run"]
+        reader, _ = open_reader(data_from(saved))
+        n = len(json.loads((Path(folder) / "trajectory.json").read_text())["poses"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        log.info(
+            "no completion over the observed part: the run's frames are not readable (%s)", err
+        )
+        return None
+    if not getattr(reader, "has_poses", True):
+        return None
+    return frame_views(reader[k] for k in range(min(n, len(reader))))
+
+
 def tracking_errors(folder: Path) -> dict | None:
     """A tracked run's trajectory errors (:func:`vmap_slam.trajectory.trajectory_errors`) from
     its ``trajectory.json`` — with its pose graph's trajectory, those of that one under
@@ -144,8 +166,8 @@ def evaluate_command(args: EvalArgs) -> dict:
     if folder.is_dir():
         check_committed(folder)
     gt_root = args.gt
+    config = folder / "config.json"
     if gt_root is None:
-        config = folder / "config.json"
         if not config.exists():
             raise ValueError(f"{folder} is not a run folder: give the ground truth with --gt")
         run_info = json.loads(config.read_text())["run"]
@@ -161,10 +183,15 @@ def evaluate_command(args: EvalArgs) -> dict:
         scene_samples=args.scene_samples,
         object_samples=args.object_samples,
         seed=args.seed,
+        views=run_views(folder) if folder.is_dir() and config.exists() else None,
     )
     out = args.out or (folder if folder.is_dir() else folder.parent)
     out.mkdir(parents=True, exist_ok=True)
     table = format_table({folder.name: result})
+    observed = format_observed({folder.name: result})
+    if observed is not None:
+        table += "\n\nCompletion over the part of each object's surface the frames observed:\n\n"
+        table += observed
     if args.novel and (folder / "checkpoint.pt").exists() and (Path(gt_root) / "novel").is_dir():
         result["novel_views"] = _novel_views(folder, Path(gt_root))
         table += "\n\nHeld-out views:\n\n" + format_view_table({folder.name: result["novel_views"]})

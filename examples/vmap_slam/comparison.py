@@ -19,8 +19,10 @@ from .data import PrefetchLoader
 from .evaluate import (
     add_common_means,
     evaluate,
+    format_observed,
     format_table,
     format_view_table,
+    frame_views,
     load_ground_truth,
     load_reconstruction,
     relabel_to_exact_ids,
@@ -121,6 +123,10 @@ def compare(args: CompareArgs) -> dict:
     n = len(reader) if args.data.frames is None else min(args.data.frames, len(reader))
     out.mkdir(parents=True, exist_ok=True)
     rows, timing, novel, tracking = {}, {}, {}, {}
+    # every method is scored over the part of each object the frames observed too
+    observed_by = (
+        frame_views(reader[k] for k in range(n)) if getattr(reader, "has_poses", True) else None
+    )
     for method in args.methods:
         t0 = time.perf_counter()
         folder = out / method
@@ -155,6 +161,7 @@ def compare(args: CompareArgs) -> dict:
             gt,
             scene_samples=args.scene_samples,
             object_samples=args.object_samples,
+            views=observed_by,
         )
         log.info("%s: mapped and evaluated in %.0f s", method, timing[method])
     visible = visible_objects(
@@ -171,6 +178,12 @@ def compare(args: CompareArgs) -> dict:
         f"({', '.join(map(str, common)) or 'none'}):\n\n"
         + format_table(rows, mean="object_mean_common")
     )
+    observed = format_observed(rows, mean="object_mean_common")
+    if observed is not None:
+        table += (
+            "\n\nCompletion over the part of each object's surface the frames observed (the "
+            "same common objects):\n\n" + observed
+        )
     if any(tracking.values()):
         table += "\n\nTracking (--tracking odometry; each method tracked the frames itself):\n\n"
         table += (

@@ -97,6 +97,7 @@ class VMapConfig:
     mesh_cavities: Literal["keep", "fill", "fill-scene"] = "keep"
     """hollows inside an object's mesh: "keep"; "fill" - free space that the object's occupancy encloses counts as occupied; "fill-scene" - also what it encloses together with the background's occupied space (a hollow open only into the floor it stands on)."""
     mesh_keep_near: float = 0.075  # keep only the faces of an object's mesh whose centre lies within this many metres of a point observed on the object (its merged depth points, 1 cm voxels): surfaces the field puts farther from every observation are guesses about unseen space (7.5 cm: the default trades some completion of unseen parts for accuracy, docs/results.md); 0: keep every face
+    mesh_free_space: float = 0.0  # cut the faces of an object's mesh that a kept frame's depth shows to be free space: a face whose centre lies this many metres or more in front of the observed depth around its pixel (3x3 pixels, all valid) in some frame the map keeps (batchfield.mesh.cut_faces_seen_through); space no frame saw is kept; 0: off
     tracking: Literal["none", "odometry"] = "none"
     """where the camera poses come from: "none" - the sequence's own (ground truth or --data.poses); "odometry" - tracked from the RGB-D frames themselves (frame-to-keyframe RGB-D odometry on Open3D's tensor pipeline, vmap_slam.tracking), the first frame at the sequence's pose (or the identity when it has none)."""
     tracking_keyframe_distance: float = 0.1  # --tracking odometry: metres the camera moves from its keyframe before the frame becomes the next one
@@ -197,6 +198,8 @@ class VMapConfig:
             raise bad("unknown_free_guard", "must be >= 0 pixels")
         if not self.mesh_keep_near >= 0:
             raise bad("mesh_keep_near", "must be >= 0 metres (0: keep every face)")
+        if not (self.mesh_free_space >= 0 and math.isfinite(self.mesh_free_space)):
+            raise bad("mesh_free_space", "must be a finite number >= 0 metres (0: off)")
         if not self.mesh_box_scale >= 1:
             raise bad("mesh_box_scale", "must be >= 1 (a mesh box at least as large as the box)")
         if not self.frame_size_factor >= 1:

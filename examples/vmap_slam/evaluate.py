@@ -21,6 +21,7 @@ Replica scene with ``info_semantic.json`` and per-instance ``mesh_semantic.ply_<
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -318,6 +319,72 @@ def load_reconstruction(folder: str | Path) -> tuple[dict[int, Mesh], Mesh]:
     return objects, scene
 
 
+#: one view of the sequence for :func:`observed_points`: ``(depth [H, W], camera_to_world
+#: [4, 4], (fx, fy, cx, cy))``
+View = tuple[np.ndarray, np.ndarray, tuple[float, float, float, float]]
+
+
+def observed_points(
+    points: np.ndarray, views: Sequence[View], tolerance: float = 0.03
+) -> np.ndarray:
+    """Which of ``points [N, 3]`` some camera saw: in at least one view the point lies in front
+    of the camera, projects onto a pixel of the image, and that pixel's depth is within
+    ``tolerance`` of the point's own z-depth (it is the surface the camera observed there, not
+    something behind or in front of it). Returns ``bool [N]``.
+
+    Example:
+        >>> depth = np.full((4, 4), 2.0)
+        >>> pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0], [9.0, 0.0, 2.0]])
+        >>> observed_points(pts, [(depth, np.eye(4), (2.0, 2.0, 1.5, 1.5))]).tolist()
+        [True, False, False]
+    """
+    seen = np.zeros(len(points), bool)
+    pts = np.asarray(points, np.float64)
+    for depth, pose, (fx, fy, cx, cy) in views:
+        inv = np.linalg.inv(np.asarray(pose, np.float64))
+        cam = pts @ inv[:3, :3].T + inv[:3, 3]
+        z = cam[:, 2]
+        ahead = z > 1e-6
+        zs = np.where(ahead, z, 1.0)
+        u = np.rint(fx * cam[:, 0] / zs + cx)
+        v = np.rint(fy * cam[:, 1] / zs + cy)
+        H, W = depth.shape
+        inside = ahead & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
+        d = depth[vi, ui]
+        hit = (d > 0) & (np.abs(d - z[inside]) <= tolerance)
+        seen[np.flatnonzero(inside)[hit]] = True
+    return seen
+
+
+def frame_views(frames: Iterable) -> list[View]:
+    """The :data:`View` of each frame (its depth, pose and intrinsics) for :func:`evaluate`."""
+    out = []
+    for f in frames:
+        cam = f.camera
+        out.append((np.asarray(f.depth), np.asarray(f.pose), (cam.fx, cam.fy, cam.cx, cam.cy)))
+    return out
+
+
+def format_observed(rows: dict[str, dict], mean: str = "object_mean") -> str | None:
+    """A Markdown table of each method's object completion over the observed part of the
+    objects' surfaces (``None`` when no row has it)."""
+    lines = [
+        "| method | observed part of the surfaces [%] | object Comp, observed part [cm] "
+        "| object C.R. <5cm, observed part [%] |",
+        "|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        o = r.get(mean) or {}
+        if "completion_observed" not in o:
+            continue
+        lines.append(
+            f"| {name} | {100 * o['observed_fraction']:.1f} | {100 * o['completion_observed']:.2f} "
+            f"| {100 * o['completion_ratio_5cm_observed']:.1f} |"
+        )
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
 def evaluate(
     objects: dict[int, Mesh],
     scene: Mesh,
@@ -328,6 +395,7 @@ def evaluate(
     box_scale: float = 1 / 0.9,
     seed: int = 0,
     per_object_meshes: bool = True,
+    views: Sequence[View] | None = None,
 ) -> dict:
     """Scene- and object-level metrics of a reconstruction against ``gt``.
 
@@ -340,6 +408,10 @@ def evaluate(
         scene: the whole reconstruction.
         gt: the ground truth.
         box_scale: ground-truth boxes are enlarged by this for cropping (vMAP: 1 / 0.9).
+        views: the frames the method was given (depth, true pose, intrinsics); with them, each
+            object also gets its completion over the part of its true surface those frames
+            observed (:func:`observed_points`): ``completion_observed``,
+            ``completion_ratio_5cm_observed`` and ``observed_fraction`` (where it saw any).
 
     Returns:
         ``{"scene": metrics, "objects": {id: metrics + class}, "object_mean": metrics,
@@ -364,7 +436,17 @@ def evaluate(
             out["unobserved"].append(i)
             continue
         rec = sample_surface(crop, object_samples, seed + i)
-        metrics = point_metrics(rec, sample_surface(gt_mesh, object_samples, seed + i))
+        truth = sample_surface(gt_mesh, object_samples, seed + i)
+        metrics = point_metrics(rec, truth)
+        if views:
+            seen = observed_points(truth, views)
+            metrics["observed_fraction"] = float(seen.mean())
+            if seen.any():
+                from scipy.spatial import cKDTree
+
+                comp = cKDTree(rec).query(truth[seen], k=1)[0]
+                metrics["completion_observed"] = float(comp.mean())
+                metrics["completion_ratio_5cm_observed"] = float((comp < 0.05).mean())
         out["objects"][i] = {"class": gt.classes.get(i, ""), **metrics}
     out["object_mean"] = object_mean(out["objects"])
     return out
@@ -431,6 +513,8 @@ def relabel_to_exact_ids(instance: np.ndarray, exact: np.ndarray) -> np.ndarray:
 
 
 OBJECT_METRICS = ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm")
+#: with the frames (:func:`evaluate`'s ``views``): completion over the observed part
+OBSERVED_METRICS = ("completion_observed", "completion_ratio_5cm_observed", "observed_fraction")
 
 
 def object_mean(objects: dict, ids=None) -> dict[str, float] | None:
@@ -439,7 +523,8 @@ def object_mean(objects: dict, ids=None) -> dict[str, float] | None:
     chosen = [m for i, m in objects.items() if ids is None or i in ids]
     if not chosen:
         return None
-    return {k: float(np.mean([m[k] for m in chosen])) for k in OBJECT_METRICS}
+    keys = [*OBJECT_METRICS, *(k for k in OBSERVED_METRICS if all(k in m for m in chosen))]
+    return {k: float(np.mean([m[k] for m in chosen])) for k in keys}
 
 
 def add_common_means(results: dict[str, dict]) -> list[int]:

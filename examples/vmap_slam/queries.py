@@ -193,6 +193,19 @@ class MapQueries(MapState):
         )
         return mesh
 
+    def _kept_views(self) -> tuple[Tensor, Tensor, Tensor] | None:
+        """The depth images, poses and intrinsics of every frame the map keeps (its objects'
+        and background's keyframes and the live frame), on the host; None before any frame."""
+        store = self.store
+        if not store.rows or store.depth is None:
+            return None
+        rows = torch.tensor(sorted(store.rows.values()), dtype=torch.long)
+        return (
+            store.depth.index_select(0, rows.to(store.depth.device)).cpu(),
+            store.pose.index_select(0, rows.to(store.pose.device)).cpu(),
+            store.intrinsics.index_select(0, rows.to(store.intrinsics.device)).cpu(),
+        )
+
     def _background_occupancy(self):
         """``points [K, N, 3] → occupancy [K, N]`` of the background model at every point (None
         before the background has a box)."""
@@ -210,7 +223,8 @@ class MapQueries(MapState):
     def meshes(self, edit: Recompose | None = None) -> dict[int, bf.mesh.Mesh]:
         """One mesh per object (instance id → mesh), extracted inside its box scaled by
         ``mesh_box_scale`` (5% larger by default) and, with ``mesh_keep_near`` > 0, cut to its
-        faces within that range of the object's observed points;
+        faces within that range of the object's observed points; with ``mesh_free_space`` > 0,
+        without the faces the kept frames' depth images show to be free space;
         with ``edit``, moved objects' meshes are where the edit puts them, removed ones absent."""
         group = self._object_query(edit)
         if group is None:
@@ -246,5 +260,13 @@ class MapQueries(MapState):
                         f"{self.cfg.mesh_keep_near} m of its observed points (--mesh-keep-near): "
                         "empty mesh",
                         stacklevel=2,
+                    )
+        if self.cfg.mesh_free_space > 0:
+            moved = edit.move if edit is not None else {}  # (a moved object left its evidence)
+            views = self._kept_views()
+            for j, o in enumerate(group.members):
+                if views is not None and not meshes[j].is_empty and o.instance not in moved:
+                    meshes[j] = bf.mesh.cut_faces_seen_through(
+                        meshes[j], *views, self.cfg.mesh_free_space, window=1
                     )
         return {o.instance: m for o, m in zip(group.members, meshes)}

@@ -38,6 +38,7 @@ LEGACY_SETTINGS = {
     "unknown_free_margin": None,
     "unknown_free_guard": 0,
     "mesh_keep_near": 0.0,
+    "mesh_free_space": 0.0,
     "tracking_motion": "none",
     "tracking_pose_graph": False,
 }

@@ -20,7 +20,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Mesh", "grid_resolution", "keep_faces_near", "mesh_fields", "query_points"]
+__all__ = [
+    "Mesh",
+    "cut_faces_seen_through",
+    "grid_resolution",
+    "keep_faces_near",
+    "mesh_fields",
+    "query_points",
+]
 
 #: A field evaluated for K models at once: world points ``[K, M, 3]`` → occupancy ``[K, M]`` or
 #: ``(occupancy [K, M], colour [K, M, 3])``.
@@ -169,12 +176,127 @@ def keep_faces_near(mesh: Mesh, points: np.ndarray | Tensor, max_distance: float
             centroids, k=1, distance_upper_bound=np.nextafter(max_distance, np.inf)
         )
         keep = dist <= max_distance
-    faces = faces[keep]
+    return _face_subset(mesh, keep)
+
+
+def _face_subset(mesh: Mesh, keep: np.ndarray) -> Mesh:
+    """The faces ``keep`` (bool ``[F]``) of ``mesh`` in their order, with the vertices they use."""
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)[keep]
+    verts = np.asarray(mesh.vertices)
     used = np.zeros(len(verts), bool)
     used[faces.reshape(-1)] = True
     index = np.cumsum(used) - 1
     colours = None if mesh.colours is None else np.asarray(mesh.colours)[used]
     return Mesh(verts[used], index[faces].astype(np.int64), colours)
+
+
+def cut_faces_seen_through(
+    mesh: Mesh,
+    depths: np.ndarray | Tensor,
+    camera_to_world: np.ndarray | Tensor,
+    intrinsics: np.ndarray | Tensor,
+    margin: float,
+    *,
+    window: int = 1,
+    chunk: int = 65536,
+) -> Mesh:
+    """``mesh`` without the faces that depth images show to be in free space.
+
+    A face is cut when, in at least one view, its centroid is in front of the camera, projects
+    onto a pixel of the image, and every depth within ``window`` pixels of that pixel (a
+    ``(2·window + 1)²`` square; the pixel alone for ``window=0``) is valid and farther than the
+    centroid's own depth by more than ``margin``: the camera saw past that point, so nothing
+    is there. Everything else is kept — faces that no view saw (outside every image, or behind an
+    observed surface) and faces within ``margin`` of one. The window keeps a face on a depth edge
+    (whose pixel may show the far side of the edge) from being cut. This is the evidence a
+    fusion method carves with, as a test on a mesh: an occupancy field fitted to partial
+    observations keeps its guesses about space no camera has seen, and loses only surfaces that
+    an observation contradicts.
+
+    Args:
+        mesh: any :class:`Mesh`, in world coordinates.
+        depths: ``[V, H, W]`` z-depths (≤ 0 or non-finite: no depth).
+        camera_to_world: ``[V, 4, 4]`` poses (pinhole cameras: x right, y down, z forward).
+        intrinsics: ``[V, 4]`` ``(fx, fy, cx, cy)``, pixel centres at integer coordinates.
+        margin: how much farther (same unit as the depths, > 0) the observed surface must be.
+        window: half-size of the square of pixels that must all see past the point (≥ 0).
+        chunk: faces per batch (memory: ``V × chunk``).
+
+    Returns:
+        A new :class:`Mesh` with the kept faces in their original order, re-indexed into the
+        vertices they use; ``mesh`` is not changed.
+
+    Raises:
+        ValueError: naming the argument whose shape or value is wrong.
+
+    Example:
+        >>> verts = np.array([[0, 0, 1], [.1, 0, 1], [0, .1, 1], [0, 0, 3], [.1, 0, 3], [0, .1, 3]],
+        ...                  np.float32)
+        >>> mesh = Mesh(verts, np.array([[0, 1, 2], [3, 4, 5]]))  # at 1 m and at 3 m
+        >>> depth = np.full((1, 8, 8), 2.0, np.float32)  # a wall at 2 m
+        >>> kept = cut_faces_seen_through(mesh, depth, np.eye(4)[None], np.array([[8., 8, 3.5, 3.5]]),
+        ...                               margin=0.05)
+        >>> kept.vertices[:, 2].tolist()  # the face at 1 m was seen through; the one behind stays
+        [3.0, 3.0, 3.0]
+    """
+
+    def as_tensor(x: np.ndarray | Tensor, name: str) -> Tensor:
+        t = x.detach().cpu() if isinstance(x, Tensor) else torch.from_numpy(np.asarray(x))
+        if not t.is_floating_point():
+            t = t.double()
+        return t.double()
+
+    d = as_tensor(depths, "depths")
+    poses = as_tensor(camera_to_world, "camera_to_world")
+    k = as_tensor(intrinsics, "intrinsics")
+    if d.dim() != 3:
+        raise ValueError(f"cut_faces_seen_through: depths must be [V, H, W], got {tuple(d.shape)}")
+    V, H, W = d.shape
+    if poses.shape != (V, 4, 4):
+        raise ValueError(
+            f"cut_faces_seen_through: camera_to_world must be [{V}, 4, 4], got {tuple(poses.shape)}"
+        )
+    if k.shape != (V, 4):
+        raise ValueError(
+            f"cut_faces_seen_through: intrinsics must be [{V}, 4], got {tuple(k.shape)}"
+        )
+    if isinstance(margin, bool) or not (isinstance(margin, (int, float)) and margin > 0):
+        raise ValueError(f"cut_faces_seen_through: margin must be a number > 0, got {margin!r}")
+    if isinstance(window, bool) or not isinstance(window, int) or window < 0:
+        raise ValueError(f"cut_faces_seen_through: window must be an int >= 0, got {window!r}")
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0 or V == 0:
+        return _face_subset(mesh, np.ones(len(faces), bool))
+    # the nearest valid depth around each pixel; a window with an invalid pixel sees nothing
+    valid = torch.isfinite(d) & (d > 0)
+    nearest = torch.where(valid, d, torch.zeros_like(d))
+    if window > 0:
+        size = 2 * window + 1
+        inf = torch.where(valid, d, torch.full_like(d, math.inf))  # min over the window ...
+        nearest = -torch.nn.functional.max_pool2d(-inf[:, None], size, 1, window)[:, 0]
+        bad = torch.nn.functional.max_pool2d((~valid).double()[:, None], size, 1, window)[:, 0]
+        nearest = torch.where(bad > 0, torch.zeros_like(nearest), nearest)  # ... all valid
+    world_to_camera = torch.linalg.inv(poses)
+    centroids = torch.from_numpy(np.asarray(mesh.vertices, np.float64)[faces].mean(axis=1))
+    cut = torch.zeros(len(faces), dtype=torch.bool)
+    for a in range(0, len(faces), chunk):
+        c = centroids[a : a + chunk]
+        cam = (
+            torch.einsum("vij,fj->vfi", world_to_camera[:, :3, :3], c)
+            + world_to_camera[:, None, :3, 3]
+        )
+        z = cam[..., 2]
+        ahead = z > 0
+        zs = torch.where(ahead, z, torch.ones_like(z))
+        u = torch.round(k[:, 0, None] * cam[..., 0] / zs + k[:, 2, None])
+        v = torch.round(k[:, 1, None] * cam[..., 1] / zs + k[:, 3, None])
+        inside = ahead & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        ui = torch.where(inside, u, torch.zeros_like(u)).long()
+        vi = torch.where(inside, v, torch.zeros_like(v)).long()
+        seen = nearest[torch.arange(V)[:, None], vi, ui]
+        free = inside & (seen > 0) & (seen > z + margin)
+        cut[a : a + chunk] = free.any(0)
+    return _face_subset(mesh, ~cut.numpy())
 
 
 def grid_resolution(
