@@ -47,14 +47,15 @@ NOISY_FLAGS = [
 
 
 def track_sequence(
-    preset: str, seed: int, noisy: bool, frames: int | None, method: str, motion: str
-) -> dict:
+    preset: str, seed: int, noisy: bool, frames: int | None, method: str, motion: str,
+    model: int = 5,
+) -> dict:  # fmt: skip
     root = generate(preset, seed, realism=NOISY if noisy else None)
     reader = ReplicaReader(root)
     n = len(reader) if frames is None else min(frames, len(reader))
     exact = exact_poses(root)
     truth = np.stack([true_pose(reader[k], exact) for k in range(n)])
-    tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion)
+    tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion, model=model)
     poses, seconds = [], []
     for k in range(n):
         frame = reader[k]
@@ -71,6 +72,8 @@ def track_sequence(
         "noisy": noisy,
         "method": method,
         "motion": motion,
+        "model": model,
+        "refined": tracker.refined,
         "frames": n,
         "ate_rmse_cm": 100 * raw["rmse"],
         "ate_max_cm": 100 * raw["max"],
@@ -110,6 +113,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
     parser.add_argument("--motions", nargs="+", default=["constant-velocity", "none"])
     parser.add_argument(
+        "--models", nargs="+", type=int, default=[5, 0],
+        help="keyframes in the frame-to-model local model (0: frame-to-keyframe alone)",
+    )  # fmt: skip
+    parser.add_argument(
         "--conditions", nargs="+", choices=["clean", "noisy"], default=["clean", "noisy"]
     )
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
@@ -121,22 +128,23 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.scenes, args.seeds, args.frames, args.map_scenes = ["default"], [21], 40, []
     rows = [
-        track_sequence(scene, seed, noisy, args.frames, method, motion)
+        track_sequence(scene, seed, noisy, args.frames, method, motion, model)
         for scene in args.scenes
         for seed in args.seeds
         for noisy in [c == "noisy" for c in args.conditions]
         for method in args.methods
         for motion in args.motions
+        for model in args.models
     ]
     print(
-        "| scene | seed | | method | motion | frames | ATE RMSE cm | ATE max cm | aligned "
+        "| scene | seed | | method | motion | model | frames | ATE RMSE cm | ATE max cm | aligned "
         "| RPE cm / deg | lost | ms/frame | pose graph: ATE RMSE / max cm | loops | s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
-            f"{r['method']} | {r['motion']} | {r['frames']} | "
+            f"{r['method']} | {r['motion']} | {r['model']} ({r['refined']}) | {r['frames']} | "
             f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
             f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} | "
             f"{r['pose_graph_ate_rmse_cm']:.2f} / {r['pose_graph_ate_max_cm']:.2f} | "

@@ -9,6 +9,8 @@ import shutil
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 pytest.importorskip("PIL")
 pytest.importorskip("tyro")
@@ -21,7 +23,7 @@ from vmap_slam.baselines import open3d_unavailable
 from vmap_slam.cli import main
 from vmap_slam.data import ReplicaReader, TumReader, generate
 from vmap_slam.mapper import Mapper
-from vmap_slam.tracking import LOST_PATIENCE, Tracker, rotation_angle
+from vmap_slam.tracking import LOST_PATIENCE, Tracker, rotation_angle, voxel_mean
 from vmap_slam.trajectory import ate
 
 
@@ -110,7 +112,8 @@ def test_the_pose_graph_closes_the_loop(walk):
     those loop closures and spreads the drift over the loop."""
     reader = ReplicaReader(walk)
     n = len(reader)
-    tracker, online = track_all(reader, n)
+    # frame-to-keyframe alone (the frame-to-model refinement leaves the graph little to do)
+    tracker, online = track_all(reader, n, Tracker(reader.camera, 0.0, 8.0, model=0))
     true = np.stack([reader[k].pose for k in range(n)])
     poses, stats = tracker.optimise(reader)
     assert poses.shape == (n, 4, 4) and stats["keyframes"] == len(tracker.keyframes) > 10
@@ -121,6 +124,59 @@ def test_the_pose_graph_closes_the_loop(walk):
     for k in range(n):  # every other frame keeps its pose relative to its keyframe
         _, kf, relative = tracker.trail[k]
         np.testing.assert_allclose(poses[k], poses[kf] @ relative, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(0, 60),
+    voxel=st.sampled_from([0.01, 0.02, 0.5]),
+    channels=st.integers(1, 4),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_voxel_mean_equals_a_loop_over_points(n, voxel, channels, seed):
+    """The local model's fusion: every voxel's mean point and summed values equal a per-point
+    loop that files each point under its integer voxel key (points spread over many voxels,
+    several per voxel, negative coordinates)."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.05, 0.05, (n, 3)) + rng.integers(-3, 3, (n, 1)) * voxel
+    values = rng.normal(size=(n, channels))
+    means, sums = voxel_mean(points, voxel, values)
+    cells: dict[tuple, list] = {}
+    for p, v in zip(points, values, strict=True):
+        cells.setdefault(tuple(np.floor(p / voxel).astype(int)), []).append((p, v))
+    assert (
+        means.shape == (len(cells), 3) and sums is not None and sums.shape == (len(cells), channels)
+    )
+    got = {
+        tuple(np.floor(m / voxel + 1e-9).astype(int)): (m, s)
+        for m, s in zip(means, sums, strict=True)
+    }
+    expected = {
+        key: (np.mean([p for p, _ in c], axis=0), np.sum([v for _, v in c], axis=0))
+        for key, c in cells.items()
+    }
+    assert got.keys() == expected.keys()
+    for key, (m, s) in expected.items():
+        np.testing.assert_allclose(got[key][0], m, atol=1e-12)
+        np.testing.assert_allclose(got[key][1], s, atol=1e-12)
+    assert voxel_mean(points, voxel)[1] is None
+
+
+def test_frame_to_model_refinement_takes_out_the_drift_at_keyframe_changes(walk):
+    """The whole orbit: refined against the last keyframes' fused points, the online
+    trajectory is several times closer to the truth than frame-to-keyframe odometry's."""
+    reader = ReplicaReader(walk)
+    n = len(reader)
+    true = np.stack([reader[k].pose for k in range(n)])
+    errors, refined = {}, {}
+    for model in (5, 0):
+        tracker, poses = track_all(reader, n, Tracker(reader.camera, 0.0, 8.0, model=model))
+        errors[model], refined[model] = ate(poses, true, align=False)["rmse"], tracker.refined
+    # measured: 0.03 cm with the model (every frame refined), 1.29 cm without
+    assert errors[5] < 0.1 * errors[0] and errors[5] < 0.002, errors
+    assert refined[0] == 0 and refined[5] > 0.9 * (n - 1), refined
+    with pytest.raises(ValueError, match="tracking model"):
+        Tracker(reader.camera, 0.0, 8.0, model=-1)
 
 
 def test_the_motion_model_tracks_a_camera_that_moves_fast(walk):

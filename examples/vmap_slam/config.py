@@ -108,6 +108,7 @@ class VMapConfig:
     """--tracking odometry: at the end of the sequence, optimise a pose graph over the keyframes with loop closures (vmap_slam.tracking.Tracker.optimise); its trajectory is written next to the online one (trajectory.json optimised_poses, summary.json tracking.pose_graph). The map keeps the online poses it was built with."""
     tracking_motion: Literal["constant-velocity", "none"] = "constant-velocity"
     """--tracking odometry: where the odometry starts from - "constant-velocity" (the previous frame's pose moved on by the last frame-to-frame motion), "none" (the previous frame's pose)."""
+    tracking_model: int = 5  # --tracking odometry: keyframes in the local model that each frame's pose is refined against (frame-to-model point-to-plane ICP on their fused points, vmap_slam.tracking); 0: frame-to-keyframe odometry alone
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -185,6 +186,10 @@ class VMapConfig:
         ):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")
+        if isinstance(self.tracking_model, bool) or not (
+            isinstance(self.tracking_model, int) and self.tracking_model >= 0
+        ):
+            raise bad("tracking_model", "must be an int >= 0 keyframes (0: off)")
         for name in ("other_eps", "bbox_scale", "min_depth", "box_hysteresis", "weight_decay"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "must be >= 0")

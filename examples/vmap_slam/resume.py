@@ -41,6 +41,7 @@ LEGACY_SETTINGS = {
     "mesh_free_space": 0.0,
     "tracking_motion": "none",
     "tracking_pose_graph": False,
+    "tracking_model": 0,
 }
 
 

@@ -14,6 +14,17 @@ degrees away from it, so the error grows only at keyframe changes, not at every 
 frame's pose is the sequence's own where it has one (the map is then in the dataset's world frame
 and comparable with its ground truth), else the identity.
 
+With ``tracking_model`` > 0 (the default, 5) the odometry's pose is then refined
+**frame-to-model**: the frame's points (one per voxel of :data:`MODEL_SOURCE_VOXEL`) are
+registered by point-to-plane ICP with a Tukey kernel (Open3D's tensor ``registration.icp``,
+correspondences within :data:`MODEL_DISTANCE`, kernel scale :data:`MODEL_ROBUST`) to a local
+model: the points of the last ``tracking_model`` keyframes at their (refined) poses, with the
+normals estimated once per keyframe, fused in the world frame on voxels of :data:`MODEL_VOXEL`
+(:func:`voxel_mean`). The refinement is kept where at least :data:`MODEL_MIN_FITNESS` of the
+frame's points find a model point and it moves the pose by less than :data:`MODEL_MAX_STEP`; the
+keyframe test then uses the refined pose. The model holds more of the scene than one keyframe,
+seen from several places, so the error no longer grows at every change of keyframe.
+
 A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
 finds no correspondence) takes the predicted pose and is counted in :attr:`Tracker.lost`; the
 keyframe stays (the lost frame's image is no reference), the motion model predicts no motion until
@@ -32,6 +43,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,7 +52,15 @@ import numpy as np
 from .baselines import open3d_module
 from .data.frames import Frame
 
-__all__ = ["LOST_PATIENCE", "Tracker", "rotation_angle"]
+__all__ = [
+    "LOST_PATIENCE",
+    "MODEL_DISTANCE",
+    "MODEL_SOURCE_VOXEL",
+    "MODEL_VOXEL",
+    "Tracker",
+    "rotation_angle",
+    "voxel_mean",
+]
 
 #: lost frames in a row after which the current frame becomes the keyframe (the camera has moved
 #: too far from the last one for the odometry to find it again)
@@ -48,6 +68,38 @@ LOST_PATIENCE = 3
 #: metres within which two registered pixels count as the same point (the pose graph's
 #: information matrices and its pruning of loop closures)
 LOOP_INLIER_DISTANCE = 0.03
+#: metres: the local model's voxels (one fused point and normal per voxel)
+MODEL_VOXEL = 0.02
+#: metres: the frame's points registered to the model are taken one per voxel of this size
+MODEL_SOURCE_VOXEL = 0.04
+#: metres within which a frame's point and a model point correspond in the frame-to-model ICP
+MODEL_DISTANCE = 0.03
+#: metres: a refinement that moves the pose farther than this is not kept (a wrong convergence)
+MODEL_MAX_STEP = 0.05
+#: the share of the frame's points that must find a model point for a refinement to be kept
+MODEL_MIN_FITNESS = 0.5
+#: metres: the scale of the frame-to-model ICP's Tukey kernel (0: plain least squares)
+MODEL_ROBUST = 0.01
+
+
+def voxel_mean(
+    points: np.ndarray, voxel: float, values: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The mean of ``points`` ``[P, 3]`` in each occupied voxel of ``voxel`` metres, and the sum
+    of ``values`` ``[P, C]`` there (or None): ``([V, 3], [V, C] | None)``, voxels in key order."""
+    if len(points) == 0:
+        return points.reshape(0, 3), None if values is None else values.reshape(0, values.shape[1])
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    means = np.stack([np.bincount(inverse, points[:, i]) for i in range(3)], axis=1)
+    means /= counts[:, None]
+    if values is None:
+        return means, None
+    sums = np.stack([np.bincount(inverse, values[:, i]) for i in range(values.shape[1])], axis=1)
+    return means, sums
 
 
 def rotation_angle(transform: np.ndarray) -> float:
@@ -69,6 +121,8 @@ class Tracker:
         method: the odometry objective: ``"hybrid"``, ``"point-to-plane"`` or ``"intensity"``.
         motion: how the odometry's start is predicted: ``"constant-velocity"`` (the last
             frame-to-frame motion repeated) or ``"none"`` (the previous frame's pose).
+        model: keyframes in the local model each pose is refined against (frame-to-model ICP);
+            0: frame-to-keyframe odometry alone.
 
     Example::
 
@@ -86,6 +140,7 @@ class Tracker:
         keyframe_angle: float = 10.0,
         method: str = "hybrid",
         motion: str = "constant-velocity",
+        model: int = 5,
     ) -> None:
         o3d = open3d_module("--tracking odometry")
         self._o3d = o3d
@@ -112,6 +167,12 @@ class Tracker:
                 f"tracking motion must be 'constant-velocity' or 'none', got {motion!r}"
             )
         self.motion = motion
+        if isinstance(model, bool) or not isinstance(model, int) or model < 0:
+            raise ValueError(f"tracking model must be an int >= 0 keyframes, got {model!r}")
+        self.model = model
+        self._clouds: deque = deque(maxlen=max(model, 1))  #: the model's keyframes' world points
+        self._model: Any = None  #: the local model (an Open3D point cloud with normals)
+        self.refined = 0  #: frames whose pose the frame-to-model ICP refined
         self.keyframe: int | None = None  #: the keyframe's position in the sequence
         self.keyframe_pose = np.eye(4)  #: its camera-to-world pose (estimated)
         self.relative = np.eye(4)  #: the last frame's pose in the keyframe's camera frame
@@ -138,6 +199,7 @@ class Tracker:
             cfg.tracking_keyframe_angle,
             cfg.tracking_method,
             cfg.tracking_motion,
+            cfg.tracking_model,
         )
 
     def _image(self, frame: Frame) -> Any:
@@ -156,6 +218,7 @@ class Tracker:
             pose = np.eye(4) if first_pose is None else np.asarray(first_pose, np.float64)
             self.keyframes.append([k, pose.copy(), None, np.eye(4), True])
             self._set_keyframe(k, image, pose)
+            self._add_to_model(frame, pose)
             self.trail.append([k, k, np.eye(4)])
             return pose.copy()
         o3d = self._o3d
@@ -177,6 +240,7 @@ class Tracker:
         except RuntimeError:  # (Open3D: no valid depth, no correspondence)
             relative, ok = predicted, False
         if ok:
+            relative = self._refine(frame, relative)
             self.velocity = np.linalg.inv(previous) @ relative
             self.lost_run = 0
         else:
@@ -190,9 +254,89 @@ class Tracker:
         if (ok and moved) or self.lost_run > LOST_PATIENCE:
             self.keyframes.append([k, pose.copy(), self.keyframe, relative.copy(), ok])
             self._set_keyframe(k, image, pose)
+            self._add_to_model(frame, pose)
             self.lost_run = 0
         self.trail.append([k, self.keyframe, self.relative.copy()])
         return pose
+
+    # ------------------------------------------------------------------ the local model
+    def _points(self, frame: Frame, voxel: float) -> np.ndarray:
+        """The frame's back-projected points ``[P, 3]`` (camera frame), one per voxel of
+        ``voxel`` metres (their mean)."""
+        cam = self.camera
+        depth = np.asarray(frame.depth, np.float64)
+        v, u = np.nonzero((depth > self.min_depth) & (depth < self.max_depth))
+        z = depth[v, u]
+        points = np.stack([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z], axis=1)
+        return voxel_mean(points, voxel)[0]
+
+    def _add_to_model(self, frame: Frame, pose: np.ndarray) -> None:
+        """Put a new keyframe's points and normals (at ``pose``) into the local model, the
+        oldest keyframe's out."""
+        if self.model == 0:
+            return
+        o3d = self._o3d
+        points = self._points(frame, MODEL_VOXEL)
+        if len(points) < 10:
+            return
+        # normals once per keyframe, on its own points (the model's fuse them)
+        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+        cloud.estimate_normals(max_nn=20, radius=3 * MODEL_VOXEL)
+        normals = cloud.point.normals.numpy().astype(np.float64)
+        rotation, translation = pose[:3, :3], pose[:3, 3]
+        self._clouds.append((points @ rotation.T + translation, normals @ rotation.T))
+        fused, fused_normals = voxel_mean(
+            np.concatenate([c[0] for c in self._clouds]),
+            MODEL_VOXEL,
+            np.concatenate([c[1] for c in self._clouds]),
+        )
+        length = np.linalg.norm(fused_normals, axis=1)
+        keep = length > 1e-6  # (normals of opposite signs cancel: no plane there)
+        if keep.sum() < 10:
+            self._model = None
+            return
+        model = o3d.t.geometry.PointCloud(o3d.core.Tensor(fused[keep].astype(np.float32)))
+        model.point.normals = o3d.core.Tensor(
+            (fused_normals[keep] / length[keep, None]).astype(np.float32)
+        )
+        self._model = model
+
+    def _refine(self, frame: Frame, relative: np.ndarray) -> np.ndarray:
+        """The odometry's ``relative`` pose refined against the local model (unchanged where
+        the model is off or empty, or the ICP is not kept; see the module docstring)."""
+        if self._model is None:
+            return relative
+        o3d = self._o3d
+        reg = o3d.t.pipelines.registration
+        points = self._points(frame, MODEL_SOURCE_VOXEL)
+        if len(points) < 10:
+            return relative
+        source = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+        start = self.keyframe_pose @ relative
+        kernel = reg.robust_kernel.RobustKernel(
+            reg.robust_kernel.RobustKernelMethod.TukeyLoss
+            if MODEL_ROBUST > 0
+            else reg.robust_kernel.RobustKernelMethod.L2Loss,
+            MODEL_ROBUST if MODEL_ROBUST > 0 else 1.0,
+        )
+        try:
+            result = reg.icp(
+                source, self._model, MODEL_DISTANCE, o3d.core.Tensor(start),
+                reg.TransformationEstimationPointToPlane(kernel),
+                reg.ICPConvergenceCriteria(max_iteration=15),
+            )  # fmt: skip
+        except RuntimeError:  # (Open3D: no correspondence at all)
+            return relative
+        pose = result.transformation.numpy().astype(np.float64)
+        step = np.linalg.inv(start) @ pose
+        if not (
+            np.isfinite(pose).all()
+            and float(result.fitness) >= MODEL_MIN_FITNESS
+            and np.linalg.norm(step[:3, 3]) < MODEL_MAX_STEP
+        ):
+            return relative
+        self.refined += 1
+        return np.linalg.inv(self.keyframe_pose) @ pose
 
     # ------------------------------------------------------------------ the pose graph
     def _register(self, source: Any, target: Any, init: np.ndarray) -> tuple[np.ndarray, float]:
@@ -318,6 +462,7 @@ class Tracker:
             "velocity": self.velocity.tolist(),
             "lost": self.lost,
             "lost_run": self.lost_run,
+            "refined": self.refined,
             "keyframes": [
                 [k, pose.tolist(), parent, relative.tolist(), registered]
                 for k, pose, parent, relative, registered in self.keyframes
@@ -341,4 +486,10 @@ class Tracker:
         self.trail = [
             [k, kf, np.asarray(relative, np.float64)] for k, kf, relative in state.get("trail", [])
         ]
+        self.refined = int(state.get("refined", 0))
         self._keyframe_image = None if self.keyframe is None else self._image(frames[self.keyframe])
+        # the local model: the last keyframes' points again, at their tracked poses
+        self._clouds.clear()
+        self._model = None
+        for k, pose, *_ in self.keyframes[-max(self.model, 1) :]:
+            self._add_to_model(frames[k], pose)
