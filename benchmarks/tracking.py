@@ -48,14 +48,15 @@ NOISY_FLAGS = [
 
 def track_sequence(
     preset: str, seed: int, noisy: bool, frames: int | None, method: str, motion: str,
-    model: int = 5,
+    model: int = 5, noise_weights: bool = False,
 ) -> dict:  # fmt: skip
     root = generate(preset, seed, realism=NOISY if noisy else None)
     reader = ReplicaReader(root)
     n = len(reader) if frames is None else min(frames, len(reader))
     exact = exact_poses(root)
     truth = np.stack([true_pose(reader[k], exact) for k in range(n)])
-    tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion, model=model)
+    tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion, model=model,
+                      noise_weights=noise_weights)  # fmt: skip
     poses, seconds = [], []
     for k in range(n):
         frame = reader[k]
@@ -73,6 +74,7 @@ def track_sequence(
         "method": method,
         "motion": motion,
         "model": model,
+        "noise_weights": noise_weights,
         "refined": tracker.refined,
         "frames": n,
         "ate_rmse_cm": 100 * raw["rmse"],
@@ -117,6 +119,10 @@ def main(argv: list[str] | None = None) -> dict:
         help="keyframes in the frame-to-model local model (0: frame-to-keyframe alone)",
     )  # fmt: skip
     parser.add_argument(
+        "--noise-weights", nargs="+", choices=["off", "on"], default=["off"],
+        help="frame-to-model ICP: every point alike (off) or weighted by the depth noise (on)",
+    )  # fmt: skip
+    parser.add_argument(
         "--conditions", nargs="+", choices=["clean", "noisy"], default=["clean", "noisy"]
     )
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
@@ -128,13 +134,15 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.scenes, args.seeds, args.frames, args.map_scenes = ["default"], [21], 40, []
     rows = [
-        track_sequence(scene, seed, noisy, args.frames, method, motion, model)
+        track_sequence(scene, seed, noisy, args.frames, method, motion, model, weights == "on")
         for scene in args.scenes
         for seed in args.seeds
         for noisy in [c == "noisy" for c in args.conditions]
         for method in args.methods
         for motion in args.motions
         for model in args.models
+        for weights in args.noise_weights
+        if model > 0 or weights == "off"
     ]
     print(
         "| scene | seed | | method | motion | model | frames | ATE RMSE cm | ATE max cm | aligned "
@@ -144,7 +152,8 @@ def main(argv: list[str] | None = None) -> dict:
     for r in rows:
         print(
             f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
-            f"{r['method']} | {r['motion']} | {r['model']} ({r['refined']}) | {r['frames']} | "
+            f"{r['method']} | {r['motion']} | {r['model']} ({r['refined']}"
+            f"{', weighted' if r['noise_weights'] else ''}) | {r['frames']} | "
             f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
             f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} | "
             f"{r['pose_graph_ate_rmse_cm']:.2f} / {r['pose_graph_ate_max_cm']:.2f} | "

@@ -169,12 +169,16 @@ def test_frame_to_model_refinement_takes_out_the_drift_at_keyframe_changes(walk)
     n = len(reader)
     true = np.stack([reader[k].pose for k in range(n)])
     errors, refined = {}, {}
-    for model in (5, 0):
-        tracker, poses = track_all(reader, n, Tracker(reader.camera, 0.0, 8.0, model=model))
-        errors[model], refined[model] = ate(poses, true, align=False)["rmse"], tracker.refined
+    for model, weighted in ((5, False), (5, True), (0, False)):
+        tracker = Tracker(reader.camera, 0.0, 8.0, model=model, noise_weights=weighted)
+        tracker, poses = track_all(reader, n, tracker)
+        errors[model, weighted] = ate(poses, true, align=False)["rmse"]
+        refined[model, weighted] = tracker.refined
     # measured: 0.03 cm with the model (every frame refined), 1.29 cm without
-    assert errors[5] < 0.1 * errors[0] and errors[5] < 0.002, errors
-    assert refined[0] == 0 and refined[5] > 0.9 * (n - 1), refined
+    for key in ((5, False), (5, True)):
+        assert errors[key] < 0.1 * errors[0, False] and errors[key] < 0.002, errors
+        assert refined[key] > 0.9 * (n - 1), refined
+    assert refined[0, False] == 0
     with pytest.raises(ValueError, match="tracking model"):
         Tracker(reader.camera, 0.0, 8.0, model=-1)
 
@@ -336,3 +340,61 @@ def test_an_edge_without_correspondences_is_weak_not_empty(walk):
     assert np.array_equal(info, np.eye(6))  # (Open3D gives zeros: a node with no constraint)
     info = tracker._information(tracker._image(reader[0]), tracker._image(reader[1]), np.eye(4))
     assert np.isfinite(info).all() and info[3, 3] > 1
+
+
+def _corner(n=400, seed=0):
+    """Points and normals on three walls of a room corner and a ball in it (every direction of
+    motion is constrained)."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(0.0, 1.0, (3, n, 2))
+    walls = [
+        np.c_[u[0][:, 0], u[0][:, 1], np.zeros(n)],
+        np.c_[u[1][:, 0], np.zeros(n), u[1][:, 1]],
+        np.c_[np.zeros(n), u[2][:, 0], u[2][:, 1]],
+    ]
+    normals = [np.tile(e, (n, 1)) for e in np.eye(3)[::-1]]
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ball = np.array([0.5, 0.5, 0.5]) + 0.2 * d
+    points = np.concatenate([*walls, ball]) + np.array([0.0, 0.0, 2.0])
+    return points, np.concatenate([*normals, d])
+
+
+def test_point_to_plane_icp_recovers_a_rigid_motion():
+    """The frame-to-model ICP: a known 2 cm, 2 degree motion of the model's points is undone to
+    1e-6; points of zero weight (far away, off every plane) change
+    nothing; a start with no model point within the gate is returned unchanged, fitness 0."""
+    from scipy.spatial import cKDTree
+
+    from vmap_slam.tracking import point_to_plane_icp, rotation_matrix
+
+    model, normals = _corner(seed=1)
+    points = model  # (the ball's planes are exact only at its samples)
+    truth = np.eye(4)
+    truth[:3, :3] = rotation_matrix(np.radians(2.0) * np.array([0.6, -0.8, 0.0]))
+    truth[:3, 3] = [0.012, -0.008, 0.014]
+    source = (points - truth[:3, 3]) @ truth[:3, :3]  # so that truth @ source = points
+    tree = cKDTree(model)
+    weights = np.ones(len(source))
+    found, fitness = point_to_plane_icp(
+        source, weights, model, normals, tree, np.eye(4), 0.05, 0.0, iterations=30
+    )
+    np.testing.assert_allclose(found, truth, atol=1e-6)
+    assert fitness > 0.99
+    # far, off-plane points with zero weight: the same answer
+    junk = source[:50] + np.array([0.0, 0.0, 0.02])
+    found2, _ = point_to_plane_icp(
+        np.concatenate([source, junk]), np.r_[weights, np.zeros(50)], model, normals, tree,
+        np.eye(4), 0.05, 0.0, iterations=30,
+    )  # fmt: skip
+    np.testing.assert_allclose(found2, truth, atol=1e-6)
+    # with the Tukey kernel: the same answer from noise-free points
+    found3, _ = point_to_plane_icp(
+        source, weights, model, normals, tree, np.eye(4), 0.05, 0.01, iterations=30
+    )
+    np.testing.assert_allclose(found3, truth, atol=1e-6)
+    away = np.eye(4)
+    away[:3, 3] = [5.0, 0.0, 0.0]
+    same, fitness = point_to_plane_icp(source, weights, model, normals, tree, away, 0.05, 0.01)
+    assert fitness == 0.0 and np.array_equal(same, away)
+    assert np.allclose(rotation_matrix(np.zeros(3)), np.eye(3))

@@ -109,6 +109,7 @@ class VMapConfig:
     tracking_motion: Literal["constant-velocity", "none"] = "constant-velocity"
     """--tracking odometry: where the odometry starts from - "constant-velocity" (the previous frame's pose moved on by the last frame-to-frame motion), "none" (the previous frame's pose)."""
     tracking_model: int = 5  # --tracking odometry: keyframes in the local model that each frame's pose is refined against (frame-to-model point-to-plane ICP on their fused points, vmap_slam.tracking); 0: frame-to-keyframe odometry alone
+    tracking_noise_weights: bool = False  # --tracking odometry: in the frame-to-model ICP, weight each point by 1 / sigma(z)^2 with a depth camera's sigma(z) ~ max(z, 1 m)^2 (vmap_slam.tracking.point_to_plane_icp); off: every point alike (Open3D's ICP)
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:

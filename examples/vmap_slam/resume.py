@@ -42,6 +42,7 @@ LEGACY_SETTINGS = {
     "tracking_motion": "none",
     "tracking_pose_graph": False,
     "tracking_model": 0,
+    "tracking_noise_weights": False,
 }
 
 

@@ -48,6 +48,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .baselines import open3d_module
 from .data.frames import Frame
@@ -58,7 +59,9 @@ __all__ = [
     "MODEL_SOURCE_VOXEL",
     "MODEL_VOXEL",
     "Tracker",
+    "point_to_plane_icp",
     "rotation_angle",
+    "rotation_matrix",
     "voxel_mean",
 ]
 
@@ -102,6 +105,68 @@ def voxel_mean(
     return means, sums
 
 
+def point_to_plane_icp(
+    points: np.ndarray,
+    weights: np.ndarray,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    tree: Any,
+    start: np.ndarray,
+    distance: float,
+    robust: float,
+    iterations: int = 15,
+) -> tuple[np.ndarray, float]:
+    """Weighted point-to-plane ICP: the rigid transform that puts ``points`` ``[P, 3]`` on the
+    model's planes (``model_points`` / unit ``model_normals`` ``[M, 3]``, ``tree`` a
+    :class:`scipy.spatial.cKDTree` of the points), from ``start`` ``[4, 4]``.
+
+    Each iteration pairs every transformed point with its nearest model point within
+    ``distance`` metres and takes one Gauss-Newton step on ``sum_i w_i rho(n_i . (T p_i - m_i))``,
+    with ``w_i`` = ``weights`` and ``rho`` Tukey's biweight of scale ``robust`` metres (0: least
+    squares); it stops after ``iterations`` or once the step is below 1e-7. Returns ``(transform,
+    fitness)``, fitness the share of ``points`` paired in the last iteration (0, and ``start``,
+    where fewer than 6 were).
+    """
+    transform = np.array(start, np.float64)
+    fitness = 0.0
+    for _ in range(iterations):
+        moved = points @ transform[:3, :3].T + transform[:3, 3]
+        gap, nearest = tree.query(moved, distance_upper_bound=distance, workers=-1)
+        paired = gap < distance
+        if paired.sum() < 6:
+            return np.array(start, np.float64), 0.0
+        fitness = float(paired.mean())
+        q, n = moved[paired], model_normals[nearest[paired]]
+        residual = ((q - model_points[nearest[paired]]) * n).sum(axis=1)
+        w = weights[paired]
+        if robust > 0:
+            u = residual / robust
+            w = w * np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        jacobian = np.hstack([np.cross(q, n), n])  # d residual / d (rotation vector, translation)
+        hessian = (jacobian * w[:, None]).T @ jacobian + 1e-12 * np.eye(6)
+        try:
+            delta = np.linalg.solve(hessian, -(jacobian * w[:, None]).T @ residual)
+        except np.linalg.LinAlgError:
+            break
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = rotation_matrix(delta[:3]), delta[3:]
+        transform = step @ transform
+        if np.linalg.norm(delta) < 1e-7:
+            break
+    return transform, fitness
+
+
+def rotation_matrix(vector: np.ndarray) -> np.ndarray:
+    """The ``[3, 3]`` rotation by the rotation vector ``vector`` (axis times angle, radians)."""
+    angle = float(np.linalg.norm(vector))
+    k = np.array(
+        [[0.0, -vector[2], vector[1]], [vector[2], 0.0, -vector[0]], [-vector[1], vector[0], 0.0]]
+    )
+    if angle < 1e-12:
+        return np.eye(3) + k
+    return np.eye(3) + math.sin(angle) / angle * k + (1.0 - math.cos(angle)) / angle**2 * k @ k
+
+
 def rotation_angle(transform: np.ndarray) -> float:
     """The rotation angle of a rigid ``[4, 4]`` transform, in degrees."""
     cos = (float(np.trace(transform[:3, :3])) - 1.0) / 2.0
@@ -123,6 +188,9 @@ class Tracker:
             frame-to-frame motion repeated) or ``"none"`` (the previous frame's pose).
         model: keyframes in the local model each pose is refined against (frame-to-model ICP);
             0: frame-to-keyframe odometry alone.
+        noise_weights: weight each of the frame's points in that ICP by ``1 / sigma(z)^2``,
+            ``sigma(z)`` ∝ ``max(z, 1 m)^2`` (a depth camera's noise), in
+            :func:`point_to_plane_icp`; else Open3D's ICP, every point alike.
 
     Example::
 
@@ -141,6 +209,7 @@ class Tracker:
         method: str = "hybrid",
         motion: str = "constant-velocity",
         model: int = 5,
+        noise_weights: bool = False,
     ) -> None:
         o3d = open3d_module("--tracking odometry")
         self._o3d = o3d
@@ -171,7 +240,10 @@ class Tracker:
             raise ValueError(f"tracking model must be an int >= 0 keyframes, got {model!r}")
         self.model = model
         self._clouds: deque = deque(maxlen=max(model, 1))  #: the model's keyframes' world points
+        self.noise_weights = bool(noise_weights)
         self._model: Any = None  #: the local model (an Open3D point cloud with normals)
+        #: with ``noise_weights``: the model as ``(points, unit normals, their k-d tree)``
+        self._model_arrays: tuple[np.ndarray, np.ndarray, Any] | None = None
         self.refined = 0  #: frames whose pose the frame-to-model ICP refined
         self.keyframe: int | None = None  #: the keyframe's position in the sequence
         self.keyframe_pose = np.eye(4)  #: its camera-to-world pose (estimated)
@@ -200,6 +272,7 @@ class Tracker:
             cfg.tracking_method,
             cfg.tracking_motion,
             cfg.tracking_model,
+            cfg.tracking_noise_weights,
         )
 
     def _image(self, frame: Frame) -> Any:
@@ -293,45 +366,54 @@ class Tracker:
         length = np.linalg.norm(fused_normals, axis=1)
         keep = length > 1e-6  # (normals of opposite signs cancel: no plane there)
         if keep.sum() < 10:
-            self._model = None
+            self._model = self._model_arrays = None
             return
-        model = o3d.t.geometry.PointCloud(o3d.core.Tensor(fused[keep].astype(np.float32)))
-        model.point.normals = o3d.core.Tensor(
-            (fused_normals[keep] / length[keep, None]).astype(np.float32)
-        )
+        points, normals = fused[keep], fused_normals[keep] / length[keep, None]
+        model = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+        model.point.normals = o3d.core.Tensor(normals.astype(np.float32))
         self._model = model
+        if self.noise_weights:
+            self._model_arrays = (points, normals, cKDTree(points))
 
     def _refine(self, frame: Frame, relative: np.ndarray) -> np.ndarray:
         """The odometry's ``relative`` pose refined against the local model (unchanged where
         the model is off or empty, or the ICP is not kept; see the module docstring)."""
         if self._model is None:
             return relative
-        o3d = self._o3d
-        reg = o3d.t.pipelines.registration
         points = self._points(frame, MODEL_SOURCE_VOXEL)
         if len(points) < 10:
             return relative
-        source = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
         start = self.keyframe_pose @ relative
-        kernel = reg.robust_kernel.RobustKernel(
-            reg.robust_kernel.RobustKernelMethod.TukeyLoss
-            if MODEL_ROBUST > 0
-            else reg.robust_kernel.RobustKernelMethod.L2Loss,
-            MODEL_ROBUST if MODEL_ROBUST > 0 else 1.0,
-        )
-        try:
-            result = reg.icp(
-                source, self._model, MODEL_DISTANCE, o3d.core.Tensor(start),
-                reg.TransformationEstimationPointToPlane(kernel),
-                reg.ICPConvergenceCriteria(max_iteration=15),
-            )  # fmt: skip
-        except RuntimeError:  # (Open3D: no correspondence at all)
-            return relative
-        pose = result.transformation.numpy().astype(np.float64)
+        if self.noise_weights and self._model_arrays is not None:
+            # a depth camera's sigma(z) grows as z^2 (stereo, structured light); from 1 m on
+            weights = 1.0 / np.maximum(points[:, 2], 1.0) ** 4
+            pose, fitness = point_to_plane_icp(
+                points, weights, *self._model_arrays, start, MODEL_DISTANCE, MODEL_ROBUST
+            )
+        else:
+            o3d = self._o3d
+            reg = o3d.t.pipelines.registration
+            kernel = reg.robust_kernel.RobustKernel(
+                reg.robust_kernel.RobustKernelMethod.TukeyLoss
+                if MODEL_ROBUST > 0
+                else reg.robust_kernel.RobustKernelMethod.L2Loss,
+                MODEL_ROBUST if MODEL_ROBUST > 0 else 1.0,
+            )
+            source = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+            try:
+                result = reg.icp(
+                    source, self._model, MODEL_DISTANCE, o3d.core.Tensor(start),
+                    reg.TransformationEstimationPointToPlane(kernel),
+                    reg.ICPConvergenceCriteria(max_iteration=15),
+                )  # fmt: skip
+            except RuntimeError:  # (Open3D: no correspondence at all)
+                return relative
+            pose = result.transformation.numpy().astype(np.float64)
+            fitness = float(result.fitness)
         step = np.linalg.inv(start) @ pose
         if not (
             np.isfinite(pose).all()
-            and float(result.fitness) >= MODEL_MIN_FITNESS
+            and fitness >= MODEL_MIN_FITNESS
             and np.linalg.norm(step[:3, 3]) < MODEL_MAX_STEP
         ):
             return relative
