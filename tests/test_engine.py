@@ -339,6 +339,37 @@ def test_engine_outputs_can_be_modified_in_place():
     torch.testing.assert_close(g, torch.full_like(g, 100.0))  # d(2 Σ y)/d bias = 2 · 50 points
 
 
+def _away_from_kinks(bank, x, rest, kw, gap=1e-5):
+    """``x`` with every point whose pre-activation in some layer of its model lies within ``gap``
+    of zero moved by a relative 1e-3 (until none does). At such a point float32 rounding decides
+    which side of the ReLU's kink it falls on, and the engine and torch, summing in different
+    orders, may take different sides: both right to rounding, their gradients a whole unit apart
+    (seen: one point of 300, an icosahedral direction's gradient off by 0.48 of 43; moved by
+    1e-5 of itself, the two agree to 6e-7)."""
+    x = x.clone()
+    for k in range(x.shape[0]):
+        model = bank.export(k).double()
+        layers = [m for m in model.modules() if type(m).__name__ == "StackedLinear"]
+        for _ in range(10):
+            pre: list[torch.Tensor] = []
+            hooks = [
+                m.register_forward_hook(lambda m, i, o, pre=pre: pre.append(o.clone()))
+                for m in layers
+            ]
+            kwk = {n: (v if n == "kind" else v[k].double()) for n, v in kw.items()}
+            with torch.no_grad():
+                model(x[k].double(), *(a[k].double() for a in rest), **kwk)
+            for h in hooks:
+                h.remove()
+            near = torch.zeros(x.shape[1], dtype=torch.bool)
+            for z in pre:
+                near |= (z.abs() < gap).reshape(x.shape[1], -1).any(dim=1)
+            if not near.any():
+                break
+            x[k, near] *= 1 + 1e-3
+    return x
+
+
 @needs_kernel
 @settings(max_examples=40, deadline=None)
 @given(
@@ -418,6 +449,9 @@ def test_engine_stage_equals_the_encoding_in_torch(
         }
     if kind.startswith("integrated"):
         kw["kind"] = "diagonal" if kind == "integrated" else "full"
+    if dtype == torch.float32:
+        x = _away_from_kinks(bank, x, args[1:], kw)
+        args = (x, *args[1:])
     previous = KERNEL.set_chunk_rows(chunk)
     try:
         out = bank(*args, **kw)
