@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import platform
+import statistics
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -21,3 +24,22 @@ def write(out: Path, script: str, argv: list[str] | None, **content: object) -> 
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out}")
     return result
+
+
+def interleaved_ms(
+    impls: dict[str, Callable[..., object]], rounds: int, budget: float, *args: object
+) -> dict[str, float]:
+    """The median milliseconds per call of each implementation, timed interleaved: every one of
+    ``rounds`` rounds calls each implementation for ``budget / rounds / len(impls)`` seconds (at
+    least once), so a busy machine slows them alike. Warm up before calling this."""
+    times: dict[str, list[float]] = {n: [] for n in impls}
+    for _ in range(rounds):
+        for n, fn in impls.items():
+            reps, t0 = 0, time.perf_counter()
+            while True:
+                fn(*args)
+                reps += 1
+                if time.perf_counter() - t0 >= budget / rounds / len(impls):
+                    break
+            times[n].append((time.perf_counter() - t0) / reps)
+    return {n: 1000 * statistics.median(v) for n, v in times.items()}

@@ -26,9 +26,7 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -40,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 import batchfield as bf
-from _results import write
+from _results import interleaved_ms, write
 from batchfield.rays import ray_aabb_intersect
 from batchfield.sampling import stratified_samples
 from kilo_fields.fields import FieldShape, Views, density, make_cell, view_rays
@@ -234,17 +232,7 @@ def bench(grids: list[int], rays: int, samples: int, rounds: int, budget: float)
             ref = results["bank, packed"]  # (the first renders, from the same weights)
             diff = max(float((c - ref).abs().max()) for c in results.values())
             stepped = weight_difference() if training else 0.0  # (the weights after one step)
-            times: dict[str, list[float]] = {n: [] for n in impls}
-            for _ in range(rounds):
-                for n, fn in impls.items():
-                    reps, t0 = 0, time.perf_counter()
-                    while True:
-                        fn()
-                        reps += 1
-                        if time.perf_counter() - t0 >= budget / rounds / len(impls):
-                            break
-                    times[n].append((time.perf_counter() - t0) / reps)
-            med = {n: 1000 * statistics.median(v) for n, v in times.items()}
+            med = interleaved_ms(impls, rounds, budget)
             P = int(batch["x"].shape[0])
             flops = useful_flops(P, training)
             row = {

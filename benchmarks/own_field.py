@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -39,7 +38,7 @@ import batchfield as bf
 from batchfield.encoding import FrequencyEncoding, IntegratedEncoding
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import write
+from _results import interleaved_ms, write
 
 HERE = Path(__file__).resolve().parent
 POINTS = 512
@@ -220,19 +219,9 @@ def bench(fields: list[str], ks: list[int], rounds: int, budget: float) -> list[
             x, y = torch.rand(K, POINTS, 3), torch.rand(K, POINTS, 1)
             impls = {"bank": _bank_step(stacked, K), "torch.func": _func_step(plain, K)}
             impls["plain" if K == 1 else "loop"] = _loop_step(plain, K)
-            times: dict[str, list[float]] = {n: [] for n in impls}
             for fn in impls.values():  # warm-up (the kernel build, allocator)
                 fn(x, y)
-            for _ in range(rounds):  # interleaved: each round times every implementation
-                for n, fn in impls.items():
-                    reps, t0 = 0, time.perf_counter()
-                    while True:
-                        fn(x, y)
-                        reps += 1
-                        if time.perf_counter() - t0 >= budget / rounds / len(impls):
-                            break
-                    times[n].append((time.perf_counter() - t0) / reps)
-            med = {n: 1000 * statistics.median(v) for n, v in times.items()}
+            med = interleaved_ms(impls, rounds, budget, x, y)
             row = {"field": name, "K": K, **{f"{n} [ms]": v for n, v in med.items()}}
             row["vs torch.func"] = med["torch.func"] / med["bank"]
             other = "plain" if K == 1 else "loop"

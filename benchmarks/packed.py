@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -35,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import batchfield as bf
-from _results import write
+from _results import interleaved_ms, write
 from batchfield.encoding import FrequencyEncoding
 from own_field import engine_peak, mm_peak
 
@@ -171,17 +169,7 @@ def bench(ks: list[int], max_points: int, rounds: int, budget: float) -> list[di
             impls = implementations(K, data, training)
             for fn in impls.values():  # warm-up
                 fn()
-            times: dict[str, list[float]] = {n: [] for n in impls}
-            for _ in range(rounds):
-                for n, fn in impls.items():
-                    reps, t0 = 0, time.perf_counter()
-                    while True:
-                        fn()
-                        reps += 1
-                        if time.perf_counter() - t0 >= budget / rounds / len(impls):
-                            break
-                    times[n].append((time.perf_counter() - t0) / reps)
-            med = {n: 1000 * statistics.median(v) for n, v in times.items()}
+            med = interleaved_ms(impls, rounds, budget)
             flops = useful_flops(P, training)
             row = {
                 "K": K,
