@@ -43,3 +43,16 @@ def interleaved_ms(
                     break
             times[n].append((time.perf_counter() - t0) / reps)
     return {n: 1000 * statistics.median(v) for n, v in times.items()}
+
+
+def roofline_columns(
+    med: dict[str, float], flops: float, peak: float, mm: float, own: float
+) -> dict[str, float]:
+    """The in-run roofline (``peak``, the faster of the 2048² ``mm`` and the engine's product, all
+    GFLOP/s) and each implementation's share of it: ``flops`` useful operations in ``med`` ms."""
+    return {
+        "roofline GFLOP/s": peak,
+        "mm peak GFLOP/s": mm,
+        "engine product GFLOP/s": own,
+        **{f"{n}: share of roofline": flops / (v / 1000) / 1e9 / peak for n, v in med.items()},
+    }

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 import batchfield as bf
-from _results import interleaved_ms, write
+from _results import interleaved_ms, roofline_columns, write
 from batchfield.rays import ray_aabb_intersect
 from batchfield.sampling import stratified_samples
 from kilo_fields.fields import FieldShape, Views, density, make_cell, view_rays
@@ -249,12 +249,8 @@ def bench(grids: list[int], rays: int, samples: int, rounds: int, budget: float)
                 "packed vs loop": med["loop"] / med["bank, packed"],
                 "max render difference (first step, same weights)": diff,
                 "max weight difference after one step": stepped,
-                "roofline GFLOP/s": peak,
-                "mm peak GFLOP/s": mm,
-                "engine product GFLOP/s": own,
+                **roofline_columns(med, flops, peak, mm, own),
             }
-            for n, v in med.items():
-                row[f"{n}: share of roofline"] = flops / (v / 1000) / 1e9 / peak
             rows.append(row)
             print(
                 f"| {G} | {row['fields']} | {row['phase']} | {P} | {info['cells with samples']} | "

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import batchfield as bf
-from _results import interleaved_ms, write
+from _results import interleaved_ms, roofline_columns, write
 from batchfield.encoding import FrequencyEncoding
 from own_field import engine_peak, mm_peak
 
@@ -181,12 +181,8 @@ def bench(ks: list[int], max_points: int, rounds: int, budget: float) -> list[di
                 "packed vs torch.func padded": med["torch.func, padded"] / med["bank, packed"],
                 "packed vs bank padded": med["bank, padded"] / med["bank, packed"],
                 "packed vs loop": med["loop"] / med["bank, packed"],
-                "roofline GFLOP/s": peak,
-                "mm peak GFLOP/s": mm,
-                "engine product GFLOP/s": own,
+                **roofline_columns(med, flops, peak, mm, own),
             }
-            for n, v in med.items():
-                row[f"{n}: share of roofline"] = flops / (v / 1000) / 1e9 / peak
             rows.append(row)
             print(
                 f"| {K} | {row['phase']} | {P} | {occupancy:.0%} | {med['bank, packed']:.2f} | "
