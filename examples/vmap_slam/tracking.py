@@ -24,6 +24,8 @@ normals estimated once per keyframe, fused in the world frame on voxels of :data
 frame's points find a model point and it moves the pose by less than :data:`MODEL_MAX_STEP`; the
 keyframe test then uses the refined pose. The model holds more of the scene than one keyframe,
 seen from several places, so the error no longer grows at every change of keyframe.
+With ``noise_weights`` the ICP is :func:`point_to_plane_icp` instead, each point weighted by a
+depth camera's ``1 / sigma(z)^2`` (``sigma`` ∝ ``max(z, 1 m)^2``).
 
 A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
 finds no correspondence) takes the predicted pose and is counted in :attr:`Tracker.lost`; the
