@@ -366,7 +366,8 @@ def test_point_to_plane_icp_recovers_a_rigid_motion():
     nothing; a start with no model point within the gate is returned unchanged, fitness 0."""
     from scipy.spatial import cKDTree
 
-    from vmap_slam.tracking import point_to_plane_icp, rotation_matrix
+    from vmap_slam.tracking import point_to_plane_icp
+    from vmap_slam.trajectory import rotation_matrix
 
     model, normals = _corner(seed=1)
     points = model  # (the ball's planes are exact only at its samples)

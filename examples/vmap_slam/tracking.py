@@ -50,10 +50,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
+
+import batchfield as bf
 
 from .baselines import open3d_module
 from .data.frames import Frame
+from .trajectory import rotation_matrix
 
 __all__ = [
     "LOST_PATIENCE",
@@ -63,7 +67,6 @@ __all__ = [
     "Tracker",
     "point_to_plane_icp",
     "rotation_angle",
-    "rotation_matrix",
     "voxel_mean",
 ]
 
@@ -158,17 +161,6 @@ def point_to_plane_icp(
     return transform, fitness
 
 
-def rotation_matrix(vector: np.ndarray) -> np.ndarray:
-    """The ``[3, 3]`` rotation by the rotation vector ``vector`` (axis times angle, radians)."""
-    angle = float(np.linalg.norm(vector))
-    k = np.array(
-        [[0.0, -vector[2], vector[1]], [vector[2], 0.0, -vector[0]], [-vector[1], vector[0], 0.0]]
-    )
-    if angle < 1e-12:
-        return np.eye(3) + k
-    return np.eye(3) + math.sin(angle) / angle * k + (1.0 - math.cos(angle)) / angle**2 * k @ k
-
-
 def rotation_angle(transform: np.ndarray) -> float:
     """The rotation angle of a rigid ``[4, 4]`` transform, in degrees."""
     cos = (float(np.trace(transform[:3, :3])) - 1.0) / 2.0
@@ -218,6 +210,9 @@ class Tracker:
         self.camera = camera
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.keyframe_distance, self.keyframe_angle = keyframe_distance, keyframe_angle
+        self._pinhole = torch.tensor(
+            [camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float64
+        )
         self._intrinsics = o3d.core.Tensor(
             np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]]),
             o3d.core.float64,
@@ -338,12 +333,12 @@ class Tracker:
     def _points(self, frame: Frame, voxel: float) -> np.ndarray:
         """The frame's back-projected points ``[P, 3]`` (camera frame), one per voxel of
         ``voxel`` metres (their mean)."""
-        cam = self.camera
         depth = np.asarray(frame.depth, np.float64)
         v, u = np.nonzero((depth > self.min_depth) & (depth < self.max_depth))
-        z = depth[v, u]
-        points = np.stack([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z], axis=1)
-        return voxel_mean(points, voxel)[0]
+        rays = bf.rays.pinhole_directions(
+            self._pinhole, torch.from_numpy(u), torch.from_numpy(v)
+        ).numpy()
+        return voxel_mean(rays * depth[v, u, None], voxel)[0]
 
     def _add_to_model(self, frame: Frame, pose: np.ndarray) -> None:
         """Put a new keyframe's points and normals (at ``pose``) into the local model, the
@@ -574,6 +569,6 @@ class Tracker:
         self._keyframe_image = None if self.keyframe is None else self._image(frames[self.keyframe])
         # the local model: the last keyframes' points again, at their tracked poses
         self._clouds.clear()
-        self._model = None
+        self._model = self._model_arrays = None
         for k, pose, *_ in self.keyframes[-max(self.model, 1) :]:
             self._add_to_model(frames[k], pose)

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-__all__ = ["align_rigid", "ate", "rpe", "trajectory_errors"]
+__all__ = ["align_rigid", "ate", "rotation_matrix", "rpe", "trajectory_errors"]
 
 
 def _check(poses: np.ndarray, name: str) -> np.ndarray:
@@ -103,3 +103,18 @@ def trajectory_errors(estimated: np.ndarray, true: np.ndarray) -> dict[str, floa
     out.update({f"rpe_{k}": v for k, v in r.items()})
     assert all(math.isfinite(v) for v in out.values())
     return out
+
+
+def rotation_matrix(vector: np.ndarray) -> np.ndarray:
+    """The ``[3, 3]`` rotation by the rotation vector ``vector`` (axis times angle, radians):
+    Rodrigues' formula; the identity for a zero vector.
+
+    Example:
+        >>> bool(np.allclose(rotation_matrix(np.array([0.0, 0.0, np.pi / 2])) @ [1.0, 0, 0], [0, 1, 0]))
+        True
+    """
+    angle = float(np.linalg.norm(vector))
+    k = np.array(
+        [[0, -vector[2], vector[1]], [vector[2], 0, -vector[0]], [-vector[1], vector[0], 0]]
+    ) / max(angle, 1e-12)
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)

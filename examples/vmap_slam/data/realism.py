@@ -10,6 +10,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..trajectory import rotation_matrix
+
 __all__ = ["Realism", "apply_realism", "perturb_pose"]
 
 
@@ -157,12 +159,7 @@ def apply_realism(
 
 
 def perturb_pose(pose: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    axis = rng.normal(size=3) * sigma / 4
-    angle = np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]) / max(
-        angle, 1e-12
-    )
-    rot = np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+    rot = rotation_matrix(rng.normal(size=3) * sigma / 4)
     out = pose.copy()
     out[:3, :3] = rot @ pose[:3, :3]
     out[:3, 3] += rng.normal(size=3) * sigma
