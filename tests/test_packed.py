@@ -242,3 +242,35 @@ def test_the_vmap_backend_maps_per_model_keyword_tensors():
         model = bank.export(k)
         torch.testing.assert_close(y[k], model(x[k], centre=per_model[k]))
         torch.testing.assert_close(z[k], model(x[k], centre=shared))
+
+
+@given(
+    keys=st.lists(st.integers(0, 40), max_size=300),
+    spare=st.integers(0, 5),
+    engine=st.booleans(),
+)
+def test_grouping_is_a_stable_sort_by_key(keys, spare, engine):
+    """The rows grouped by key (the engine's counting sort, or torch's stable argsort without it)
+    against Python's stable sort, and ``inverse`` undoes ``order``."""
+    from unittest import mock
+
+    from batchfield import packed
+
+    t = torch.tensor(keys, dtype=torch.int64)
+    n_keys = (max(keys) + 1 if keys else 0) + spare
+    with mock.patch.object(packed, "fused_kernel", packed.fused_kernel if engine else lambda: None):
+        order, inverse = packed._grouping(t, n_keys)
+    want = sorted(range(len(keys)), key=lambda i: keys[i])
+    assert order.tolist() == want
+    assert order.dtype == inverse.dtype == torch.int64
+    assert torch.equal(order[inverse], torch.arange(len(keys)))
+
+
+def test_the_engine_grouping_names_a_key_out_of_range():
+    kernel = bf.fused.fused_kernel()
+    if kernel is None:
+        pytest.skip("the engine is not built")
+    with pytest.raises(RuntimeError, match=r"keys\[1\] = 7 is outside \[0, 5\)"):
+        kernel.group_rows(torch.tensor([0, 7, 2]), 5)
+    with pytest.raises(RuntimeError, match="1-D int64"):
+        kernel.group_rows(torch.tensor([0.0, 1.0]), 5)

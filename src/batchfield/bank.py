@@ -856,9 +856,7 @@ class ModelBank:
         chosen = set(self._touched)
         if ids is not None:
             chosen &= set(self.slots.check_live(ids))
-        candidates = sorted(
-            i for i in chosen if self.slots.is_live(i) and not self.slots.is_frozen(i)
-        )
+        candidates = self.slots.trainable_among(chosen)
         self.last_skipped = []
         if not candidates:
             return []

@@ -47,6 +47,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ._backend import fused_kernel
+
 __all__ = ["PackedUnavailable", "Packing", "map_outputs", "pack", "pad_index"]
 
 
@@ -94,7 +96,8 @@ class Packing:
 
     @functools.cached_property
     def _by_position(self) -> tuple[Tensor, Tensor]:
-        return _grouping(self.point_positions)
+        keys = self.point_positions
+        return _grouping(keys, int(keys.max()) + 1 if keys.numel() else 0)
 
     @property
     def order(self) -> Tensor:
@@ -147,7 +150,7 @@ def pack(model_ids: Tensor, ids: list[int], capacity: int) -> Packing:
             f"model_ids[{p}] = {int(mids[p])} is not one of the slots evaluated ({_short(ids)}): "
             "every point must name a live slot of ids (default: the bank's live slots)"
         )
-    slot_order, slot_inverse = _grouping(mids)
+    slot_order, slot_inverse = _grouping(mids, capacity)
     counts_all = torch.bincount(position, minlength=len(ids))
     reached = torch.nonzero(counts_all).flatten()
     return Packing(
@@ -161,8 +164,15 @@ def pack(model_ids: Tensor, ids: list[int], capacity: int) -> Packing:
     )
 
 
-def _grouping(keys: Tensor) -> tuple[Tensor, Tensor]:
-    """``(order, inverse)``: the rows sorted by ``keys`` (stable), and where each row went."""
+def _grouping(keys: Tensor, n_keys: int) -> tuple[Tensor, Tensor]:
+    """``(order, inverse)``: the rows sorted by ``keys`` (int64 in ``[0, n_keys)``; stable), and
+    where each row went. On the CPU the engine's counting sort (O(rows + keys)), elsewhere, or
+    without the engine, a stable ``argsort``: the same two tensors."""
+    if keys.device.type == "cpu":
+        kernel = fused_kernel()
+        if kernel is not None and hasattr(kernel, "group_rows"):
+            order, inverse = kernel.group_rows(keys, n_keys)
+            return order, inverse
     order = torch.argsort(keys, stable=True)
     inverse = torch.empty_like(order)
     inverse[order] = torch.arange(order.numel(), device=keys.device)

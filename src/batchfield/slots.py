@@ -49,6 +49,8 @@ def as_slot_list(ids: SlotIds, *, name: str = "ids") -> list[int]:
         raise ValueError(f"{name} must be an int or a sequence of ints, got a bool")
     if isinstance(ids, int):
         return [ids]
+    if type(ids) is list and all(type(i) is int for i in ids):
+        return list(ids)  # (the common case, e.g. the library's own calls: nothing to convert)
     try:
         out = list(ids)
     except TypeError:
@@ -159,6 +161,12 @@ class SlotTable:
     def trainable_ids(self) -> list[int]:
         """Live, unfrozen slot ids in ascending order."""
         return [i for i in range(self._capacity) if self._live[i] and not self._frozen[i]]
+
+    def trainable_among(self, ids: Iterable[int]) -> list[int]:
+        """The live, unfrozen slots among ``ids``, ascending (one pass; ids may be dead or out of
+        range, and are then left out)."""
+        live, frozen, cap = self._live, self._frozen, self._capacity
+        return sorted(i for i in ids if 0 <= i < cap and live[i] and not frozen[i])
 
     def is_live(self, i: int) -> bool:
         """Whether slot ``i`` holds a model."""

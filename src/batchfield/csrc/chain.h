@@ -46,7 +46,8 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
     const auto rows_of = [&](int64_t k) { return p.rows(k); };
     const int64_t blocks = row_blocks(p.K, p.K ? p.total_rows() / p.K : 0);
-    for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t, int64_t n0, int64_t n) {
+    for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t, int64_t n0, int64_t n,
+                                            int64_t k_next) {
       if (n == 0) return;
       // the weights transposed once per task: [in_l, out_l], contiguous along the outputs
       int64_t total = 0;
@@ -57,6 +58,13 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         const T* w = weights[l].data_ptr<T>() + k * p.out_width[l] * p.in_total[l];
         transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
       }
+      if (k_next >= 0 && p.rows(k_next) > 0)  // the next task's weights, while this one computes
+        for (int64_t l = 0; l < p.L; ++l) {
+          const int64_t size = p.out_width[l] * p.in_total[l];
+          prefetch(weights[l].data_ptr<T>() + k_next * size, size);
+          if (biases[l].has_value())
+            prefetch(biases[l]->data_ptr<T>() + k_next * p.out_width[l], p.out_width[l]);
+        }
       const T* dirsT = stage_dirs_t<T>(p, dirs, k);
       const int64_t wide = widest_stage(p);
       for_each_chunk(n, chunk_rows, [&](int64_t c0, int64_t m) {
@@ -187,7 +195,14 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_backward", [&] {
     using T = scalar_t;
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
-    for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n) {
+    for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n,
+                                            int64_t k_next) {
+      if (k_next >= 0 && blocks == 1)  // the next task's weights and gradient rows
+        for (int64_t l = 0; l < p.L; ++l) {
+          const int64_t size = p.out_width[l] * p.in_total[l];
+          if (p.rows(k_next) > 0) prefetch(weights[l].data_ptr<T>() + k_next * size, size);
+          prefetch(dw[l].data_ptr<T>() + k_next * size, size, /*write=*/true);
+        }
       if (n == 0) {  // no rows: this task's share of every gradient is zero
         for (int64_t l = 0; l < p.L; ++l) {
           const int64_t o = p.out_width[l], in = p.in_total[l];

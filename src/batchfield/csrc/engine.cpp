@@ -40,7 +40,7 @@
 // The source is split by job, each part a header that this file includes in order:
 //   common.h     includes, instruction-set switches, per-thread scratch
 //   kernels.h    the micro-kernel, the products, transposes, sin / cos
-//   tasks.h      chunks of rows, threads, denormals
+//   tasks.h      chunks of rows, threads, denormals, rows grouped by key
 //   stage.h      the Fourier stage
 //   program.h    a program's layers and their checks
 //   pool.h       reused output buffers
@@ -82,6 +82,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("adam_step", &adam_step,
         "Adam(W) of BatchedAdamW on the selected slots of every parameter, in place");
   m.def("finite_slots", &finite_slots, "per slot: are all its gradients finite");
+  m.def("group_rows", &group_rows,
+        "rows grouped by an integer key in [0, n_keys), stably: (order, inverse)",
+        py::arg("keys"), py::arg("n_keys"));
   m.def("own_gemm_available", &own_gemm_available,
         "whether this build has a float32 micro-kernel (AVX-512, or AVX2 + FMA)");
   m.def("own_gemm_isa", &own_gemm_isa, "the micro-kernel's instruction set: avx512, avx2 or ''");

@@ -181,31 +181,48 @@ bool all_finite(const T* x, int64_t n) {
 }  // namespace
 
 // Which of the slots `slots` have only finite gradients in every tensor of `grads` ([capacity,
-// ...] each, contiguous): one read-only pass, a bool per slot.
+// ...] each, contiguous): one read-only pass, a bool per slot. The work is cut parameter by
+// parameter into runs of the selected slots in the order given (about kRun elements each), so
+// each thread streams through contiguous memory (slot by slot across all parameters, the reads
+// jumped between a dozen short rows and ran at a third of the speed).
 std::vector<bool> finite_slots(const std::vector<Tensor>& grads, const std::vector<int64_t>& slots) {
   const int64_t ns = static_cast<int64_t>(slots.size());
-  std::vector<char> ok(ns, 1);
   for (const Tensor& g : grads) {
     TORCH_CHECK(g.is_cpu() && g.is_contiguous() && g.dim() >= 1,
                 "finite_slots: gradients must be contiguous CPU tensors [capacity, ...]");
     for (int64_t s : slots)
       TORCH_CHECK(s >= 0 && s < g.size(0), "finite_slots: slot ", s, " out of range");
   }
+  std::vector<char> bad(ns * static_cast<int64_t>(grads.size()), 0);  // [tensor, slot]
+  constexpr int64_t kRun = 16384;
+  struct Run {
+    int64_t j, q0, q1;  // tensor, the slots' positions [q0, q1)
+  };
+  std::vector<Run> runs;
+  for (size_t j = 0; j < grads.size(); ++j) {
+    const int64_t row = grads[j].size(0) ? grads[j].numel() / grads[j].size(0) : 0;
+    const int64_t per_run = std::max<int64_t>(1, kRun / std::max<int64_t>(1, row));
+    for (int64_t q = 0; q < ns; q += per_run)
+      runs.push_back({static_cast<int64_t>(j), q, std::min(ns, q + per_run)});
+  }
   AT_DISPATCH_FLOATING_TYPES(grads.empty() ? at::kFloat : grads[0].scalar_type(), "finite_slots", [&] {
     using T = scalar_t;
     for (const Tensor& g : grads)
       TORCH_CHECK(g.scalar_type() == grads[0].scalar_type(), "finite_slots: dtypes differ");
-    at::parallel_for(0, ns, 1, [&](int64_t q0, int64_t q1) {
-      for (int64_t q = q0; q < q1; ++q) {
-        bool good = true;
-        for (const Tensor& g : grads) {
-          const int64_t row = g.numel() / g.size(0);
-          const T* x = g.data_ptr<T>() + slots[q] * row;
-          good = good && all_finite(x, row);
-        }
-        ok[q] = good;
+    at::parallel_for(0, static_cast<int64_t>(runs.size()), 1, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r) {
+        const Run& run = runs[r];
+        const Tensor& g = grads[run.j];
+        const int64_t row = g.numel() / g.size(0);
+        const T* x = g.data_ptr<T>();
+        for (int64_t q = run.q0; q < run.q1; ++q)
+          bad[run.j * ns + q] = !all_finite(x + slots[q] * row, row);
       }
     });
   });
-  return std::vector<bool>(ok.begin(), ok.end());
+  std::vector<bool> ok(ns, true);
+  for (size_t j = 0; j < grads.size(); ++j)
+    for (int64_t q = 0; q < ns; ++q)
+      if (bad[j * ns + q]) ok[q] = false;
+  return ok;
 }

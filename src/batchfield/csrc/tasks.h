@@ -1,4 +1,4 @@
-// How the work is cut: rows in cache-sized chunks, models and row blocks shared out over the threads, denormals flushed.
+// How the work is cut: rows in cache-sized chunks, models and row blocks shared out over the threads, denormals flushed; rows grouped by key.
 // Part of batchfield's fused CPU engine: included, in order, by engine.cpp (one translation unit).
 #pragma once
 
@@ -70,28 +70,36 @@ struct FlushDenormals {
 #endif
 };
 
-// Run body(k, block, n0, n) over every model k and row block [n0, n0 + n) of its rows_of(k) points on the
-// intra-op threads, handing tasks out one at a time, so a thread slowed down (a busy core) takes
-// fewer of them instead of holding up the others. The backward hands them out last first
-// (`reverse`): the outputs the forward wrote last are the likeliest still in cache (measured in
-// docs/engine.md, "Chunks and task order").
+// Run body(k, block, n0, n, k_next) over every model k and row block [n0, n0 + n) of its
+// rows_of(k) points on the intra-op threads, handing tasks out one at a time, so a thread slowed
+// down (a busy core) takes fewer of them instead of holding up the others. Each thread takes its
+// next task before it runs the current one and passes that task's model as k_next (-1 at the
+// end): the body may prefetch its weights — with tens of points per model (packed evaluation)
+// the first reads of each model's weights from memory were a large share of its time. The
+// backward hands tasks out last first (`reverse`): the outputs the forward wrote last are the
+// likeliest still in cache (measured in docs/engine.md, "Chunks and task order").
 template <typename F, typename R>
 void for_each_task(int64_t K, const R& rows_of, int64_t blocks, const F& body,
                    bool reverse = false) {
   const int64_t count = K * blocks;
-  auto run = [&](int64_t t) {
+  const auto model_of = [&](int64_t t) {
+    if (t >= count) return int64_t(-1);
+    return (reverse ? count - 1 - t : t) / blocks;
+  };
+  auto run = [&](int64_t t, int64_t t_next) {
     if (reverse) t = count - 1 - t;
     const int64_t k = t / blocks, block = t % blocks;
     const int64_t N = rows_of(k), rows = (N + blocks - 1) / blocks, n0 = block * rows;
     // every task runs, an empty one (a model with fewer rows than blocks, or none) with n = 0:
     // the backward must still clear its share of the weight gradients
-    body(k, block, std::min(n0, N), std::max<int64_t>(0, std::min(rows, N - n0)));
+    body(k, block, std::min(n0, N), std::max<int64_t>(0, std::min(rows, N - n0)),
+         model_of(t_next));
   };
   const int64_t tasks = std::min<int64_t>(count, at::get_num_threads());
   if (tasks <= 1) {
     at::AutoDispatchBelowADInplaceOrView guard;
     FlushDenormals ftz;
-    for (int64_t t = 0; t < count; ++t) run(t);
+    for (int64_t t = 0; t < count; ++t) run(t, t + 1);
     return;
   }
   std::atomic<int64_t> next{0};
@@ -99,9 +107,54 @@ void for_each_task(int64_t K, const R& rows_of, int64_t blocks, const F& body,
     // worker threads do not inherit the caller's autograd state: skip autograd dispatch here
     at::AutoDispatchBelowADInplaceOrView guard;
     FlushDenormals ftz;
-    for (int64_t t = next.fetch_add(1); t < count; t = next.fetch_add(1)) run(t);
+    for (int64_t t = next.fetch_add(1); t < count;) {
+      const int64_t t_next = next.fetch_add(1);
+      run(t, t_next);
+      t = t_next;
+    }
   });
 }
 
+// Ask for n elements from p into cache (for reading, or for writing), one request per line.
+template <typename T>
+inline void prefetch(const T* p, int64_t n, bool write = false) {
+  const char* c = reinterpret_cast<const char*>(p);
+  const int64_t bytes = n * static_cast<int64_t>(sizeof(T));
+  if (write) {
+    for (int64_t b = 0; b < bytes; b += 64) __builtin_prefetch(c + b, 1, 2);
+  } else {
+    for (int64_t b = 0; b < bytes; b += 64) __builtin_prefetch(c + b, 0, 2);
+  }
+}
+
+// Rows grouped by an integer key, stably: order[j] = the row that lands at position j when rows
+// are sorted by key (ties in row order), and inverse[i] = where row i landed (order[inverse[i]] =
+// i). One counting pass and one placing pass, O(rows + keys) — a comparison sort of 10^4 slot ids
+// cost more than a whole step's Python (packed evaluation groups a batch's points by model).
+std::vector<Tensor> group_rows(const Tensor& keys, int64_t n_keys) {
+  TORCH_CHECK(keys.dim() == 1 && keys.scalar_type() == at::kLong && keys.is_cpu(),
+              "group_rows: keys must be a 1-D int64 CPU tensor, got ", keys.sizes(), " ",
+              keys.scalar_type());
+  TORCH_CHECK(n_keys >= 0, "group_rows: n_keys must be >= 0, got ", n_keys);
+  const Tensor k = keys.contiguous();
+  const int64_t n = k.numel();
+  const int64_t* key = k.data_ptr<int64_t>();
+  std::vector<int64_t> next(static_cast<size_t>(n_keys) + 1, 0);
+  for (int64_t i = 0; i < n; ++i) {
+    TORCH_CHECK(key[i] >= 0 && key[i] < n_keys, "group_rows: keys[", i, "] = ", key[i],
+                " is outside [0, ", n_keys, ")");
+    ++next[key[i] + 1];
+  }
+  for (int64_t j = 0; j < n_keys; ++j) next[j + 1] += next[j];
+  Tensor order = at::empty({n}, k.options()), inverse = at::empty({n}, k.options());
+  int64_t* o = order.data_ptr<int64_t>();
+  int64_t* inv = inverse.data_ptr<int64_t>();
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t at = next[key[i]]++;
+    inv[i] = at;
+    o[at] = i;
+  }
+  return {order, inverse};
+}
 
 }  // namespace
