@@ -6,6 +6,22 @@
 #include "program.h"
 #include "tasks.h"
 
+// Raw pointers to the data of tensors (nullptr for an absent or empty one), taken once per call:
+// data_ptr<T>() checks the dtype and the storage every time, and the tasks ask thousands of times.
+template <typename T>
+std::vector<T*> data_of(const std::vector<Tensor>& ts) {
+  std::vector<T*> out;
+  for (const Tensor& t : ts) out.push_back(t.numel() ? t.data_ptr<T>() : nullptr);
+  return out;
+}
+
+template <typename T>
+std::vector<T*> data_of(const std::vector<c10::optional<Tensor>>& ts) {
+  std::vector<T*> out;
+  for (const auto& t : ts) out.push_back(t.has_value() && t->numel() ? t->data_ptr<T>() : nullptr);
+  return out;
+}
+
 // The layer outputs [K, N, out_l]: every layer's when `save` (the backward reads them), else only
 // those of the layers in `returned` (the others stay in per-thread scratch, one chunk at a time,
 // so inference memory does not grow with the hidden layers). Layers not produced are empty.
@@ -43,6 +59,8 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
                            : at::empty({0}, inputs[0].options()));
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_forward", [&] {
     using T = scalar_t;
+    const auto Wp = data_of<T>(weights), Xp = data_of<T>(inputs), Op = data_of<T>(outs);
+    const auto Bp = data_of<T>(biases), Vp = data_of<T>(variances);
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
     const auto rows_of = [&](int64_t k) { return p.rows(k); };
     const int64_t blocks = row_blocks(p.K, p.K ? p.total_rows() / p.K : 0);
@@ -55,15 +73,15 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
       for (int64_t l = 0; l < p.L; ++l) off[l] = total, total += p.in_total[l] * p.out_width[l];
       T* wt = scratch<T>(kWeightsT, total);
       for (int64_t l = 0; l < p.L; ++l) {
-        const T* w = weights[l].data_ptr<T>() + k * p.out_width[l] * p.in_total[l];
+        const T* w = Wp[l] + k * p.out_width[l] * p.in_total[l];
         transpose(w, p.out_width[l], p.in_total[l], p.in_total[l], wt + off[l]);
       }
       if (k_next >= 0 && p.rows(k_next) > 0)  // the next task's weights, while this one computes
         for (int64_t l = 0; l < p.L; ++l) {
           const int64_t size = p.out_width[l] * p.in_total[l];
-          prefetch(weights[l].data_ptr<T>() + k_next * size, size);
+          prefetch(Wp[l] + k_next * size, size);
           if (biases[l].has_value())
-            prefetch(biases[l]->data_ptr<T>() + k_next * p.out_width[l], p.out_width[l]);
+            prefetch(Bp[l] + k_next * p.out_width[l], p.out_width[l]);
         }
       const T* dirsT = stage_dirs_t<T>(p, dirs, k);
       const int64_t wide = widest_stage(p);
@@ -73,10 +91,10 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
         for (size_t i = 0; i < p.stages.size(); ++i) {
           const Stage& st = p.stages[i];
           const int64_t at = (p.row0(k) + row0) * st.D;
-          stage_forward<T>(st, inputs[i].data_ptr<T>() + at, dirsT + st.dirs_offset, m, E, pcol,
+          stage_forward<T>(st, Xp[i] + at, dirsT + st.dirs_offset, m, E, pcol,
                            scratch<T>(kSin, kBandRows * wide), scratch<T>(kCos, kBandRows * wide),
                            scratch<T>(kPhase, m * wide),
-                           st.damped ? variances[i]->data_ptr<T>() + at : nullptr);
+                           st.damped ? Vp[i] + at : nullptr);
         }
         std::vector<int64_t> loff(p.L, 0);
         int64_t ltotal = 0;
@@ -84,18 +102,18 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
           if (!full[l]) loff[l] = ltotal, ltotal += m * p.out_width[l];
         T* local = ltotal ? scratch<T>(kLayerOut, ltotal) : nullptr;
         auto out_of = [&](int64_t l) -> T* {
-          return full[l] ? outs[l].data_ptr<T>() + (p.row0(k) + row0) * p.out_width[l]
+          return full[l] ? Op[l] + (p.row0(k) + row0) * p.out_width[l]
                          : local + loff[l];
         };
         auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
           if (s >= p.P) return ld = p.out_width[s - p.P], out_of(s - p.P);
           if (p.staged()) return ld = pcol.back(), E + pcol[s];
-          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s];
+          return ld = p.in_width[s], Xp[s] + (p.row0(k) + row0) * p.in_width[s];
         };
         for (int64_t l = 0; l < p.L; ++l) {
           const int64_t o = p.out_width[l];
           T* y = out_of(l);
-          const T* b = biases[l].has_value() ? biases[l]->data_ptr<T>() + k * o : nullptr;
+          const T* b = biases[l].has_value() ? Bp[l] + k * o : nullptr;
           int64_t col = 0;
           const auto& ops = operands[l];
           const size_t last = ops.size() - 1;
@@ -104,7 +122,7 @@ std::vector<Tensor> chain_forward(const std::vector<Tensor>& inputs, const std::
             int64_t ld = 0;
             const T* a = operand_of(ops[i].first, ld);
             if (o <= 4 && acts[l] != kRelu) {  // a head: dot products beat a mostly masked tile
-              narrow_product(m, o, d, a, ld, weights[l].data_ptr<T>() + k * o * p.in_total[l] + col,
+              narrow_product(m, o, d, a, ld, Wp[l] + k * o * p.in_total[l] + col,
                              p.in_total[l], y, i > 0, i == last ? b : nullptr);
             } else {
               gemm(m, o, d, a, ld, int64_t(1), wt + off[l] + col * o, o, y, o, i > 0,
@@ -194,20 +212,23 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
                         : at::empty({0}, opts));
   AT_DISPATCH_FLOATING_TYPES(inputs[0].scalar_type(), "engine_backward", [&] {
     using T = scalar_t;
+    const auto Wp = data_of<T>(weights), Xp = data_of<T>(inputs), Op = data_of<T>(outs);
+    const auto Bp = data_of<T>(biases), Vp = data_of<T>(variances), GOp = data_of<T>(grad_outs);
+    const auto DWp = data_of<T>(dw), DBp = data_of<T>(db), Rp = data_of<T>(result);
     const int64_t chunk_rows = chunk_rows_for(p.in_total, p.out_width, sizeof(T));
     for_each_task(p.K, rows_of, blocks, [&](int64_t k, int64_t block, int64_t n0, int64_t n,
                                             int64_t k_next) {
       if (k_next >= 0 && blocks == 1)  // the next task's weights and gradient rows
         for (int64_t l = 0; l < p.L; ++l) {
           const int64_t size = p.out_width[l] * p.in_total[l];
-          if (p.rows(k_next) > 0) prefetch(weights[l].data_ptr<T>() + k_next * size, size);
-          prefetch(dw[l].data_ptr<T>() + k_next * size, size, /*write=*/true);
+          if (p.rows(k_next) > 0) prefetch(Wp[l] + k_next * size, size);
+          prefetch(DWp[l] + k_next * size, size, /*write=*/true);
         }
       if (n == 0) {  // no rows: this task's share of every gradient is zero
         for (int64_t l = 0; l < p.L; ++l) {
           const int64_t o = p.out_width[l], in = p.in_total[l];
-          T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
-          T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
+          T* dwl = DWp[l] + (block * p.K + k) * o * in;
+          T* dbl = DBp[l] + (block * p.K + k) * o;
           std::fill(dwl, dwl + o * in, T(0));
           std::fill(dbl, dbl + o, T(0));
         }
@@ -222,14 +243,14 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         T* E = p.staged() ? scratch<T>(kPieces, m * pcol.back()) : nullptr;
         T* gE = any_dirs ? scratch<T>(kPieceGrads, m * pcol.back()) : nullptr;
         auto points = [&](size_t i) {  // stage i's points of this chunk
-          return inputs[i].data_ptr<T>() + (p.row0(k) + row0) * p.stages[i].D;
+          return Xp[i] + (p.row0(k) + row0) * p.stages[i].D;
         };
         for (size_t i = 0; i < p.stages.size(); ++i) {
           const Stage& st = p.stages[i];
           stage_forward<T>(st, points(i), dirsT + st.dirs_offset, m, E, pcol,
                            scratch<T>(kSin, kBandRows * wide), scratch<T>(kCos, kBandRows * wide),
                            scratch<T>(kPhase, m * wide),
-                           st.damped ? variances[i]->data_ptr<T>() + (p.row0(k) + row0) * st.D
+                           st.damped ? Vp[i] + (p.row0(k) + row0) * st.D
                                      : nullptr);
         }
         if (gE) std::fill(gE, gE + m * pcol.back(), T(0));
@@ -242,35 +263,35 @@ std::vector<Tensor> chain_backward(const std::vector<c10::optional<Tensor>>& gra
         std::vector<char> written(p.L, 0);
         for (int64_t l = 0; l < p.L; ++l) {
           if (!grad_outs[l].has_value()) continue;
-          std::memcpy(g + goff[l], grad_outs[l]->data_ptr<T>() + (p.row0(k) + row0) * p.out_width[l],
+          std::memcpy(g + goff[l], GOp[l] + (p.row0(k) + row0) * p.out_width[l],
                       sizeof(T) * m * p.out_width[l]);
           written[l] = 1;
         }
         auto operand_of = [&](int64_t s, int64_t& ld) -> const T* {
           if (s >= p.P)
             return ld = p.out_width[s - p.P],
-                   outs[s - p.P].data_ptr<T>() + (p.row0(k) + row0) * p.out_width[s - p.P];
+                   Op[s - p.P] + (p.row0(k) + row0) * p.out_width[s - p.P];
           if (p.staged()) return ld = pcol.back(), E + pcol[s];
-          return ld = p.in_width[s], inputs[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s];
+          return ld = p.in_width[s], Xp[s] + (p.row0(k) + row0) * p.in_width[s];
         };
         auto grad_of = [&](int64_t s, int64_t& ld) -> T* {  // where a source's gradient goes
           if (s >= p.P) return ld = p.out_width[s - p.P], g + goff[s - p.P];
           if (p.staged()) return ld = pcol.back(), gE ? gE + pcol[s] : nullptr;
           return ld = p.in_width[s],
-                 input_grad[s] ? result[s].data_ptr<T>() + (p.row0(k) + row0) * p.in_width[s]
+                 input_grad[s] ? Rp[s] + (p.row0(k) + row0) * p.in_width[s]
                                : nullptr;
         };
         for (int64_t l = p.L - 1; l >= 0; --l) {
           const int64_t o = p.out_width[l], in = p.in_total[l];
           T* gl = g + goff[l];
           if (!written[l]) std::fill(gl, gl + m * o, T(0));  // no gradient reaches this layer
-          T* dbl = db[l].data_ptr<T>() + (block * p.K + k) * o;
+          T* dbl = DBp[l] + (block * p.K + k) * o;
           if (!acc) std::fill(dbl, dbl + o, T(0));
           activation_backward(gl,
-                              acts[l] != kIdentity ? outs[l].data_ptr<T>() + (p.row0(k) + row0) * o : nullptr,
+                              acts[l] != kIdentity ? Op[l] + (p.row0(k) + row0) * o : nullptr,
                               dbl, m, o, acts[l]);
-          T* dwl = dw[l].data_ptr<T>() + (block * p.K + k) * o * in;
-          const T* w = weights[l].data_ptr<T>() + k * o * in;
+          T* dwl = DWp[l] + (block * p.K + k) * o * in;
+          const T* w = Wp[l] + k * o * in;
           int64_t col = 0;
           for (const Operand& op : operands[l]) {
             const int64_t d = op.width;
