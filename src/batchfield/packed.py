@@ -96,8 +96,7 @@ class Packing:
 
     @functools.cached_property
     def _by_position(self) -> tuple[Tensor, Tensor]:
-        keys = self.point_positions
-        return _grouping(keys, int(keys.max()) + 1 if keys.numel() else 0)
+        return _grouping(self.point_positions)
 
     @property
     def order(self) -> Tensor:
@@ -164,13 +163,16 @@ def pack(model_ids: Tensor, ids: list[int], capacity: int) -> Packing:
     )
 
 
-def _grouping(keys: Tensor, n_keys: int) -> tuple[Tensor, Tensor]:
-    """``(order, inverse)``: the rows sorted by ``keys`` (int64 in ``[0, n_keys)``; stable), and
-    where each row went. On the CPU the engine's counting sort (O(rows + keys)), elsewhere, or
-    without the engine, a stable ``argsort``: the same two tensors."""
+def _grouping(keys: Tensor, n_keys: int | None = None) -> tuple[Tensor, Tensor]:
+    """``(order, inverse)``: the rows sorted by ``keys`` (int64 in ``[0, n_keys)``, by default
+    up to the largest key; stable), and where each row went. On the CPU the engine's counting
+    sort (O(rows + keys)), elsewhere, or without the engine, a stable ``argsort``: the same two
+    tensors."""
     if keys.device.type == "cpu":
         kernel = fused_kernel()
         if kernel is not None and hasattr(kernel, "group_rows"):
+            if n_keys is None:
+                n_keys = int(keys.max()) + 1 if keys.numel() else 0
             order, inverse = kernel.group_rows(keys, n_keys)
             return order, inverse
     order = torch.argsort(keys, stable=True)
