@@ -9,6 +9,7 @@ slots that received points take part in the step.
 from __future__ import annotations
 
 import warnings
+from unittest import mock
 
 import pytest
 import torch
@@ -16,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import batchfield as bf
+from batchfield import packed
 from batchfield.encoding import FrequencyEncoding, IcosahedralEncoding, IntegratedEncoding
 from batchfield.fused import OccupancyColourField
 from batchfield.nn import Chain, OccupancyColourMLP, Parallel, StackedMLP
@@ -252,10 +254,6 @@ def test_the_vmap_backend_maps_per_model_keyword_tensors():
 def test_grouping_is_a_stable_sort_by_key(keys, spare, engine):
     """The rows grouped by key (the engine's counting sort, or torch's stable argsort without it)
     against Python's stable sort, and ``inverse`` undoes ``order``."""
-    from unittest import mock
-
-    from batchfield import packed
-
     t = torch.tensor(keys, dtype=torch.int64)
     n_keys = (max(keys) + 1 if keys else 0) + spare
     with mock.patch.object(packed, "fused_kernel", packed.fused_kernel if engine else lambda: None):

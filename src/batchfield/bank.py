@@ -856,7 +856,7 @@ class ModelBank:
         chosen = set(self._touched)
         if ids is not None:
             chosen &= set(self.slots.check_live(ids))
-        candidates = self.slots.trainable_among(chosen)
+        candidates = sorted(chosen.intersection(self.slots.trainable_ids))
         self.last_skipped = []
         if not candidates:
             return []

@@ -162,12 +162,6 @@ class SlotTable:
         """Live, unfrozen slot ids in ascending order."""
         return [i for i in range(self._capacity) if self._live[i] and not self._frozen[i]]
 
-    def trainable_among(self, ids: Iterable[int]) -> list[int]:
-        """The live, unfrozen slots among ``ids``, ascending (one pass; ids may be dead or out of
-        range, and are then left out)."""
-        live, frozen, cap = self._live, self._frozen, self._capacity
-        return sorted(i for i in ids if 0 <= i < cap and live[i] and not frozen[i])
-
     def is_live(self, i: int) -> bool:
         """Whether slot ``i`` holds a model."""
         return 0 <= i < self._capacity and self._live[i]
