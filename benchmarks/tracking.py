@@ -36,7 +36,7 @@ sys.path.insert(0, str(HERE))
 from _results import write  # noqa: E402
 from vmap_slam.data import Realism, ReplicaReader, generate  # noqa: E402
 from vmap_slam.sources import exact_poses, true_pose  # noqa: E402
-from vmap_slam.tracking import Tracker  # noqa: E402
+from vmap_slam.tracking import FAR_DEPTH, Tracker  # noqa: E402
 from vmap_slam.trajectory import ate, rpe  # noqa: E402
 
 NOISY = Realism(depth_noise=0.0015, mask_noise=0.2, unknown_band=True, shuffle_ids=True)
@@ -48,7 +48,7 @@ NOISY_FLAGS = [
 
 def track_sequence(
     preset: str, seed: int, noisy: bool, frames: int | None, method: str, motion: str,
-    model: int = 5, noise_weights: bool = False,
+    model: int = 20, noise_weights: str = "far",
 ) -> dict:  # fmt: skip
     root = generate(preset, seed, realism=NOISY if noisy else None)
     reader = ReplicaReader(root)
@@ -56,7 +56,8 @@ def track_sequence(
     exact = exact_poses(root)
     truth = np.stack([true_pose(reader[k], exact) for k in range(n)])
     tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion, model=model,
-                      noise_weights=noise_weights)  # fmt: skip
+                      noise_weights=noise_weights == "on",
+                      weights_beyond=FAR_DEPTH if noise_weights == "far" else None)  # fmt: skip
     poses, seconds = [], []
     for k in range(n):
         frame = reader[k]
@@ -76,6 +77,7 @@ def track_sequence(
         "model": model,
         "noise_weights": noise_weights,
         "refined": tracker.refined,
+        "weighted": tracker.weighted,
         "frames": n,
         "ate_rmse_cm": 100 * raw["rmse"],
         "ate_max_cm": 100 * raw["max"],
@@ -89,6 +91,16 @@ def track_sequence(
         "pose_graph_loop_closures": graph["loop_closures"],
         "pose_graph_seconds": graph["seconds"],
     }
+
+
+def weights_label(row: dict) -> str:
+    """How a row's frame-to-model ICP weighted its points (rows of older runs: a bool)."""
+    kind = row["noise_weights"]
+    if kind is True or kind == "on":
+        return ", weighted"
+    if kind == "far":
+        return f", {row.get('weighted', 0)} weighted"
+    return ""
 
 
 def map_run(preset: str, seed: int, noisy: bool, frames: int, tracking: str, out: Path) -> dict:
@@ -115,12 +127,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
     parser.add_argument("--motions", nargs="+", default=["constant-velocity", "none"])
     parser.add_argument(
-        "--models", nargs="+", type=int, default=[5, 0],
+        "--models", nargs="+", type=int, default=[20, 0],
         help="keyframes in the frame-to-model local model (0: frame-to-keyframe alone)",
     )  # fmt: skip
     parser.add_argument(
-        "--noise-weights", nargs="+", choices=["off", "on"], default=["off"],
-        help="frame-to-model ICP: every point alike (off) or weighted by the depth noise (on)",
+        "--noise-weights", nargs="+", choices=["far", "off", "on"], default=["far"],
+        help="frame-to-model ICP: points weighted by the depth noise in frames whose median depth "
+        f"is beyond {FAR_DEPTH} m (far, the default), in no frame (off) or in every frame (on)",
     )  # fmt: skip
     parser.add_argument(
         "--conditions", nargs="+", choices=["clean", "noisy"], default=["clean", "noisy"]
@@ -134,7 +147,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.scenes, args.seeds, args.frames, args.map_scenes = ["default"], [21], 40, []
     rows = [
-        track_sequence(scene, seed, noisy, args.frames, method, motion, model, weights == "on")
+        track_sequence(scene, seed, noisy, args.frames, method, motion, model, weights)
         for scene in args.scenes
         for seed in args.seeds
         for noisy in [c == "noisy" for c in args.conditions]
@@ -142,7 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
         for motion in args.motions
         for model in args.models
         for weights in args.noise_weights
-        if model > 0 or weights == "off"
+        if model > 0 or weights == args.noise_weights[0]
     ]
     print(
         "| scene | seed | | method | motion | model | frames | ATE RMSE cm | ATE max cm | aligned "
@@ -153,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(
             f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
             f"{r['method']} | {r['motion']} | {r['model']} ({r['refined']}"
-            f"{', weighted' if r['noise_weights'] else ''}) | {r['frames']} | "
+            f"{weights_label(r)}) | {r['frames']} | "
             f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
             f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} | "
             f"{r['pose_graph_ate_rmse_cm']:.2f} / {r['pose_graph_ate_max_cm']:.2f} | "

@@ -10,7 +10,7 @@ from batchfield.losses import OTHER, THIS, UNKNOWN
 from batchfield.rays import PinholeCamera
 from vmap_slam.bounds import Box3D, ObjectBounds, fit_box
 from vmap_slam.data.frames import Frame
-from vmap_slam.keyframes import KeyframeStore, frame_boxes, near_depth, prune
+from vmap_slam.keyframes import KeyframeStore, SurfaceCoverage, frame_boxes, near_depth, prune
 
 
 def rotation(yaw: float, pitch: float = 0.0) -> np.ndarray:
@@ -267,3 +267,79 @@ def test_store_state_round_trip():
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     window = store.window(1, 3)
     assert a.far == b.far == max(float(store.frames[k].depth.max()) for k in window)
+
+
+def _voxels(points: np.ndarray, voxel: float) -> set[tuple[int, int, int]]:
+    return {tuple(v) for v in np.floor(points / voxel).astype(np.int64).tolist()}
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(0, 3),
+    st.sampled_from([0.02, 0.05]),
+    st.floats(-50.0, 50.0),
+)
+def test_surface_coverage_matches_a_per_voxel_reference(seed, keyframes, voxel, offset):
+    """``new_share`` = the share of the frame's voxels with no keyframe point in their 3 x 3 x 3
+    block, computed voxel by voxel in Python."""
+    rng = np.random.default_rng(seed)
+    cov = SurfaceCoverage(voxel)
+    marked: set[tuple[int, int, int]] = set()
+    for _ in range(keyframes):
+        pts = rng.uniform(-0.3, 0.3, (int(rng.integers(0, 60)), 3)) + offset
+        cov.add(7, pts)
+        marked |= _voxels(pts, voxel)
+    frame = rng.uniform(-0.4, 0.4, (int(rng.integers(0, 80)), 3)) + offset
+    cells = _voxels(frame, voxel)
+    new = [
+        c
+        for c in cells
+        if not any(
+            (c[0] + a, c[1] + b, c[2] + d) in marked
+            for a in (-1, 0, 1)
+            for b in (-1, 0, 1)
+            for d in (-1, 0, 1)
+        )
+    ]
+    expected = 0.0 if not cells else (1.0 if not marked else len(new) / len(cells))
+    assert cov.new_share(7, frame) == pytest.approx(expected, abs=1e-12)
+    assert cov.new_share(8, frame) == (1.0 if cells else 0.0)  # owners are apart
+    again = SurfaceCoverage()
+    again.load_state_dict(cov.state_dict())
+    assert again.new_share(7, frame) == cov.new_share(7, frame)
+    with pytest.raises(ValueError, match="voxel"):
+        SurfaceCoverage(0.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 20), st.integers(1, 7), st.integers(0, 2**31 - 1))
+def test_spread_window_holds_the_live_frame_the_latest_keyframe_and_random_others(n, size, seed):
+    store = KeyframeStore(buffer=32)
+    store.keyframes[1] = list(range(0, 3 * n, 3))
+    store.live_frame = 3 * n + 1
+    kfs = store.keyframes[1]
+    latest = store.window(1, size)
+    assert latest == [*(kfs[-(size - 1) :] if size > 1 else []), store.live_frame]
+    g = torch.Generator().manual_seed(seed)
+    seen = set()
+    for _ in range(60):
+        w = store.window(1, size, g)
+        assert w[-1] == store.live_frame and len(w) == len(set(w)) == len(latest)
+        assert set(w[:-1]) <= set(kfs) and w[:-1] == sorted(w[:-1])
+        if size >= 2 and kfs:
+            assert kfs[-1] in w  # the latest keyframe is always there
+        seen |= set(w[:-1])
+    if size >= 3 and kfs:  # every keyframe is drawn now and then
+        assert seen == set(kfs)
+    assert store.window(2, size, g) == [store.live_frame]  # an owner with no keyframes yet
+
+
+def test_a_forced_keyframe_skips_the_interval_but_not_a_repeat():
+    store = KeyframeStore(buffer=4)
+    k0, k1 = store.insert(make_frame(0, 0)), store.insert(make_frame(1, 1))
+    assert store.add_keyframe(1, k0, every=25)
+    assert not store.add_keyframe(1, k1, every=25)
+    assert store.add_keyframe(1, k1, every=25, force=True)
+    assert not store.add_keyframe(1, k1, every=25, force=True)  # already its last keyframe
+    assert store.keyframes[1] == [k0, k1]

@@ -88,6 +88,54 @@ def test_objects_get_slots_bounds_and_keyframes(tiny):
     assert done["steps"] == 3 and mapper.steps == 23 and mapper.refined
 
 
+def test_a_frame_showing_new_surface_becomes_the_objects_keyframe(tiny):
+    """With ``object_keyframe_new_surface`` a frame is also an object's keyframe where at least
+    that share of its voxels is surface the object's keyframes did not observe, and only there
+    (checked against a coverage rebuilt from the keyframes themselves)."""
+    from vmap_slam.keyframes import SurfaceCoverage
+
+    reader = ReplicaReader(tiny)
+    share = 0.2
+    cfg = VMapConfig(iters_per_frame=0, object_keyframe_new_surface=share, keyframe_buffer=20)
+    mapper, periodic = Mapper(cfg), Mapper(VMapConfig(iters_per_frame=0, keyframe_buffer=20))
+    check = SurfaceCoverage()
+    for k in range(len(reader)):
+        frame = reader[k]
+        before = {o: mapper.keyframes(o) for o in mapper.objects}
+        mapper.add_frame(frame)
+        periodic.add_frame(frame)
+        world = bf.rays.transform_points(frame.pose, mapper_points(frame))
+        for o in mapper.objects:
+            mask = (frame.instance == o) & (frame.depth > 0)
+            if mask.sum() < cfg.min_points:
+                continue
+            new = check.new_share(o, world[mask])
+            added = mapper.keyframes(o)[-1:] == [k] and k not in before.get(o, [])
+            old = before.get(o, [])
+            due = not old or k - old[-1] >= cfg.object_keyframe_every
+            assert added == (due or new >= share), (k, o, new)
+            if added:
+                check.add(o, world[mask])
+    extra = sum(len(mapper.keyframes(o)) - len(periodic.keyframes(o)) for o in mapper.objects)
+    assert extra > 0  # the tiny scene's camera shows new sides of its objects
+    state = mapper.state_dict()
+    again = Mapper(cfg)
+    again.load_state_dict(state)
+    assert again.coverage.covered.keys() == mapper.coverage.covered.keys()
+    assert all(
+        np.array_equal(again.coverage.covered[o], v) for o, v in mapper.coverage.covered.items()
+    )
+
+
+def mapper_points(frame) -> np.ndarray:
+    """The frame's camera-frame points ``[H, W, 3]`` (z-depth along each pixel's ray)."""
+    cam = frame.camera
+    v, u = torch.meshgrid(torch.arange(cam.height), torch.arange(cam.width), indexing="ij")
+    pinhole = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float64)
+    dirs = bf.rays.pinhole_directions(pinhole, u, v).numpy()
+    return dirs * frame.depth.astype(np.float64)[..., None]
+
+
 @pytest.mark.parametrize("normalisation", ["anchored", "sized", "grow", "box"])
 def test_field_frames_follow_the_normalisation_policy(tiny, normalisation):
     """Anchored frames never move once set; "sized" frames keep their centre and follow the
@@ -580,6 +628,12 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
         "1",
         "--refine-steps",
         "2",
+        "--object-keyframe-new-surface",
+        "0.2",
+        "--keyframe-window",
+        "spread",
+        "--window",
+        "3",
         "--no-progress",
     ]
     full = main([*common, "--out", str(tmp_path / "full")])
@@ -786,6 +840,9 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
         {"mesh_box_scale": 0.9},
         {"mesh_cavities": "fill-all"},
         {"mesh_keep_near": -0.01},
+        {"object_keyframe_new_surface": 1.5},
+        {"object_keyframe_new_surface": -0.1},
+        {"keyframe_window": "random"},
     ],
 )
 def test_frame_and_refinement_settings_are_checked(bad):

@@ -78,8 +78,11 @@ class VMapConfig:
     min_points: int = 4  # valid depth pixels an instance needs to start or grow an object
     object_keyframe_every: int = 25  # frames between an object's keyframes (paper: 25)
     background_keyframe_every: int = 50  # frames between the background's keyframes (paper: 50)
+    object_keyframe_new_surface: float = 0.0  # a frame also becomes an object's keyframe when at least this share of the 2 cm voxels its points occupy lie on surface none of the object's keyframes observed (vmap_slam.keyframes.SurfaceCoverage), so a surface seen only between two periodic keyframes is kept; 0: every --object-keyframe-every frames only (the paper)
     keyframe_buffer: int = 20  # keyframes kept per object, pruned at random but the latest two
     window: int = 5  # frames sampled per object step: its latest keyframes + the live frame
+    keyframe_window: Literal["latest", "spread"] = "latest"
+    """which keyframes a step's window holds besides the live frame: "latest" - the last window - 1 (the released code); "spread" - the last one and window - 2 others drawn at random from the buffer at every step, so every keyframe kept is trained on now and then."""
     iters_per_frame: int = 20  # vectorised training steps per incoming frame
     refine_steps: int = 0
     """steps over all keyframes after the last frame (0: none; timed in the summary)"""
@@ -108,8 +111,11 @@ class VMapConfig:
     """--tracking odometry: at the end of the sequence, optimise a pose graph over the keyframes with loop closures (vmap_slam.tracking.Tracker.optimise); its trajectory is written next to the online one (trajectory.json optimised_poses, summary.json tracking.pose_graph). The map keeps the online poses it was built with."""
     tracking_motion: Literal["constant-velocity", "none"] = "constant-velocity"
     """--tracking odometry: where the odometry starts from - "constant-velocity" (the previous frame's pose moved on by the last frame-to-frame motion), "none" (the previous frame's pose)."""
-    tracking_model: int = 5  # --tracking odometry: keyframes in the local model that each frame's pose is refined against (frame-to-model point-to-plane ICP on their fused points, vmap_slam.tracking); 0: frame-to-keyframe odometry alone
+    tracking_model: int = 20  # --tracking odometry: keyframes in the local model that each frame's pose is refined against (frame-to-model point-to-plane ICP on their fused points, vmap_slam.tracking); 0: frame-to-keyframe odometry alone
     tracking_noise_weights: bool = False  # --tracking odometry: in the frame-to-model ICP, weight each point by 1 / sigma(z)^2 with a depth camera's sigma(z) ~ max(z, 1 m)^2 (vmap_slam.tracking.point_to_plane_icp); off: every point alike (Open3D's ICP)
+    tracking_noise_weights_beyond: float | None = (
+        3.5  # --tracking odometry: without --tracking-noise-weights, weight so the points of the frames whose median valid depth lies beyond this many metres (a large space, where most of the frame is far and noisy; vmap_slam.tracking.FAR_DEPTH); None: never
+    )
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -126,6 +132,7 @@ class VMapConfig:
             ("free_space", ("ray", "box")),
             ("mesh_cavities", ("keep", "fill", "fill-scene")),
             ("tracking", ("none", "odometry")),
+            ("keyframe_window", ("latest", "spread")),
             ("tracking_method", ("hybrid", "point-to-plane", "intensity")),
             ("tracking_motion", ("constant-velocity", "none")),
             ("box", ("obb", "aabb")),
@@ -191,6 +198,12 @@ class VMapConfig:
             isinstance(self.tracking_model, int) and self.tracking_model >= 0
         ):
             raise bad("tracking_model", "must be an int >= 0 keyframes (0: off)")
+        if self.tracking_noise_weights_beyond is not None and not (
+            self.tracking_noise_weights_beyond > 0
+        ):
+            raise bad("tracking_noise_weights_beyond", "must be > 0 metres (or None: never)")
+        if not 0 <= self.object_keyframe_new_surface <= 1:
+            raise bad("object_keyframe_new_surface", "must be a share in [0, 1] (0: off)")
         for name in ("other_eps", "bbox_scale", "min_depth", "box_hysteresis", "weight_decay"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "must be >= 0")

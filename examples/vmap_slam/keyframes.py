@@ -150,6 +150,76 @@ def box_threshold(width: int, min_box_pixels: int | None = None) -> int:
     return max(1, round(10 * width / 1200))
 
 
+class SurfaceCoverage:
+    """Which parts of each owner's surface its keyframes have observed, on a voxel grid: for
+    keyframes chosen by what a frame adds, not only by its age (``VMapConfig.object_keyframe_new_surface``).
+
+    Each keyframe's points (world, metres) mark their voxels of ``voxel`` metres and the voxels
+    next to them (a 3 x 3 x 3 block: a point a voxel away from an observed one, depth noise or a
+    slightly different view of the same surface, is not new). :meth:`new_share` is the share of a
+    frame's occupied voxels that no keyframe has marked.
+
+    Example:
+        >>> cov = SurfaceCoverage(0.02)
+        >>> floor = np.stack(np.meshgrid(np.arange(0, 0.2, 0.01), np.arange(0, 0.2, 0.01), [0.0]), -1)
+        >>> cov.new_share(1, floor.reshape(-1, 3))
+        1.0
+        >>> cov.add(1, floor.reshape(-1, 3))
+        >>> cov.new_share(1, floor.reshape(-1, 3)), cov.new_share(1, floor.reshape(-1, 3) + [0.5, 0, 0])
+        (0.0, 1.0)
+    """
+
+    #: the voxel keys' range per axis (±2^20 voxels: ±21 km at 2 cm)
+    _SPAN = 1 << 21
+
+    def __init__(self, voxel: float = 0.02) -> None:
+        if not voxel > 0:
+            raise ValueError(f"coverage voxel must be > 0 metres, got {voxel!r}")
+        self.voxel = float(voxel)
+        self.covered: dict[int, np.ndarray] = {}  #: owner → sorted unique voxel keys
+
+    def _keys(self, points: np.ndarray) -> np.ndarray:
+        ijk = np.floor(np.asarray(points, np.float64).reshape(-1, 3) / self.voxel).astype(np.int64)
+        ijk += self._SPAN // 2
+        return np.unique((ijk[:, 0] * self._SPAN + ijk[:, 1]) * self._SPAN + ijk[:, 2])
+
+    def new_share(self, owner: int, points: np.ndarray) -> float:
+        """The share of the voxels ``points`` ``[P, 3]`` occupy that no keyframe of ``owner``
+        marked (1.0 for an owner with none; 0.0 for no points)."""
+        keys = self._keys(points)
+        if len(keys) == 0:
+            return 0.0
+        covered = self.covered.get(owner)
+        if covered is None or len(covered) == 0:
+            return 1.0
+        at = np.minimum(np.searchsorted(covered, keys), len(covered) - 1)
+        return float((covered[at] != keys).mean())
+
+    def add(self, owner: int, points: np.ndarray) -> None:
+        """Mark the voxels of a new keyframe's ``points`` (and their neighbours) as observed."""
+        keys = self._keys(points)
+        if len(keys) == 0:
+            return
+        s = self._SPAN
+        steps = np.array(
+            [(a * s + b) * s + c for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)],
+            np.int64,
+        )
+        grown = (keys[:, None] + steps[None, :]).ravel()
+        old = self.covered.get(owner)
+        self.covered[owner] = np.unique(grown if old is None else np.concatenate([old, grown]))
+
+    def state_dict(self) -> dict:
+        return {
+            "voxel": self.voxel,
+            "covered": {str(o): torch.from_numpy(v.copy()) for o, v in self.covered.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.voxel = float(state["voxel"])
+        self.covered = {int(o): v.numpy().copy() for o, v in state["covered"].items()}
+
+
 def prune(keyframes: list[int], size: int, rng: torch.Generator) -> None:
     """Keep at most ``size`` keyframes: drop random ones, never the latest two (in place)."""
     if size < 2:
@@ -281,13 +351,14 @@ class KeyframeStore:
         self.live_frame = k
         return k
 
-    def add_keyframe(self, owner: int, k: int, every: int) -> bool:
-        """Make frame ``k`` a keyframe of ``owner`` if it has none yet or its last one is at least
-        ``every`` frames old; prunes the owner's list to the buffer size. Returns whether added."""
+    def add_keyframe(self, owner: int, k: int, every: int, force: bool = False) -> bool:
+        """Make frame ``k`` a keyframe of ``owner`` if it has none yet, its last one is at least
+        ``every`` frames old, or ``force`` (unless ``k`` is its last keyframe already); prunes the
+        owner's list to the buffer size. Returns whether added."""
         if k not in self.rows:
             raise KeyError(f"frame {k} is not in the store")
         kfs = self.keyframes.setdefault(owner, [])
-        if kfs and k - kfs[-1] < every:
+        if kfs and (kfs[-1] == k or (k - kfs[-1] < every and not force)):
             return False
         kfs.append(k)
         prune(kfs, self.buffer, self.generator)
@@ -303,10 +374,33 @@ class KeyframeStore:
             del self.frames[k], self.boxes[k], self.max_depth[k]
         return gone
 
-    def window(self, owner: int, size: int) -> list[int]:
-        """The owner's latest ``size − 1`` keyframes and the live frame (no repeats)."""
+    def window(self, owner: int, size: int, generator: torch.Generator | None = None) -> list[int]:
+        """The frames an owner's step draws rays from: the live frame and ``size − 1`` of its
+        keyframes (no repeats).
+
+        Without ``generator`` they are its latest ``size − 1`` keyframes (the released code's
+        window). With it, the *spread* window: its latest keyframe and ``size − 2`` others drawn
+        at random (without replacement, from ``generator``) from the rest of its buffer, so every
+        keyframe kept is trained on now and then, not only the most recent ones.
+
+        Example:
+            >>> store = KeyframeStore(buffer=8)
+            >>> store.keyframes[1], store.live_frame = [0, 3, 5, 9, 12], 14
+            >>> store.window(1, 3)
+            [9, 12, 14]
+            >>> w = store.window(1, 3, torch.Generator().manual_seed(0))
+            >>> w[1:], w[0] in (0, 3, 5, 9)
+            ([12, 14], True)
+        """
         kfs = self.keyframes.get(owner, [])
-        recent = kfs[-(size - 1) :] if size > 1 else []
+        if size < 2:
+            recent: list[int] = []
+        elif generator is None or len(kfs) <= size - 1:
+            recent = kfs[-(size - 1) :]
+        else:
+            older = kfs[:-1]
+            picks = torch.randperm(len(older), generator=generator)[: size - 2]
+            recent = [older[i] for i in sorted(picks.tolist())] + kfs[-1:]
         return list(dict.fromkeys([*recent, self.live_frame]))
 
     # ------------------------------------------------------------------ sampling

@@ -21,7 +21,7 @@ from .association import Track, associate, detections
 from .config import VMapConfig
 from .data.frames import Frame
 from .fields import BACKGROUND_ID, FieldSet, MapObject
-from .keyframes import KeyframeStore
+from .keyframes import KeyframeStore, SurfaceCoverage
 from .queries import MapQueries
 from .training import MapTraining, PhaseTimer
 
@@ -84,6 +84,8 @@ class Mapper(MapTraining, MapQueries):
             generator=self.prune_generator,
             guard=cfg.unknown_free_guard if cfg.unknown_free_margin is not None else 0,
         )
+        #: what each object's keyframes observed (``object_keyframe_new_surface``)
+        self.coverage = SurfaceCoverage()
         self._next_id = 1
         #: one row per frame: objects, seconds per phase, last step's loss
         self.frame_log: list[dict[str, float]] = []
@@ -190,7 +192,15 @@ class Mapper(MapTraining, MapQueries):
             obj.bounds.add(world[mask])
             self._update_frame(obj, self.object_fields)
             obj.last_seen = k
-            self.store.add_keyframe(i, k, self.object_fields.config.keyframe_every)
+            added = self.store.add_keyframe(i, k, self.object_fields.config.keyframe_every)
+            if cfg.object_keyframe_new_surface > 0:
+                points = world[mask]
+                if not added and (
+                    self.coverage.new_share(i, points) >= cfg.object_keyframe_new_surface
+                ):
+                    added = self.store.add_keyframe(i, k, 1, force=True)
+                if added:
+                    self.coverage.add(i, points)
         bg_mask = (frame.instance == 0) & valid
         if bg_mask.any():
             self.background.bounds.add(world[bg_mask][:: max(1, int(bg_mask.sum()) // 20000)])
@@ -278,6 +288,7 @@ class Mapper(MapTraining, MapQueries):
             "objects": [obj_state(o) for o in self.objects.values()],
             "background": obj_state(self.background),
             "store": self.store.state_dict(),
+            "coverage": self.coverage.state_dict(),
             "rng": self.prune_generator.get_state(),
             "gen": self.generator.get_state(),
             "next_id": self._next_id,
@@ -316,6 +327,9 @@ class Mapper(MapTraining, MapQueries):
         self.objects = {d["instance"]: obj(d, self.object_fields) for d in state["objects"]}
         self.background = obj(state["background"], self.background_fields)
         self.store.load_state_dict(state["store"])  # (the far bounds come back with the frames)
+        self.coverage = SurfaceCoverage()
+        if "coverage" in state:  # (absent in checkpoints from before coverage keyframes)
+            self.coverage.load_state_dict(state["coverage"])
         self.prune_generator.set_state(state["rng"])
         self.generator.set_state(state["gen"])
         self._next_id, self.steps = state["next_id"], state["steps"]

@@ -43,6 +43,9 @@ LEGACY_SETTINGS = {
     "tracking_pose_graph": False,
     "tracking_model": 0,
     "tracking_noise_weights": False,
+    "tracking_noise_weights_beyond": None,
+    "object_keyframe_new_surface": 0.0,
+    "keyframe_window": "latest",
 }
 
 

@@ -14,7 +14,7 @@ degrees away from it, so the error grows only at keyframe changes, not at every 
 frame's pose is the sequence's own where it has one (the map is then in the dataset's world frame
 and comparable with its ground truth), else the identity.
 
-With ``tracking_model`` > 0 (the default, 5) the odometry's pose is then refined
+With ``tracking_model`` > 0 (the default, 20) the odometry's pose is then refined
 **frame-to-model**: the frame's points (one per voxel of :data:`MODEL_SOURCE_VOXEL`) are
 registered by point-to-plane ICP with a Tukey kernel (Open3D's tensor ``registration.icp``,
 correspondences within :data:`MODEL_DISTANCE`, kernel scale :data:`MODEL_ROBUST`) to a local
@@ -25,7 +25,10 @@ frame's points find a model point and it moves the pose by less than :data:`MODE
 keyframe test then uses the refined pose. The model holds more of the scene than one keyframe,
 seen from several places, so the error no longer grows at every change of keyframe.
 With ``noise_weights`` the ICP is :func:`point_to_plane_icp` instead, each point weighted by a
-depth camera's ``1 / sigma(z)^2`` (``sigma`` ∝ ``max(z, 1 m)^2``).
+depth camera's ``1 / sigma(z)^2`` (``sigma`` ∝ ``max(z, 1 m)^2``); with ``weights_beyond`` (the
+default, :data:`FAR_DEPTH`) so is every frame whose median valid depth lies beyond that many
+metres (a large space, where most of a frame is far and its noise several times the ICP's
+kernel), counted in :attr:`Tracker.weighted`.
 
 A frame the odometry cannot register (no valid depth, or too little overlap: Open3D raises, or
 finds no correspondence) takes the predicted pose and is counted in :attr:`Tracker.lost`; the
@@ -60,6 +63,7 @@ from .data.frames import Frame
 from .trajectory import rotation_matrix
 
 __all__ = [
+    "FAR_DEPTH",
     "LOST_PATIENCE",
     "MODEL_DISTANCE",
     "MODEL_SOURCE_VOXEL",
@@ -70,6 +74,9 @@ __all__ = [
     "voxel_mean",
 ]
 
+#: metres: frames whose median valid depth lies beyond this are registered to the local model
+#: with the depth-noise weights (``Tracker(weights_beyond=...)``, ``--tracking-noise-weights-beyond``)
+FAR_DEPTH = 3.5
 #: lost frames in a row after which the current frame becomes the keyframe (the camera has moved
 #: too far from the last one for the odometry to find it again)
 LOST_PATIENCE = 3
@@ -185,6 +192,8 @@ class Tracker:
         noise_weights: weight each of the frame's points in that ICP by ``1 / sigma(z)^2``,
             ``sigma(z)`` ∝ ``max(z, 1 m)^2`` (a depth camera's noise), in
             :func:`point_to_plane_icp`; else Open3D's ICP, every point alike.
+        weights_beyond: without ``noise_weights``, weight the points so in the frames whose
+            median valid depth is beyond this many metres only (None: in none).
 
     Example::
 
@@ -202,8 +211,9 @@ class Tracker:
         keyframe_angle: float = 10.0,
         method: str = "hybrid",
         motion: str = "constant-velocity",
-        model: int = 5,
+        model: int = 20,
         noise_weights: bool = False,
+        weights_beyond: float | None = FAR_DEPTH,
     ) -> None:
         o3d = open3d_module("--tracking odometry")
         self._o3d = o3d
@@ -238,10 +248,20 @@ class Tracker:
         self.model = model
         self._clouds: deque = deque(maxlen=max(model, 1))  #: the model's keyframes' world points
         self.noise_weights = bool(noise_weights)
+        if weights_beyond is not None and not (
+            isinstance(weights_beyond, (int, float)) and weights_beyond > 0
+        ):
+            raise ValueError(
+                f"tracking weights_beyond must be > 0 metres or None, got {weights_beyond!r}"
+            )
+        self.weights_beyond = None if weights_beyond is None else float(weights_beyond)
         self._model: Any = None  #: the local model (an Open3D point cloud with normals)
-        #: with ``noise_weights``: the model as ``(points, unit normals, their k-d tree)``
+        #: the model as ``(points, unit normals, their k-d tree)`` for the weighted ICP (built
+        #: when a frame first needs it after the model changed)
         self._model_arrays: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self._fused: tuple[np.ndarray, np.ndarray] | None = None  #: the model's points, normals
         self.refined = 0  #: frames whose pose the frame-to-model ICP refined
+        self.weighted = 0  #: of the frames refined, those whose ICP used the depth-noise weights
         self.keyframe: int | None = None  #: the keyframe's position in the sequence
         self.keyframe_pose = np.eye(4)  #: its camera-to-world pose (estimated)
         self.relative = np.eye(4)  #: the last frame's pose in the keyframe's camera frame
@@ -270,6 +290,7 @@ class Tracker:
             cfg.tracking_motion,
             cfg.tracking_model,
             cfg.tracking_noise_weights,
+            cfg.tracking_noise_weights_beyond,
         )
 
     def _image(self, frame: Frame) -> Any:
@@ -369,8 +390,8 @@ class Tracker:
         model = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
         model.point.normals = o3d.core.Tensor(normals.astype(np.float32))
         self._model = model
-        if self.noise_weights:
-            self._model_arrays = (points, normals, cKDTree(points))
+        self._model_arrays = None
+        self._fused = (points, normals)
 
     def _refine(self, frame: Frame, relative: np.ndarray) -> np.ndarray:
         """The odometry's ``relative`` pose refined against the local model (unchanged where
@@ -381,7 +402,14 @@ class Tracker:
         if len(points) < 10:
             return relative
         start = self.keyframe_pose @ relative
-        if self.noise_weights and self._model_arrays is not None:
+        weighted = self.noise_weights or (
+            self.weights_beyond is not None
+            and float(np.median(frame.depth[frame.depth > self.min_depth])) > self.weights_beyond
+        )
+        if weighted:
+            if self._model_arrays is None and self._fused is not None:
+                self._model_arrays = (*self._fused, cKDTree(self._fused[0]))
+            assert self._model_arrays is not None
             # a depth camera's sigma(z) grows as z^2 (stereo, structured light); from 1 m on
             weights = 1.0 / np.maximum(points[:, 2], 1.0) ** 4
             pose, fitness = point_to_plane_icp(
@@ -415,6 +443,7 @@ class Tracker:
         ):
             return relative
         self.refined += 1
+        self.weighted += int(weighted)
         return np.linalg.inv(self.keyframe_pose) @ pose
 
     # ------------------------------------------------------------------ the pose graph
@@ -542,6 +571,7 @@ class Tracker:
             "lost": self.lost,
             "lost_run": self.lost_run,
             "refined": self.refined,
+            "weighted": self.weighted,
             "keyframes": [
                 [k, pose.tolist(), parent, relative.tolist(), registered]
                 for k, pose, parent, relative, registered in self.keyframes
@@ -566,6 +596,7 @@ class Tracker:
             [k, kf, np.asarray(relative, np.float64)] for k, kf, relative in state.get("trail", [])
         ]
         self.refined = int(state.get("refined", 0))
+        self.weighted = int(state.get("weighted", 0))
         self._keyframe_image = None if self.keyframe is None else self._image(frames[self.keyframe])
         # the local model: the last keyframes' points again, at their tracked poses
         self._clouds.clear()

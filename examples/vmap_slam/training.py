@@ -67,8 +67,10 @@ class MapTraining(MapState):
     def _windows(self, owners: list[int], every_keyframe: bool) -> list[list[int]]:
         """Each owner's frames to draw rays from: its latest keyframes and the live frame, or
         (``every_keyframe``, for the final refinement) all its keyframes and the live frame."""
-        size = self.cfg.keyframe_buffer + 1 if every_keyframe else self.cfg.window
-        return [self.store.window(owner, size) for owner in owners]
+        if every_keyframe:
+            return [self.store.window(owner, self.cfg.keyframe_buffer + 1) for owner in owners]
+        spread = self.prune_generator if self.cfg.keyframe_window == "spread" else None
+        return [self.store.window(owner, self.cfg.window, spread) for owner in owners]
 
     def _sample(
         self, group: FieldGroup, every_keyframe: bool = False
