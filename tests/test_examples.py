@@ -216,3 +216,30 @@ def test_own_field_tutorial_trains_replaces_and_checkpoints(tmp_path):
     plain = your_own_field.field()
     plain.load_state_dict(torch.load(saved, weights_only=True))
     assert isinstance(plain, bf.nn.Chain)
+
+
+def test_rescore_scores_stored_meshes_again(tiny, tmp_path, monkeypatch):
+    """``benchmarks/rescore.py`` on a folder whose "tsdf" meshes are the ground truth's own
+    objects: completion at the sampling floor, the frontal part no worse than the observed part,
+    and a folder with no method in it refused by name."""
+    import shutil
+
+    from vmap_slam.data import ReplicaReader
+    from vmap_slam.evaluate import load_ground_truth
+
+    rescore = load_script("benchmarks/rescore.py")
+    monkeypatch.setattr(rescore, "open_reader", lambda data: (ReplicaReader(tiny), tiny))
+    meshes = tmp_path / "run" / "tsdf" / "meshes"
+    meshes.mkdir(parents=True)
+    gt = load_ground_truth(tiny)
+    for i, mesh in gt.objects.items():
+        mesh.write_ply(meshes / f"object_{i}.ply")
+    shutil.copy(tiny / "meshes" / "background.ply", meshes / "scene.ply")
+    out = rescore.main([str(tmp_path / "run"), "--preset", "tiny", "--frames", "5"])
+    mean = out["methods"]["tsdf"]["object_mean_common"]
+    assert out["frames"] == 5 and out["common_objects"] == sorted(gt.objects)
+    assert mean["completion"] < 0.01 and mean["completion_observed"] < 0.01
+    assert mean["completion_observed_frontal"] <= mean["completion_observed"] + 1e-3
+    assert json.loads((tmp_path / "run" / "rescore.json").read_text())["frames"] == 5
+    with pytest.raises(SystemExit, match="no vmap/, tsdf/ or imap/"):
+        rescore.main([str(tmp_path)])

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 pytest.importorskip("scipy")
 
@@ -279,9 +281,58 @@ def test_completion_over_the_observed_part_counts_only_what_a_frame_saw():
     assert 0.1 < o["observed_fraction"] < 0.25  # one face of six
     assert o["completion_observed"] < 0.01 and o["completion_ratio_5cm_observed"] == 1.0
     assert o["completion"] > 0.05
+    # the bottom face is seen head-on: all of its observed part is frontal too
+    assert o["completion_observed_frontal"] == pytest.approx(o["completion_observed"])
     table = format_observed({"half": r})
     assert table is not None and "| half |" in table
     assert format_observed({"none": evaluate({1: bottom}, Mesh(), gt, scene_samples=0)}) is None
     # points behind the observed surface, or outside the image, are not observed
     pts = np.array([[0.0, 0.0, 1.8], [0.0, 0.0, 2.2], [5.0, 0.0, 1.8]])
     assert observed_points(pts, views).tolist() == [True, False, False]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([30.0, 60.0, 75.0, 89.0]))
+def test_observed_points_with_an_incidence_limit_match_a_per_point_loop(seed, limit):
+    """``observed_points`` with normals and ``max_incidence`` = a per point, per view loop: in
+    front, on the image, the pixel's depth within the tolerance, and the surface seen at most
+    ``limit`` degrees from head-on."""
+    from vmap_slam.evaluate import observed_points
+
+    rng = np.random.default_rng(seed)
+    H, W, f = 12, 16, 10.0
+    pts = rng.uniform([-1, -1, 1], [1, 1, 3], (40, 3))
+    normals = rng.normal(size=(40, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    views = []
+    for _ in range(2):
+        pose = np.eye(4)
+        pose[:3, 3] = rng.normal(0, 0.2, 3)
+        depth = rng.uniform(0.5, 3.5, (H, W))
+        # put some of the points on the depth map exactly
+        cam = pts - pose[:3, 3]
+        u = np.rint(f * cam[:, 0] / cam[:, 2] + 7.5).astype(int)
+        v = np.rint(f * cam[:, 1] / cam[:, 2] + 5.5).astype(int)
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (rng.random(40) < 0.6)
+        depth[v[ok], u[ok]] = cam[ok, 2]
+        views.append((depth, pose, (f, f, 7.5, 5.5)))
+    expected = []
+    for p, n in zip(pts, normals, strict=True):
+        seen = False
+        for depth, pose, (fx, fy, cx, cy) in views:
+            c = p - pose[:3, 3]
+            if c[2] <= 1e-6:
+                continue
+            u, v = round(fx * c[0] / c[2] + cx), round(fy * c[1] / c[2] + cy)
+            if not (0 <= u <= W - 1 and 0 <= v <= H - 1):
+                continue
+            d = depth[v, u]
+            cos = abs(float(np.dot(c / np.linalg.norm(c), n)))
+            if d > 0 and abs(d - c[2]) <= 0.03 and cos >= np.cos(np.radians(limit)):
+                seen = True
+        expected.append(seen)
+    got = observed_points(pts, views, normals=normals, max_incidence=limit)
+    assert got.tolist() == expected
+    assert (got <= observed_points(pts, views)).all()  # a limit only takes points away
+    with pytest.raises(ValueError, match="together"):
+        observed_points(pts, views, normals=normals)

@@ -282,6 +282,7 @@ def test_a_tracked_run_reports_its_error_and_resumes(walk, tmp_path, monkeypatch
     full = main([*common, "--out", str(tmp_path / "full"), *recording])
     t = full["tracking"]
     assert t["mode"] == "odometry" and t["lost_frames"] == 0
+    assert 0 <= t["weighted_frames"] <= t["refined_frames"] < full["frames"] and t["refined_frames"]
     assert t["ate_rmse"] < 0.01 and t["ms_per_frame"] > 0
     assert t["pose_graph"]["keyframes"] >= 1 and t["pose_graph"]["ate_rmse"] < 0.01
     saved = json.loads((tmp_path / "full" / "trajectory.json").read_text())

@@ -45,7 +45,8 @@ REPLICA_BACKGROUND = {
 
 
 def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
-    """``[n, 3]`` points uniform on the mesh surface (triangles chosen by area).
+    """``[n, 3]`` points uniform on the mesh surface (triangles chosen by area); see
+    :func:`sample_surface_normals` for their triangles' normals too.
 
     Example:
         >>> square = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32),
@@ -54,6 +55,13 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
         >>> pts.shape, bool((pts[:, 2] == 0).all()), bool((pts >= 0).all() and (pts <= 1).all())
         ((1000, 3), True, True)
     """
+    return sample_surface_normals(mesh, n, seed)[0]
+
+
+def sample_surface_normals(mesh: Mesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_surface`'s points (the same ones for the same ``seed``) and the unit normal
+    of the triangle each lies on: ``([n, 3], [n, 3])`` (the normals' sign follows the triangles'
+    winding)."""
     if mesh.is_empty:
         raise ValueError("cannot sample an empty mesh")
     v = mesh.vertices.astype(np.float64)
@@ -67,7 +75,9 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
     s = np.sqrt(r1)
     a, b, c = 1 - s, s * (1 - r2), s * r2
     t = tri[pick]
-    return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
+    normals = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2], normals
 
 
 def point_metrics(rec: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -325,19 +335,34 @@ View = tuple[np.ndarray, np.ndarray, tuple[float, float, float, float]]
 
 
 def observed_points(
-    points: np.ndarray, views: Sequence[View], tolerance: float = 0.03
+    points: np.ndarray,
+    views: Sequence[View],
+    tolerance: float = 0.03,
+    normals: np.ndarray | None = None,
+    max_incidence: float | None = None,
 ) -> np.ndarray:
     """Which of ``points [N, 3]`` some camera saw: in at least one view the point lies in front
     of the camera, projects onto a pixel of the image, and that pixel's depth is within
     ``tolerance`` of the point's own z-depth (it is the surface the camera observed there, not
-    something behind or in front of it). Returns ``bool [N]``.
+    something behind or in front of it). With ``normals`` ``[N, 3]`` (unit, either sign) and
+    ``max_incidence`` (degrees), only views that see the point's surface at most that far from
+    head-on count (a face seen edge-on covers a few pixels and is barely observed). Returns
+    ``bool [N]``.
 
     Example:
         >>> depth = np.full((4, 4), 2.0)
         >>> pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0], [9.0, 0.0, 2.0]])
         >>> observed_points(pts, [(depth, np.eye(4), (2.0, 2.0, 1.5, 1.5))]).tolist()
         [True, False, False]
+        >>> view = [(depth, np.eye(4), (2.0, 2.0, 1.5, 1.5))]
+        >>> facing, edge_on = np.array([[0.0, 0.0, -1.0]]), np.array([[1.0, 0.0, 0.0]])
+        >>> [observed_points(pts[:1], view, normals=n, max_incidence=60.0).tolist()
+        ...  for n in (facing, edge_on)]
+        [[True], [False]]
     """
+    if (normals is None) != (max_incidence is None):
+        raise ValueError("observed_points: give normals and max_incidence together")
+    min_cos = None if max_incidence is None else np.cos(np.radians(max_incidence))
     seen = np.zeros(len(points), bool)
     pts = np.asarray(points, np.float64)
     for depth, pose, (fx, fy, cx, cy) in views:
@@ -353,6 +378,11 @@ def observed_points(
         ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
         d = depth[vi, ui]
         hit = (d > 0) & (np.abs(d - z[inside]) <= tolerance)
+        if min_cos is not None:
+            assert normals is not None
+            ray = cam[inside] / np.linalg.norm(cam[inside], axis=1, keepdims=True)
+            facing = np.abs((ray * (normals[inside] @ inv[:3, :3].T)).sum(axis=1))
+            hit &= facing >= min_cos
         seen[np.flatnonzero(inside)[hit]] = True
     return seen
 
@@ -366,13 +396,18 @@ def frame_views(frames: Iterable) -> list[View]:
     return out
 
 
+def _cm(metres: float | None) -> str:
+    return "-" if metres is None else f"{100 * metres:.2f}"
+
+
 def format_observed(rows: dict[str, dict], mean: str = "object_mean") -> str | None:
     """A Markdown table of each method's object completion over the observed part of the
     objects' surfaces (``None`` when no row has it)."""
     lines = [
         "| method | observed part of the surfaces [%] | object Comp, observed part [cm] "
-        "| object C.R. <5cm, observed part [%] |",
-        "|---|---|---|---|",
+        "| object C.R. <5cm, observed part [%] "
+        f"| object Comp, part seen ≤ {FRONTAL_INCIDENCE:.0f}° from head-on [cm] |",
+        "|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         o = r.get(mean) or {}
@@ -380,7 +415,8 @@ def format_observed(rows: dict[str, dict], mean: str = "object_mean") -> str | N
             continue
         lines.append(
             f"| {name} | {100 * o['observed_fraction']:.1f} | {100 * o['completion_observed']:.2f} "
-            f"| {100 * o['completion_ratio_5cm_observed']:.1f} |"
+            f"| {100 * o['completion_ratio_5cm_observed']:.1f} "
+            f"| {_cm(o.get('completion_observed_frontal'))} |"
         )
     return "\n".join(lines) if len(lines) > 2 else None
 
@@ -411,7 +447,9 @@ def evaluate(
         views: the frames the method was given (depth, true pose, intrinsics); with them, each
             object also gets its completion over the part of its true surface those frames
             observed (:func:`observed_points`): ``completion_observed``,
-            ``completion_ratio_5cm_observed`` and ``observed_fraction`` (where it saw any).
+            ``completion_ratio_5cm_observed`` and ``observed_fraction`` (where it saw any), and
+            ``completion_observed_frontal`` over the part some frame saw at most
+            :data:`FRONTAL_INCIDENCE` degrees from head-on (faces seen edge-on left out).
 
     Returns:
         ``{"scene": metrics, "objects": {id: metrics + class}, "object_mean": metrics,
@@ -436,17 +474,23 @@ def evaluate(
             out["unobserved"].append(i)
             continue
         rec = sample_surface(crop, object_samples, seed + i)
-        truth = sample_surface(gt_mesh, object_samples, seed + i)
+        truth, truth_normals = sample_surface_normals(gt_mesh, object_samples, seed + i)
         metrics = point_metrics(rec, truth)
         if views:
+            from scipy.spatial import cKDTree
+
             seen = observed_points(truth, views)
             metrics["observed_fraction"] = float(seen.mean())
             if seen.any():
-                from scipy.spatial import cKDTree
-
                 comp = cKDTree(rec).query(truth[seen], k=1)[0]
                 metrics["completion_observed"] = float(comp.mean())
                 metrics["completion_ratio_5cm_observed"] = float((comp < 0.05).mean())
+            frontal = observed_points(
+                truth, views, normals=truth_normals, max_incidence=FRONTAL_INCIDENCE
+            )
+            if frontal.any():
+                comp = cKDTree(rec).query(truth[frontal], k=1)[0]
+                metrics["completion_observed_frontal"] = float(comp.mean())
         out["objects"][i] = {"class": gt.classes.get(i, ""), **metrics}
     out["object_mean"] = object_mean(out["objects"])
     return out
@@ -514,7 +558,15 @@ def relabel_to_exact_ids(instance: np.ndarray, exact: np.ndarray) -> np.ndarray:
 
 OBJECT_METRICS = ("accuracy", "completion", "completion_ratio_1cm", "completion_ratio_5cm")
 #: with the frames (:func:`evaluate`'s ``views``): completion over the observed part
-OBSERVED_METRICS = ("completion_observed", "completion_ratio_5cm_observed", "observed_fraction")
+OBSERVED_METRICS = (
+    "completion_observed",
+    "completion_ratio_5cm_observed",
+    "observed_fraction",
+    "completion_observed_frontal",
+)
+#: degrees: ``completion_observed_frontal`` is over the surface some frame saw at most this far
+#: from head-on (:func:`observed_points`' ``max_incidence``)
+FRONTAL_INCIDENCE = 75.0
 
 
 def object_mean(objects: dict, ids=None) -> dict[str, float] | None:

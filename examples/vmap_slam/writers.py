@@ -258,6 +258,8 @@ def tracking_summary(plan: RunPlan, outcome: MapOutcome) -> dict:
         if rows
         else 0.0,
         "lost_frames": plan.tracker.lost,
+        "refined_frames": plan.tracker.refined,
+        "weighted_frames": plan.tracker.weighted,
     }
     truth = None
     if plan.true_poses and len(plan.true_poses) == len(plan.poses):
