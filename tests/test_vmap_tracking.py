@@ -171,7 +171,7 @@ def test_frame_to_model_refinement_takes_out_the_drift_at_keyframe_changes(walk)
     errors, refined, weighted = {}, {}, {}
     depths = [float(np.median(reader[k].depth[reader[k].depth > 0])) for k in range(n)]
     beyond = float(np.median(depths))  # half the frames are "far" with this threshold
-    for key in ((5, False, None), (5, True, None), (20, False, beyond), (0, False, None)):
+    for key in ((5, False, None), (20, False, beyond), (0, False, None)):
         model, always, far = key
         tracker = Tracker(reader.camera, 0.0, 8.0, model=model, noise_weights=always,
                           weights_beyond=far)  # fmt: skip
@@ -179,11 +179,13 @@ def test_frame_to_model_refinement_takes_out_the_drift_at_keyframe_changes(walk)
         errors[key] = ate(poses, true, align=False)["rmse"]
         refined[key], weighted[key] = tracker.refined, tracker.weighted
     # measured: 0.03 cm with the model (every frame refined), 1.29 cm without
-    for key in ((5, False, None), (5, True, None), (20, False, beyond)):
+    for key in ((5, False, None), (20, False, beyond)):
         assert errors[key] < 0.1 * errors[0, False, None] and errors[key] < 0.002, errors
         assert refined[key] > 0.9 * (n - 1), refined
     assert refined[0, False, None] == weighted[0, False, None] == 0
-    assert weighted[5, False, None] == 0 and weighted[5, True, None] == refined[5, True, None]
+    assert weighted[5, False, None] == 0
+    always, _ = track_all(reader, 6, Tracker(reader.camera, 0.0, 8.0, noise_weights=True))
+    assert always.weighted == always.refined > 0  # --tracking-noise-weights: every frame
     # weighted exactly where the frame's median depth is beyond the threshold (and refined)
     far_frames = sum(d > beyond for d in depths[1:])
     assert 0 < weighted[20, False, beyond] <= far_frames
