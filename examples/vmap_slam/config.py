@@ -113,9 +113,8 @@ class VMapConfig:
     """--tracking odometry: where the odometry starts from - "constant-velocity" (the previous frame's pose moved on by the last frame-to-frame motion), "none" (the previous frame's pose)."""
     tracking_model: int = 20  # --tracking odometry: keyframes in the local model that each frame's pose is refined against (frame-to-model point-to-plane ICP on their fused points, vmap_slam.tracking); 0: frame-to-keyframe odometry alone
     tracking_noise_weights: bool = False  # --tracking odometry: in the frame-to-model ICP, weight each point by 1 / sigma(z)^2 with a depth camera's sigma(z) ~ max(z, 1 m)^2 (vmap_slam.tracking.point_to_plane_icp); off: every point alike (Open3D's ICP)
-    tracking_noise_weights_beyond: float | None = (
-        3.5  # --tracking odometry: without --tracking-noise-weights, weight so the points of the frames whose median valid depth lies beyond this many metres (a large space, where most of the frame is far and noisy; vmap_slam.tracking.FAR_DEPTH); None: never
-    )
+    tracking_noise_weights_beyond: float | None = 3.5
+    """--tracking odometry: without --tracking-noise-weights, weight so the points of the frames whose median valid depth lies beyond this many metres (a large space, where most of the frame is far and noisy; vmap_slam.tracking.FAR_DEPTH); None: never."""
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:

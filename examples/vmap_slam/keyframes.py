@@ -210,12 +210,14 @@ class SurfaceCoverage:
         self.covered[owner] = np.unique(grown if old is None else np.concatenate([old, grown]))
 
     def state_dict(self) -> dict:
+        """The voxel size and each owner's marked voxel keys (tensors and plain values)."""
         return {
             "voxel": self.voxel,
             "covered": {str(o): torch.from_numpy(v.copy()) for o, v in self.covered.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict`."""
         self.voxel = float(state["voxel"])
         self.covered = {int(o): v.numpy().copy() for o, v in state["covered"].items()}
 
