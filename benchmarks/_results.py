@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import sys
@@ -14,14 +15,18 @@ import torch
 
 
 def write(out: Path, script: str, argv: list[str] | None, **content: object) -> dict:
-    """Write ``content`` with the machine and the command line to ``out``; returns what it wrote."""
+    """Write ``content`` with the machine and the command line to ``out`` (atomically: a file
+    beside it, then renamed, so a killed run or two runs at once leave one whole file); returns
+    what it wrote."""
     result = {
         "machine": {"machine": platform.machine(), "threads": torch.get_num_threads()},
         "command": f"python benchmarks/{script} " + " ".join(argv or sys.argv[1:]),
         **content,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    staged = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    staged.write_text(json.dumps(result, indent=1))
+    os.replace(staged, out)
     print(f"wrote {out}")
     return result
 

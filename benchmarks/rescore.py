@@ -25,15 +25,9 @@ sys.path.insert(0, str(HERE))
 
 from _results import write  # noqa: E402
 from vmap_slam.args import DataArgs  # noqa: E402
-from vmap_slam.evaluate import (  # noqa: E402
-    add_common_means,
-    evaluate,
-    frame_views,
-    load_ground_truth,
-    load_reconstruction,
-)
+from vmap_slam.comparison import stored_reconstruction  # noqa: E402
+from vmap_slam.evaluate import add_common_means, evaluate, frame_views, load_ground_truth  # noqa: E402
 from vmap_slam.sources import open_reader  # noqa: E402
-from vmap_slam.writers import ground_truth_ids  # noqa: E402
 
 COLUMNS = (
     ("accuracy", "Acc"),
@@ -61,12 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     views = frame_views(reader[k] for k in range(n))
     rows = {}
     for method in methods:
-        folder = args.folder / method
-        objects, scene = load_reconstruction(folder)
-        if method == "vmap":
-            objects = ground_truth_ids(objects, folder)
-        if method == "imap":
-            objects = {}  # one scene model: objects are cropped from its mesh (as compare does)
+        objects, scene = stored_reconstruction(args.folder / method, method)
         rows[method] = evaluate(objects, scene, gt, views=views)
     common = add_common_means(rows)
     print(

@@ -37,6 +37,8 @@ from .trajectory import trajectory_errors
 from .writers import ground_truth_ids, replace_folder
 
 if TYPE_CHECKING:
+    from batchfield.mesh import Mesh
+
     from .args import CompareArgs
 
 log = logging.getLogger("vmap_slam")
@@ -105,6 +107,19 @@ def _tsdf(args: CompareArgs, reader, root: Path, n: int, folder: Path):
     return objects, scene, errors
 
 
+def stored_reconstruction(folder: Path, method: str) -> tuple[dict, Mesh]:
+    """A method's meshes in its ``compare`` folder as they are scored: ``(objects by
+    ground-truth id, scene)``. vMAP's object ids are mapped to the ground truth's (a predicted
+    association numbers them itself); the ``imap`` method's objects are ``{}`` (one scene model: each object
+    is cropped from its mesh); TSDF-Fusion's are its own object meshes."""
+    objects, scene = load_reconstruction(folder)
+    if method == "vmap":
+        objects = ground_truth_ids(objects, folder)
+    elif method == "imap":
+        objects = {}
+    return objects, scene
+
+
 def compare(args: CompareArgs) -> dict:
     """Map with each method, evaluate all against the same ground truth, write the table."""
     from .args import RunArgs
@@ -143,10 +158,7 @@ def compare(args: CompareArgs) -> dict:
                     log_level=args.log_level,
                 )
             )
-            objects, scene = load_reconstruction(folder)
-            objects = ground_truth_ids(objects, folder)  # predicted association: map ids
-            if method == "imap":
-                objects = {}  # one scene model: objects are cropped from its mesh
+            objects, scene = stored_reconstruction(folder, method)
             tracking[method] = tracking_errors(folder)
         else:
             objects, scene, tracking[method] = _tsdf(args, reader, root, n, folder)
@@ -223,4 +235,4 @@ def compare(args: CompareArgs) -> dict:
     return result
 
 
-__all__ = ["PAPER_REPLICA", "compare"]
+__all__ = ["PAPER_REPLICA", "compare", "stored_reconstruction"]

@@ -362,8 +362,20 @@ def observed_points(
     """
     if (normals is None) != (max_incidence is None):
         raise ValueError("observed_points: give normals and max_incidence together")
-    min_cos = None if max_incidence is None else np.cos(np.radians(max_incidence))
-    seen = np.zeros(len(points), bool)
+    return _observed(points, views, tolerance, normals, [max_incidence])[0]
+
+
+def _observed(
+    points: np.ndarray,
+    views: Sequence[View],
+    tolerance: float,
+    normals: np.ndarray | None,
+    limits: Sequence[float | None],
+) -> list[np.ndarray]:
+    """:func:`observed_points` for each incidence limit in ``limits`` (None: none), in one pass
+    over the views."""
+    min_cos = [None if m is None else np.cos(np.radians(m)) for m in limits]
+    seens = [np.zeros(len(points), bool) for _ in limits]
     pts = np.asarray(points, np.float64)
     for depth, pose, (fx, fy, cx, cy) in views:
         inv = np.linalg.inv(np.asarray(pose, np.float64))
@@ -378,13 +390,18 @@ def observed_points(
         ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
         d = depth[vi, ui]
         hit = (d > 0) & (np.abs(d - z[inside]) <= tolerance)
-        if min_cos is not None:
-            assert normals is not None
+        where = np.flatnonzero(inside)
+        facing = None
+        if normals is not None and any(c is not None for c in min_cos):
             ray = cam[inside] / np.linalg.norm(cam[inside], axis=1, keepdims=True)
             facing = np.abs((ray * (normals[inside] @ inv[:3, :3].T)).sum(axis=1))
-            hit &= facing >= min_cos
-        seen[np.flatnonzero(inside)[hit]] = True
-    return seen
+        for seen, cos in zip(seens, min_cos, strict=True):
+            if cos is None:
+                seen[where[hit]] = True
+            else:
+                assert facing is not None
+                seen[where[hit & (facing >= cos)]] = True
+    return seens
 
 
 def frame_views(frames: Iterable) -> list[View]:
@@ -479,15 +496,12 @@ def evaluate(
         if views:
             from scipy.spatial import cKDTree
 
-            seen = observed_points(truth, views)
+            seen, frontal = _observed(truth, views, 0.03, truth_normals, [None, FRONTAL_INCIDENCE])
             metrics["observed_fraction"] = float(seen.mean())
             if seen.any():
                 comp = cKDTree(rec).query(truth[seen], k=1)[0]
                 metrics["completion_observed"] = float(comp.mean())
                 metrics["completion_ratio_5cm_observed"] = float((comp < 0.05).mean())
-            frontal = observed_points(
-                truth, views, normals=truth_normals, max_incidence=FRONTAL_INCIDENCE
-            )
             if frontal.any():
                 comp = cKDTree(rec).query(truth[frontal], k=1)[0]
                 metrics["completion_observed_frontal"] = float(comp.mean())

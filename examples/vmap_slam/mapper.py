@@ -189,12 +189,12 @@ class Mapper(MapTraining, MapQueries):
                     i, slot, self.object_fields.bounds(cfg), class_id=int(classes[counts.argmax()])
                 )
                 log.debug("frame %d: new object %d (class %d)", frame.index, i, obj.class_id)
-            obj.bounds.add(world[mask])
+            points = world[mask]
+            obj.bounds.add(points)
             self._update_frame(obj, self.object_fields)
             obj.last_seen = k
             added = self.store.add_keyframe(i, k, self.object_fields.config.keyframe_every)
             if cfg.object_keyframe_new_surface > 0:
-                points = world[mask]
                 if not added and (
                     self.coverage.new_share(i, points) >= cfg.object_keyframe_new_surface
                 ):
