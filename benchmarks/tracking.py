@@ -36,7 +36,7 @@ sys.path.insert(0, str(HERE))
 from _results import write  # noqa: E402
 from vmap_slam.data import Realism, ReplicaReader, generate  # noqa: E402
 from vmap_slam.sources import exact_poses, true_pose  # noqa: E402
-from vmap_slam.tracking import FAR_DEPTH, Tracker  # noqa: E402
+from vmap_slam.tracking import FAR_DEPTH, SMOOTH_RADIUS, Tracker  # noqa: E402
 from vmap_slam.trajectory import ate, rpe  # noqa: E402
 
 NOISY = Realism(depth_noise=0.0015, mask_noise=0.2, unknown_band=True, shuffle_ids=True)
@@ -48,7 +48,7 @@ NOISY_FLAGS = [
 
 def track_sequence(
     preset: str, seed: int, noisy: bool, frames: int | None, method: str, motion: str,
-    model: int = 20, noise_weights: str = "far",
+    model: int = 20, noise_weights: str = "far", smooth: int = SMOOTH_RADIUS,
 ) -> dict:  # fmt: skip
     root = generate(preset, seed, realism=NOISY if noisy else None)
     reader = ReplicaReader(root)
@@ -57,7 +57,8 @@ def track_sequence(
     truth = np.stack([true_pose(reader[k], exact) for k in range(n)])
     tracker = Tracker(reader.camera, 0.0, 8.0, method=method, motion=motion, model=model,
                       noise_weights=noise_weights == "on",
-                      weights_beyond=FAR_DEPTH if noise_weights == "far" else None)  # fmt: skip
+                      weights_beyond=FAR_DEPTH if noise_weights == "far" else None,
+                      smooth=smooth)  # fmt: skip
     poses, seconds = [], []
     for k in range(n):
         frame = reader[k]
@@ -76,6 +77,7 @@ def track_sequence(
         "motion": motion,
         "model": model,
         "noise_weights": noise_weights,
+        "smooth": smooth,
         "refined": tracker.refined,
         "weighted": tracker.weighted,
         "frames": n,
@@ -101,6 +103,12 @@ def weights_label(row: dict) -> str:
     if kind == "far":
         return f", {row.get('weighted', 0)} weighted"
     return ""
+
+
+def smooth_label(row: dict) -> str:
+    """The depth smoothing of a row's frame-to-model ICP (rows of older runs: none)."""
+    radius = row.get("smooth", 0)
+    return f", smoothed {radius} px" if radius and row["model"] else ""
 
 
 def map_run(preset: str, seed: int, noisy: bool, frames: int, tracking: str, out: Path) -> dict:
@@ -136,6 +144,11 @@ def main(argv: list[str] | None = None) -> dict:
         f"is beyond {FAR_DEPTH} m (far, the default), in no frame (off) or in every frame (on)",
     )  # fmt: skip
     parser.add_argument(
+        "--smooth", nargs="+", type=int, default=[SMOOTH_RADIUS],
+        help="frame-to-model ICP: the radius (pixels) of the edge-preserving depth smoothing of "
+        f"its points (default {SMOOTH_RADIUS}; 0: the raw depth)",
+    )  # fmt: skip
+    parser.add_argument(
         "--conditions", nargs="+", choices=["clean", "noisy"], default=["clean", "noisy"]
     )
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
@@ -147,7 +160,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.scenes, args.seeds, args.frames, args.map_scenes = ["default"], [21], 40, []
     rows = [
-        track_sequence(scene, seed, noisy, args.frames, method, motion, model, weights)
+        track_sequence(scene, seed, noisy, args.frames, method, motion, model, weights, smooth)
         for scene in args.scenes
         for seed in args.seeds
         for noisy in [c == "noisy" for c in args.conditions]
@@ -155,7 +168,8 @@ def main(argv: list[str] | None = None) -> dict:
         for motion in args.motions
         for model in args.models
         for weights in args.noise_weights
-        if model > 0 or weights == args.noise_weights[0]
+        for smooth in args.smooth
+        if model > 0 or (weights == args.noise_weights[0] and smooth == args.smooth[0])
     ]
     print(
         "| scene | seed | | method | motion | model | frames | ATE RMSE cm | ATE max cm | aligned "
@@ -166,7 +180,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(
             f"| {r['scene']} | {r['seed']} | {'noisy' if r['noisy'] else 'clean'} | "
             f"{r['method']} | {r['motion']} | {r['model']} ({r['refined']}"
-            f"{weights_label(r)}) | {r['frames']} | "
+            f"{weights_label(r)}{smooth_label(r)}) | {r['frames']} | "
             f"{r['ate_rmse_cm']:.2f} | {r['ate_max_cm']:.2f} | {r['ate_aligned_rmse_cm']:.2f} | "
             f"{r['rpe_trans_cm']:.2f} / {r['rpe_rot_deg']:.2f} | {r['lost']} | {r['ms_per_frame']:.0f} | "
             f"{r['pose_graph_ate_rmse_cm']:.2f} / {r['pose_graph_ate_max_cm']:.2f} | "

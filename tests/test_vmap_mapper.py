@@ -843,6 +843,8 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
         {"object_keyframe_new_surface": 1.5},
         {"object_keyframe_new_surface": -0.1},
         {"keyframe_window": "random"},
+        {"tracking_smooth_depth": -1},
+        {"tracking_smooth_depth": 1.5},
     ],
 )
 def test_frame_and_refinement_settings_are_checked(bad):

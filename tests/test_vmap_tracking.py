@@ -194,6 +194,8 @@ def test_frame_to_model_refinement_takes_out_the_drift_at_keyframe_changes(walk)
         Tracker(reader.camera, 0.0, 8.0, model=-1)
     with pytest.raises(ValueError, match="weights_beyond"):
         Tracker(reader.camera, 0.0, 8.0, weights_beyond=0.0)
+    with pytest.raises(ValueError, match="smooth"):
+        Tracker(reader.camera, 0.0, 8.0, smooth=-1)
 
 
 def test_the_motion_model_tracks_a_camera_that_moves_fast(walk):
@@ -413,3 +415,76 @@ def test_point_to_plane_icp_recovers_a_rigid_motion():
     same, fitness = point_to_plane_icp(source, weights, model, normals, tree, away, 0.05, 0.01)
     assert fitness == 0.0 and np.array_equal(same, away)
     assert np.allclose(rotation_matrix(np.zeros(3)), np.eye(3))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    height=st.integers(1, 9),
+    width=st.integers(1, 9),
+    radius=st.integers(0, 3),
+    tolerance=st.sampled_from([None, 0.0, 0.001, 0.005, 0.05]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_smooth_depth_equals_a_loop_over_pixels(height, width, radius, tolerance, seed):
+    """The frame-to-model ICP's depth smoothing: every pixel equals a per-pixel loop over its
+    window (invalid pixels, depth steps, depths below and above 1 m, windows cut by the image
+    border), at a given tolerance and at the one estimated from the image itself."""
+    from vmap_slam.tracking import SMOOTH_SIGMAS, depth_noise_scale, smooth_depth
+
+    rng = np.random.default_rng(seed)
+    depth = rng.choice([0.5, 1.0, 3.0], (height, width)) + rng.normal(0, 0.003, (height, width))
+    depth[rng.random((height, width)) < 0.2] = 0.0
+    got = smooth_depth(depth, radius, tolerance)
+    if tolerance is None:
+        tolerance = SMOOTH_SIGMAS * depth_noise_scale(depth)
+    expected = np.zeros_like(depth)
+    for v in range(height):
+        for u in range(width):
+            z = depth[v, u]
+            if z <= 0:
+                continue
+            near = [
+                depth[j, i]
+                for j in range(max(v - radius, 0), min(v + radius + 1, height))
+                for i in range(max(u - radius, 0), min(u + radius + 1, width))
+                if (j, i) == (v, u)  # (itself, also where the tolerance is 0)
+                or (depth[j, i] > 0 and abs(depth[j, i] - z) < tolerance * max(z, 1.0) ** 2)
+            ]
+            expected[v, u] = np.mean(near)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def test_smooth_depth_averages_a_surface_and_keeps_its_edges():
+    """On a tilted plane with a 1 m step: without noise the image's own noise estimate is 0 and
+    the depth stays as it was; with the noisy scenes' noise the estimate finds it (within 10 %),
+    the noise drops to about a third (a 5 x 5 window; a pixel's own noise decides which
+    neighbours it averages, so less than fivefold) and no pixel mixes the two sides of the
+    step; bad input names what is wrong."""
+    from vmap_slam.tracking import depth_noise_scale, smooth_depth
+
+    v, u = np.mgrid[0:60, 0:80].astype(np.float64)
+    plane = 2.0 + 0.004 * u + 0.002 * v
+    plane[:, 40:] += 1.0  # a depth edge
+    assert depth_noise_scale(plane) < 1e-9
+    np.testing.assert_array_equal(smooth_depth(plane, 2), plane)
+    np.testing.assert_allclose(smooth_depth(plane, 2, 0.005)[2:-2, 2:38], plane[2:-2, 2:38])
+    rng = np.random.default_rng(0)
+    sigma = 0.0015 * (1 + plane**2)  # the noisy scenes' depth noise
+    noise = sigma * rng.normal(size=plane.shape)
+    scale = depth_noise_scale(plane + noise)
+    assert 0.9 < scale / np.median(sigma / plane**2) < 1.1, scale
+    smoothed = smooth_depth(plane + noise, 2)
+    before = np.std(noise[5:-5, 5:35])
+    after = np.std((smoothed - plane)[5:-5, 5:35])
+    assert after < 0.45 * before, (before, after)  # measured 0.37
+    assert np.all(np.abs(smoothed - plane - noise) < 0.2)  # no pixel took the other side's depth
+    assert np.array_equal(smooth_depth(np.zeros((3, 4)), 2), np.zeros((3, 4)))
+    assert depth_noise_scale(np.zeros((3, 4))) == 0.0
+    with pytest.raises(ValueError, match="radius"):
+        smooth_depth(plane, -1)
+    with pytest.raises(ValueError, match="tolerance"):
+        smooth_depth(plane, 2, -0.1)
+    with pytest.raises(ValueError, match=r"\[H, W\]"):
+        smooth_depth(plane[None], 2)
+    with pytest.raises(ValueError, match=r"\[H, W\]"):
+        depth_noise_scale(plane[None])

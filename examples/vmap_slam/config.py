@@ -115,6 +115,8 @@ class VMapConfig:
     tracking_noise_weights: bool = False  # --tracking odometry: in the frame-to-model ICP, weight each point by 1 / sigma(z)^2 with a depth camera's sigma(z) ~ max(z, 1 m)^2 (vmap_slam.tracking.point_to_plane_icp); off: every point alike (Open3D's ICP)
     tracking_noise_weights_beyond: float | None = 3.5
     """--tracking odometry: without --tracking-noise-weights, weight so the points of the frames whose median valid depth lies beyond this many metres (a large space, where most of the frame is far and noisy; vmap_slam.tracking.FAR_DEPTH); None: never."""
+    tracking_smooth_depth: int = 2
+    """--tracking odometry: pixels - the frame-to-model ICP takes each frame's points from its depth smoothed over this radius, averaging only the neighbours within 3 sigma(z) of a pixel's depth, sigma(z) the noise the frame's own depth shows (so edges stay and a depth image without noise is left as it is; vmap_slam.tracking.smooth_depth; 2: a 5 x 5 window); 0: the raw depth."""
     seed: int = 0  # seeds model initialisation and all sampling
 
     def __post_init__(self) -> None:
@@ -197,6 +199,10 @@ class VMapConfig:
             isinstance(self.tracking_model, int) and self.tracking_model >= 0
         ):
             raise bad("tracking_model", "must be an int >= 0 keyframes (0: off)")
+        if isinstance(self.tracking_smooth_depth, bool) or not (
+            isinstance(self.tracking_smooth_depth, int) and self.tracking_smooth_depth >= 0
+        ):
+            raise bad("tracking_smooth_depth", "must be an int >= 0 pixels (0: off)")
         if self.tracking_noise_weights_beyond is not None and not (
             self.tracking_noise_weights_beyond > 0
         ):

@@ -44,6 +44,7 @@ LEGACY_SETTINGS = {
     "tracking_model": 0,
     "tracking_noise_weights": False,
     "tracking_noise_weights_beyond": None,
+    "tracking_smooth_depth": 0,
     "object_keyframe_new_surface": 0.0,
     "keyframe_window": "latest",
 }

@@ -15,12 +15,16 @@ frame's pose is the sequence's own where it has one (the map is then in the data
 and comparable with its ground truth), else the identity.
 
 With ``tracking_model`` > 0 (the default, 20) the odometry's pose is then refined
-**frame-to-model**: the frame's points (one per voxel of :data:`MODEL_SOURCE_VOXEL`) are
-registered by point-to-plane ICP with a Tukey kernel (Open3D's tensor ``registration.icp``,
-correspondences within :data:`MODEL_DISTANCE`, kernel scale :data:`MODEL_ROBUST`) to a local
-model: the points of the last ``tracking_model`` keyframes at their (refined) poses, with the
-normals estimated once per keyframe, fused in the world frame on voxels of :data:`MODEL_VOXEL`
-(:func:`voxel_mean`). The refinement is kept where at least :data:`MODEL_MIN_FITNESS` of the
+**frame-to-model**: the frame's points (from its depth smoothed by :func:`smooth_depth` over
+``tracking_smooth_depth`` pixels, :data:`SMOOTH_RADIUS`; one per voxel of
+:data:`MODEL_SOURCE_VOXEL`) are registered by point-to-plane ICP with a Tukey kernel (Open3D's
+tensor ``registration.icp``, correspondences within :data:`MODEL_DISTANCE`, kernel scale
+:data:`MODEL_ROBUST`, at most :data:`MODEL_ITERATIONS` iterations) to a local model: the points
+of the last ``tracking_model`` keyframes (from their depth smoothed likewise) at their (refined)
+poses, with the normals estimated once per keyframe, fused in the world frame on voxels of
+:data:`MODEL_VOXEL` (:func:`voxel_mean`). The smoothing matters where depth is noisy: without it
+a far, noisy frame's points are one per pixel and so are the model's, and the ICP creeps
+towards its start over many iterations instead of converging. The refinement is kept where at least :data:`MODEL_MIN_FITNESS` of the
 frame's points find a model point and it moves the pose by less than :data:`MODEL_MAX_STEP`; the
 keyframe test then uses the refined pose. The model holds more of the scene than one keyframe,
 seen from several places, so the error no longer grows at every change of keyframe.
@@ -66,11 +70,16 @@ __all__ = [
     "FAR_DEPTH",
     "LOST_PATIENCE",
     "MODEL_DISTANCE",
+    "MODEL_ITERATIONS",
     "MODEL_SOURCE_VOXEL",
     "MODEL_VOXEL",
+    "SMOOTH_RADIUS",
+    "SMOOTH_SIGMAS",
     "Tracker",
+    "depth_noise_scale",
     "point_to_plane_icp",
     "rotation_angle",
+    "smooth_depth",
     "voxel_mean",
 ]
 
@@ -95,6 +104,14 @@ MODEL_MAX_STEP = 0.05
 MODEL_MIN_FITNESS = 0.5
 #: metres: the scale of the frame-to-model ICP's Tukey kernel (0: plain least squares)
 MODEL_ROBUST = 0.01
+#: the frame-to-model ICP's most iterations
+MODEL_ITERATIONS = 15
+#: pixels: the radius of the edge-preserving depth smoothing before the frame-to-model ICP
+#: (``Tracker(smooth=...)``, ``--tracking-smooth-depth``; 2: a 5 x 5 window)
+SMOOTH_RADIUS = 2
+#: a pixel's neighbours whose depth lies within this many times the frame's estimated depth
+#: noise ``sigma(z)`` of its own are averaged into it (:func:`smooth_depth`)
+SMOOTH_SIGMAS = 3.0
 
 
 def voxel_mean(
@@ -115,6 +132,79 @@ def voxel_mean(
         return means, None
     sums = np.stack([np.bincount(inverse, values[:, i]) for i in range(values.shape[1])], axis=1)
     return means, sums
+
+
+def depth_noise_scale(depth: np.ndarray) -> float:
+    """The depth noise a depth image ``[H, W]`` (metres, 0 where invalid) shows, as ``c`` in
+    ``sigma(z) = c * max(z, 1 m)^2`` (a depth camera's noise grows as z^2): a robust estimate
+    from the second differences along its rows, ``1.4826 * median(|d[u-1] - 2 d[u] + d[u+1]|)
+    / sqrt(6)`` with each difference divided by ``max(z, 1)^2`` (a plane's second difference
+    is 0 and one of white noise has ``sqrt(6) sigma``; the median ignores depth edges and
+    curved surfaces, a small share of the pixels). 0 where no three valid pixels are in a row.
+
+    Example::
+
+        >>> rng = np.random.default_rng(0)
+        >>> plane = np.tile(2.0 + 0.01 * np.arange(200), (100, 1))
+        >>> depth_noise_scale(plane) < 1e-9
+        True
+        >>> noisy = plane + 0.004 * np.maximum(plane, 1) ** 2 * rng.normal(size=plane.shape)
+        >>> round(depth_noise_scale(noisy), 3)
+        0.004
+    """
+    d = np.asarray(depth, np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"depth_noise_scale: depth must be [H, W], got shape {tuple(d.shape)}")
+    left, mid, right = d[:, :-2], d[:, 1:-1], d[:, 2:]
+    valid = (left > 0) & (mid > 0) & (right > 0)
+    if not valid.any():
+        return 0.0
+    second = np.abs(left - 2 * mid + right)[valid] / np.maximum(mid[valid], 1.0) ** 2
+    return float(1.4826 * np.median(second) / math.sqrt(6.0))
+
+
+def smooth_depth(
+    depth: np.ndarray, radius: int = SMOOTH_RADIUS, tolerance: float | None = None
+) -> np.ndarray:
+    """Edge-preserving smoothing of a depth image ``[H, W]`` (metres, 0 where invalid): each
+    valid pixel becomes the mean of the valid pixels in its ``(2 radius + 1)^2`` window whose
+    depth lies within ``tolerance * max(z, 1)^2`` metres of its own depth ``z`` (itself
+    included), so a surface's noise is averaged and a depth edge is not. ``tolerance`` None:
+    :data:`SMOOTH_SIGMAS` times the image's own :func:`depth_noise_scale`, so an image without
+    noise is left (nearly) as it is and a noisy one is averaged over its noise. Invalid pixels
+    stay 0; ``radius`` 0 (or a tolerance of 0) returns a float64 copy.
+
+    Example::
+
+        >>> d = np.array([[1.0, 1.002, 3.0], [0.0, 0.998, 3.0]])
+        >>> smooth_depth(d, 1, 0.005).round(3).tolist()
+        [[1.0, 1.0, 3.0], [0.0, 1.0, 3.0]]
+    """
+    if isinstance(radius, bool) or not isinstance(radius, int) or radius < 0:
+        raise ValueError(f"smooth_depth: radius must be an int >= 0 pixels, got {radius!r}")
+    if tolerance is not None and not tolerance >= 0:
+        raise ValueError(f"smooth_depth: tolerance must be >= 0 metres, got {tolerance!r}")
+    d = np.asarray(depth, np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"smooth_depth: depth must be [H, W], got shape {tuple(d.shape)}")
+    valid = d > 0
+    if tolerance is None:
+        tolerance = SMOOTH_SIGMAS * depth_noise_scale(d)
+    if radius == 0 or tolerance == 0:
+        return np.where(valid, d, 0.0)
+    band = tolerance * np.maximum(d, 1.0) ** 2
+    height, width = d.shape
+    padded = np.pad(np.where(valid, d, 0.0), radius)
+    padded_valid = np.pad(valid, radius)
+    total = np.zeros_like(d)
+    count = np.zeros_like(d)
+    for dy in range(2 * radius + 1):
+        for dx in range(2 * radius + 1):
+            near = padded[dy : dy + height, dx : dx + width]
+            take = padded_valid[dy : dy + height, dx : dx + width] & (np.abs(near - d) < band)
+            total += np.where(take, near, 0.0)
+            count += take
+    return np.where(valid, total / np.maximum(count, 1.0), 0.0)
 
 
 def point_to_plane_icp(
@@ -194,6 +284,9 @@ class Tracker:
             :func:`point_to_plane_icp`; else Open3D's ICP, every point alike.
         weights_beyond: without ``noise_weights``, weight the points so in the frames whose
             median valid depth is beyond this many metres only (None: in none).
+        smooth: pixels: the frame-to-model ICP takes every frame's and keyframe's points from
+            its depth smoothed by :func:`smooth_depth` with this radius (0: the raw depth); the
+            odometry always sees the raw depth.
 
     Example::
 
@@ -214,6 +307,7 @@ class Tracker:
         model: int = 20,
         noise_weights: bool = False,
         weights_beyond: float | None = FAR_DEPTH,
+        smooth: int = SMOOTH_RADIUS,
     ) -> None:
         o3d = open3d_module("--tracking odometry")
         self._o3d = o3d
@@ -255,6 +349,11 @@ class Tracker:
                 f"tracking weights_beyond must be > 0 metres or None, got {weights_beyond!r}"
             )
         self.weights_beyond = None if weights_beyond is None else float(weights_beyond)
+        if isinstance(smooth, bool) or not isinstance(smooth, int) or smooth < 0:
+            raise ValueError(f"tracking smooth must be an int >= 0 pixels, got {smooth!r}")
+        self.smooth = smooth
+        #: ``(the frame, its smoothed depth)`` of the last frame whose points were taken
+        self._smoothed: tuple[Frame, np.ndarray] | None = None
         self._model: Any = None  #: the local model (an Open3D point cloud with normals)
         #: the model as ``(points, unit normals, their k-d tree)`` for the weighted ICP (built
         #: when a frame first needs it after the model changed)
@@ -291,6 +390,7 @@ class Tracker:
             cfg.tracking_model,
             cfg.tracking_noise_weights,
             cfg.tracking_noise_weights_beyond,
+            cfg.tracking_smooth_depth,
         )
 
     def _image(self, frame: Frame) -> Any:
@@ -352,9 +452,11 @@ class Tracker:
 
     # ------------------------------------------------------------------ the local model
     def _points(self, frame: Frame, voxel: float) -> np.ndarray:
-        """The frame's back-projected points ``[P, 3]`` (camera frame), one per voxel of
-        ``voxel`` metres (their mean)."""
-        depth = np.asarray(frame.depth, np.float64)
+        """The frame's back-projected points ``[P, 3]`` (camera frame) from its depth smoothed
+        with radius :attr:`smooth`, one per voxel of ``voxel`` metres (their mean)."""
+        if self._smoothed is None or self._smoothed[0] is not frame:
+            self._smoothed = (frame, smooth_depth(frame.depth, self.smooth))
+        depth = self._smoothed[1]
         v, u = np.nonzero((depth > self.min_depth) & (depth < self.max_depth))
         rays = bf.rays.pinhole_directions(
             self._pinhole, torch.from_numpy(u), torch.from_numpy(v)
@@ -413,8 +515,9 @@ class Tracker:
             # a depth camera's sigma(z) grows as z^2 (stereo, structured light); from 1 m on
             weights = 1.0 / np.maximum(points[:, 2], 1.0) ** 4
             pose, fitness = point_to_plane_icp(
-                points, weights, *self._model_arrays, start, MODEL_DISTANCE, MODEL_ROBUST
-            )
+                points, weights, *self._model_arrays, start, MODEL_DISTANCE, MODEL_ROBUST,
+                MODEL_ITERATIONS,
+            )  # fmt: skip
         else:
             o3d = self._o3d
             reg = o3d.t.pipelines.registration
@@ -429,7 +532,7 @@ class Tracker:
                 result = reg.icp(
                     source, self._model, MODEL_DISTANCE, o3d.core.Tensor(start),
                     reg.TransformationEstimationPointToPlane(kernel),
-                    reg.ICPConvergenceCriteria(max_iteration=15),
+                    reg.ICPConvergenceCriteria(max_iteration=MODEL_ITERATIONS),
                 )  # fmt: skip
             except RuntimeError:  # (Open3D: no correspondence at all)
                 return relative
