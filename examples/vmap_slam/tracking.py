@@ -24,10 +24,11 @@ of the last ``tracking_model`` keyframes (from their depth smoothed likewise) at
 poses, with the normals estimated once per keyframe, fused in the world frame on voxels of
 :data:`MODEL_VOXEL` (:func:`voxel_mean`). The smoothing matters where depth is noisy: without it
 a far, noisy frame's points are one per pixel and so are the model's, and the ICP creeps
-towards its start over many iterations instead of converging. The refinement is kept where at least :data:`MODEL_MIN_FITNESS` of the
-frame's points find a model point and it moves the pose by less than :data:`MODEL_MAX_STEP`; the
-keyframe test then uses the refined pose. The model holds more of the scene than one keyframe,
-seen from several places, so the error no longer grows at every change of keyframe.
+towards its start over many iterations instead of converging. The refinement is kept where at
+least :data:`MODEL_MIN_FITNESS` of the frame's points find a model point and it moves the pose
+by less than :data:`MODEL_MAX_STEP`; the keyframe test then uses the refined pose. The model
+holds more of the scene than one keyframe, seen from several places, so the error no longer
+grows at every change of keyframe.
 With ``noise_weights`` the ICP is :func:`point_to_plane_icp` instead, each point weighted by a
 depth camera's ``1 / sigma(z)^2`` (``sigma`` ∝ ``max(z, 1 m)^2``); with ``weights_beyond`` (the
 default, :data:`FAR_DEPTH`) so is every frame whose median valid depth lies beyond that many
