@@ -111,15 +111,20 @@ def smooth_label(row: dict) -> str:
     return f", smoothed {radius} px" if radius and row["model"] else ""
 
 
-def map_run(preset: str, seed: int, noisy: bool, frames: int, tracking: str, out: Path) -> dict:
+def map_run(
+    preset: str, seed: int, noisy: bool, frames: int, tracking: str, out: Path, run_seed: int = 0
+) -> dict:
+    """One ``vmap-slam run`` on the first ``frames`` frames; ``run_seed`` is its ``--seed``."""
     argv = [sys.executable, "-m", "vmap_slam", "run", "--data.preset", preset, "--data.seed",
             str(seed), "--data.frames", str(frames), "--views", "0", "--no-progress",
+            "--seed", str(run_seed),
             "--log-level", "warning", "--tracking", tracking, "--out", str(out), "--overwrite"]  # fmt: skip
     subprocess.run(argv + (NOISY_FLAGS if noisy else []), check=True)
     summary = json.loads((out / "summary.json").read_text())
     row = {k: summary.get(f"object_{k}") for k in ("accuracy", "completion")}
     row["cr1"] = summary.get("object_completion_ratio_1cm")
     row["objects"] = summary["objects"]
+    row["run_seed"] = run_seed
     row["ms_per_frame"] = summary["ms_per_frame"]
     if "tracking" in summary:
         row["tracking_ms_per_frame"] = summary["tracking"]["ms_per_frame"]
@@ -127,9 +132,35 @@ def map_run(preset: str, seed: int, noisy: bool, frames: int, tracking: str, out
     return row
 
 
+def summarise_seeds(mapped: list[dict]) -> list[dict]:
+    """Per scene, seed and condition: the means over the mapping runs' seeds, and their spread.
+
+    ``completion_ratio`` / ``cr1_ratio`` are tracked over ground-truth poses of the *means*;
+    ``gt_*_spread`` is the largest over the smallest of the ground-truth runs alone (1: every seed
+    gave the same), the change that the mapping's own seed makes with the poses held fixed.
+    """
+    groups: dict[tuple, list[dict]] = {}
+    for m in mapped:
+        groups.setdefault((m["scene"], m["seed"], m["noisy"]), []).append(m)
+    out = []
+    for (scene, seed, noisy), runs in groups.items():
+        row: dict = {"scene": scene, "seed": seed, "noisy": noisy, "runs": len(runs)}
+        for key in ("completion", "cr1"):
+            gt = np.array([r["gt_poses"][key] for r in runs], dtype=float)
+            tr = np.array([r["tracked"][key] for r in runs], dtype=float)
+            row[f"gt_{key}"], row[f"tracked_{key}"] = float(gt.mean()), float(tr.mean())
+            row[f"{key}_ratio"] = float(tr.mean() / gt.mean())
+            row[f"gt_{key}_spread"] = float(gt.max() / gt.min())
+        out.append(row)
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenes", nargs="+", default=["default", "many"])
+    parser.add_argument(
+        "--scenes", nargs="*", default=["default", "many"],
+        help="the tracker-alone table's scenes (none: only the mapping table)",
+    )  # fmt: skip
     parser.add_argument("--seeds", nargs="+", type=int, default=[21, 22, 25])
     parser.add_argument("--frames", type=int, default=None, help="frames tracked (default: all)")
     parser.add_argument("--methods", nargs="+", default=["hybrid", "point-to-plane"])
@@ -154,6 +185,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--map-scenes", nargs="*", default=["default"])
     parser.add_argument("--map-seeds", nargs="+", type=int, default=[21, 25])
     parser.add_argument("--map-frames", type=int, default=20)
+    parser.add_argument(
+        "--map-run-seeds", nargs="+", type=int, default=[0],
+        help="mapping: the runs' --seed (model initialisation and sampling); with several, each "
+        "pose source is mapped once per seed and the ratios are of the means over them, next to "
+        "the spread of the ground-truth runs alone",
+    )  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="one scene, 40 frames, no mapping")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "tracking.json")
     args = parser.parse_args(argv)
@@ -191,25 +228,47 @@ def main(argv: list[str] | None = None) -> dict:
         for scene in args.map_scenes:
             for seed in args.map_seeds:
                 for noisy in [c == "noisy" for c in args.conditions]:
-                    gt = map_run(scene, seed, noisy, args.map_frames, "none", Path(tmp) / "gt")
-                    tr = map_run(scene, seed, noisy, args.map_frames, "odometry", Path(tmp) / "tr")
-                    mapped.append({"scene": scene, "seed": seed, "noisy": noisy,
-                                   "frames": args.map_frames, "gt_poses": gt, "tracked": tr})  # fmt: skip
+                    for run_seed in args.map_run_seeds:
+                        gt, tr = (
+                            map_run(
+                                scene, seed, noisy, args.map_frames, how, Path(tmp) / how, run_seed
+                            )
+                            for how in ("none", "odometry")
+                        )
+                        mapped.append({"scene": scene, "seed": seed, "noisy": noisy,
+                                       "frames": args.map_frames, "run_seed": run_seed,
+                                       "gt_poses": gt, "tracked": tr})  # fmt: skip
     if mapped:
-        print("\n| scene | seed | | frames | GT poses acc / comp / CR<1 | tracked | comp ratio | "
-              "CR<1 ratio | tracking / mapping ms per frame |")  # fmt: skip
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("\n| scene | seed | | frames | run seed | GT poses acc / comp / CR<1 | tracked | "
+              "comp ratio | CR<1 ratio | tracking / mapping ms per frame |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for m in mapped:
             g, t = m["gt_poses"], m["tracked"]
             print(
                 f"| {m['scene']} | {m['seed']} | {'noisy' if m['noisy'] else 'clean'} | "
-                f"{m['frames']} | {100 * g['accuracy']:.2f} / {100 * g['completion']:.2f} / "
-                f"{100 * g['cr1']:.1f} | {100 * t['accuracy']:.2f} / {100 * t['completion']:.2f} / "
+                f"{m['frames']} | {m['run_seed']} | {100 * g['accuracy']:.2f} / "
+                f"{100 * g['completion']:.2f} / {100 * g['cr1']:.1f} | "
+                f"{100 * t['accuracy']:.2f} / {100 * t['completion']:.2f} / "
                 f"{100 * t['cr1']:.1f} | {t['completion'] / g['completion']:.3f} | "
                 f"{t['cr1'] / g['cr1']:.3f} | {t['tracking_ms_per_frame']:.0f} / "
                 f"{t['ms_per_frame'] - t['tracking_ms_per_frame']:.0f} |"
             )
-    return write(args.out, "tracking.py", argv, tracker=rows, mapping=mapped)
+    summaries = summarise_seeds(mapped)
+    if len(args.map_run_seeds) > 1 and summaries:
+        print("\n| scene | seed | | run seeds | GT poses comp / CR<1 (mean) | tracked (mean) | "
+              "comp ratio | CR<1 ratio | GT runs alone: comp / CR<1 max:min |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|---|")
+        for m in summaries:
+            print(
+                f"| {m['scene']} | {m['seed']} | {'noisy' if m['noisy'] else 'clean'} | "
+                f"{m['runs']} | {100 * m['gt_completion']:.2f} / {100 * m['gt_cr1']:.1f} | "
+                f"{100 * m['tracked_completion']:.2f} / {100 * m['tracked_cr1']:.1f} | "
+                f"{m['completion_ratio']:.3f} | {m['cr1_ratio']:.3f} | "
+                f"{m['gt_completion_spread']:.3f} / {m['gt_cr1_spread']:.3f} |"
+            )
+    return write(
+        args.out, "tracking.py", argv, tracker=rows, mapping=mapped, mapping_means=summaries
+    )
 
 
 if __name__ == "__main__":

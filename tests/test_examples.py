@@ -243,3 +243,81 @@ def test_rescore_scores_stored_meshes_again(tiny, tmp_path, monkeypatch):
     assert json.loads((tmp_path / "run" / "rescore.json").read_text())["frames"] == 5
     with pytest.raises(SystemExit, match="no vmap/, tsdf/ or imap/"):
         rescore.main([str(tmp_path)])
+    # the same meshes as another method's OBJs in the released vMAP code's naming: the same row
+    released = tmp_path / "logs" / "scene_mesh"
+    released.mkdir(parents=True)
+    for i, mesh in gt.objects.items():
+        lines = [f"v {x} {y} {z}" for x, y, z in mesh.vertices.tolist()]
+        lines += ["f " + " ".join(str(k + 1) for k in f) for f in mesh.faces.tolist()]
+        (released / f"frame_4_obj{i}.obj").write_text("\n".join(lines) + "\n")
+    both = rescore.main(
+        [str(tmp_path / "run"), "--preset", "tiny", "--frames", "5",
+         "--external", f"released vMAP={released}"]
+    )  # fmt: skip
+    row = both["methods"]["released vMAP"]["object_mean_common"]
+    for key in ("accuracy", "completion", "completion_observed", "completion_observed_frontal"):
+        assert row[key] == pytest.approx(mean[key], abs=1e-6), key
+    for bad, why in (("nameless", "NAME=DIR"), (f"tsdf={released}", "already"),
+                     (f"x={tmp_path / 'none'}", "not a folder")):  # fmt: skip
+        with pytest.raises(SystemExit, match=why):
+            rescore.main([str(tmp_path / "run"), "--external", bad])
+
+
+def test_tracking_benchmark_means_over_mapping_seeds():
+    """``benchmarks/tracking.py --map-run-seeds``: ratios of the means, spread of the GT runs."""
+    tracking = load_script("benchmarks/tracking.py")
+
+    def run(seed, noisy, run_seed, gt_comp, tr_comp, gt_cr1, tr_cr1):
+        return {
+            "scene": "default", "seed": seed, "noisy": noisy, "frames": 20, "run_seed": run_seed,
+            "gt_poses": {"completion": gt_comp, "cr1": gt_cr1},
+            "tracked": {"completion": tr_comp, "cr1": tr_cr1},
+        }  # fmt: skip
+
+    rows = tracking.summarise_seeds(
+        [
+            run(21, True, 0, 0.02, 0.03, 0.5, 0.4),
+            run(21, True, 1, 0.04, 0.03, 0.3, 0.4),
+            run(21, False, 0, 0.02, 0.022, 0.5, 0.45),
+        ]
+    )
+    assert [(r["seed"], r["noisy"], r["runs"]) for r in rows] == [(21, True, 2), (21, False, 1)]
+    noisy, clean = rows
+    assert noisy["gt_completion"] == pytest.approx(0.03)
+    assert noisy["completion_ratio"] == pytest.approx(1.0)  # 0.03 / 0.03, not the mean of 1.5, 0.75
+    assert noisy["cr1_ratio"] == pytest.approx(1.0)
+    assert noisy["gt_completion_spread"] == pytest.approx(2.0)
+    assert noisy["gt_cr1_spread"] == pytest.approx(0.5 / 0.3)
+    assert clean["completion_ratio"] == pytest.approx(1.1)
+    assert clean["gt_completion_spread"] == 1.0
+
+
+def test_released_vmap_preparation(tiny, tmp_path):
+    """``benchmarks/released_vmap.py``: the first N frames in the Replica layout the released
+    code reads, its config with this scene's camera, and the scoring command naming its meshes."""
+    from vmap_slam.data import ReplicaReader
+
+    released = load_script("benchmarks/released_vmap.py")
+    made = released.prepare(tiny, 3, tmp_path / "rel")
+    data = made["data"]
+    for folder, prefix in released.FRAME_FILES:
+        assert sorted(p.name for p in (data / folder).iterdir()) == [
+            f"{prefix}{k}.png" for k in range(3)
+        ]
+        assert (data / folder / f"{prefix}2.png").read_bytes() == (
+            tiny / folder / f"{prefix}2.png"
+        ).read_bytes()
+    lines = (data / "traj_w_c.txt").read_text().split("\n")[:3]
+    assert lines == (tiny / "traj_w_c.txt").read_text().split("\n")[:3]
+    config = json.loads(made["config"].read_text())
+    camera = json.loads((tiny / "camera.json").read_text())
+    assert config["camera"]["w"] == camera["width"] and config["camera"]["fx"] == camera["fx"]
+    assert config["dataset"]["path"] == str(data.resolve()) and config["trainer"]["scale"] == 1000
+    assert config["model"]["hidden_feature_size"] == 32 and config["render"]["n_per_optim"] == 120
+    # the folder is a 3-frame Replica sequence for this project's reader too
+    (data / "camera.json").write_text(json.dumps(camera))
+    assert len(ReplicaReader(data)) == 3
+    page = released.commands("tiny", 0, 3, False, tmp_path / "rel")
+    assert "--frames 3 --external" in page and "scene_mesh" in page and "frame_2_obj" in page
+    with pytest.raises(SystemExit, match="--frames 999"):
+        released.prepare(tiny, 999, tmp_path / "rel")

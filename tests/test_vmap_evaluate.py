@@ -21,8 +21,10 @@ from vmap_slam.evaluate import (
     evaluate,
     format_table,
     load_ground_truth,
+    load_reconstruction,
     point_metrics,
     read_any_ply,
+    read_obj,
     sample_surface,
 )
 
@@ -170,6 +172,76 @@ def test_read_any_ply_ascii_and_big_endian_with_quads(tmp_path):
     (tmp_path / "bad.ply").write_text("not a ply")
     with pytest.raises(ValueError, match=r"bad\.ply"):
         read_any_ply(tmp_path / "bad.ply")
+
+
+def write_obj(path, verts, faces, style="plain"):
+    """A Wavefront OBJ as trimesh (plain ``f a b c``) or a DCC tool (``f a/t/n``, negative)
+    writes it, with normals, texture coordinates and groups to skip."""
+    lines = ["# test", "o thing", "mtllib none.mtl"]
+    lines += [f"v {x} {y} {z} 0.5 0.5 0.5" for x, y, z in verts]
+    lines += ["vn 0 0 1", "vt 0 0", "usemtl m"]
+    n = len(verts)
+    for f in faces:
+        if style == "plain":
+            lines.append("f " + " ".join(str(i + 1) for i in f))
+        else:
+            lines.append("f " + " ".join(f"{i - n}/1/1" for i in f))
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def test_read_obj_plain_slashed_negative_and_bad_lines(tmp_path):
+    c = cube([0.2, -0.1, 0.4], 0.1)
+    for style in ("plain", "slashed"):
+        write_obj(tmp_path / f"{style}.obj", c.vertices.tolist(), c.faces.tolist(), style)
+        m = read_obj(tmp_path / f"{style}.obj")
+        assert m.faces.tolist() == c.faces.tolist()
+        assert np.allclose(m.vertices, c.vertices)
+    write_obj(tmp_path / "quad.obj", quad().vertices.tolist(), [[0, 1, 2, 3]])
+    assert read_obj(tmp_path / "quad.obj").faces.tolist() == [[0, 1, 2], [0, 2, 3]]
+    (tmp_path / "bad.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")
+    with pytest.raises(ValueError, match=r"bad\.obj line 3"):
+        read_obj(tmp_path / "bad.obj")
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    with pytest.raises(ValueError, match=r"empty\.obj.*no vertices"):
+        read_obj(tmp_path / "empty.obj")
+
+
+def test_load_reconstruction_reads_the_released_vmap_codes_meshes(tmp_path):
+    """``frame_<n>_obj<id>.obj`` (the released code's ``scene_mesh/``): the newest frame of each
+    id is that object's mesh, id 0 (its background) is in the scene only, and scoring such a
+    folder gives what the same meshes give as this project's PLYs."""
+    released, ours = tmp_path / "scene_mesh", tmp_path / "ours"
+    released.mkdir()
+    ours.mkdir()
+    a, b, floor = cube([0, 0, 0.25], 0.25), cube([2, 0, 0.25], 0.2), quad(0.0, 4.0, -1.0)
+    old = cube([0, 0, 0.25], 0.1)  # an older mesh of object 3: must not be used
+    write_obj(released / "frame_9_obj3.obj", old.vertices.tolist(), old.faces.tolist())
+    write_obj(released / "frame_199_obj3.obj", a.vertices.tolist(), a.faces.tolist())
+    write_obj(released / "frame_199_obj5.obj", b.vertices.tolist(), b.faces.tolist(), "slashed")
+    write_obj(released / "frame_199_obj0.obj", floor.vertices.tolist(), floor.faces.tolist())
+    (released / "frame_x_obj4.obj").write_text("not a mesh of this naming")
+    objects, scene = load_reconstruction(released)
+    assert sorted(objects) == [3, 5]
+    assert np.allclose(objects[3].vertices, a.vertices)
+    assert len(scene.faces) == len(a.faces) + len(b.faces) + len(floor.faces)
+    for i, m in ((3, a), (5, b)):
+        m.write_ply(ours / f"object_{i}.ply")
+    floor.write_ply(ours / "background.ply")
+    gt = GroundTruth(
+        {3: a, 5: b},
+        {
+            3: Box3D(np.eye(3), np.array([0, 0, 0.25]), np.full(3, 0.25)),
+            5: Box3D(np.eye(3), np.array([2, 0, 0.25]), np.full(3, 0.2)),
+        },
+        background=floor,
+    )
+    r1 = evaluate(*load_reconstruction(released), gt, scene_samples=2000, object_samples=500)
+    r2 = evaluate(*load_reconstruction(ours), gt, scene_samples=2000, object_samples=500)
+    assert r1["object_mean"] == r2["object_mean"]
+    assert r1["object_mean"]["accuracy"] < 1e-6
+    (tmp_path / "nothing").mkdir()
+    with pytest.raises(FileNotFoundError, match="frame_<n>_obj<id>"):
+        load_reconstruction(tmp_path / "nothing")
 
 
 def test_ground_truth_readers(tmp_path):

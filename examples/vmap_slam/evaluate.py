@@ -307,25 +307,93 @@ def _mesh(verts, faces) -> Mesh:
     )
 
 
+def read_obj(path: str | Path) -> Mesh:
+    """A Wavefront OBJ's vertices (``v x y z``, any colour after them ignored) and faces (``f``,
+    indices 1-based or negative, ``i/t/n`` forms; polygons fanned into triangles) — e.g. the
+    per-object meshes vMAP's released code writes (trimesh exports). Other statements (``vn``,
+    ``vt``, ``o``, ``usemtl`` …) are skipped.
+
+    Example:
+        >>> import tempfile
+        >>> f = Path(tempfile.mkdtemp()) / "q.obj"
+        >>> _ = f.write_text("v 0 0 0\\nv 1 0 0\\nv 1 1 0\\nv 0 1 0\\nf 1/1/1 2/2/1 3/3/1 -1\\n")
+        >>> m = read_obj(f)
+        >>> m.vertices.shape, m.faces.tolist()
+        ((4, 3), [[0, 1, 2], [0, 2, 3]])
+    """
+    path = Path(path)
+    verts: list[list[float]] = []
+    faces: list[np.ndarray] = []
+    for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0] not in ("v", "f"):
+            continue
+        try:
+            if parts[0] == "v":
+                verts.append([float(x) for x in parts[1:4]])
+                if len(verts[-1]) != 3:
+                    raise ValueError("a vertex needs x y z")
+            else:
+                idx = np.array([int(x.split("/")[0]) for x in parts[1:]], dtype=np.int64)
+                idx = np.where(idx < 0, len(verts) + idx, idx - 1)
+                if len(idx) < 3 or idx.min() < 0 or idx.max() >= len(verts):
+                    raise ValueError("a face needs 3 or more indices of vertices defined before it")
+                faces.append(idx)
+        except ValueError as err:
+            raise ValueError(f"{path} line {number}: cannot read OBJ ({err})") from None
+    if not verts:
+        raise ValueError(f"{path}: cannot read OBJ (no vertices)")
+    return _mesh(np.asarray(verts, dtype=np.float32), faces)
+
+
+def _released_vmap_meshes(folder: Path) -> dict[int, Path]:
+    """The newest ``frame_<n>_obj<id>.obj`` per id in ``folder`` (the released vMAP code's
+    ``scene_mesh/`` naming; id 0 is its background)."""
+    newest: dict[int, tuple[int, Path]] = {}
+    for p in folder.glob("frame_*_obj*.obj"):
+        frame, _, obj = p.stem[len("frame_") :].partition("_obj")
+        if frame.isdigit() and obj.isdigit():
+            k, i = int(frame), int(obj)
+            if i not in newest or k > newest[i][0]:
+                newest[i] = (k, p)
+    return {i: p for i, (_, p) in sorted(newest.items())}
+
+
 def load_reconstruction(folder: str | Path) -> tuple[dict[int, Mesh], Mesh]:
-    """Per-object meshes (``object_<id>.ply``) and the full reconstruction (every mesh in the
-    folder, or its ``meshes/`` subfolder; ``combined.ply`` is used alone when present)."""
+    """Per-object meshes and the full reconstruction of a folder of meshes (or of its
+    ``meshes/`` subfolder).
+
+    Objects: ``object_<id>.ply`` (or ``.obj``) — this project's naming — or, in a folder without
+    those, the released vMAP code's ``frame_<n>_obj<id>.obj`` (the newest frame of each id; id 0,
+    its background, counts for the scene only). The scene: ``combined.ply`` alone when present,
+    else every mesh the folder holds (each PLY; the OBJs chosen above)."""
     folder = Path(folder)
     if (folder / "meshes").is_dir():
         folder = folder / "meshes"
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder} is not a folder of meshes")
-    objects = {
-        int(p.stem.split("_")[1]): read_any_ply(p)
-        for p in sorted(folder.glob("object_*.ply"))
+    paths = {
+        int(p.stem.split("_")[1]): p
+        for p in sorted([*folder.glob("object_*.ply"), *folder.glob("object_*.obj")])
         if p.stem.split("_")[1].isdigit()
     }
+    extra: list[Path] = []
+    if not paths:
+        released = _released_vmap_meshes(folder)
+        extra = [released.pop(0)] if 0 in released else []
+        paths = released
+    objects = {i: read_obj(p) if p.suffix == ".obj" else read_any_ply(p) for i, p in paths.items()}
     if (folder / "combined.ply").exists():
         scene = read_any_ply(folder / "combined.ply")
     else:
-        scene = merge([read_any_ply(p) for p in sorted(folder.glob("*.ply"))])
+        plys = [read_any_ply(p) for p in sorted(folder.glob("*.ply"))]
+        objs = [objects[i] for i, p in paths.items() if p.suffix == ".obj"]
+        scene = merge(plys + objs + [read_obj(p) for p in extra])
     if scene.is_empty and not objects:
-        raise FileNotFoundError(f"{folder} holds no meshes (*.ply)")
+        raise FileNotFoundError(
+            f"{folder} holds no meshes (*.ply, object_<id>.obj or the released vMAP code's "
+            "frame_<n>_obj<id>.obj)"
+        )
     return objects, scene
 
 
