@@ -1,5 +1,7 @@
 """vMAP's object bounds and keyframe store: boxes, hysteresis, sharing, pruning, batched sampling."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -249,6 +251,79 @@ def test_batched_sampling_equals_a_per_ray_reference(seed, n, whole, guard):
         store.sample([1], [], n, torch.Generator())
     with pytest.raises(ValueError, match="guard must be >= 0"):
         KeyframeStore(guard=-1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 40), st.sampled_from([0.25, 0.5, 1.0]))
+def test_rays_on_the_mask_equal_a_per_ray_reference(seed, n, share):
+    """``sample(on_mask=share)``: ray by ray, every chosen ray (``floor((j+1)·share) >
+    floor(j·share)``) takes the first of the candidate pixels of its box that is the owner's,
+    drawn from the generator after the uniform ones, and keeps its uniform pixel when none is;
+    the other rays are exactly those of ``on_mask=0``, which is ``sample`` without it."""
+    store = KeyframeStore(buffer=4)
+    frames = [store.insert(make_frame(i, seed + i)) for i in range(4)]
+    owners = [1, 2, 3]
+    windows = [frames[: 1 + (o % 4)] for o in owners]
+    C = 3
+    plain = store.sample(owners, windows, n, torch.Generator().manual_seed(seed))
+    zero = store.sample(owners, windows, n, torch.Generator().manual_seed(seed), on_mask=0.0)
+    for name in ("origins", "dirs", "depth", "rgb", "state"):
+        assert torch.equal(getattr(plain, name), getattr(zero, name)), name
+    out = store.sample(
+        owners, windows, n, torch.Generator().manual_seed(seed), on_mask=share, candidates=C
+    )
+    gen = torch.Generator().manual_seed(seed)
+    r1 = torch.rand(len(owners), n, 2, generator=gen)
+    r2 = torch.rand(len(owners), n, C, 2, generator=gen)
+
+    def pixel(r, box):
+        y0, y1, x0, x1 = box
+        v = min(y0 + int((r[0] * (y1 - y0)).long()), max(y1 - 1, 0))
+        u = min(x0 + int((r[1] * (x1 - x0)).long()), max(x1 - 1, 0))
+        return v, u
+
+    on_mask_rays = 0
+    for i, (owner, window) in enumerate(zip(owners, windows)):
+        usable = [k for k in window if owner in store.boxes[k]]
+        assert bool(out.kept[i]) == bool(usable)
+        if not usable:
+            continue
+        for j in range(n):
+            k = usable[j * len(usable) // n]
+            f, box = store.frames[k], store.boxes[k][owner]
+            v, u = pixel(r1[i, j], box)
+            if np.floor((j + 1) * share) > np.floor(j * share):
+                on_mask_rays += 1
+                for c in range(C):
+                    vc, uc = pixel(r2[i, j, c], box)
+                    if f.instance[vc, uc] == owner:
+                        v, u = vc, uc
+                        break
+            assert float(out.depth[i, j]) == float(f.depth[v, u]), (i, j)
+            assert torch.equal(out.rgb[i, j], torch.from_numpy(f.rgb[v, u]).float() / 255)
+            inst = int(f.instance[v, u])
+            assert int(out.state[i, j]) == (
+                THIS if inst == owner else UNKNOWN if inst < 0 else OTHER
+            )
+            assert torch.allclose(out.origins[i, j].double(), torch.from_numpy(f.pose[:3, 3]))
+    if share == 1.0:
+        assert on_mask_rays == n * int(out.kept.sum())
+
+
+def test_rays_on_the_mask_raise_the_share_of_the_objects_own_pixels():
+    """An object filling a small part of its box: with ``on_mask=0.5`` about half the rays land
+    on it (at most (1 - f)^8 of the chosen ones miss), against its share f of the box without."""
+    store = KeyframeStore(buffer=2)
+    inst = np.zeros((24, 32), np.int32)
+    inst[2:22, 4:6] = 1  # a thin leg: 2 px wide
+    inst[2:4, 4:28] = 1  # and a thin top: a box of 20 x 24 px, the object 13 % of it
+    frame = make_frame(0, 0)
+    k = store.insert(dataclasses.replace(frame, instance=inst))
+    share = lambda out: float((out.state == THIS).float().mean())  # noqa: E731
+    base = store.sample([1], [[k]], 4000, torch.Generator().manual_seed(0))
+    more = store.sample([1], [[k]], 4000, torch.Generator().manual_seed(0), on_mask=0.5)
+    assert 0.05 < share(base) < 0.2
+    assert share(more) > 0.5 * (1 - 0.87**8) + 0.5 * share(base) - 0.03
 
 
 def test_store_state_round_trip():

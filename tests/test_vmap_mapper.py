@@ -632,6 +632,8 @@ def test_resume_gives_the_same_result(tiny, tmp_path, monkeypatch):
         "0.2",
         "--keyframe-window",
         "spread",
+        "--object-mask-share",
+        "0.5",
         "--window",
         "3",
         "--no-progress",
@@ -845,6 +847,8 @@ def test_console_script_exit_codes_and_clean_errors(tmp_path):
         {"keyframe_window": "random"},
         {"tracking_smooth_depth": -1},
         {"tracking_smooth_depth": 1.5},
+        {"object_mask_share": 1.5},
+        {"object_mask_share": -0.1},
     ],
 )
 def test_frame_and_refinement_settings_are_checked(bad):

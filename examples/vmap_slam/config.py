@@ -20,6 +20,7 @@ class FieldConfig:
     rays: int  #: rays per member per training step
     stratified: int  #: free-space samples per ray (the others lie near the surface)
     whole_image: bool  #: draw rays from the whole image (else from the member's 2-D box)
+    on_mask: float  #: the share of a member's rays drawn on its own mask pixels (else uniform)
     free_space: Literal["box", "ray"]  #: where the free-space samples go (see ``free_space``)
     unknown_free_margin: float | None  #: free space in front of unknown pixels (None: off)
     normalisation: Literal["anchored", "sized", "grow", "box"]  #: the field's coordinate frame
@@ -63,6 +64,8 @@ class VMapConfig:
     surface_eps: float = 0.1  # surface samples: std eps/3, clipped to ±eps (metres)
     other_eps: float = 0.05  # how far behind another object's surface its rays are sampled (m)
     bbox_scale: float = 0.2  # 2-D boxes are enlarged by 20% for pixel sampling
+    object_mask_share: float = 0.0
+    """the share of each object's rays per step drawn on the object's own mask pixels in its enlarged 2-D box (the first of 8 uniform candidates that is the object's; vmap_slam.keyframes.KeyframeStore.sample), the rest uniform in the box; 0: all uniform in the box (the released code)."""
     min_box_pixels: int | None = None
     """Objects whose 2-D box is at most this many pixels wide are not trained on in that frame (and get no field until a frame shows them larger); None: the released code's 10 px at Replica's 1200-pixel width, scaled to the frame's width (3 px at 320)."""
     min_depth: float = 0.0  # depth at or below this is invalid
@@ -207,6 +210,8 @@ class VMapConfig:
             self.tracking_noise_weights_beyond > 0
         ):
             raise bad("tracking_noise_weights_beyond", "must be > 0 metres (or None: never)")
+        if not 0 <= self.object_mask_share <= 1:
+            raise bad("object_mask_share", "must be a share in [0, 1] (0: uniform in the box)")
         if not 0 <= self.object_keyframe_new_surface <= 1:
             raise bad("object_keyframe_new_surface", "must be a share in [0, 1] (0: off)")
         for name in ("other_eps", "bbox_scale", "min_depth", "box_hysteresis", "weight_decay"):
@@ -248,6 +253,7 @@ class VMapConfig:
                 rays=self.object_rays,
                 stratified=self.object_stratified,
                 whole_image=False,
+                on_mask=self.object_mask_share,
                 free_space=self.free_space,
                 unknown_free_margin=self.unknown_free_margin,
                 normalisation=self.normalisation,
@@ -267,6 +273,7 @@ class VMapConfig:
                 rays=self.background_rays,
                 stratified=self.background_stratified,
                 whole_image=True,
+                on_mask=0.0,
                 free_space="ray",
                 unknown_free_margin=None,
                 normalisation=self.background_normalisation,

@@ -27,6 +27,11 @@ from batchfield.slots import SlotTable
 
 from .data.frames import Frame
 
+#: pixels drawn in an owner's box per ray placed on its own mask (``KeyframeStore.sample``'s
+#: ``on_mask``): an object covering a share f of its box is missed by all of them with
+#: probability (1 − f)^8 — 0.43 at f = 0.1, 0.06 at f = 0.3
+MASK_CANDIDATES = 8
+
 Box2D = tuple[int, int, int, int]  #: ``(y0, y1, x0, x1)``, end-exclusive
 
 
@@ -413,12 +418,22 @@ class KeyframeStore:
         n: int,
         generator: torch.Generator,
         whole_image: bool = False,
+        on_mask: float = 0.0,
+        candidates: int = MASK_CANDIDATES,
     ) -> RayBatch:
         """``n`` rays for each owner, spread evenly over the frames of its window, uniformly inside
         its enlarged 2-D box there (or the whole image when ``whole_image``).
 
         Frames in which the owner has no box are skipped; an owner with none in its whole window
         gets ``kept = False`` (its rows are filled but must not be trained on).
+
+        ``on_mask`` (a share in [0, 1]) draws that share of each owner's rays — every
+        ``1 / on_mask``-th ray, so they spread over the window's frames like the rest — on the
+        owner's own pixels: of ``candidates`` pixels drawn uniformly in the box, the first that
+        is the owner's (a ray keeps its uniform pixel when none is). An object filling a small
+        part of its box — thin legs, a face seen edge-on — then gets that share of its rays on
+        its surface instead of its box's share of it. ``0`` draws exactly what it did without it
+        (the same random numbers).
 
         Returns:
             a :class:`RayBatch` (``[K, n]`` rays); its ``far`` is the largest depth of all the
@@ -446,12 +461,14 @@ class KeyframeStore:
         r = torch.rand(K, n, 2, generator=generator, device=dev)
         v = torch.minimum(y0 + (r[..., 0] * (y1 - y0)).long(), (y1 - 1).clamp_min(0))
         u = torch.minimum(x0 + (r[..., 1] * (x1 - x0)).long(), (x1 - 1).clamp_min(0))
+        target = torch.tensor(owners, device=dev).unsqueeze(1)
+        if on_mask > 0 and not whole_image:
+            v, u = self._on_mask(row, y0, y1, x0, x1, v, u, target, on_mask, candidates, generator)
         flat = (row * H + v) * W + u
         d_cam = pinhole_directions(self.intrinsics[row], u, v)  # [K, n, 3]
         pose = self.pose[row]  # [K, n, 4, 4]
         dirs = (pose[..., :3, :3] @ d_cam.unsqueeze(-1)).squeeze(-1)
         inst = self.instance.view(-1)[flat].long()
-        target = torch.tensor(owners, device=dev).unsqueeze(1)
         state = torch.where(
             inst == target,
             THIS,
@@ -467,6 +484,28 @@ class KeyframeStore:
             far=max((self.max_depth[k] for w in windows for k in w), default=0.0),
             near_depth=None if self.near is None else self.near.view(-1)[flat],
         )
+
+    def _on_mask(
+        self, row, y0, y1, x0, x1, v, u, target, share: float, candidates: int, generator
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`sample`'s ``on_mask``: the pixels ``(v, u) [K, n]`` with every ``1 / share``-th
+        ray moved to the first of ``candidates`` uniform pixels of its box that is the owner's."""
+        H, W = self._shape
+        K, n = v.shape
+        j = torch.arange(n, device=v.device)
+        chosen = torch.floor((j + 1) * share) > torch.floor(j * share)  # [n], share·n of them
+        r = torch.rand(K, n, candidates, 2, generator=generator, device=v.device)
+        lo_y, hi_y, lo_x, hi_x = (b.unsqueeze(-1) for b in (y0, y1, x0, x1))
+        vc = torch.minimum(lo_y + (r[..., 0] * (hi_y - lo_y)).long(), (hi_y - 1).clamp_min(0))
+        uc = torch.minimum(lo_x + (r[..., 1] * (hi_x - lo_x)).long(), (hi_x - 1).clamp_min(0))
+        own = self.instance.view(-1)[(row.unsqueeze(-1) * H + vc) * W + uc].long() == (
+            target.unsqueeze(-1)
+        )  # [K, n, C]
+        first = own.to(torch.uint8).argmax(-1, keepdim=True)  # the first of the owner's; 0 if none
+        use = chosen & own.any(-1)
+        v = torch.where(use, vc.gather(-1, first).squeeze(-1), v)
+        u = torch.where(use, uc.gather(-1, first).squeeze(-1), u)
+        return v, u
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:

@@ -47,6 +47,7 @@ LEGACY_SETTINGS = {
     "tracking_smooth_depth": 0,
     "object_keyframe_new_surface": 0.0,
     "keyframe_window": "latest",
+    "object_mask_share": 0.0,
 }
 
 

@@ -81,7 +81,12 @@ class MapTraining(MapState):
         cfg, sampling = self.cfg, group.config
         windows = self._windows(group.owners, every_keyframe)
         batch = self.store.sample(
-            group.owners, windows, sampling.rays, self.generator, whole_image=sampling.whole_image
+            group.owners,
+            windows,
+            sampling.rays,
+            self.generator,
+            whole_image=sampling.whole_image,
+            on_mask=sampling.on_mask,
         )
         kept = batch.kept.numpy()  # host-side: no device sync per step
         if not kept.any():
