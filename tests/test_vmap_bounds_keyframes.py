@@ -308,6 +308,9 @@ def test_rays_on_the_mask_equal_a_per_ray_reference(seed, n, share):
             assert torch.allclose(out.origins[i, j].double(), torch.from_numpy(f.pose[:3, 3]))
     if share == 1.0:
         assert on_mask_rays == n * int(out.kept.sum())
+    for bad in ({"on_mask": 1.5}, {"on_mask": -0.1}, {"candidates": 0}):
+        with pytest.raises(ValueError, match="on_mask must be a share"):
+            store.sample(owners, windows, n, torch.Generator(), **bad)
 
 
 def test_rays_on_the_mask_raise_the_share_of_the_objects_own_pixels():

@@ -236,6 +236,16 @@ def prune(keyframes: list[int], size: int, rng: torch.Generator) -> None:
         del keyframes[k]
 
 
+def _pixels_in_box(
+    r: Tensor, y0: Tensor, y1: Tensor, x0: Tensor, x1: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Uniform pixels ``(v, u)`` of the boxes ``[y0, y1) × [x0, x1)`` from uniform numbers
+    ``r [..., 2]`` in [0, 1) (the box bounds broadcast against ``r[..., 0]``)."""
+    v = torch.minimum(y0 + (r[..., 0] * (y1 - y0)).long(), (y1 - 1).clamp_min(0))
+    u = torch.minimum(x0 + (r[..., 1] * (x1 - x0)).long(), (x1 - 1).clamp_min(0))
+    return v, u
+
+
 class KeyframeStore:
     """Frames kept for training, each stored once, and every owner's keyframe list.
 
@@ -441,6 +451,10 @@ class KeyframeStore:
         """
         if len(owners) != len(windows):
             raise ValueError(f"{len(owners)} owners but {len(windows)} windows")
+        if not 0 <= on_mask <= 1 or candidates < 1:
+            raise ValueError(
+                f"on_mask must be a share in [0, 1] and candidates >= 1, got {on_mask}, {candidates}"
+            )
         H, W = self._shape
         K, F = len(owners), max((len(w) for w in windows), default=1)
         table = np.zeros((K, F, 5), np.int64)  # row, y0, y1, x0, x1
@@ -458,9 +472,7 @@ class KeyframeStore:
         slot = (torch.arange(n, device=dev).unsqueeze(0) * used_t.unsqueeze(1)) // n  # [K, n]
         pick = table_t.gather(1, slot.unsqueeze(-1).expand(K, n, 5))
         row, y0, y1, x0, x1 = pick.unbind(-1)
-        r = torch.rand(K, n, 2, generator=generator, device=dev)
-        v = torch.minimum(y0 + (r[..., 0] * (y1 - y0)).long(), (y1 - 1).clamp_min(0))
-        u = torch.minimum(x0 + (r[..., 1] * (x1 - x0)).long(), (x1 - 1).clamp_min(0))
+        v, u = _pixels_in_box(torch.rand(K, n, 2, generator=generator, device=dev), y0, y1, x0, x1)
         target = torch.tensor(owners, device=dev).unsqueeze(1)
         if on_mask > 0 and not whole_image:
             v, u = self._on_mask(row, y0, y1, x0, x1, v, u, target, on_mask, candidates, generator)
@@ -495,9 +507,7 @@ class KeyframeStore:
         j = torch.arange(n, device=v.device)
         chosen = torch.floor((j + 1) * share) > torch.floor(j * share)  # [n], share·n of them
         r = torch.rand(K, n, candidates, 2, generator=generator, device=v.device)
-        lo_y, hi_y, lo_x, hi_x = (b.unsqueeze(-1) for b in (y0, y1, x0, x1))
-        vc = torch.minimum(lo_y + (r[..., 0] * (hi_y - lo_y)).long(), (hi_y - 1).clamp_min(0))
-        uc = torch.minimum(lo_x + (r[..., 1] * (hi_x - lo_x)).long(), (hi_x - 1).clamp_min(0))
+        vc, uc = _pixels_in_box(r, *(b.unsqueeze(-1) for b in (y0, y1, x0, x1)))
         own = self.instance.view(-1)[(row.unsqueeze(-1) * H + vc) * W + uc].long() == (
             target.unsqueeze(-1)
         )  # [K, n, C]
