@@ -33,6 +33,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "examples"))
 
+from batchfield.io import write_atomic  # noqa: E402
 from vmap_slam.data import generate  # noqa: E402
 from vmap_slam.data.replica import DEPTH_SCALE  # noqa: E402
 
@@ -117,20 +118,31 @@ def prepare(root: Path, frames: int | None, out: Path) -> dict:
     n = len(poses) if frames is None else frames
     if not 0 < n <= len(poses):
         raise SystemExit(f"--frames {frames}: {root} has {len(poses)} frames")
-    data = out / "data"
-    if data.exists():
-        shutil.rmtree(data)
+    # the frames go to a staging folder that replaces data/ only once whole, so an interrupted
+    # run leaves the earlier data/ (or none), never a mix of two
+    data, stage = out / "data", out / "data.partial"
+    if stage.exists():
+        shutil.rmtree(stage)
     for folder, prefix in FRAME_FILES:
-        (data / folder).mkdir(parents=True)
+        (stage / folder).mkdir(parents=True)
         for k in range(n):
             source = root / folder / f"{prefix}{k}.png"
             if not source.is_file():
                 raise SystemExit(f"{source}: missing (frame {k} of {root})")
-            shutil.copyfile(source, data / folder / source.name)
-    (data / "traj_w_c.txt").write_text("\n".join(poses[:n]) + "\n")
+            shutil.copyfile(source, stage / folder / source.name)
+    (stage / "traj_w_c.txt").write_text("\n".join(poses[:n]) + "\n")
+    if data.exists():
+        old = out / "data.old"
+        if old.exists():
+            shutil.rmtree(old)
+        data.rename(old)
+        stage.rename(data)
+        shutil.rmtree(old)
+    else:
+        stage.rename(data)
     camera = json.loads((root / "camera.json").read_text())
     config = out / "config_vMAP.json"
-    config.write_text(json.dumps(released_config(data.resolve(), camera), indent=4) + "\n")
+    write_atomic(config, json.dumps(released_config(data.resolve(), camera), indent=4) + "\n")
     return {"frames": n, "data": data, "config": config}
 
 
@@ -174,7 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     made = prepare(root, args.frames, args.out)
     page = commands(args.preset, args.seed, made["frames"], args.frames is None, args.out)
-    (args.out / "commands.md").write_text(page)
+    write_atomic(args.out / "commands.md", page)
     print(page)
     return made
 

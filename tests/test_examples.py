@@ -321,3 +321,6 @@ def test_released_vmap_preparation(tiny, tmp_path):
     assert "--frames 3 --external" in page and "scene_mesh" in page and "frame_2_obj" in page
     with pytest.raises(SystemExit, match="--frames 999"):
         released.prepare(tiny, 999, tmp_path / "rel")
+    again = released.prepare(tiny, 2, tmp_path / "rel")  # replaces data/ whole, leaves no stage
+    assert len(list((again["data"] / "rgb").iterdir())) == 2
+    assert sorted(p.name for p in (tmp_path / "rel").iterdir()) == ["config_vMAP.json", "data"]
